@@ -1,0 +1,159 @@
+"""WGS84 geodesy: geodetic <-> ECEF <-> a local East-North-Up plane, and course conventions.
+
+Exact WGS84 (through ECEF), not a flat-earth approximation: a local frame 100 km wide keeps
+round trips well under a millimetre. Every function takes scalars or numpy arrays (broadcast
+elementwise) and returns the same kind. Pure functions, no I/O.
+
+Units: latitudes and longitudes in degrees, heights in metres above the WGS84 ellipsoid
+(heights above mean sea level, as NMEA GGA gives them, only differ by a constant geoid
+separation over a local frame: harmless for east/north), ENU in metres.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: WGS84 semi-major axis (m)
+A: float = 6378137.0
+#: WGS84 flattening
+F: float = 1.0 / 298.257223563
+#: semi-minor axis (m)
+B: float = A * (1.0 - F)
+#: first eccentricity squared
+E2: float = F * (2.0 - F)
+#: second eccentricity squared
+EP2: float = E2 / (1.0 - E2)
+
+
+def _out(x):
+    """Return a Python float for 0-d input, an ndarray otherwise."""
+    x = np.asarray(x, dtype=np.float64)
+    return float(x) if x.ndim == 0 else x
+
+
+def geodetic_to_ecef(lat, lon, alt=0.0):
+    """WGS84 geodetic (deg, deg, m) to ECEF (x, y, z) in metres."""
+    phi = np.radians(np.asarray(lat, dtype=np.float64))
+    lam = np.radians(np.asarray(lon, dtype=np.float64))
+    h = np.asarray(alt, dtype=np.float64)
+    sphi, cphi = np.sin(phi), np.cos(phi)
+    n = A / np.sqrt(1.0 - E2 * sphi * sphi)  # prime-vertical radius of curvature
+    x = (n + h) * cphi * np.cos(lam)
+    y = (n + h) * cphi * np.sin(lam)
+    z = (n * (1.0 - E2) + h) * sphi
+    return _out(x), _out(y), _out(z)
+
+
+def ecef_to_geodetic(x, y, z):
+    """ECEF (m) to WGS84 geodetic (lat deg, lon deg, alt m).
+
+    Bowring's parametric-latitude iteration: it converges cubically, so three passes reach
+    1e-15 rad anywhere near the earth's surface; a fixed count keeps it vectorisable.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    z = np.asarray(z, dtype=np.float64)
+    p = np.hypot(x, y)
+    lam = np.arctan2(y, x)
+    beta = np.arctan2(z, (1.0 - F) * p)  # initial parametric latitude
+    for _ in range(4):
+        sb, cb = np.sin(beta), np.cos(beta)
+        phi = np.arctan2(z + EP2 * B * sb**3, p - E2 * A * cb**3)
+        beta = np.arctan2((1.0 - F) * np.sin(phi), np.cos(phi))
+    sphi, cphi = np.sin(phi), np.cos(phi)
+    n = A / np.sqrt(1.0 - E2 * sphi * sphi)
+    # Two forms of the height, each well conditioned on its side of 45 degrees of latitude.
+    h = np.where(
+        np.abs(cphi) > 0.7,
+        p / np.where(cphi == 0.0, 1.0, cphi) - n,
+        z / np.where(sphi == 0.0, 1.0, sphi) - n * (1.0 - E2),
+    )
+    return _out(np.degrees(phi)), _out(np.degrees(lam)), _out(h)
+
+
+class LocalFrame:
+    """A local East-North-Up tangent plane about the origin (lat0 deg, lon0 deg, alt0 m).
+
+    x east, y north, z up, metres; the frame of navd's state (``navd.layout``).
+    """
+
+    __slots__ = ("lat0", "lon0", "alt0", "_o", "_r")
+
+    def __init__(self, lat0: float, lon0: float, alt0: float = 0.0):
+        lat0, lon0, alt0 = float(lat0), float(lon0), float(alt0)
+        if not (math.isfinite(lat0) and -90.0 <= lat0 <= 90.0):
+            raise ValueError(f"LocalFrame: origin latitude {lat0!r} out of [-90, 90] deg")
+        if not (math.isfinite(lon0) and -180.0 <= lon0 <= 360.0):
+            raise ValueError(f"LocalFrame: origin longitude {lon0!r} out of [-180, 360] deg")
+        if not math.isfinite(alt0):
+            raise ValueError(f"LocalFrame: origin altitude {alt0!r} is not finite")
+        self.lat0, self.lon0, self.alt0 = lat0, lon0, alt0
+        self._o = np.array(geodetic_to_ecef(lat0, lon0, alt0))
+        sp, cp = math.sin(math.radians(lat0)), math.cos(math.radians(lat0))
+        sl, cl = math.sin(math.radians(lon0)), math.cos(math.radians(lon0))
+        # rows: the east, north and up unit vectors of the origin, in ECEF
+        self._r = np.array(
+            [
+                [-sl, cl, 0.0],
+                [-sp * cl, -sp * sl, cp],
+                [cp * cl, cp * sl, sp],
+            ]
+        )
+
+    def __repr__(self) -> str:
+        return f"LocalFrame({self.lat0!r}, {self.lon0!r}, {self.alt0!r})"
+
+    def to_enu(self, lat, lon, alt=0.0):
+        """WGS84 (deg, deg, m) to (east, north, up) metres in this frame."""
+        x, y, z = geodetic_to_ecef(lat, lon, alt)
+        # Subtract the origin before rotating: differences of ~6e6 m numbers lose nothing
+        # here, while rotating first would.
+        dx = np.asarray(x) - self._o[0]
+        dy = np.asarray(y) - self._o[1]
+        dz = np.asarray(z) - self._o[2]
+        r = self._r
+        e = r[0, 0] * dx + r[0, 1] * dy
+        n = r[1, 0] * dx + r[1, 1] * dy + r[1, 2] * dz
+        u = r[2, 0] * dx + r[2, 1] * dy + r[2, 2] * dz
+        return _out(e), _out(n), _out(u)
+
+    def to_wgs84(self, e, n, u=0.0):
+        """(east, north, up) metres in this frame to WGS84 (lat deg, lon deg, alt m)."""
+        e = np.asarray(e, dtype=np.float64)
+        n = np.asarray(n, dtype=np.float64)
+        u = np.asarray(u, dtype=np.float64)
+        r = self._r  # orthonormal: the inverse is the transpose
+        x = self._o[0] + r[0, 0] * e + r[1, 0] * n + r[2, 0] * u
+        y = self._o[1] + r[0, 1] * e + r[1, 1] * n + r[2, 1] * u
+        z = self._o[2] + r[1, 2] * n + r[2, 2] * u
+        return ecef_to_geodetic(x, y, z)
+
+    def to_dict(self) -> dict:
+        """The origin as a plain mapping (for persisting it in the state directory)."""
+        return {"lat0": self.lat0, "lon0": self.lon0, "alt0": self.alt0}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "LocalFrame":
+        return cls(d["lat0"], d["lon0"], d.get("alt0", 0.0))
+
+
+def wrap_angle(a):
+    """Wrap an angle (rad) into [-pi, pi)."""
+    return _out(np.mod(np.asarray(a, dtype=np.float64) + math.pi, 2.0 * math.pi) - math.pi)
+
+
+def enu_course(track_deg_cw_north):
+    """NMEA/gpsd track (degrees clockwise from true north) to an ENU angle (rad,
+    counter-clockwise from east), wrapped into [-pi, pi)."""
+    return wrap_angle(math.pi / 2.0 - np.radians(np.asarray(track_deg_cw_north, dtype=np.float64)))
+
+
+def track_from_enu(course_rad_ccw_east):
+    """ENU angle (rad, counter-clockwise from east) to a track in degrees clockwise from
+    true north, in [0, 360)."""
+    deg = 90.0 - np.degrees(np.asarray(course_rad_ccw_east, dtype=np.float64))
+    deg = np.mod(deg, 360.0)
+    # np.mod can return 360.0 for tiny negative inputs; keep the half-open range
+    return _out(np.where(deg >= 360.0, 0.0, deg))

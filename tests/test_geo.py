@@ -1,0 +1,123 @@
+"""navd.geo against known points: GeographicLib's CartConvert examples, the WGS84 radii of
+curvature, and round trips."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from navd import geo
+from navd.geo import LocalFrame, enu_course, track_from_enu
+
+
+def test_ecef_known_point_geographiclib():
+    # GeographicLib CartConvert(1) man page: "33.3 44.4 6000" -> "3816209.60 3737108.55 3485109.57"
+    x, y, z = geo.geodetic_to_ecef(33.3, 44.4, 6000.0)
+    assert x == pytest.approx(3816209.60, abs=0.01)
+    assert y == pytest.approx(3737108.55, abs=0.01)
+    assert z == pytest.approx(3485109.57, abs=0.01)
+
+
+def test_enu_known_point_geographiclib():
+    # CartConvert -l 33 44 20: "33.3 44.4 6000" -> "37288.97 33374.29 5783.64"
+    f = LocalFrame(33.0, 44.0, 20.0)
+    e, n, u = f.to_enu(33.3, 44.4, 6000.0)
+    assert e == pytest.approx(37288.97, abs=0.01)
+    assert n == pytest.approx(33374.29, abs=0.01)
+    assert u == pytest.approx(5783.64, abs=0.01)
+
+
+def test_ecef_axes():
+    assert geo.geodetic_to_ecef(0.0, 0.0, 0.0) == pytest.approx((geo.A, 0.0, 0.0), abs=1e-6)
+    assert geo.geodetic_to_ecef(90.0, 0.0, 0.0) == pytest.approx((0.0, 0.0, geo.B), abs=1e-6)
+    assert geo.B == pytest.approx(6356752.314245, abs=1e-6)
+    lat, lon, alt = geo.ecef_to_geodetic(0.0, 0.0, geo.B + 100.0)
+    assert lat == pytest.approx(90.0, abs=1e-12) and alt == pytest.approx(100.0, abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    "lat0, m_radius",
+    [(0.0, 6335439.327), (90.0 - 1e-9, 6399593.626)],  # meridian radius a(1-e2), a/sqrt(1-e2)
+)
+def test_small_north_step_follows_meridian_radius(lat0, m_radius):
+    f = LocalFrame(lat0 - 1e-4 if lat0 > 45 else lat0, 10.0)
+    d = 1e-4  # degrees
+    e, n, u = f.to_enu(f.lat0 + d, 10.0)
+    assert n == pytest.approx(m_radius * math.radians(d), rel=1e-6)
+    assert abs(e) < 1e-6
+
+
+def test_east_step_follows_prime_vertical_radius():
+    lat0 = 37.72
+    f = LocalFrame(lat0, -122.47)
+    sphi = math.sin(math.radians(lat0))
+    n_radius = geo.A / math.sqrt(1 - geo.E2 * sphi**2)
+    e, n, u = f.to_enu(lat0, -122.47 + 1e-4)
+    assert e == pytest.approx(n_radius * math.cos(math.radians(lat0)) * math.radians(1e-4), rel=1e-6)
+
+
+def test_round_trip_100km_vectorised():
+    f = LocalFrame(37.72, -122.47, 30.0)
+    rng = np.random.default_rng(1)
+    e = rng.uniform(-100e3, 100e3, 2000)
+    n = rng.uniform(-100e3, 100e3, 2000)
+    u = rng.uniform(-200.0, 3000.0, 2000)
+    lat, lon, alt = f.to_wgs84(e, n, u)
+    assert isinstance(lat, np.ndarray) and lat.shape == (2000,)
+    e2, n2, u2 = f.to_enu(lat, lon, alt)
+    err = np.sqrt((e2 - e) ** 2 + (n2 - n) ** 2 + (u2 - u) ** 2)
+    assert err.max() < 1e-3  # the brief: < 1 mm within 100 km
+    assert err.max() < 1e-6  # what it actually does
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    lat0=st.floats(-89.0, 89.0),
+    lon0=st.floats(-180.0, 180.0),
+    e=st.floats(-1e5, 1e5),
+    n=st.floats(-1e5, 1e5),
+    u=st.floats(-500.0, 9000.0),
+)
+def test_round_trip_anywhere(lat0, lon0, e, n, u):
+    f = LocalFrame(lat0, lon0)
+    lat, lon, alt = f.to_wgs84(e, n, u)
+    assert isinstance(lat, float)
+    e2, n2, u2 = f.to_enu(lat, lon, alt)
+    assert math.dist((e, n, u), (e2, n2, u2)) < 1e-3
+
+
+def test_origin_maps_to_zero_and_up_is_up():
+    f = LocalFrame(-33.86, 151.21, 58.0)
+    assert f.to_enu(-33.86, 151.21, 58.0) == pytest.approx((0, 0, 0), abs=1e-6)
+    assert f.to_enu(-33.86, 151.21, 158.0)[2] == pytest.approx(100.0, abs=1e-6)
+    assert f.to_wgs84(0.0, 0.0, 0.0) == pytest.approx((-33.86, 151.21, 58.0), abs=1e-9)
+
+
+def test_origin_validation_and_dict():
+    with pytest.raises(ValueError, match="latitude"):
+        LocalFrame(91.0, 0.0)
+    with pytest.raises(ValueError, match="longitude"):
+        LocalFrame(0.0, float("nan"))
+    f = LocalFrame(1.5, 2.5, 3.5)
+    assert LocalFrame.from_dict(f.to_dict()).to_dict() == {"lat0": 1.5, "lon0": 2.5, "alt0": 3.5}
+
+
+@pytest.mark.parametrize(
+    "track, course",
+    [(0.0, math.pi / 2), (90.0, 0.0), (180.0, -math.pi / 2), (270.0, -math.pi), (45.0, math.pi / 4),
+     (359.0, math.radians(91.0))],
+)
+def test_enu_course(track, course):
+    assert enu_course(track) == pytest.approx(course, abs=1e-12)
+    assert track_from_enu(course) == pytest.approx(track % 360.0, abs=1e-9)
+
+
+def test_course_vectorised_round_trip():
+    t = np.linspace(0.0, 359.99, 1001)
+    c = enu_course(t)
+    assert np.all(c >= -math.pi) and np.all(c < math.pi)
+    np.testing.assert_allclose(track_from_enu(c), t, atol=1e-9)
