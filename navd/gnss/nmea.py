@@ -1,0 +1,489 @@
+"""Incremental NMEA 0183 parser: GGA, RMC, GSA, VTG, HDT of one epoch -> one ``GnssFix``.
+
+A receiver sends several sentences per epoch (u-blox: RMC, VTG, GGA, GSA, ...). Only GGA and
+RMC carry the epoch's UTC time; GSA, VTG and HDT carry none and belong to the epoch of the
+last timed sentence before them. An epoch is emitted when it is complete, i.e.
+
+* every sentence type of the expected set is in (given, or learned from the previous full
+  epoch: the first epoch of a stream may start mid-way, so it does not teach), or
+* a timed sentence of another epoch arrives, or
+* ``flush()`` is called (end of a file).
+
+Bad input never raises: a line that is not ASCII, not a sentence, truncated, with a wrong
+checksum, an unknown talker or unparsable fields is counted in ``counts[reason]`` and dropped.
+
+Times: the fix's time of validity is the sentence's UTC minus ``stamp_latency_s`` (how much
+after its true time of validity the receiver stamps its fix; the comma2k19 RAV4 u-blox is
+0.1 s late). The date comes from RMC; an epoch with GGA only takes the last RMC date (rolling
+over at midnight), or failing that the UTC day of its arrival time nearest to it. The arrival
+time (the caller's clock when the epoch's last sentence came in) is kept in
+``fix.extra["t_arrival"]``.
+
+Accuracy: NMEA 0183 carries only dilutions of precision. HDOP is the ratio of the horizontal
+RMS error sqrt(s_e^2 + s_n^2) to the user range error (UERE), so each axis gets
+``HDOP * uere_m / sqrt(2)``; without HDOP, ``default_std_m`` per axis.
+"""
+
+from __future__ import annotations
+
+import calendar
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+from ..checksums import nmea_checksum
+from ..geo import enu_course
+from ..inputs import GnssFix
+
+KNOT = 1852.0 / 3600.0  # m/s per knot
+
+#: talker ids accepted (GPS, multi-GNSS, GLONASS, Galileo, BeiDou in both spellings, QZSS)
+TALKERS = frozenset({"GP", "GN", "GL", "GA", "BD", "GB", "GQ"})
+#: sentence types parsed; others (GSV, GLL, TXT, ...) are counted in ``ignored``
+SUPPORTED = frozenset({"GGA", "RMC", "GSA", "VTG", "HDT"})
+_TIMED = frozenset({"GGA", "RMC"})
+_HEX = frozenset("0123456789ABCDEFabcdef")
+LEARN_EPOCHS = 5  # epochs whose sentence types make the learned expected set
+MAX_LINE = 200  # NMEA says 82; u-blox proprietary lines run longer, real ones never this long
+
+
+class _Malformed(Exception):
+    """A field that cannot be parsed (internal: turned into counts['malformed'])."""
+
+
+@dataclass
+class _Epoch:
+    key: int  # UTC time of day in ms
+    tod: float  # UTC time of day, s
+    t_first: float
+    t_last: float
+    types: set = field(default_factory=set)
+    gga: dict | None = None
+    rmc: dict | None = None
+    gsa: dict | None = None
+    vtg: dict | None = None
+    hdt: float | None = None
+    raw: list = field(default_factory=list)
+
+
+def _f(s: str) -> float:
+    """A numeric field; empty means not given (nan)."""
+    if s == "":
+        return math.nan
+    try:
+        v = float(s)
+    except ValueError:
+        raise _Malformed(s) from None
+    if not math.isfinite(v):
+        raise _Malformed(s)
+    return v
+
+
+def _angle(value: str, hemi: str, deg_digits: int) -> float:
+    """``ddmm.mmmm`` / ``dddmm.mmmm`` plus hemisphere to signed degrees (nan if empty)."""
+    if value == "":
+        return math.nan
+    dot = value.find(".")
+    if dot < 0:
+        dot = len(value)
+    if dot < 3 or dot > deg_digits + 2:
+        raise _Malformed(value)
+    try:
+        deg = int(value[: dot - 2])
+        minutes = float(value[dot - 2 :])
+    except ValueError:
+        raise _Malformed(value) from None
+    if not 0.0 <= minutes < 60.0 or deg < 0:
+        raise _Malformed(value)
+    v = deg + minutes / 60.0
+    if hemi in ("S", "W"):
+        v = -v
+    elif hemi not in ("N", "E"):
+        raise _Malformed(hemi)
+    return v
+
+
+def _tod(s: str) -> float:
+    """``hhmmss.sss`` to seconds of the UTC day."""
+    if len(s) < 6 or not s[:6].isdigit():
+        raise _Malformed(s)
+    hh, mm = int(s[0:2]), int(s[2:4])
+    ss = _f(s[4:])
+    if hh > 23 or mm > 59 or not 0.0 <= ss < 61.0:  # 60.x: a leap second
+        raise _Malformed(s)
+    return hh * 3600.0 + mm * 60.0 + ss
+
+
+def _date(s: str) -> float:
+    """``ddmmyy`` to the UTC epoch seconds of that day's midnight."""
+    if len(s) != 6 or not s.isdigit():
+        raise _Malformed(s)
+    d, m, y = int(s[0:2]), int(s[2:4]), int(s[4:6])
+    year = 2000 + y if y < 80 else 1900 + y
+    if not (1 <= m <= 12 and 1 <= d <= 31):
+        raise _Malformed(s)
+    try:
+        return float(calendar.timegm((year, m, d, 0, 0, 0)))
+    except (ValueError, OverflowError):
+        raise _Malformed(s) from None
+
+
+class NmeaParser:
+    """Combine NMEA 0183 sentences into one ``GnssFix`` per epoch.
+
+    Parameters
+    ----------
+    uere_m: user equivalent range error (m, 1 sigma) that turns HDOP into metres.
+    default_std_m: per-axis horizontal 1-sigma (m) when the receiver gives no HDOP.
+    stamp_latency_s: the receiver stamps its fixes this much after their true time of
+        validity (s); subtracted from the sentence time.
+    expected: the sentence types that make an epoch complete; ``None`` learns them.
+    source: the ``GnssFix.source`` label.
+
+    Attributes: ``counts`` (dropped lines by reason: ``non-ascii``, ``garbage``,
+    ``truncated``, ``checksum``, ``talker``, ``malformed``, ``late``), ``ignored`` (valid but
+    unused sentence types), ``accepted`` (parsed sentences by type), ``fixes`` (emitted).
+    """
+
+    def __init__(
+        self,
+        *,
+        uere_m: float = 3.0,
+        default_std_m: float = 2.5,
+        stamp_latency_s: float = 0.0,
+        expected: set[str] | frozenset[str] | None = None,
+        source: str = "nmea",
+    ):
+        if not (uere_m > 0 and default_std_m > 0 and math.isfinite(stamp_latency_s)):
+            raise ValueError(
+                f"NmeaParser: uere_m={uere_m!r} and default_std_m={default_std_m!r} must be > 0, "
+                f"stamp_latency_s={stamp_latency_s!r} finite"
+            )
+        self.uere_m = float(uere_m)
+        self.default_std_m = float(default_std_m)
+        self.stamp_latency_s = float(stamp_latency_s)
+        self._fixed_expected = frozenset(expected) if expected else None
+        self._expected: frozenset[str] | None = self._fixed_expected
+        self.source = source
+        self.counts: Counter[str] = Counter()
+        self.ignored: Counter[str] = Counter()
+        self.accepted: Counter[str] = Counter()
+        self.fixes = 0
+        self._cur: _Epoch | None = None
+        self._pending: list[tuple[str, list[str], float, str]] = []  # untimed, no open epoch
+        self._emitted_key: int | None = None
+        self._emitted_types: set[str] = set()
+        self._history: list[frozenset[str]] = []  # types of the last full epochs
+        self._n_epochs = 0
+        self._date_s: float | None = None  # midnight of the last RMC date
+        self._last_t: float | None = None  # UTC of the last emitted epoch (for rollover)
+
+    # -- input ------------------------------------------------------------------------------
+
+    @property
+    def dropped(self) -> int:
+        """Total of lines dropped for any reason."""
+        return sum(self.counts.values())
+
+    def feed_line(self, line: str | bytes, t_arrival: float) -> list[GnssFix]:
+        """Feed one line (with or without CR/LF); returns the fixes it completes (0, 1 or
+        rarely 2). ``t_arrival``: the caller's clock (UTC epoch s) when the line came in."""
+        parsed = self._split(line)
+        if parsed is None:
+            return []
+        talker_type, fields, text = parsed
+        stype = talker_type[2:]
+        if stype not in SUPPORTED:
+            self.ignored[stype] += 1
+            return []
+        out: list[GnssFix] = []
+        try:
+            if stype in _TIMED:
+                tod = _tod(fields[1] if len(fields) > 1 else "")
+                data = self._parse(stype, fields)
+                key = int(round(tod * 1000.0))
+                if self._cur is not None and key != self._cur.key:
+                    out += self._close()
+                if self._cur is None:
+                    if key == self._emitted_key:
+                        # The epoch went out already (complete by the expected set): a
+                        # repeat, or a type the set did not know. Too late to use.
+                        self._emitted_types.add(stype)
+                        self.counts["late"] += 1
+                        return out
+                    self._open(key, tod, t_arrival)
+                self._add(stype, data, t_arrival, text)
+            else:
+                data = self._parse(stype, fields)
+                if self._cur is None:
+                    self._pending.append((stype, data, t_arrival, text))
+                    self.accepted[stype] += 1
+                    return out
+                self._add(stype, data, t_arrival, text)
+        except _Malformed:
+            self.counts["malformed"] += 1
+            return out
+        if self._expected and self._cur is not None and self._expected <= self._cur.types:
+            out += self._close()
+        return out
+
+    def feed_lines(self, lines, t_arrival: float = math.nan) -> list[GnssFix]:
+        """Convenience: feed many lines with one arrival time; flushes at the end."""
+        out: list[GnssFix] = []
+        for ln in lines:
+            out += self.feed_line(ln, t_arrival)
+        return out + self.flush()
+
+    def flush(self) -> list[GnssFix]:
+        """Emit the open epoch, if any (end of a file, or a source going quiet)."""
+        return self._close() if self._cur is not None else []
+
+    # -- lines ------------------------------------------------------------------------------
+
+    def _split(self, line: str | bytes):
+        if isinstance(line, (bytes, bytearray, memoryview)):
+            try:
+                line = bytes(line).decode("ascii")
+            except UnicodeDecodeError:
+                self.counts["non-ascii"] += 1
+                return None
+        elif not line.isascii():
+            self.counts["non-ascii"] += 1
+            return None
+        text = line.strip()
+        if not text:
+            return None  # blank lines are not sentences and not errors
+        if len(text) > MAX_LINE or text[0] != "$" or not text.isprintable():
+            self.counts["garbage"] += 1
+            return None
+        star = text.rfind("*")
+        if star < 0 or len(text) - star - 1 < 2:
+            self.counts["truncated"] += 1
+            return None
+        given = text[star + 1 :]
+        if len(given) != 2 or not set(given) <= _HEX:
+            self.counts["garbage"] += 1
+            return None
+        body = text[1:star]
+        if nmea_checksum(body) != int(given, 16):
+            self.counts["checksum"] += 1
+            return None
+        fields = body.split(",")
+        addr = fields[0]
+        if len(addr) != 5 or not addr.isalpha():
+            self.counts["garbage"] += 1
+            return None
+        if addr[:2] not in TALKERS:
+            self.counts["talker"] += 1
+            return None
+        return addr, fields, text
+
+    # -- sentences --------------------------------------------------------------------------
+
+    @staticmethod
+    def _parse(stype: str, f: list[str]) -> dict:
+        def g(i: int) -> str:
+            return f[i] if i < len(f) else ""
+
+        if stype == "GGA":
+            if len(f) < 10:
+                raise _Malformed("GGA")
+            q = g(6)
+            return {
+                "lat": _angle(g(2), g(3), 2),
+                "lon": _angle(g(4), g(5), 3),
+                "quality": int(q) if q.isdigit() else 0,
+                "nsat": int(g(7)) if g(7).isdigit() else None,
+                "hdop": _f(g(8)),
+                "alt": _f(g(9)),
+                "geoid_sep": _f(g(11)),
+            }
+        if stype == "RMC":
+            if len(f) < 10:
+                raise _Malformed("RMC")
+            status = g(2)
+            if status not in ("A", "V"):
+                raise _Malformed(status)
+            return {
+                "valid": status == "A" and g(12) != "N",
+                "lat": _angle(g(3), g(4), 2),
+                "lon": _angle(g(5), g(6), 3),
+                "speed": _f(g(7)) * KNOT,
+                "track": _f(g(8)),
+                "date": _date(g(9)) if g(9) else None,
+            }
+        if stype == "GSA":
+            if len(f) < 18:
+                raise _Malformed("GSA")
+            m = g(2)
+            return {"mode": int(m) if m in ("1", "2", "3") else None,
+                    "pdop": _f(g(15)), "hdop": _f(g(16)), "vdop": _f(g(17))}
+        if stype == "VTG":
+            if len(f) < 8:
+                raise _Malformed("VTG")
+            kmh = _f(g(7))
+            return {"track": _f(g(1)),
+                    "speed": kmh / 3.6 if math.isfinite(kmh) else _f(g(5)) * KNOT,
+                    "valid": g(9) != "N"}
+        if stype == "HDT":
+            if len(f) < 2:
+                raise _Malformed("HDT")
+            return {"heading": _f(g(1))}
+        raise AssertionError(stype)
+
+    # -- epochs -----------------------------------------------------------------------------
+
+    def _open(self, key: int, tod: float, t_arrival: float) -> None:
+        self._cur = _Epoch(key=key, tod=tod, t_first=t_arrival, t_last=t_arrival)
+        pending, self._pending = self._pending, []
+        for stype, data, t_arr, text in pending:
+            self._add(stype, data, t_arr, text, count=False)
+
+    def _add(self, stype: str, data: dict, t_arrival: float, text: str, count: bool = True) -> None:
+        ep = self._cur
+        assert ep is not None
+        ep.types.add(stype)
+        ep.t_last = t_arrival
+        ep.raw.append(text)
+        if stype == "GGA":
+            ep.gga = data
+        elif stype == "RMC":
+            ep.rmc = data
+        elif stype == "GSA":
+            ep.gsa = data
+        elif stype == "VTG":
+            ep.vtg = data
+        elif stype == "HDT":
+            ep.hdt = data["heading"]
+        if count:
+            self.accepted[stype] += 1
+
+    def _close(self) -> list[GnssFix]:
+        ep = self._cur
+        assert ep is not None
+        self._cur = None
+        if self._fixed_expected is None:
+            # Learn from the epochs before this one, now that their late sentences are known;
+            # never from the first of the stream (it may have started half-way). The union
+            # over several epochs keeps an occasional missing type (GSA every 5th epoch, a
+            # lost HDT) from shrinking the set, which would emit the next epochs before their
+            # untimed sentences are in.
+            if self._emitted_key is not None and self._n_epochs >= 2:
+                self._history = (self._history + [frozenset(self._emitted_types)])[-LEARN_EPOCHS:]
+                self._expected = frozenset().union(*self._history)
+        self._n_epochs += 1
+        self._emitted_key = ep.key
+        self._emitted_types = set(ep.types)
+        fix = self._build(ep)
+        if fix is None:
+            return []
+        self.fixes += 1
+        return [fix]
+
+    def _utc(self, ep: _Epoch) -> float | None:
+        if ep.rmc is not None and ep.rmc["date"] is not None:
+            self._date_s = ep.rmc["date"]
+            return self._date_s + ep.tod
+        if self._date_s is not None:
+            t = self._date_s + ep.tod
+            if self._last_t is not None and t < self._last_t - 43200.0:
+                # time of day went back by more than half a day: midnight passed
+                self._date_s += 86400.0
+                t += 86400.0
+            return t
+        ta = ep.t_last
+        if not math.isfinite(ta):
+            return None
+        day = math.floor(ta / 86400.0) * 86400.0
+        return min((day + k * 86400.0 + ep.tod for k in (-1, 0, 1)), key=lambda t: abs(t - ta))
+
+    def _build(self, ep: _Epoch) -> GnssFix | None:
+        utc = self._utc(ep)
+        if utc is None:
+            self.counts["no-date"] += 1
+            return None
+        self._last_t = utc
+        gga, rmc, gsa, vtg = ep.gga, ep.rmc, ep.gsa, ep.vtg
+        nan = math.nan
+        lat = lon = alt = nan
+        if gga is not None and math.isfinite(gga["lat"]) and math.isfinite(gga["lon"]):
+            lat, lon, alt = gga["lat"], gga["lon"], gga["alt"]
+        elif rmc is not None:
+            lat, lon = rmc["lat"], rmc["lon"]
+        has_pos = math.isfinite(lat) and math.isfinite(lon)
+
+        # mode: GSA says it outright; else GGA quality / RMC status, 3D when there is a height
+        if gsa is not None and gsa["mode"] is not None:
+            mode = gsa["mode"]
+        elif gga is not None:
+            mode = 0 if gga["quality"] == 0 else (3 if math.isfinite(alt) else 2)
+        else:
+            mode = 2 if rmc is not None and rmc["valid"] else 1
+        if gga is not None and gga["quality"] == 0:
+            mode = min(mode, 1)
+        if rmc is not None and not rmc["valid"]:
+            mode = min(mode, 1)
+        if not has_pos:
+            mode = min(mode, 1)
+
+        hdop = nan
+        if gsa is not None and math.isfinite(gsa["hdop"]):
+            hdop = gsa["hdop"]
+        elif gga is not None:
+            hdop = gga["hdop"]
+        std = hdop * self.uere_m / math.sqrt(2.0) if math.isfinite(hdop) and hdop > 0 else self.default_std_m
+
+        speed = track = nan
+        if rmc is not None:
+            speed, track = rmc["speed"], rmc["track"]
+        if vtg is not None and vtg["valid"]:
+            if math.isfinite(vtg["speed"]):
+                speed = vtg["speed"]
+            if math.isfinite(vtg["track"]):
+                track = vtg["track"]
+        heading = enu_course(ep.hdt) if ep.hdt is not None and math.isfinite(ep.hdt) else nan
+
+        extra = {
+            "t_arrival": ep.t_last,
+            "t_arrival_first": ep.t_first,
+            "utc": utc,
+            "hdop": hdop,
+            "std_from": "hdop" if math.isfinite(hdop) and hdop > 0 else "default",
+            "raw": "\r\n".join(ep.raw),
+            "sentences": sorted(ep.types),
+        }
+        if gga is not None:
+            extra.update(quality=gga["quality"], nsat=gga["nsat"], geoid_sep=gga["geoid_sep"])
+        if gsa is not None:
+            extra.update(pdop=gsa["pdop"], vdop=gsa["vdop"])
+        if ep.hdt is not None:
+            extra["heading_deg"] = ep.hdt
+        if math.isfinite(track):
+            extra["track_deg"] = track
+        return GnssFix(
+            t=utc - self.stamp_latency_s,
+            lat=lat,
+            lon=lon,
+            alt=alt,
+            std_east=std,
+            std_north=std,
+            speed=speed,
+            course=enu_course(track) if math.isfinite(track) else nan,
+            heading=heading,
+            mode=mode,
+            source=self.source,
+            extra=extra,
+        )
+
+
+def parse_file(path, **kwargs) -> tuple[list[GnssFix], NmeaParser]:
+    """Parse a whole NMEA file (arrival time = the file's mtime, only used for GGA-only
+    files); returns the fixes and the parser (for its counters)."""
+    import os
+
+    parser = NmeaParser(**kwargs)
+    t = os.path.getmtime(path) if os.path.exists(path) else time.time()
+    with open(path, "rb") as fh:
+        fixes = parser.feed_lines(fh, t)
+    return fixes, parser
