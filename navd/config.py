@@ -1,0 +1,801 @@
+"""navd's configuration: YAML files loaded into frozen, typed, validated dataclasses.
+
+The loader is generic: every section is a frozen dataclass and is built from YAML by its type
+hints (nested dataclasses, ``Literal[...]``, ``int`` accepted where ``float`` is asked,
+``list``/``tuple``, ``dict[str, X]``, ``Optional``/unions, ``Path``). It rejects unknown keys
+(suggesting the closest known one), wrong types and impossible values (each dataclass may define
+``validate()``, which raises :class:`navd.errors.ConfigError` with ``key`` relative to itself, or
+``ValueError``). Every error names the file, the dotted key and the reason::
+
+    config/navd.yaml: car.steering.ratio: must be > 0, got -15.3
+
+Relative paths (``car`` as a file, ``car.dbc``, ``output.dbc``, ``log.dir``, ``state_dir``) are
+resolved against the directory of the file that contains them.
+
+The ``filter`` and ``alerts`` sections are typed by ``navd.core.FilterConfig`` and
+``navd.alerts.AlertConfig``; they are imported lazily, and while they do not exist these two
+sections are kept as plain mappings.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import functools
+import hashlib
+import importlib
+import json
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Mapping, Optional, Union
+
+import yaml
+
+from .errors import ConfigError
+
+#: navd's own output messages, as named in ``dbc/navd.dbc``; frame id = ``output.base_id`` +
+#: index here, unless ``output.ids`` overrides it
+OUTPUT_MESSAGES: tuple[str, ...] = (
+    "NAVD_POS_LOCAL",
+    "NAVD_POS_LAT",
+    "NAVD_POS_LON",
+    "NAVD_MOTION",
+    "NAVD_TYRE_PARAMS",
+    "NAVD_TYRE_FORCES",
+    "NAVD_UNCERTAINTY",
+    "NAVD_ALERTS",
+    "NAVD_STATUS",
+)
+
+#: the repository's ``dbc/`` directory (navd's own DBC is shipped there)
+DBC_DIR = Path(__file__).resolve().parent.parent / "dbc"
+
+CHECKSUM_ALGORITHMS = ("none", "crc8_sae_j1850", "toyota")
+WHEELS = ("fl", "fr", "rl", "rr")
+
+
+def _positive(obj: Any, *names: str, strict: bool = True) -> None:
+    for name in names:
+        v = getattr(obj, name)
+        if v is None:
+            continue
+        if not math.isfinite(v) or (v <= 0 if strict else v < 0):
+            raise ConfigError(f"must be {'>' if strict else '>='} 0, got {v!r}", key=name)
+
+
+# ---------------------------------------------------------------------------------------------
+# The car profile
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SteeringConfig:
+    """Where the steering-wheel angle is on CAN and how to turn it into the road-wheel angle:
+    ``delta = sign * (angle - offset) / ratio`` with ``angle = signal + sum(extra_signals)`` in
+    ``unit``, then converted to rad."""
+
+    message: Union[str, int]  # DBC message name or frame id
+    signal: str
+    ratio: float  # steering-wheel angle / road-wheel angle (dimensionless)
+    extra_signals: tuple[str, ...] = ()
+    unit: Literal["deg", "rad"] = "deg"
+    offset: float = 0.0  # in `unit`
+    sign: Literal[1, -1] = 1
+    counter: Optional[str] = None
+    checksum: Optional[str] = None
+    checksum_algorithm: Literal["none", "crc8_sae_j1850", "toyota"] = "none"
+    fault_signals: tuple[str, ...] = ()
+    period: float = 0.01  # s, nominal
+    timeout: Optional[float] = None  # s; None = 10 x period
+
+    def validate(self) -> None:
+        _positive(self, "ratio", "period", "timeout")
+        if not math.isfinite(self.offset):
+            raise ConfigError(f"must be finite, got {self.offset!r}", key="offset")
+        _check_checksum_pair(self)
+
+    @property
+    def timeout_s(self) -> float:
+        return self.timeout if self.timeout is not None else 10.0 * self.period
+
+    @property
+    def signals_used(self) -> tuple[str, ...]:
+        return (self.signal, *self.extra_signals)
+
+
+@dataclass(frozen=True)
+class WheelSpeedsConfig:
+    """Where the wheel speeds are on CAN; the car computes them as ``omega * nominal_radius``."""
+
+    message: Union[str, int]
+    signals: dict[str, str]  # wheel (fl, fr, rl, rr) -> signal name
+    nominal_radius: float  # m
+    unit: Literal["km/h", "mph", "m/s"] = "km/h"
+    counter: Optional[str] = None
+    checksum: Optional[str] = None
+    checksum_algorithm: Literal["none", "crc8_sae_j1850", "toyota"] = "none"
+    fault_signals: tuple[str, ...] = ()
+    period: float = 0.01  # s
+    timeout: Optional[float] = None  # s; None = 10 x period
+
+    def validate(self) -> None:
+        for wheel in self.signals:
+            if wheel not in WHEELS:
+                raise ConfigError(_unknown("wheel", wheel, WHEELS), key=f"signals.{wheel}")
+        for wheel in ("fl", "fr"):
+            if wheel not in self.signals:
+                raise ConfigError("the front wheels fl and fr are required", key="signals")
+        _positive(self, "nominal_radius", "period", "timeout")
+        _check_checksum_pair(self)
+
+    @property
+    def timeout_s(self) -> float:
+        return self.timeout if self.timeout is not None else 10.0 * self.period
+
+    @property
+    def signals_used(self) -> tuple[str, ...]:
+        return tuple(self.signals.values())
+
+
+@dataclass(frozen=True)
+class GeometryConfig:
+    """Vehicle geometry: a, b (m) from the centre of mass G to the front and rear axles."""
+
+    a: float  # m
+    b: float  # m
+    mass: float  # kg
+    track: float = 1.55  # m
+
+    def validate(self) -> None:
+        _positive(self, "a", "b", "mass", "track")
+
+    @property
+    def wheelbase(self) -> float:
+        return self.a + self.b
+
+
+@dataclass(frozen=True)
+class AntennaConfig:
+    """GNSS antenna position relative to G in the body frame (m, x forward, y left)."""
+
+    forward: float = 0.0
+    left: float = 0.0
+
+
+@dataclass(frozen=True)
+class GnssCanConfig:
+    """A GNSS receiver that puts its fixes on CAN (lat/lon in deg, accuracy in m)."""
+
+    message: Union[str, int]
+    lat: str
+    lon: str
+    accuracy: Optional[str] = None
+    period: float = 0.1  # s
+    timeout: Optional[float] = None  # s; None = 10 x period
+
+    def validate(self) -> None:
+        _positive(self, "period", "timeout")
+
+    @property
+    def timeout_s(self) -> float:
+        return self.timeout if self.timeout is not None else 10.0 * self.period
+
+    @property
+    def signals_used(self) -> tuple[str, ...]:
+        return tuple(s for s in (self.lat, self.lon, self.accuracy) if s)
+
+
+@dataclass(frozen=True)
+class CarConfig:
+    """A car is a profile, never code: its DBC, where its inputs are, their units, geometry."""
+
+    name: str
+    dbc: Path
+    steering: SteeringConfig
+    wheel_speeds: WheelSpeedsConfig
+    geometry: GeometryConfig
+    gnss_antenna: AntennaConfig = AntennaConfig()
+    gnss_can: Optional[GnssCanConfig] = None
+
+    def validate(self) -> None:
+        _check_car_dbc(self)
+
+
+def _check_checksum_pair(cfg: Any) -> None:
+    if cfg.checksum is None and cfg.checksum_algorithm != "none":
+        raise ConfigError(
+            f"checksum_algorithm is {cfg.checksum_algorithm!r} but no checksum signal is named",
+            key="checksum",
+        )
+    if cfg.checksum is not None and cfg.checksum_algorithm == "none":
+        raise ConfigError(
+            f"checksum signal {cfg.checksum!r} named but checksum_algorithm is 'none'",
+            key="checksum_algorithm",
+        )
+
+
+@functools.lru_cache(maxsize=16)
+def _load_dbc_cached(path: str, mtime_ns: int) -> Any:
+    import cantools
+
+    # strict=False: real DBCs (opendbc) have overlapping signals in messages navd never reads
+    return cantools.database.load_file(path, strict=False)
+
+
+def load_dbc(path: Path) -> Any:
+    """Load a DBC once (cached by path and modification time); raises ConfigError if it fails."""
+    try:
+        st = path.stat()
+    except OSError as exc:
+        raise ConfigError(f"DBC file not found: {path} ({exc.strerror})", key="dbc") from None
+    try:
+        return _load_dbc_cached(str(path), st.st_mtime_ns)
+    except Exception as exc:  # cantools raises several unrelated types on a bad file
+        raise ConfigError(f"cannot load DBC {path}: {exc}", key="dbc") from None
+
+
+def find_message(db: Any, ref: Union[str, int]) -> Any:
+    """The cantools message named ``ref`` (or with frame id ``ref``); KeyError if absent."""
+    if isinstance(ref, int):
+        return db.get_message_by_frame_id(ref)
+    return db.get_message_by_name(ref)
+
+
+def _check_car_dbc(car: CarConfig) -> None:
+    """The messages and signals the profile names exist in its DBC, and checksums sit in the
+    last byte (where navd.checksums computes them)."""
+    db = load_dbc(car.dbc)
+    inputs: list[tuple[str, Any]] = [("steering", car.steering), ("wheel_speeds", car.wheel_speeds)]
+    if car.gnss_can is not None:
+        inputs.append(("gnss_can", car.gnss_can))
+    for section, cfg in inputs:
+        try:
+            msg = find_message(db, cfg.message)
+        except KeyError:
+            names = [m.name for m in db.messages]
+            raise ConfigError(
+                _unknown(f"message in {car.dbc.name}", cfg.message, names), key=f"{section}.message"
+            ) from None
+        known = [s.name for s in msg.signals]
+
+        def need(name: str, key: str) -> Any:
+            if name not in known:
+                raise ConfigError(
+                    _unknown(f"signal of {msg.name} in {car.dbc.name}", name, known),
+                    key=f"{section}.{key}",
+                )
+            return msg.get_signal_by_name(name)
+
+        if section == "wheel_speeds":
+            for wheel, sig in cfg.signals.items():
+                need(sig, f"signals.{wheel}")
+        else:
+            for i, sig in enumerate(cfg.signals_used):
+                need(sig, "signal" if (section == "steering" and i == 0) else "extra_signals")
+        for i, sig in enumerate(getattr(cfg, "fault_signals", ())):
+            need(sig, f"fault_signals[{i}]")
+        if getattr(cfg, "counter", None):
+            need(cfg.counter, "counter")
+        if getattr(cfg, "checksum", None):
+            s = need(cfg.checksum, "checksum")
+            if s.length != 8 or _byte_of(s) != msg.length - 1:
+                raise ConfigError(
+                    f"checksum signal {s.name} of {msg.name} must be the 8 bits of the last byte",
+                    key=f"{section}.checksum",
+                )
+
+
+def _byte_of(sig: Any) -> int:
+    """Byte index holding an 8-bit, byte-aligned signal (-1 if it is not byte-aligned)."""
+    if sig.start % 8 != (7 if sig.byte_order == "big_endian" else 0):
+        return -1
+    return sig.start // 8
+
+
+# ---------------------------------------------------------------------------------------------
+# The other sections
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CanConfig:
+    """The CAN interface, through python-can."""
+
+    interface: str = "socketcan"
+    channel: str = "can0"
+    bitrate: Optional[int] = None  # bit/s; None = leave the interface as configured
+    receive_own_messages: bool = False
+    reconnect_min_s: float = 0.1
+    reconnect_max_s: float = 5.0
+
+    def validate(self) -> None:
+        _positive(self, "bitrate", "reconnect_min_s", "reconnect_max_s")
+        if self.reconnect_max_s < self.reconnect_min_s:
+            raise ConfigError(
+                f"must be >= reconnect_min_s ({self.reconnect_min_s}), got {self.reconnect_max_s}",
+                key="reconnect_max_s",
+            )
+
+
+@dataclass(frozen=True)
+class GnssSourceConfig:
+    type: Literal["gpsd", "nmea", "can"]
+    host: str = "127.0.0.1"  # gpsd
+    port: int = 2947  # gpsd
+    device: Optional[str] = None  # nmea: serial device
+    baudrate: int = 9600  # nmea, bit/s
+    path: Optional[Path] = None  # nmea: a file to read instead of a device (replay, tests)
+
+    def validate(self) -> None:
+        if not 0 < self.port < 65536:
+            raise ConfigError(f"must be in 1..65535, got {self.port}", key="port")
+        _positive(self, "baudrate")
+        if self.type == "nmea" and self.device is None and self.path is None:
+            raise ConfigError("an nmea source needs a device or a path", key="device")
+
+
+@dataclass(frozen=True)
+class OriginConfig:
+    """Origin of the local ENU plane (deg, deg, m); None = the first good fix."""
+
+    lat: float
+    lon: float
+    alt: float = 0.0
+
+    def validate(self) -> None:
+        if not -90.0 <= self.lat <= 90.0:
+            raise ConfigError(f"must be in [-90, 90] deg, got {self.lat}", key="lat")
+        if not -180.0 <= self.lon <= 180.0:
+            raise ConfigError(f"must be in [-180, 180] deg, got {self.lon}", key="lon")
+
+
+@dataclass(frozen=True)
+class GnssConfig:
+    sources: tuple[GnssSourceConfig, ...] = (GnssSourceConfig(type="gpsd"),)
+    latency_s: float = 0.1  # s, receiver latency subtracted from fix times when not stamped
+    uere_m: float = 3.0  # m, user equivalent range error: std = uere * HDOP
+    default_std_m: float = 2.5  # m, std when the receiver gives neither accuracy nor HDOP
+    min_speed_for_course: float = 3.0  # m/s, below it the course over ground is not used
+    origin: Optional[OriginConfig] = None
+    max_speed: float = 100.0  # m/s, faster fixes are rejected
+    lost_after_s: float = 2.0  # s without a fix -> GNSS lost
+
+    def validate(self) -> None:
+        _positive(self, "latency_s", strict=False)
+        _positive(self, "min_speed_for_course", strict=False)
+        _positive(self, "uere_m", "default_std_m", "max_speed", "lost_after_s")
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """navd's own messages on the bus (``dbc/navd.dbc``) and their rates."""
+
+    enabled: bool = True
+    dbc: Optional[Path] = None  # None = navd's dbc/navd.dbc
+    base_id: int = 0x6A0  # id of the first message in OUTPUT_MESSAGES, the others follow
+    ids: dict[str, int] = field(default_factory=dict)  # per-message override
+    extended: bool = False  # 29-bit identifiers
+    state_hz: float = 50.0
+    alerts_hz: float = 10.0  # alerts are also sent at once on a change
+    status_hz: float = 1.0
+
+    def validate(self) -> None:
+        _positive(self, "state_hz", "alerts_hz", "status_hz")
+        for name in self.ids:
+            if name not in OUTPUT_MESSAGES:
+                raise ConfigError(_unknown("output message", name, OUTPUT_MESSAGES), key=f"ids.{name}")
+        top = 0x1FFFFFFF if self.extended else 0x7FF
+        ids = self.frame_ids
+        for name, fid in ids.items():
+            if not 0 <= fid <= top:
+                key = f"ids.{name}" if name in self.ids else "base_id"
+                raise ConfigError(f"frame id 0x{fid:X} of {name} is outside 0..0x{top:X}", key=key)
+        seen: dict[int, str] = {}
+        for name, fid in ids.items():
+            if fid in seen:
+                raise ConfigError(f"{name} and {seen[fid]} share frame id 0x{fid:X}", key="ids")
+            seen[fid] = name
+
+    @property
+    def frame_ids(self) -> dict[str, int]:
+        """Frame id of each of navd's output messages."""
+        return {n: self.ids.get(n, self.base_id + i) for i, n in enumerate(OUTPUT_MESSAGES)}
+
+    @property
+    def dbc_path(self) -> Path:
+        return self.dbc if self.dbc is not None else DBC_DIR / "navd.dbc"
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    """MCAP logs."""
+
+    dir: Path = Path("/var/log/navd")
+    max_file_mb: float = 256.0  # MB, a new file beyond
+    max_file_s: float = 3600.0  # s, a new file beyond
+    retention_mb: float = 4096.0  # MB, oldest files deleted beyond
+    compression: Literal["zstd", "lz4", "none"] = "zstd"
+
+    def validate(self) -> None:
+        _positive(self, "max_file_mb", "max_file_s", "retention_mb")
+        if self.retention_mb < self.max_file_mb:
+            raise ConfigError(
+                f"must be >= max_file_mb ({self.max_file_mb}), got {self.retention_mb}",
+                key="retention_mb",
+            )
+
+
+def _lazy_type(module: str, name: str) -> Optional[type]:
+    """navd.core.FilterConfig / navd.alerts.AlertConfig, or None while they do not exist."""
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name == module:
+            return None
+        raise
+    cls = getattr(mod, name, None)
+    return cls if dataclasses.is_dataclass(cls) else None
+
+
+def _section_default(module: str, name: str) -> Any:
+    cls = _lazy_type(module, name)
+    return cls() if cls is not None else {}
+
+
+@dataclass(frozen=True)
+class Config:
+    """navd's whole configuration. ``filter`` is a ``navd.core.FilterConfig`` and ``alerts`` a
+    ``navd.alerts.AlertConfig`` (plain dicts while those classes do not exist)."""
+
+    car: CarConfig
+    can: CanConfig = CanConfig()
+    gnss: GnssConfig = GnssConfig()
+    filter: Any = field(default_factory=lambda: _section_default("navd.core", "FilterConfig"))
+    alerts: Any = field(default_factory=lambda: _section_default("navd.alerts", "AlertConfig"))
+    output: OutputConfig = OutputConfig()
+    log: LogConfig = LogConfig()
+    state_dir: Path = Path("/var/lib/navd")
+    #: the main config file (None for Config.default)
+    file: Optional[Path] = field(default=None, metadata={"yaml": False}, compare=False)
+    #: raw bytes of every file used, by role: config, car, car_dbc, output_dbc
+    sources: Mapping[str, bytes] = field(
+        default_factory=dict, metadata={"yaml": False}, compare=False, repr=False
+    )
+
+    def validate(self) -> None:
+        if any(s.type == "can" for s in self.gnss.sources) and self.car.gnss_can is None:
+            raise ConfigError("a gnss source of type 'can' needs car.gnss_can", key="gnss.sources")
+        # navd transmits only on its own ids: they must not be ids it listens to
+        db = load_dbc(self.car.dbc)
+        listened = {}
+        for section, ref in (("steering", self.car.steering.message),
+                             ("wheel_speeds", self.car.wheel_speeds.message)):
+            listened[find_message(db, ref).frame_id] = section
+        for name, fid in self.output.frame_ids.items():
+            if fid in listened:
+                raise ConfigError(
+                    f"frame id 0x{fid:X} of {name} is the car's {listened[fid]} message",
+                    key="output.base_id" if name not in self.output.ids else f"output.ids.{name}",
+                )
+        _check_output_dbc(self.output)
+
+    @classmethod
+    def default(cls, car: CarConfig | Mapping | str | Path, **sections: Any) -> "Config":
+        """A config without a file, for tests: ``car`` a CarConfig, a mapping (paths relative
+        to the working directory) or a car YAML file; other sections as mappings or objects."""
+        raw: dict[str, Any] = {}
+        for k, v in sections.items():
+            raw[k] = _to_plain(v) if dataclasses.is_dataclass(v) else v
+        raw["car"] = str(car) if isinstance(car, Path) else (_to_plain(car) if isinstance(car, CarConfig) else car)
+        return _load_raw(raw, file=None, base=Path.cwd())
+
+    def as_dict(self) -> dict[str, Any]:
+        """The resolved configuration as plain JSON-able data (paths as strings)."""
+        d = _to_plain(self)
+        d.pop("file", None)
+        d.pop("sources", None)
+        return d
+
+    @functools.cached_property
+    def hash(self) -> str:
+        """sha256 (hex) of the canonical resolved configuration."""
+        text = json.dumps(self.as_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()
+
+    @property
+    def source_files(self) -> dict[str, bytes]:
+        """Raw texts of the files used (config, car, car_dbc, output_dbc), for the logs."""
+        return dict(self.sources)
+
+
+def _check_output_dbc(out: OutputConfig) -> None:
+    path = out.dbc_path
+    try:
+        db = load_dbc(path)
+    except ConfigError as exc:
+        raise ConfigError(exc.reason, key="output.dbc") from None
+    names = {m.name for m in db.messages}
+    for name in OUTPUT_MESSAGES:
+        if name not in names:
+            raise ConfigError(f"{path.name} lacks message {name}", key="output.dbc")
+
+
+# ---------------------------------------------------------------------------------------------
+# The generic builder
+# ---------------------------------------------------------------------------------------------
+
+
+class _Ctx:
+    """Where we are: the file (for messages) and the directory relative paths resolve against."""
+
+    def __init__(self, file: Optional[Path], base: Path):
+        self.file = file
+        self.base = base
+
+    def error(self, key: str, reason: str) -> ConfigError:
+        return ConfigError(reason, file=str(self.file) if self.file else None, key=key or None)
+
+
+def _unknown(what: str, name: Any, known: typing.Iterable[str]) -> str:
+    known = list(known)
+    close = difflib.get_close_matches(str(name), known, n=1, cutoff=0.6)
+    hint = f"; did you mean {close[0]!r}?" if close else f"; known: {', '.join(map(str, known))}"
+    return f"unknown {what} {name!r}{hint}"
+
+
+def _tname(tp: Any) -> str:
+    if tp is type(None):
+        return "null"
+    if isinstance(tp, type):
+        return {"str": "string", "int": "integer", "float": "number", "bool": "boolean",
+                "Path": "path"}.get(tp.__name__, tp.__name__)
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        return " | ".join(repr(a) for a in typing.get_args(tp))
+    if origin in (Union, types.UnionType):
+        return " or ".join(_tname(a) for a in typing.get_args(tp))
+    if origin in (list, tuple):
+        return f"list of {_tname(typing.get_args(tp)[0])}"
+    if origin is dict:
+        return f"mapping of {_tname(typing.get_args(tp)[1])}"
+    return str(tp)
+
+
+def _yname(v: Any) -> str:
+    return {type(None): "null", bool: "boolean", int: "integer", float: "number", str: "string",
+            list: "list", dict: "mapping"}.get(type(v), type(v).__name__)
+
+
+def _build(tp: Any, value: Any, key: str, ctx: _Ctx) -> Any:
+    """Turn YAML data ``value`` into an instance of type ``tp``, or raise ConfigError at ``key``."""
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return value
+    if dataclasses.is_dataclass(tp):
+        return _build_dataclass(tp, value, key, ctx)
+    if origin in (Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None:
+            if type(None) in args:
+                return None
+            raise ctx.error(key, f"must be {_tname(tp)}, got null")
+        errors = []
+        for arm in args:
+            if arm is type(None):
+                continue
+            try:
+                return _build(arm, value, key, ctx)
+            except ConfigError as exc:
+                errors.append(exc)
+        if len(errors) == 1:
+            raise errors[0]
+        raise ctx.error(key, f"must be {_tname(tp)}, got {_yname(value)} {value!r}")
+    if origin is Literal:
+        allowed = typing.get_args(tp)
+        # bool is an int in Python: never let True stand for 1
+        if isinstance(value, bool) or value not in allowed:
+            raise ctx.error(key, f"must be one of {', '.join(repr(a) for a in allowed)}, got {value!r}")
+        return value
+    if origin in (list, tuple):
+        args = typing.get_args(tp)
+        item = args[0] if args else Any
+        if origin is tuple and len(args) == 2 and args[1] is not Ellipsis:
+            raise TypeError(f"unsupported config type {tp} at {key}")
+        if not isinstance(value, list):
+            raise ctx.error(key, f"must be a list, got {_yname(value)} {value!r}")
+        items = [_build(item, v, f"{key}[{i}]", ctx) for i, v in enumerate(value)]
+        return tuple(items) if origin is tuple else items
+    if origin is dict or tp is dict:
+        args = typing.get_args(tp)
+        vt = args[1] if args else Any
+        if not isinstance(value, dict):
+            raise ctx.error(key, f"must be a mapping, got {_yname(value)} {value!r}")
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise ctx.error(f"{key}.{k}", "keys must be strings")
+            out[k] = _build(vt, v, f"{key}.{k}", ctx)
+        return out
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ctx.error(key, f"must be a boolean, got {_yname(value)} {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ctx.error(key, f"must be an integer, got {_yname(value)} {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ctx.error(key, f"must be a number, got {_yname(value)} {value!r}")
+        v = float(value)
+        if math.isnan(v):
+            raise ctx.error(key, "must be a number, got NaN")
+        return v
+    if tp is str:
+        if not isinstance(value, str):
+            raise ctx.error(key, f"must be a string, got {_yname(value)} {value!r}")
+        return value
+    if tp is Path:
+        if not isinstance(value, str) or not value:
+            raise ctx.error(key, f"must be a path (string), got {_yname(value)} {value!r}")
+        p = Path(value).expanduser()
+        return p if p.is_absolute() else (ctx.base / p).resolve()
+    raise TypeError(f"unsupported config type {tp!r} at {key}")
+
+
+def _build_dataclass(cls: type, value: Any, key: str, ctx: _Ctx) -> Any:
+    if isinstance(value, cls):
+        return value
+    if value is None:
+        value = {}
+    if not isinstance(value, dict):
+        raise ctx.error(key, f"must be a mapping, got {_yname(value)} {value!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.metadata.get("yaml", True)}
+    prefix = f"{key}." if key else ""
+    for k in value:
+        if k not in fields:
+            raise ctx.error(f"{prefix}{k}", _unknown("key", k, fields))
+    kwargs = {}
+    for name, f in fields.items():
+        sub = f"{prefix}{name}"
+        if name in value:
+            if name in _SPECIAL and not key:
+                kwargs[name] = _SPECIAL[name](value[name], sub, ctx)
+            else:
+                kwargs[name] = _build(hints[name], value[name], sub, ctx)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ctx.error(sub, "required key missing")
+    try:
+        obj = cls(**kwargs)
+    except (TypeError, ValueError) as exc:  # a __post_init__ of a class we do not own
+        raise ctx.error(key, str(exc)) from None
+    _validate(obj, key, ctx)
+    return obj
+
+
+def _validate(obj: Any, key: str, ctx: _Ctx) -> None:
+    check = getattr(obj, "validate", None)
+    if check is None:
+        return
+    prefix = f"{key}." if key else ""
+    try:
+        check()
+    except ConfigError as exc:
+        if exc.file:  # already complete (e.g. raised inside a car file)
+            raise
+        raise ctx.error(f"{prefix}{exc.key}" if exc.key else key, exc.reason) from None
+    except ValueError as exc:
+        raise ctx.error(key, str(exc)) from None
+
+
+def _build_car(value: Any, key: str, ctx: _Ctx) -> CarConfig:
+    if isinstance(value, str):
+        path = Path(value).expanduser()
+        path = path if path.is_absolute() else (ctx.base / path).resolve()
+        raw = _read_yaml(path, ctx, key)
+        cctx = _Ctx(path, path.parent)
+        if not isinstance(raw, dict) or "car" not in raw:
+            raise cctx.error("car", "a car file must have a top-level 'car:' mapping")
+        for k in raw:
+            if k != "car":
+                raise cctx.error(k, _unknown("top-level key in a car file", k, ["car"]))
+        ctx.car_file = path  # type: ignore[attr-defined]
+        return _build_dataclass(CarConfig, raw["car"], "car", cctx)
+    return _build_dataclass(CarConfig, value, key, ctx)
+
+
+def _build_lazy(module: str, name: str) -> Any:
+    def build(value: Any, key: str, ctx: _Ctx) -> Any:
+        cls = _lazy_type(module, name)
+        if cls is None:
+            if value is None:
+                return {}
+            if not isinstance(value, dict):
+                raise ctx.error(key, f"must be a mapping, got {_yname(value)} {value!r}")
+            return dict(value)
+        return _build_dataclass(cls, value, key, ctx)
+
+    return build
+
+
+_SPECIAL = {
+    "car": _build_car,
+    "filter": _build_lazy("navd.core", "FilterConfig"),
+    "alerts": _build_lazy("navd.alerts", "AlertConfig"),
+}
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that rejects a key given twice in one mapping (PyYAML keeps the last)."""
+
+
+def _construct_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode) -> dict:
+    seen = set()
+    for knode, _ in node.value:
+        k = loader.construct_object(knode)
+        if k in seen:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {k!r}", knode.start_mark
+            )
+        seen.add(k)
+    return loader.construct_mapping(node)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def _read_yaml(path: Path, ctx: _Ctx, key: str) -> Any:
+    try:
+        text = path.read_bytes()
+    except OSError as exc:
+        raise ctx.error(key, f"cannot read {path}: {exc.strerror}") from None
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"invalid YAML: {exc}".replace("\n", " "), file=str(path)) from None
+
+
+def _to_plain(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, dict):
+        return {str(k): _to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_to_plain(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, bytes):
+        return None
+    return obj
+
+
+def _load_raw(raw: Any, file: Optional[Path], base: Path) -> Config:
+    ctx = _Ctx(file, base)
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        raise ctx.error("", f"the top level must be a mapping, got {_yname(raw)}")
+    if "car" not in raw:
+        raise ctx.error("car", "required key missing")
+    cfg = _build_dataclass(Config, raw, "", ctx)
+    sources: dict[str, bytes] = {}
+    if file is not None:
+        sources["config"] = file.read_bytes()
+    car_file = getattr(ctx, "car_file", None)
+    if car_file is not None:
+        sources["car"] = car_file.read_bytes()
+    sources["car_dbc"] = cfg.car.dbc.read_bytes()
+    sources["output_dbc"] = cfg.output.dbc_path.read_bytes()
+    return dataclasses.replace(cfg, file=file, sources=sources)
+
+
+def load_config(path: str | Path) -> Config:
+    """Load and validate a navd config file; ConfigError (exit status 78) names file, key, reason."""
+    path = Path(path).expanduser().resolve()
+    ctx = _Ctx(path, path.parent)
+    raw = _read_yaml(path, ctx, "")
+    return _load_raw(raw, path, path.parent)
