@@ -1,0 +1,28 @@
+"""navd's MCAP log: the writer (``NavLog``), the crash repair (``recover``) and the reader.
+
+    from navd.mcaplog import NavLog, read_log, repair, find_unfinished
+
+Topics, schemas and the on-disk conventions are described in ``navd.mcaplog.writer``.
+"""
+
+from __future__ import annotations
+
+from .reader import LogSummary, attachments, iter_can_frames, metadata, read_log, summarize
+from .recover import RepairReport, find_unfinished, is_finalised, repair
+from .writer import TOPICS, NavLog, load_schema
+
+__all__ = [
+    "NavLog",
+    "TOPICS",
+    "load_schema",
+    "read_log",
+    "iter_can_frames",
+    "attachments",
+    "metadata",
+    "summarize",
+    "LogSummary",
+    "repair",
+    "find_unfinished",
+    "is_finalised",
+    "RepairReport",
+]

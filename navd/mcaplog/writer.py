@@ -1,0 +1,667 @@
+"""NavLog: everything that entered navd and everything it concluded, as MCAP files.
+
+Topics (message encoding ``json`` everywhere, schema encoding ``jsonschema``; the schema files
+are in ``navd/schemas/``):
+
+    topic              schema                 one message per
+    /can/rx            navd.CanFrameBatch     up to 10 ms (or 256 frames) of received frames
+    /can/tx            navd.CanFrameBatch     the same, for frames navd sent
+    /gnss/fix          foxglove.LocationFix   GNSS fix with a position (map display)
+    /gnss/input        navd.GnssFix           GNSS fix exactly as navd got it (+ raw sentence)
+    /nav/state         navd.State             output step of the estimator
+    /nav/fix           foxglove.LocationFix   output step (the estimate on Foxglove's map)
+    /nav/pose          foxglove.PoseInFrame   output step (pose in frame "enu")
+    /nav/alerts        navd.Alert             change of an alert
+    /nav/events        foxglove.Log           alert change or event, for Foxglove's log panel
+    /nav/diagnostics   navd.Diagnostics       innovations, gate verdicts, rejections, resets
+    /nav/status        navd.Status            status report
+
+CAN encoding (measured, see tests/test_mcaplog_perf.py): one JSON message per frame costs about
+4 us per frame in mcap's writer alone (its per-message bookkeeping), which leaves no room for the
+estimator at 100x real time on the RAV4 log (2,260 frames/s). Frames are therefore written in
+columnar batches: one ``navd.CanFrameBatch`` message holds the frames received within
+``can_batch_s`` (10 ms) of the batch's first frame, at most ``can_batch_max``; frame i is
+``{key: batch[key][i]}`` for the keys of ``navd.CanFrame`` (t, id, extended, dlc, data as hex,
+channel, error, remote), so every received frame is recoverable with its own receive time
+(``navd.mcaplog.reader.iter_can_frames``). A batch's log time is its first frame's time.
+``can_encoding="frame"`` writes one ``navd.CanFrame`` message per frame instead.
+
+Times: a message's log time and publish time are both the message's own ``t`` (UTC epoch
+seconds, rounded to ns). No wall clock is read anywhere, so replaying the same inputs gives a
+byte-identical file. JSON is written with a fixed key order, floats as ``repr`` and NaN/inf as
+``null`` (JSON has no NaN; the schemas allow null).
+
+Files: in directory mode a new file ``navd-YYYYmmddTHHMMSSZ-NNNN.mcap`` (UTC of its first
+message, NNNN a sequence number) is started when the current one exceeds ``max_file_bytes`` or
+``max_file_s``; each file is self-contained (header, every schema and channel, the attachments:
+configuration, car profile, DBCs; metadata record ``navd``: version, config_sha256, start_utc,
+plus what the caller gives). After each rotation the oldest ``navd-*.mcap`` files of the directory
+are removed until the directory holds at most ``retention_bytes``. Given a path ending in
+``.mcap``, NavLog writes exactly that one file (no rotation, no retention).
+
+Crash safety: chunks are bounded by ``chunk_s`` of message time and ``chunk_bytes`` of
+uncompressed data; at each chunk boundary the chunk and its message indexes are written, the
+file flushed and fsync'ed, so a kill -9 loses at most the chunk in progress
+(``navd.mcaplog.recover`` repairs such a file at start).
+
+Disk full: on ENOSPC (or free space below ``min_free_bytes``) the current file is abandoned as
+it is on disk (everything up to its last chunk readable, repaired at the next start), messages
+are dropped and counted (``dropped``), ``disk_full`` is set, and every ``retry_s`` of message
+time NavLog checks the free space again and resumes in a new file. No OSError ever reaches the
+caller: the navigation loop must go on.
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Mapping
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from mcap.writer import CompressionType, Writer
+
+from .. import __version__
+from ..errors import LogError
+
+log = logging.getLogger(__name__)
+
+SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
+
+#: topic -> schema name (file ``navd/schemas/<schema>.json``)
+TOPICS: dict[str, str] = {
+    "/can/rx": "navd.CanFrameBatch",
+    "/can/tx": "navd.CanFrameBatch",
+    "/gnss/fix": "foxglove.LocationFix",
+    "/gnss/input": "navd.GnssFix",
+    "/nav/state": "navd.State",
+    "/nav/fix": "foxglove.LocationFix",
+    "/nav/pose": "foxglove.PoseInFrame",
+    "/nav/alerts": "navd.Alert",
+    "/nav/events": "foxglove.Log",
+    "/nav/diagnostics": "navd.Diagnostics",
+    "/nav/status": "navd.Status",
+}
+
+#: keys of one CAN frame, in the order written (navd.CanFrame)
+CAN_KEYS = ("t", "id", "extended", "dlc", "data", "channel", "error", "remote")
+
+#: foxglove.LogLevel numbers
+LOG_LEVELS = {"unknown": 0, "debug": 1, "info": 2, "warning": 3, "warn": 3, "error": 4,
+              "critical": 5, "fatal": 5}
+
+_MEDIA_TYPES = {".yaml": "application/yaml", ".yml": "application/yaml", ".json": "application/json",
+                ".dbc": "text/plain", ".toml": "application/toml"}
+
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE,
+                "": CompressionType.NONE}
+
+#: the writer's own chunk limit is set out of reach: NavLog decides chunk boundaries itself, so
+#: that each one is followed by an fsync
+_NEVER = 1 << 62
+
+
+@lru_cache(maxsize=None)
+def load_schema_bytes(name: str) -> bytes:
+    """The JSON schema ``navd/schemas/<name>.json`` as stored in the log."""
+    path = SCHEMA_DIR / f"{name}.json"
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise LogError(f"{path}: schema {name} cannot be read: {exc}") from exc
+
+
+def load_schema(name: str) -> dict:
+    """The JSON schema ``name`` (e.g. ``"foxglove.LocationFix"``) as a dict."""
+    return json.loads(load_schema_bytes(name))
+
+
+def to_ns(t: float) -> int:
+    """UTC epoch seconds -> integer ns (MCAP log time); negative or NaN times become 0."""
+    if not t > 0.0 or t == math.inf:
+        return 0
+    # whole seconds apart, so that the ns are those of the float itself (t * 1e9 would round
+    # to a multiple of 256 ns at today's epoch)
+    sec = int(t)
+    return sec * 1_000_000_000 + int(round((t - sec) * 1e9))
+
+
+def jsonable(v: Any) -> Any:
+    """A JSON-ready copy of v: NaN/inf -> None, numpy scalars and arrays -> Python values."""
+    if isinstance(v, float):
+        return float(v) if math.isfinite(v) else None
+    if v is None or isinstance(v, (bool, int, str)):
+        return v if not isinstance(v, int) or isinstance(v, bool) else int(v)
+    if isinstance(v, Mapping):
+        return {str(k): jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [jsonable(x) for x in v]
+    if isinstance(v, (bytes, bytearray)):
+        return bytes(v).hex()
+    tolist = getattr(v, "tolist", None)  # numpy scalar or array
+    if tolist is not None:
+        return jsonable(tolist())
+    if hasattr(v, "__float__"):
+        return jsonable(float(v))
+    return str(v)
+
+
+def dumps(obj: Any) -> bytes:
+    """Deterministic compact JSON of an already jsonable object."""
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+def _stamp(t_ns: int) -> dict:
+    sec, nsec = divmod(t_ns, 1_000_000_000)
+    return {"sec": sec, "nsec": nsec}
+
+
+def _finite(*vals: Any) -> bool:
+    return all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals)
+
+
+class _Batch:
+    """CAN frames waiting to be written as one navd.CanFrameBatch message."""
+
+    __slots__ = ("topic", "t0", "rows")
+
+    def __init__(self, topic: str):
+        self.topic = topic
+        self.t0 = 0.0
+        self.rows: list[tuple] = []
+
+
+def _frame_row(msg: Any) -> tuple:
+    return (float(msg.timestamp), int(msg.arbitration_id), bool(msg.is_extended_id), int(msg.dlc),
+            bytes(msg.data).hex(), msg.channel if isinstance(msg.channel, (str, int)) else None,
+            bool(msg.is_error_frame), bool(msg.is_remote_frame))
+
+
+class NavLog:
+    """The MCAP log of one navd run (see the module docstring for topics and files).
+
+    target: a directory (rotation, retention) or a ``.mcap`` path (one file).
+    config_files: attachments, name -> bytes (configuration YAML, car profile, each DBC).
+    metadata: extra string fields of the ``navd`` metadata record (e.g. car).
+    compression: "zstd", "lz4" or "none" (per chunk).
+    chunk_bytes, chunk_s: a chunk ends (and is fsync'ed) at this much uncompressed data or
+        message time, whichever first.
+    max_file_bytes, max_file_s: rotation (directory mode only).
+    retention_bytes: at most this many bytes of ``navd-*.mcap`` in the directory (None = no limit).
+    min_free_bytes: below this much free space on the log's filesystem, stop writing.
+    retry_s: while the disk is full, check again every retry_s seconds of message time.
+    can_encoding: "batch" (navd.CanFrameBatch) or "frame" (navd.CanFrame, one per frame).
+    """
+
+    def __init__(
+        self,
+        target: str | os.PathLike,
+        *,
+        config_files: Mapping[str, bytes] | None = None,
+        metadata: Mapping[str, Any] | None = None,
+        compression: str = "zstd",
+        chunk_bytes: int = 512 * 1024,
+        chunk_s: float = 1.0,
+        max_file_bytes: int = 256 * 1024 * 1024,
+        max_file_s: float = 3600.0,
+        retention_bytes: int | None = None,
+        min_free_bytes: int = 4 * 1024 * 1024,
+        retry_s: float = 5.0,
+        can_encoding: str = "batch",
+        can_batch_s: float = 0.010,
+        can_batch_max: int = 256,
+        config_name: str | None = None,
+    ):
+        target = Path(target)
+        if target.suffix == ".mcap":
+            self.directory = target.parent
+            self._single: Path | None = target
+        else:
+            self.directory = target
+            self._single = None
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise LogError(f"{self.directory}: cannot create the log directory: {exc}") from exc
+        if compression not in _COMPRESSION:
+            raise LogError(f"compression: {compression!r} is not one of zstd, lz4, none")
+        if can_encoding not in ("batch", "frame"):
+            raise LogError(f"can_encoding: {can_encoding!r} is not 'batch' or 'frame'")
+        self._compression = _COMPRESSION[compression]
+        self._config_files = {str(k): bytes(v) for k, v in (config_files or {}).items()}
+        self._metadata = self._make_metadata(metadata or {}, config_name)
+        self._chunk_bytes = int(chunk_bytes)
+        self._chunk_ns = int(chunk_s * 1e9)
+        self._max_file_bytes = int(max_file_bytes)
+        self._max_file_ns = int(max_file_s * 1e9)
+        self._retention = retention_bytes
+        self._min_free = int(min_free_bytes)
+        self._retry_ns = int(retry_s * 1e9)
+        self._per_frame = can_encoding == "frame"
+        self._batch_s = float(can_batch_s)
+        self._batch_max = int(can_batch_max)
+        self._topics = dict(TOPICS)
+        if self._per_frame:
+            self._topics["/can/rx"] = self._topics["/can/tx"] = "navd.CanFrame"
+
+        self._rx = _Batch("/can/rx")
+        self._tx = _Batch("/can/tx")
+        self._f: Any = None
+        self._w: Writer | None = None
+        self._path: Path | None = None
+        self._channels: dict[str, list[int]] = {}  # topic -> [channel id, next sequence]
+        self._file_t0 = 0
+        self._chunk_t0 = 0
+        self._chunk_len = 0
+        self._pending = 0
+        self._seq = 0
+        self._next_try = 0
+        self._suspended = False
+        self._closed = False
+
+        #: paths of every file this NavLog started, in order
+        self.files: list[Path] = []
+        #: True while messages are being dropped for lack of disk space
+        self.disk_full = False
+        #: messages not written (disk full or write error)
+        self.dropped = 0
+        #: messages known to be on disk (fsync'ed chunks), over all files
+        self.flushed_messages = 0
+        #: messages handed to the MCAP writer, over all files
+        self.messages = 0
+        #: the last OSError met while writing (None if none)
+        self.last_error: OSError | None = None
+
+    # ---- metadata -------------------------------------------------------------------------
+    def _make_metadata(self, extra: Mapping[str, Any], config_name: str | None) -> dict[str, str]:
+        md = {"version": __version__}
+        if config_name is None:
+            config_name = next((n for n in self._config_files if n.endswith((".yaml", ".yml"))), None)
+        if config_name is not None:
+            if config_name not in self._config_files:
+                raise LogError(f"config_name: {config_name!r} is not among the attachments")
+            md["config_name"] = config_name
+            md["config_sha256"] = hashlib.sha256(self._config_files[config_name]).hexdigest()
+        h = hashlib.sha256()
+        for name in sorted(self._config_files):
+            data = self._config_files[name]
+            h.update(name.encode() + b"\0" + str(len(data)).encode() + b"\0" + data)
+        md["attachments_sha256"] = h.hexdigest()
+        for k, v in extra.items():
+            md[str(k)] = v if isinstance(v, str) else json.dumps(jsonable(v))
+        return md
+
+    # ---- public API: inputs ---------------------------------------------------------------
+    def can_rx(self, msg: Any) -> None:
+        """One received CAN frame (``can.Message``; its timestamp in UTC epoch seconds)."""
+        if self._per_frame:
+            self._frame("/can/rx", msg)
+            return
+        b = self._rx
+        t = msg.timestamp
+        if b.rows and (t - b.t0 >= self._batch_s or len(b.rows) >= self._batch_max):
+            self._flush_batch(b)
+        if not b.rows:
+            b.t0 = t
+        b.rows.append((t, msg.arbitration_id, msg.is_extended_id, msg.dlc, msg.data.hex(),
+                       msg.channel, msg.is_error_frame, msg.is_remote_frame))
+
+    def can_tx(self, msg: Any) -> None:
+        """One CAN frame navd sent (``can.Message``, timestamp = time sent, UTC epoch s)."""
+        if self._per_frame:
+            self._frame("/can/tx", msg)
+            return
+        b = self._tx
+        if b.rows and (msg.timestamp - b.t0 >= self._batch_s or len(b.rows) >= self._batch_max):
+            self._flush_batch(b)
+        if not b.rows:
+            b.t0 = msg.timestamp
+        b.rows.append(_frame_row(msg))
+
+    def gnss_fix(self, fix: Any, raw: str | None = None) -> None:
+        """A GNSS fix (``navd.inputs.GnssFix``) and the raw sentence/report it came from.
+
+        Writes /gnss/input (every field, for replay) and, for a fix with a position (mode >= 2),
+        /gnss/fix as foxglove.LocationFix (covariance: diagonal std_east^2, std_north^2 in ENU).
+        """
+        t_ns = to_ns(fix.t)
+        d = {k: jsonable(getattr(fix, k)) for k in (
+            "t", "lat", "lon", "alt", "std_east", "std_north", "speed", "course", "heading",
+            "std_speed", "std_course", "std_heading", "mode", "source")}
+        d["raw"] = raw
+        if fix.extra:
+            d["extra"] = jsonable(fix.extra)
+        self._add("/gnss/input", t_ns, dumps(d))
+        if fix.mode >= 2 and _finite(fix.lat, fix.lon):
+            loc = self._location(t_ns, "gnss", fix.lat, fix.lon, fix.alt, fix.std_east, fix.std_north,
+                                 None, (0.0, 0.8, 1.0, 1.0))
+            if _finite(fix.heading):
+                loc["heading"] = (math.pi / 2 - fix.heading) % (2 * math.pi)
+            if _finite(fix.speed, fix.course):
+                loc["velocity"] = {"x": fix.speed * math.cos(fix.course),
+                                   "y": fix.speed * math.sin(fix.course), "z": 0.0}
+            self._add("/gnss/fix", t_ns, dumps(loc))
+
+    # ---- public API: conclusions ----------------------------------------------------------
+    def state(self, est: Mapping[str, Any]) -> None:
+        """One output step: /nav/state (navd.State: every key of est, NaN as null), and where
+        lat/lon are known /nav/fix (foxglove.LocationFix) and /nav/pose (foxglove.PoseInFrame,
+        frame "enu": x east, y north in m; yaw = heading, rad counter-clockwise from east)."""
+        d = jsonable(est)
+        t_ns = to_ns(est["t"])
+        self._add("/nav/state", t_ns, dumps(d))
+        lat, lon = d.get("lat"), d.get("lon")
+        if lat is not None and lon is not None:
+            loc = self._location(t_ns, "enu", lat, lon, d.get("alt"), d.get("std_x"), d.get("std_y"),
+                                 d.get("cov_xy"), (1.0, 0.3, 0.0, 1.0))
+            self._add("/nav/fix", t_ns, dumps(loc))
+        x, y, h = d.get("x"), d.get("y"), d.get("heading")
+        if h is None:
+            h = d.get("course")
+        if x is not None and y is not None and h is not None:
+            pose = {"timestamp": _stamp(t_ns), "frame_id": "enu",
+                    "pose": {"position": {"x": x, "y": y, "z": 0.0},
+                             "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(h / 2),
+                                             "w": math.cos(h / 2)}}}
+            self._add("/nav/pose", t_ns, dumps(pose))
+
+    def alert(self, t: float, name: str, active: bool, level: str | int, text: str = "") -> None:
+        """A change of alert ``name``: /nav/alerts (navd.Alert) and /nav/events (foxglove.Log)."""
+        t_ns = to_ns(t)
+        self._add("/nav/alerts", t_ns, dumps({"t": jsonable(t), "name": name, "active": bool(active),
+                                              "level": level, "text": text}))
+        verb = "raised" if active else "cleared"
+        self.event(t, level, f"{name} {verb}" + (f": {text}" if text else ""), name="navd.alerts")
+
+    def event(self, t: float, level: str | int, message: str, name: str = "navd") -> None:
+        """A free-form event (reset, mode change) on /nav/events as foxglove.Log."""
+        lvl = level if isinstance(level, int) and 0 <= level <= 5 else LOG_LEVELS.get(str(level).lower(), 0)
+        t_ns = to_ns(t)
+        self._add("/nav/events", t_ns, dumps({"timestamp": _stamp(t_ns), "level": lvl, "message": message,
+                                              "name": name, "file": "", "line": 0}))
+
+    def diagnostics(self, t: float, d: Mapping[str, Any]) -> None:
+        """Innovations, gate verdicts, rejected inputs, resets at time t (/nav/diagnostics)."""
+        self._add("/nav/diagnostics", to_ns(t), dumps({"t": jsonable(t), **jsonable(d)}))
+
+    def status(self, t: float, d: Mapping[str, Any]) -> None:
+        """A status report at time t (/nav/status); the log's own flags are added as log_*."""
+        body = {"t": jsonable(t), **jsonable(d)}
+        body.update(self.flags())
+        self._add("/nav/status", to_ns(t), dumps(body))
+
+    def flags(self) -> dict[str, Any]:
+        """The log's status: log_disk_full, log_dropped, log_error (errno name or None)."""
+        err = self.last_error
+        return {"log_disk_full": self.disk_full, "log_dropped": self.dropped,
+                "log_error": errno.errorcode.get(err.errno, str(err.errno)) if err and err.errno else None}
+
+    @property
+    def path(self) -> Path | None:
+        """The file being written now (None between files or while the disk is full)."""
+        return self._path
+
+    def flush(self) -> None:
+        """Write the pending CAN batches and end the chunk in progress (fsync'ed)."""
+        self._flush_batch(self._rx)
+        self._flush_batch(self._tx)
+        if self._w is not None and self._pending:
+            self._sync()
+
+    def close(self) -> None:
+        """Write everything pending and finalise the file (summary, indexes, footer)."""
+        if self._closed:
+            return
+        self._flush_batch(self._rx)
+        self._flush_batch(self._tx)
+        self._finish()
+        self._closed = True
+
+    def __enter__(self) -> NavLog:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # ---- message building -----------------------------------------------------------------
+    @staticmethod
+    def _location(t_ns: int, frame: str, lat: float, lon: float, alt: Any, sx: Any, sy: Any, cxy: Any,
+                  color: tuple) -> dict:
+        cov = [0.0] * 9
+        ctype = 0
+        if _finite(sx, sy):
+            cov[0], cov[4] = sx * sx, sy * sy
+            ctype = 2  # DIAGONAL_KNOWN
+            if _finite(cxy):
+                cov[1] = cov[3] = cxy
+                ctype = 3  # KNOWN (the up variance stays 0: navd estimates no height)
+        return {"timestamp": _stamp(t_ns), "frame_id": frame, "latitude": lat, "longitude": lon,
+                "altitude": alt if _finite(alt) else 0.0, "position_covariance": cov,
+                "position_covariance_type": ctype,
+                "color": {"r": color[0], "g": color[1], "b": color[2], "a": color[3]}}
+
+    def _frame(self, topic: str, msg: Any) -> None:
+        row = _frame_row(msg)
+        self._add(topic, to_ns(row[0]), dumps(dict(zip(CAN_KEYS, row))))
+
+    def _flush_batch(self, b: _Batch) -> None:
+        if not b.rows:
+            return
+        rows, b.rows = b.rows, []
+        cols = list(zip(*rows))
+        body: dict[str, Any] = {"n": len(rows)}
+        for k, col in zip(CAN_KEYS, cols):
+            body[k] = col
+        ch = body["channel"]
+        if not all(c is None or isinstance(c, (str, int)) for c in ch):
+            body["channel"] = [c if c is None or isinstance(c, (str, int)) else str(c) for c in ch]
+        try:
+            data = json.dumps(body, separators=(",", ":"), allow_nan=False).encode()
+        except ValueError:  # a NaN timestamp: rare, so pay for the slow path only then
+            body["t"] = [jsonable(t) for t in body["t"]]
+            data = dumps(body)
+        self._add(b.topic, to_ns(b.t0), data)
+
+    # ---- the file -------------------------------------------------------------------------
+    def _add(self, topic: str, t_ns: int, data: bytes) -> None:
+        if self._closed:
+            raise LogError(f"{self._path or self.directory}: message on {topic} after close()")
+        if self._w is None and not self._open(t_ns):
+            self.dropped += 1
+            return
+        ch = self._channels[topic]
+        try:
+            self._w.add_message(ch[0], t_ns, data, t_ns, ch[1])  # type: ignore[union-attr]
+        except OSError as exc:
+            self._abandon(exc, t_ns)
+            self.dropped += 1
+            return
+        ch[1] += 1
+        self.messages += 1
+        self._pending += 1
+        self._chunk_len += len(data) + 31
+        if self._pending == 1:
+            self._chunk_t0 = t_ns
+        elif t_ns - self._chunk_t0 >= self._chunk_ns or self._chunk_len >= self._chunk_bytes:
+            self._sync(t_ns)
+
+    def _sync(self, t_ns: int | None = None) -> None:
+        """End the chunk, fsync; then rotate or stop if the file is too big, too long or the
+        disk is nearly full."""
+        w, f = self._w, self._f
+        assert w is not None
+        try:
+            w.flush()
+            f.flush()
+            os.fsync(f.fileno())
+            size = f.tell()
+        except OSError as exc:
+            self._abandon(exc, t_ns if t_ns is not None else self._chunk_t0)
+            return
+        self.flushed_messages += self._pending
+        self._pending = 0
+        self._chunk_len = 0
+        t = t_ns if t_ns is not None else self._chunk_t0
+        if self._free_bytes() < self._min_free:
+            log.warning("%s: less than %d bytes free: logging stops until space returns",
+                        self.directory, self._min_free)
+            self._finish()
+            self._set_disk_full(t)
+        elif self._single is None and (size >= self._max_file_bytes or t - self._file_t0 >= self._max_file_ns):
+            self._finish()
+
+    def _free_bytes(self) -> int:
+        try:
+            st = os.statvfs(self.directory)
+        except OSError:
+            return 1 << 62
+        return st.f_bavail * st.f_frsize
+
+    def _set_disk_full(self, t_ns: int) -> None:
+        self.disk_full = True
+        self._suspend(t_ns)
+
+    def _suspend(self, t_ns: int) -> None:
+        self._suspended = True
+        self._next_try = t_ns + self._retry_ns
+
+    def _next_name(self, t_ns: int) -> Path:
+        if self._single is not None:
+            return self._single
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(t_ns // 1_000_000_000))
+        while True:
+            self._seq += 1
+            p = self.directory / f"navd-{stamp}-{self._seq:04d}.mcap"
+            if not p.exists():
+                return p
+
+    def _open(self, t_ns: int) -> bool:
+        if self._suspended:
+            if t_ns < self._next_try:
+                return False
+            if self._free_bytes() < self._min_free:
+                self._next_try = t_ns + self._retry_ns
+                return False
+            log.info("%s: logging resumes", self.directory)
+        elif self._free_bytes() < self._min_free:
+            self._set_disk_full(t_ns)
+            return False
+        if self._single is not None and self.files:
+            # one-file mode after a disk-full: never overwrite the first part
+            self._single = self._single.with_name(f"{self._single.stem}-{len(self.files):04d}.mcap")
+        path = self._next_name(t_ns)
+        try:
+            f = open(path, "wb")
+        except OSError as exc:
+            self._abandon(exc, t_ns)
+            return False
+        self._f, self._path = f, path
+        self.files.append(path)
+        try:
+            w = Writer(f, chunk_size=_NEVER, compression=self._compression)
+            w.start(profile="", library=f"navd {__version__}")
+            schema_ids: dict[str, int] = {}
+            self._channels = {}
+            for topic, schema in self._topics.items():
+                if schema not in schema_ids:
+                    schema_ids[schema] = w.register_schema(schema, "jsonschema", load_schema_bytes(schema))
+                self._channels[topic] = [w.register_channel(topic, "json", schema_ids[schema]), 0]
+            for name, data in self._config_files.items():
+                media = _MEDIA_TYPES.get(Path(name).suffix.lower(), "application/octet-stream")
+                w.add_attachment(create_time=0, log_time=t_ns, name=name, media_type=media, data=data)
+            md = dict(self._metadata)
+            md["start_utc"] = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t_ns // 1_000_000_000)) + (
+                f".{t_ns % 1_000_000_000:09d}Z")
+            md["file_index"] = str(len(self.files) - 1)
+            w.add_metadata("navd", md)
+            # schemas and channels sit in the first chunk; put them on disk with the attachments
+            w.flush()
+            f.flush()
+            os.fsync(f.fileno())
+        except OSError as exc:
+            self._w = w if "w" in locals() else None
+            self._abandon(exc, t_ns)
+            return False
+        self._w = w
+        self._file_t0 = t_ns
+        self._pending = 0
+        self._chunk_len = 0
+        self.disk_full = self._suspended = False
+        return True
+
+    def _finish(self) -> None:
+        w, f, path = self._w, self._f, self._path
+        if w is None:
+            return
+        self._w = self._f = self._path = None
+        try:
+            w.finish()
+            f.flush()
+            os.fsync(f.fileno())
+            f.close()
+        except OSError as exc:
+            self.last_error = exc
+            log.warning("%s: cannot finalise the log (%s): it will be repaired at the next start", path, exc)
+            self._close_quietly(f)
+            if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+                self._set_disk_full(self._file_t0)
+            return
+        self.flushed_messages += self._pending
+        self._pending = 0
+        if self._single is None:
+            self._enforce_retention()
+
+    def _abandon(self, exc: OSError, t_ns: int) -> None:
+        """A write failed: keep what is on disk, drop the chunk in memory, retry later."""
+        self.last_error = exc
+        self.dropped += self._pending
+        self._pending = 0
+        self._chunk_len = 0
+        if self._f is not None:
+            self._close_quietly(self._f)
+        log.warning("%s: log write failed (%s): messages are dropped until it works again",
+                    self._path or self.directory, exc)
+        self._w = self._f = self._path = None
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            self._set_disk_full(t_ns)
+        else:  # EIO, a removed directory...: the same back-off, without the disk-full flag
+            self._suspend(t_ns)
+
+    @staticmethod
+    def _close_quietly(f: Any) -> None:
+        try:
+            f.close()
+        except OSError:
+            try:
+                os.close(f.fileno())
+            except (OSError, ValueError):
+                pass
+
+    def _enforce_retention(self) -> None:
+        if self._retention is None:
+            return
+        logs = sorted(self.directory.glob("navd-*.mcap"))
+        sizes = []
+        for p in logs:
+            try:
+                sizes.append(p.stat().st_size)
+            except OSError:
+                sizes.append(0)
+        total = sum(sizes)
+        for p, size in zip(logs, sizes):
+            if total <= self._retention:
+                break
+            if p == self._path:
+                continue
+            try:
+                p.unlink()
+                total -= size
+                log.info("%s: removed by retention (%d bytes kept at most)", p, self._retention)
+            except OSError as exc:
+                log.warning("%s: cannot remove for retention: %s", p, exc)
