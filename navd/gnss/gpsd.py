@@ -1,0 +1,280 @@
+"""A GNSS source reading gpsd's JSON protocol (https://gpsd.io/gpsd_json.html).
+
+Connects over TCP, sends ``?WATCH={"enable":true,"json":true}``, reads newline-delimited JSON
+and turns TPV reports into ``GnssFix``. gpsd omits a field it does not know rather than
+sending null, so an absent field means unknown (nan). Reconnects with exponential back-off
+when gpsd goes away (restart, crash), without spinning.
+
+Accuracy: gpsd's ``epx``/``epy`` (m) are 95 % confidence figures on each axis, so 1 sigma is
+``ep / 1.96``; ``eph`` is a 95 % horizontal (2-D) radius: ``eph / 2.448`` per axis. Preferred in
+that order; otherwise the configured default. ``eps`` (m/s) and ``epd`` (deg) likewise give
+std_speed and std_course.
+
+Time: TPV ``time`` is the fix's UTC (ISO 8601); ``t = time - stamp_latency_s``. The arrival
+time on navd's clock is in ``fix.extra["t_arrival"]``.
+"""
+
+from __future__ import annotations
+
+import calendar
+import json
+import math
+import re
+import select
+import socket
+import threading
+from typing import Any
+
+from ..geo import enu_course
+from ..inputs import GnssFix
+from .sources import POLL_S, ThreadSource
+
+SIGMA_PER_95_1D = 1.0 / 1.959964
+SIGMA_PER_95_2D = 1.0 / 2.447747  # sqrt(-2 ln 0.05): 95 % of a circular 2-D normal
+
+WATCH = b'?WATCH={"enable":true,"json":true}\n'
+MAX_LINE = 1 << 16  # bytes; gpsd's longest reports (SKY with many satellites) are ~10 kB
+
+_ISO = re.compile(r"^(\d{4})-(\d\d)-(\d\d)T(\d\d):(\d\d):(\d\d)(\.\d+)?Z$")
+
+
+def parse_iso_time(s: str) -> float:
+    """gpsd's ``2018-08-02T16:14:48.290Z`` to UTC epoch seconds (exact to the digit;
+    datetime would round through microseconds, which is fine, but this is simpler)."""
+    m = _ISO.match(s)
+    if not m:
+        raise ValueError(f"not a gpsd time: {s!r}")
+    y, mo, d, hh, mm, ss = (int(g) for g in m.groups()[:6])
+    frac = float(m.group(7)) if m.group(7) else 0.0
+    return calendar.timegm((y, mo, d, hh, mm, ss)) + frac
+
+
+def _num(report: dict, key: str) -> float:
+    v = report.get(key)
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return math.nan
+    v = float(v)
+    return v if math.isfinite(v) else math.nan
+
+
+def tpv_to_fix(
+    tpv: dict,
+    *,
+    t_arrival: float,
+    default_std_m: float = 2.5,
+    stamp_latency_s: float = 0.0,
+    source: str = "gpsd",
+) -> GnssFix | None:
+    """One TPV report to a ``GnssFix`` (None without a usable ``time``)."""
+    t_str = tpv.get("time")
+    if not isinstance(t_str, str):
+        return None
+    try:
+        utc = parse_iso_time(t_str)
+    except ValueError:
+        return None
+    mode = tpv.get("mode")
+    mode = mode if isinstance(mode, int) and not isinstance(mode, bool) and 0 <= mode <= 3 else 0
+    lat, lon = _num(tpv, "lat"), _num(tpv, "lon")
+    if mode < 2 or not (math.isfinite(lat) and math.isfinite(lon)):
+        mode = min(mode, 1)
+    # gpsd >= 3.20: altMSL and altHAE; older: alt (MSL). navd uses MSL, like NMEA GGA.
+    alt = _num(tpv, "altMSL")
+    if not math.isfinite(alt):
+        alt = _num(tpv, "alt")
+    epx, epy, eph = _num(tpv, "epx"), _num(tpv, "epy"), _num(tpv, "eph")
+    if math.isfinite(epx) and math.isfinite(epy) and epx > 0 and epy > 0:
+        se, sn, std_from = epx * SIGMA_PER_95_1D, epy * SIGMA_PER_95_1D, "epx/epy"
+    elif math.isfinite(eph) and eph > 0:
+        se = sn = eph * SIGMA_PER_95_2D
+        std_from = "eph"
+    else:
+        se = sn = default_std_m
+        std_from = "default"
+    track = _num(tpv, "track")
+    epd = _num(tpv, "epd")
+    extra: dict[str, Any] = {
+        "t_arrival": t_arrival,
+        "utc": utc,
+        "std_from": std_from,
+        "device": tpv.get("device"),
+    }
+    for key in ("altHAE", "epv", "eph", "epx", "epy", "status", "ept"):
+        if key in tpv:
+            extra[key] = tpv[key]
+    if math.isfinite(track):
+        extra["track_deg"] = track
+    return GnssFix(
+        t=utc - stamp_latency_s,
+        lat=lat,
+        lon=lon,
+        alt=alt,
+        std_east=se,
+        std_north=sn,
+        speed=_num(tpv, "speed"),
+        course=enu_course(track) if math.isfinite(track) else math.nan,
+        std_speed=_num(tpv, "eps") * SIGMA_PER_95_1D,
+        std_course=math.radians(epd) * SIGMA_PER_95_1D if math.isfinite(epd) else math.nan,
+        mode=mode,
+        source=source,
+        extra=extra,
+    )
+
+
+class GpsdSource(ThreadSource):
+    """gpsd over TCP, in a thread, into ``out``.
+
+    Counters: ``connects``, ``disconnects``, ``connect_failures``, ``reports`` (JSON objects),
+    ``tpv``, ``fixes`` (pushed), ``bad_json``, ``no_time`` (TPV without time: gpsd sends those
+    before a fix), ``queue_full``. ``gpsd_version`` after the first VERSION report.
+    """
+
+    name = "gpsd"
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 2947,
+        out=None,
+        *,
+        device: str | None = None,
+        default_std_m: float = 2.5,
+        stamp_latency_s: float = 0.0,
+        push_no_fix: bool = True,
+        uere_m: float | None = None,  # accepted for a uniform config; gpsd applies its own
+        connect_timeout_s: float = 2.0,
+        **kw,
+    ):
+        super().__init__(out, **kw)
+        self.host, self.port = host, int(port)
+        self.device = device
+        self.default_std_m = float(default_std_m)
+        self.stamp_latency_s = float(stamp_latency_s)
+        self.push_no_fix = push_no_fix
+        self.connect_timeout_s = connect_timeout_s
+        self.gpsd_version: str | None = None
+        self._sock: socket.socket | None = None
+        self._sock_lock = threading.Lock()
+
+    def __repr__(self) -> str:
+        return f"GpsdSource({self.host!r}, {self.port})"
+
+    def _watch_command(self) -> bytes:
+        if self.device is None:
+            return WATCH
+        return ('?WATCH={"enable":true,"json":true,"device":%s}\n' % json.dumps(self.device)).encode()
+
+    def _close(self) -> None:
+        with self._sock_lock:
+            sock, self._sock = self._sock, None
+        if sock is not None:
+            try:
+                sock.close()
+            except OSError:
+                pass
+
+    def _run(self) -> None:
+        attempt = 0
+        ever_connected = False
+        while not self._stop.is_set():
+            try:
+                sock = socket.create_connection((self.host, self.port), timeout=self.connect_timeout_s)
+            except OSError as exc:
+                self.counters["connect_failures"] += 1
+                self.last_error = f"{self.host}:{self.port}: {exc}"
+                self._set_state("lost" if ever_connected else "connecting")
+                if not self._backoff(attempt):
+                    break
+                attempt += 1
+                continue
+            with self._sock_lock:
+                if self._stop.is_set():
+                    sock.close()
+                    break
+                self._sock = sock
+            ever_connected = True
+            self.counters["connects"] += 1
+            self._set_state("connected")
+            self.last_report_time = self.clock()
+            try:
+                sock.sendall(self._watch_command())
+                got_reports = self._read(sock)
+            except OSError as exc:
+                got_reports = False
+                self.last_error = f"{self.host}:{self.port}: {exc}"
+            self._close()
+            if self._stop.is_set():
+                break
+            self.counters["disconnects"] += 1
+            self._set_state("lost")
+            # A session that delivered reports resets the back-off: gpsd restarted, come back
+            # quickly. One that died at once (gpsd refusing us) backs off further.
+            attempt = 0 if got_reports else attempt + 1
+            if not self._backoff(attempt):
+                break
+
+    def _read(self, sock: socket.socket) -> bool:
+        """Read reports until the connection ends or stop(); True if any report came."""
+        sock.settimeout(None)
+        buf = b""
+        got = False
+        while not self._stop.is_set():
+            try:
+                r, _, _ = select.select([sock], [], [], POLL_S)
+            except (OSError, ValueError):  # closed by stop() from another thread
+                return got
+            if not r:
+                continue
+            chunk = sock.recv(65536)
+            if not chunk:
+                self.last_error = f"{self.host}:{self.port}: gpsd closed the connection"
+                return got
+            buf += chunk
+            *lines, buf = buf.split(b"\n")
+            if len(buf) > MAX_LINE:
+                self.counters["bad_json"] += 1
+                buf = b""
+            t_arrival = self.clock()
+            for line in lines:
+                if line.strip():
+                    got = True
+                    self._handle(line, t_arrival)
+        return got
+
+    def _handle(self, line: bytes, t_arrival: float) -> None:
+        self.counters["reports"] += 1
+        self.last_report_time = t_arrival
+        try:
+            report = json.loads(line)
+        except (ValueError, UnicodeDecodeError):
+            self.counters["bad_json"] += 1
+            return
+        if not isinstance(report, dict):
+            self.counters["bad_json"] += 1
+            return
+        cls = report.get("class")
+        if cls == "VERSION":
+            self.gpsd_version = str(report.get("release"))
+            return
+        if cls == "ERROR":
+            self.last_error = f"gpsd: {report.get('message')}"
+            return
+        if cls != "TPV":
+            return
+        self.counters["tpv"] += 1
+        fix = tpv_to_fix(
+            report,
+            t_arrival=t_arrival,
+            default_std_m=self.default_std_m,
+            stamp_latency_s=self.stamp_latency_s,
+            source=f"gpsd:{report.get('device', '')}",
+        )
+        if fix is None:
+            self.counters["no_time"] += 1
+            if not (isinstance(report.get("mode"), int) and report["mode"] >= 2):
+                self._set_state("no-fix")
+            return
+        self._set_state("fix" if fix.mode >= 2 else "no-fix")
+        if fix.mode >= 2 or self.push_no_fix:
+            fix.extra["raw"] = line.decode("utf-8", "replace")
+            self._push(fix)
