@@ -69,3 +69,19 @@ class GnssFix:
     mode: int = 3
     source: str = "gnss"
     extra: dict = field(default_factory=dict, compare=False, hash=False)
+
+
+@dataclass(frozen=True, slots=True)
+class PoseObservation:
+    """A direct observation of the pose of G, as in the paper's experiments: position (m, ENU)
+    and heading psi (rad, counter-clockwise from east), with 1-sigma noise figures."""
+
+    t: float
+    x: float
+    y: float
+    psi: float
+    std_xy: float
+    std_psi: float
+
+
+Input = SteerAngle | WheelSpeeds | GnssFix | PoseObservation

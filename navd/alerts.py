@@ -1,0 +1,214 @@
+"""Slip, skid, traction and health alerts, computed from the estimates. No I/O.
+
+Every alert is a latch with a threshold, a hysteresis (a lower threshold to clear), and minimum
+durations to raise and to clear, all in :class:`AlertConfig` (the ``alerts`` section of the
+configuration). Levels: 0 inactive, 1 advisory, 2 warning, 3 critical (the measured value
+exceeds the threshold by 1x, 1.5x and 2x of the margin named per alert).
+
+The alerts:
+
+SKID
+    A front wheel lock (front wheel speed collapsing while the car still moves by the other
+    evidence: the rear wheels, GNSS speed, the pre-lock speed decaying at a bounded rate),
+    detected by the core from the wheel speeds; or the paper's signature, the R estimate far
+    above nominal (``skid_r_rel``) or rising fast (``skid_r_rate``, 1/s of R/nominal).
+SLIP_FRONT / SLIP_REAR
+    |slip angle| beyond the linear tyre region (``slip_deg``, default 4 degrees), above
+    ``min_speed``.
+TRACTION_RISK_FRONT / TRACTION_RISK_REAR
+    A cornering-stiffness estimate below ``traction_ratio`` x its learned value, judged only
+    while the lateral acceleration exceeds ``traction_min_lat_acc``: on a straight road the
+    stiffnesses are unobservable and an alert would be a false alarm. The learned value is a
+    slow average of the estimate taken only under that same excitation.
+GNSS_LOST
+    No accepted GNSS position for ``gnss_lost_s`` after GNSS had been seen.
+ESTIMATE_DEGRADED
+    Position standard deviation above ``degraded_std_m``, ``degraded_gated`` consecutive gate
+    rejections of GNSS positions, or a filter reset in the last ``degraded_reset_hold_s``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+ALERT_NAMES = (
+    "SKID",
+    "SLIP_FRONT",
+    "SLIP_REAR",
+    "TRACTION_RISK_FRONT",
+    "TRACTION_RISK_REAR",
+    "GNSS_LOST",
+    "ESTIMATE_DEGRADED",
+)
+
+
+@dataclass(frozen=True)
+class AlertConfig:
+    """Thresholds of the alerts (the ``alerts`` configuration section). Times in s."""
+
+    #: minimum speed (m/s) for the slip and traction alerts
+    min_speed: float = 3.0
+    #: SKID: R / nominal above this (the paper's signature) ...
+    skid_r_rel: float = 1.3
+    #: ... or R / nominal rising faster than this (1/s)
+    skid_r_rate: float = 1.0
+    skid_min_on_s: float = 0.02
+    skid_min_off_s: float = 0.5
+    #: SLIP_*: |slip angle| threshold (deg), cleared below slip_deg - slip_hysteresis_deg
+    slip_deg: float = 4.0
+    slip_hysteresis_deg: float = 0.5
+    slip_min_on_s: float = 0.2
+    slip_min_off_s: float = 0.5
+    #: TRACTION_RISK_*: stiffness below this fraction of its learned value ...
+    traction_ratio: float = 0.5
+    #: ... while the lateral acceleration (m/s^2) is above this
+    traction_min_lat_acc: float = 2.0
+    traction_min_on_s: float = 0.5
+    traction_min_off_s: float = 1.0
+    #: time constant (s) of the learned stiffness average
+    traction_learn_tau_s: float = 30.0
+    #: GNSS_LOST: no accepted position for this long (s)
+    gnss_lost_s: float = 2.0
+    #: ESTIMATE_DEGRADED thresholds
+    degraded_std_m: float = 5.0
+    degraded_gated: int = 5
+    degraded_reset_hold_s: float = 5.0
+
+    def validate(self) -> list[tuple[str, str]]:
+        """Problems as (key, reason); empty when valid."""
+        out = []
+        for key in ("min_speed", "slip_deg", "traction_min_lat_acc", "gnss_lost_s", "degraded_std_m", "traction_learn_tau_s"):
+            if not getattr(self, key) > 0:
+                out.append((key, "must be > 0"))
+        if not 0 < self.traction_ratio < 1:
+            out.append(("traction_ratio", "must be between 0 and 1"))
+        if not 0 <= self.slip_hysteresis_deg < self.slip_deg:
+            out.append(("slip_hysteresis_deg", "must be >= 0 and below slip_deg"))
+        if not self.skid_r_rel > 1:
+            out.append(("skid_r_rel", "must be > 1 (R relative to nominal)"))
+        for key in ("skid_min_on_s", "skid_min_off_s", "slip_min_on_s", "slip_min_off_s", "traction_min_on_s",
+                    "traction_min_off_s", "degraded_reset_hold_s"):
+            if getattr(self, key) < 0:
+                out.append((key, "must be >= 0"))
+        if self.degraded_gated < 1:
+            out.append(("degraded_gated", "must be >= 1"))
+        return out
+
+
+class Latch:
+    """A boolean condition with minimum on/off durations (debounce both ways)."""
+
+    __slots__ = ("min_on", "min_off", "active", "_since")
+
+    def __init__(self, min_on: float, min_off: float):
+        self.min_on = min_on
+        self.min_off = min_off
+        self.active = False
+        self._since: float | None = None  # when the condition started to disagree with active
+
+    def update(self, t: float, condition: bool) -> bool:
+        if condition == self.active:
+            self._since = None
+            return self.active
+        if self._since is None:
+            self._since = t
+        if t - self._since >= (self.min_on if condition else self.min_off):
+            self.active = condition
+            self._since = None
+        return self.active
+
+
+def _level(excess: float) -> int:
+    """Level from the relative exceedance of a threshold (0 = at the threshold)."""
+    if excess >= 1.0:
+        return 3
+    if excess >= 0.5:
+        return 2
+    return 1
+
+
+class AlertEngine:
+    """Evaluates the alerts at each output step from an estimate (see ``navd.core``)."""
+
+    def __init__(self, config: AlertConfig, c_af0: float, c_ar0: float):
+        c = config
+        self.config = c
+        self.latches = {
+            "SKID": Latch(c.skid_min_on_s, c.skid_min_off_s),
+            "SLIP_FRONT": Latch(c.slip_min_on_s, c.slip_min_off_s),
+            "SLIP_REAR": Latch(c.slip_min_on_s, c.slip_min_off_s),
+            "TRACTION_RISK_FRONT": Latch(c.traction_min_on_s, c.traction_min_off_s),
+            "TRACTION_RISK_REAR": Latch(c.traction_min_on_s, c.traction_min_off_s),
+            "GNSS_LOST": Latch(0.0, 0.0),
+            "ESTIMATE_DEGRADED": Latch(0.0, 1.0),
+        }
+        self.levels = dict.fromkeys(ALERT_NAMES, 0)
+        self.learned_c = [c_af0, c_ar0]
+        self._prev: tuple[float, float] | None = None  # (t, R_rel) for the R rate
+        self._r_rate = 0.0
+
+    def state(self) -> dict[str, tuple[bool, int]]:
+        return {n: (self.latches[n].active, self.levels[n]) for n in ALERT_NAMES}
+
+    def update(self, t: float, est: dict) -> list[tuple[str, bool, int]]:
+        """Evaluate all alerts at time t; returns the changes as (name, active, level)."""
+        c = self.config
+        before = self.state()
+        speed = est["speed"]
+        moving = speed > c.min_speed
+
+        # -- SKID: the core's wheel-lock flag, or R's signature
+        r_rel = est["R_rel"]
+        dt = 0.0 if self._prev is None else max(0.0, t - self._prev[0])
+        if dt > 0.0:
+            raw = (r_rel - self._prev[1]) / dt
+            # light smoothing (0.1 s) so one noisy step cannot raise it
+            a = min(1.0, dt / 0.1)
+            self._r_rate += a * (raw - self._r_rate)
+        self._prev = (t, r_rel)
+        locked = bool(est.get("wheel_locked", False))
+        r_high = r_rel > c.skid_r_rel
+        r_fast = self._r_rate > c.skid_r_rate
+        skid = self.latches["SKID"].update(t, moving and (locked or r_high or r_fast) or (locked and speed > 1.0))
+        self.levels["SKID"] = (3 if locked else _level((r_rel - 1.0) / (c.skid_r_rel - 1.0) - 1.0)) if skid else 0
+
+        # -- SLIP
+        for name, key in (("SLIP_FRONT", "alpha_f"), ("SLIP_REAR", "alpha_r")):
+            mag = abs(math.degrees(est[key]))
+            latch = self.latches[name]
+            thr = c.slip_deg if not latch.active else c.slip_deg - c.slip_hysteresis_deg
+            on = latch.update(t, moving and mag > thr)
+            self.levels[name] = _level((mag - c.slip_deg) / c.slip_deg) if on else 0
+
+        # -- TRACTION_RISK: only under lateral excitation
+        lat_acc = abs(speed * est["yaw_rate"])
+        excited = moving and lat_acc > c.traction_min_lat_acc
+        for i, (name, key) in enumerate((("TRACTION_RISK_FRONT", "C_af"), ("TRACTION_RISK_REAR", "C_ar"))):
+            value = est[key]
+            latch = self.latches[name]
+            ratio = value / self.learned_c[i]
+            on = latch.update(t, excited and ratio < c.traction_ratio)
+            if excited and not on and ratio > c.traction_ratio:
+                # learn only from healthy, excited samples; the estimate is unobservable otherwise
+                self.learned_c[i] += (value - self.learned_c[i]) * min(1.0, dt / c.traction_learn_tau_s)
+            self.levels[name] = _level((c.traction_ratio - ratio) / c.traction_ratio) if on else 0
+
+        # -- GNSS_LOST
+        since = est.get("gnss_age_s", math.inf)
+        had = est.get("gnss_seen", False)
+        lost = self.latches["GNSS_LOST"].update(t, bool(had) and since > c.gnss_lost_s)
+        self.levels["GNSS_LOST"] = 2 if lost else 0
+
+        # -- ESTIMATE_DEGRADED
+        std_pos = max(est["std_x"], est["std_y"])
+        reasons = (
+            std_pos > c.degraded_std_m,
+            est.get("gnss_gated_run", 0) >= c.degraded_gated,
+            t - est.get("last_reset_t", -math.inf) < c.degraded_reset_hold_s,
+        )
+        deg = self.latches["ESTIMATE_DEGRADED"].update(t, any(reasons))
+        self.levels["ESTIMATE_DEGRADED"] = (3 if std_pos > 2 * c.degraded_std_m else 2) if deg else 0
+
+        after = self.state()
+        return [(n, after[n][0], after[n][1]) for n in ALERT_NAMES if after[n][0] != before[n][0]]

@@ -1,0 +1,648 @@
+"""The estimator core: timestamped inputs in, state, covariance and alerts out. No I/O.
+
+The daemon (``navd run``), the replay (``navd replay``) and the tests all drive this class, so
+replay is the daemon minus the sockets.
+
+How an input is handled (each step numbered as in the code):
+
+1. Time. Every input carries its time of validity ``t``. An input at or after the filter's
+   time is applied now. One stamped in the past but within ``history_s`` is applied at its own
+   time: the filter is rewound to the snapshot before ``t`` and every later input re-applied.
+   Older ones are dropped and counted. A late measurement is never applied as if current.
+2. Predict to ``t`` with the controls held since the last control input (zero-order hold),
+   in steps of at most ``max_step_s``.
+3. Apply the input: a steer angle or wheel speeds change the held controls; a GNSS fix or a
+   pose observation updates the filter through its observation model and chi-square gate.
+
+Wheel lock. A locked front wheel stops turning while the car slides on, so omega says the car
+stopped. The paper sees this as R rising to an absurd value; a filter that keeps trusting the
+wheel falls metres behind the car. So the core watches for the lock (front wheel speed collapsing
+below ``lock_ratio`` of a reference: the free-rolling rear wheels, a recent GNSS speed, or the
+pre-lock speed decaying at ``lock_max_decel``), and while locked (a) drives the model with the
+reference speed instead of the locked wheel, (b) lets R move freely (``q_R_lock``) so position
+observations carry the speed, and (c) on release restores R and its variance to their pre-lock
+values: whatever R absorbed during the slide says nothing about the tyre.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import layout as L
+from .alerts import AlertConfig, AlertEngine
+from .ekf import ExtendedKalmanFilter, UpdateResult, wrap_angle
+from .errors import EstimatorError
+from .inputs import GnssFix, PoseObservation, SteerAngle, WheelSpeeds
+from .model import VehicleParams, aux
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Tuning of the filter (the ``filter`` configuration section). SI units.
+
+    Process noise is given as the standard deviation a random walk gains per sqrt(second):
+    Q = diag(q^2) * dt.
+    """
+
+    #: "auto" (numba when installed), "numba" or "numpy"
+    backend: str = "auto"
+    #: relaxation gain lambda of the tyre-force update (0 < lambda <= 1)
+    relax: float = 0.5
+    #: how far back (s) a late measurement may still be applied at its own time
+    history_s: float = 1.0
+    #: the longest single prediction step (s); longer gaps are split
+    max_step_s: float = 0.05
+    #: initial cornering stiffnesses (N/rad, per axle)
+    c_af: float = 100000.0
+    c_ar: float = 110000.0
+    #: initial standard deviations
+    init_std_pos: float = 10.0
+    init_std_nu: float = 0.5
+    init_std_r_rel: float = 0.02
+    init_std_force: float = 500.0
+    init_std_c_rel: float = 0.3
+    #: process noise (std per sqrt(s))
+    q_pos: float = 0.05
+    q_nu: float = 0.01
+    q_r: float = 0.0002
+    q_force: float = 3000.0
+    q_c: float = 3000.0
+    #: R's process noise while a wheel lock is detected (m per sqrt(s))
+    q_r_lock: float = 0.3
+    #: wheel lock: front wheel speed below this fraction of the reference speed ...
+    lock_ratio: float = 0.5
+    #: ... with the reference above this speed (m/s)
+    lock_min_speed: float = 2.0
+    #: the fastest plausible deceleration of a sliding car (m/s^2), for the reference speed
+    lock_max_decel: float = 10.0
+    #: gate probabilities (chi-square) per observation kind; 1.0 disables a gate
+    gate_gnss_pos: float = 0.9999
+    gate_course: float = 0.999
+    gate_speed: float = 0.999
+    gate_heading: float = 0.999
+    gate_pose: float = 0.99999
+    #: course over ground is used only above this speed (m/s)
+    min_speed_for_course: float = 3.0
+    #: GNSS speed is used as an observation only above this speed (m/s) (Doppler speed at a
+    #: standstill is noise and would teach R nonsense)
+    min_speed_for_speed: float = 1.0
+    #: default 1-sigma of GNSS course (rad) and speed (m/s) when the receiver gives none
+    gnss_std_course: float = 0.02
+    gnss_std_speed: float = 0.2
+    #: re-initialise the position after this many consecutive gated GNSS positions spanning
+    #: at least reinit_after_s (a persistent disagreement, e.g. after a long tunnel)
+    reinit_after_gated: int = 10
+    reinit_after_s: float = 2.0
+    #: bounds the estimate is held within (stiffness N/rad; R relative to nominal)
+    c_min: float = 5000.0
+    c_max: float = 1.0e6
+    r_rel_min: float = 0.5
+    r_rel_max: float = 5.0
+
+    def validate(self) -> list[tuple[str, str]]:
+        out = []
+        if self.backend not in ("auto", "numba", "numpy"):
+            out.append(("backend", "must be auto, numba or numpy"))
+        if not 0 < self.relax <= 1:
+            out.append(("relax", "must be in (0, 1]"))
+        for key in ("history_s", "max_step_s", "c_af", "c_ar", "init_std_pos", "init_std_nu", "init_std_r_rel",
+                    "init_std_force", "init_std_c_rel", "lock_min_speed", "lock_max_decel", "gnss_std_course",
+                    "gnss_std_speed", "c_min", "c_max", "r_rel_min", "r_rel_max", "reinit_after_s"):
+            if not getattr(self, key) > 0:
+                out.append((key, "must be > 0"))
+        for key in ("q_pos", "q_nu", "q_r", "q_force", "q_c", "q_r_lock", "min_speed_for_course", "min_speed_for_speed"):
+            if getattr(self, key) < 0:
+                out.append((key, "must be >= 0"))
+        for key in ("gate_gnss_pos", "gate_course", "gate_speed", "gate_heading", "gate_pose"):
+            if not 0 < getattr(self, key) <= 1:
+                out.append((key, "must be a probability in (0, 1]"))
+        if not 0 < self.lock_ratio < 1:
+            out.append(("lock_ratio", "must be between 0 and 1"))
+        if self.c_min >= self.c_max:
+            out.append(("c_min", "must be below c_max"))
+        if self.reinit_after_gated < 1:
+            out.append(("reinit_after_gated", "must be >= 1"))
+        return out
+
+
+@dataclass(frozen=True)
+class CarModel:
+    """What the core needs of the car profile: geometry, mass, nominal wheel radius (m) and
+    the GNSS antenna lever arm (m, forward and left of G)."""
+
+    a: float = 1.2
+    b: float = 1.4
+    mass: float = 1500.0
+    nominal_radius: float = 0.31
+    antenna_forward: float = 0.0
+    antenna_left: float = 0.0
+
+
+#: the fields of an estimate, in the order of the ``navd.State`` log schema
+STATE_FIELDS = (
+    "t", "x", "y", "lat", "lon", "heading", "course", "speed", "yaw_rate", "curvature", "beta",
+    "R", "R_rel", "C_af", "C_ar", "F_yf", "F_yr", "alpha_f", "alpha_r",
+    "std_x", "std_y", "std_heading", "std_speed", "std_R",
+    "antenna_x", "antenna_y", "antenna_lat", "antenna_lon",
+    "delta", "omega", "wheel_locked", "gnss_mode",
+)
+
+
+@dataclass
+class CoreCounters:
+    inputs: int = 0
+    late_applied: int = 0
+    late_dropped: int = 0
+    nonfinite_inputs: int = 0
+    reinits: int = 0
+    lock_events: int = 0
+    gnss_fixes: int = 0
+    gnss_gated: int = 0
+
+
+@dataclass
+class _Ctl:
+    """Everything besides (x, P) that the rewind must restore: held controls and lock state."""
+
+    delta: float = 0.0
+    wheel_speed: float = 0.0  # front mean (m/s at nominal radius)
+    rear_speed: float = math.nan
+    have_steer: bool = False
+    have_wheels: bool = False
+    locked: bool = False
+    ref_speed: float = 0.0  # the reference speed while locked
+    ref_t: float = -math.inf
+    good_speed: float = 0.0  # the last speed estimate outside a lock
+    good_speed_t: float = -math.inf
+    r_saved: float = math.nan
+    r_var_saved: float = math.nan
+    gnss_speed: float = math.nan
+    gnss_speed_t: float = -math.inf
+    last_gnss_t: float = -math.inf
+    gnss_seen: bool = False
+    gnss_gated_run: int = 0
+    gnss_gated_since: float = math.nan
+    pos_init: bool = False
+    nu_init: bool = False
+
+    def copy(self) -> "_Ctl":
+        c = _Ctl.__new__(_Ctl)
+        c.__dict__.update(self.__dict__)
+        return c
+
+
+@dataclass
+class _Entry:
+    t: float
+    seq: int
+    inp: object
+    t_before: float
+    x: np.ndarray
+    P: np.ndarray
+    ctl: _Ctl
+
+
+class Estimator:
+    """The navd estimator core.
+
+    Usage::
+
+        est = Estimator(car, FilterConfig(), AlertConfig(), frame=LocalFrame(lat0, lon0))
+        for inp in inputs:            # SteerAngle, WheelSpeeds, GnssFix, PoseObservation
+            est.process(inp)
+        state = est.estimate()        # dict with STATE_FIELDS
+        changes = est.evaluate_alerts(state)
+
+    ``frame`` (a ``navd.geo.LocalFrame``) converts fixes to the local ENU plane; if None, the
+    first good fix becomes the origin (read it back from ``est.frame`` to persist it).
+    """
+
+    def __init__(self, car: CarModel, config: FilterConfig | None = None, alerts: AlertConfig | None = None,
+                 *, frame=None, learned: dict | None = None):
+        self.car = car
+        self.cfg = cfg = config or FilterConfig()
+        self.params = VehicleParams(car.a, car.b, car.mass, cfg.relax)
+        self._p = self.params.as_array()
+        self._lever = np.array([car.antenna_forward, car.antenna_left])
+        self.frame = frame
+        learned = learned or {}
+        r0 = float(learned.get("R", car.nominal_radius))
+        caf0 = float(learned.get("C_af", cfg.c_af))
+        car0 = float(learned.get("C_ar", cfg.c_ar))
+        x0 = np.zeros(L.N_STATE)
+        x0[L.R] = r0
+        x0[L.CAF] = caf0
+        x0[L.CAR] = car0
+        sd = np.zeros(L.N_STATE)
+        sd[L.X] = sd[L.Y] = cfg.init_std_pos
+        sd[L.NU] = math.pi  # heading unknown until observed
+        sd[L.R] = cfg.init_std_r_rel * car.nominal_radius
+        sd[L.FYF] = sd[L.FYR] = cfg.init_std_force
+        sd[L.CAF] = cfg.init_std_c_rel * caf0
+        sd[L.CAR] = cfg.init_std_c_rel * car0
+        self.ekf = ExtendedKalmanFilter(x0, np.diag(sd**2), kernels=cfg.backend)
+        self.k = self.ekf.k
+        self.alerts = AlertEngine(alerts or AlertConfig(), caf0, car0)
+        self.t: float | None = None
+        self.ctl = _Ctl()
+        self.counters = CoreCounters()
+        self.last_reset_t = -math.inf
+        self.history: deque[_Entry] = deque()
+        self._seq = 0
+        self._resets_seen = 0
+        # scratch buffers: fixed shapes, allocated once
+        self._x = np.empty(L.N_STATE)
+        self._F = np.empty((L.N_STATE, L.N_STATE))
+        self._u = np.zeros(L.N_CONTROL)
+        self._qdiag = np.array([cfg.q_pos, cfg.q_pos, cfg.q_nu, cfg.q_r, cfg.q_force, cfg.q_force, cfg.q_c, cfg.q_c]) ** 2
+        self._Q = np.zeros((L.N_STATE, L.N_STATE))
+        self._z = {m: np.empty(m) for m in (1, 2, 3)}
+        self._H = {m: np.empty((m, L.N_STATE)) for m in (1, 2, 3)}
+        self.diagnostics: list[UpdateResult] = []  # updates since the caller last drained them
+
+    # ------------------------------------------------------------------ inputs
+    def process(self, inp) -> None:
+        """Apply one timestamped input (see module docstring for the order of events)."""
+        t = float(inp.t)
+        if not math.isfinite(t):
+            self.counters.nonfinite_inputs += 1
+            return
+        self.counters.inputs += 1
+        if self.t is None or t >= self.t:
+            self._record_and_apply(inp)
+            self._trim_history()
+            return
+        # 1. a late input
+        if t < self.t - self.cfg.history_s or not self.history or t < self.history[0].t_before:
+            self.counters.late_dropped += 1
+            return
+        self.counters.late_applied += 1
+        self._rewind_and_apply(inp)
+
+    def _record_and_apply(self, inp) -> None:
+        x, P = self.ekf.snapshot()
+        t_before = self.t if self.t is not None else float(inp.t)
+        self.history.append(_Entry(float(inp.t), self._seq, inp, t_before, x, P, self.ctl.copy()))
+        self._seq += 1
+        self._apply(inp)
+
+    def _rewind_and_apply(self, inp) -> None:
+        t = float(inp.t)
+        times = [e.t for e in self.history]
+        # the first entry strictly later than t: the late input goes before it (inputs with
+        # equal stamps keep their arrival order)
+        i = bisect.bisect_right(times, t)
+        later = list(self.history)[i:]
+        first = later[0]
+        for _ in range(len(later)):
+            self.history.pop()
+        self.ekf.restore((first.x, first.P))
+        self.ctl = first.ctl.copy()
+        self.t = first.t_before
+        self._record_and_apply(inp)
+        for e in later:
+            self._record_and_apply(e.inp)
+
+    def _trim_history(self) -> None:
+        horizon = self.t - self.cfg.history_s
+        h = self.history
+        while len(h) > 1 and h[1].t_before < horizon:
+            h.popleft()
+
+    def _apply(self, inp) -> None:
+        t = float(inp.t)
+        if self.t is None:
+            self.t = t
+        # 2. predict to the input's time with the held controls
+        self._predict_to(t)
+        # 3. apply
+        if isinstance(inp, WheelSpeeds):
+            self._wheels(inp)
+        elif isinstance(inp, SteerAngle):
+            if math.isfinite(inp.delta):
+                self.ctl.delta = float(inp.delta)
+                self.ctl.have_steer = True
+            else:
+                self.counters.nonfinite_inputs += 1
+        elif isinstance(inp, GnssFix):
+            self._gnss(inp)
+        elif isinstance(inp, PoseObservation):
+            self._pose(inp)
+        else:
+            raise EstimatorError(f"unknown input type {type(inp).__name__}")
+        self._clamp()
+        if self.ekf.counters.resets != self._resets_seen:
+            self._resets_seen = self.ekf.counters.resets
+            self.last_reset_t = t
+
+    # ------------------------------------------------------------------ predict
+    def _controls(self) -> np.ndarray:
+        c = self.ctl
+        u = self._u
+        u[L.DELTA] = c.delta
+        v = c.ref_speed if c.locked else c.wheel_speed
+        u[L.OMEGA] = v / self.car.nominal_radius
+        return u
+
+    def _predict_to(self, t: float) -> None:
+        dt_total = t - self.t
+        if dt_total <= 0.0:
+            return
+        n = max(1, math.ceil(dt_total / self.cfg.max_step_s - 1e-9))
+        dt = dt_total / n
+        q = self._Q
+        for i in range(L.N_STATE):
+            q[i, i] = self._qdiag[i] * dt
+        if self.ctl.locked:
+            q[L.R, L.R] = self.cfg.q_r_lock**2 * dt
+        for _ in range(n):
+            if self.ctl.locked:
+                c = self.ctl
+                # the reference speed of a slide decays at most at lock_max_decel
+                c.ref_speed = max(c.rear_speed if math.isfinite(c.rear_speed) and c.rear_speed > c.wheel_speed else 0.0,
+                                  c.ref_speed - self.cfg.lock_max_decel * dt, 0.0)
+            u = self._controls()
+            self.k.f_and_jac(self.ekf.x, u, dt, self._p, self._x, self._F)
+            self._x[L.NU] = wrap_angle(self._x[L.NU])
+            self.ekf.predict(self._x, self._F, q)
+        self.t = t
+
+    # ------------------------------------------------------------------ controls
+    def _wheels(self, w: WheelSpeeds) -> None:
+        c = self.ctl
+        front = w.front
+        if not math.isfinite(front):
+            self.counters.nonfinite_inputs += 1
+            return
+        rear = w.rear
+        c.wheel_speed = front
+        c.rear_speed = rear
+        c.have_wheels = True
+        t = w.t
+        cfg = self.cfg
+        # the reference speed: the best evidence of how fast the car really moves
+        refs = []
+        if math.isfinite(rear):
+            refs.append(rear)
+        if t - c.gnss_speed_t < 0.5 and math.isfinite(c.gnss_speed):
+            refs.append(c.gnss_speed)
+        if not c.locked:
+            refs.append(c.good_speed - cfg.lock_max_decel * max(0.0, t - c.good_speed_t))
+        else:
+            refs.append(c.ref_speed)
+        ref = max(refs)
+        locked_now = ref > cfg.lock_min_speed and front < cfg.lock_ratio * ref
+        if locked_now and not c.locked:
+            c.locked = True
+            c.ref_speed = ref
+            c.r_saved = self.ekf.x[L.R]
+            c.r_var_saved = self.ekf.P[L.R, L.R]
+            self.counters.lock_events += 1
+        elif c.locked and not locked_now:
+            c.locked = False
+            # the radius learned before the slide is the tyre's; what R took in since is not
+            self.ekf.x[L.R] = c.r_saved
+            self.ekf.P[L.R, :] = 0.0
+            self.ekf.P[:, L.R] = 0.0
+            self.ekf.P[L.R, L.R] = c.r_var_saved
+        elif c.locked:
+            c.ref_speed = max(ref, c.ref_speed) if math.isfinite(rear) and rear > front else c.ref_speed
+        if not c.locked:
+            # the speed the model predicts from the wheels, kept as evidence for a later lock
+            c.good_speed = front * self.ekf.x[L.R] / self.car.nominal_radius
+            c.good_speed_t = t
+
+    # ------------------------------------------------------------------ observations
+    def _pose(self, obs: PoseObservation) -> None:
+        if not (math.isfinite(obs.x) and math.isfinite(obs.y) and math.isfinite(obs.psi)):
+            self.ekf.counters.nonfinite += 1
+            return
+        c = self.ctl
+        if not c.pos_init:
+            self._init_position(obs.x, obs.y, obs.std_xy, obs.t)
+            self._init_heading(obs.psi, obs.std_psi)
+            return
+        z = self._z[3]
+        H = self._H[3]
+        hx = np.empty(3)
+        self.k.h_pose(self.ekf.x, self._controls(), self._p, hx, H)
+        z[0] = obs.x
+        z[1] = obs.y
+        z[2] = obs.psi
+        Rm = np.diag([obs.std_xy**2, obs.std_xy**2, obs.std_psi**2])
+        self._update("pose", obs.t, z, hx, H, Rm, angles=(2,), gate=self.cfg.gate_pose)
+
+    def _gnss(self, fix: GnssFix) -> None:
+        c = self.ctl
+        if not (math.isfinite(fix.lat) and math.isfinite(fix.lon)) or fix.mode < 2:
+            self.ekf.counters.nonfinite += 1
+            return
+        self.counters.gnss_fixes += 1
+        if self.frame is None:
+            from .geo import LocalFrame
+
+            self.frame = LocalFrame(fix.lat, fix.lon, 0.0 if not math.isfinite(fix.alt) else fix.alt)
+        e, n, _ = self.frame.to_enu(fix.lat, fix.lon, 0.0)
+        std_e = fix.std_east if math.isfinite(fix.std_east) and fix.std_east > 0 else 2.5
+        std_n = fix.std_north if math.isfinite(fix.std_north) and fix.std_north > 0 else std_e
+        cfg = self.cfg
+        if math.isfinite(fix.speed):
+            c.gnss_speed = fix.speed
+            c.gnss_speed_t = fix.t
+        c.gnss_seen = True
+        if not c.pos_init:
+            lever = math.hypot(self.car.antenna_forward, self.car.antenna_left)
+            self._init_position(e, n, max(std_e, std_n) + lever, fix.t)
+            c.last_gnss_t = fix.t
+            if math.isfinite(fix.course) and math.isfinite(fix.speed) and fix.speed > cfg.min_speed_for_course:
+                self._init_heading(fix.course, cfg.gnss_std_course * 3)
+            return
+        # position of the antenna
+        z = np.array([e, n])
+        hx = np.empty(2)
+        H = self._H[2]
+        u = self._controls()
+        self.k.h_gnss_position(self.ekf.x, u, self._p, self._lever, hx, H)
+        Rm = np.diag([std_e**2, std_n**2])
+        res = self._update("gnss_pos", fix.t, z, hx, H, Rm, gate=cfg.gate_gnss_pos)
+        if res.accepted:
+            c.last_gnss_t = fix.t
+            c.gnss_gated_run = 0
+            c.gnss_gated_since = math.nan
+        elif res.verdict == "gated":
+            self.counters.gnss_gated += 1
+            if c.gnss_gated_run == 0:
+                c.gnss_gated_since = fix.t
+            c.gnss_gated_run += 1
+            if c.gnss_gated_run >= cfg.reinit_after_gated and fix.t - c.gnss_gated_since >= cfg.reinit_after_s:
+                # a persistent disagreement: trust the receiver again rather than never recovering
+                self.counters.reinits += 1
+                lever = math.hypot(self.car.antenna_forward, self.car.antenna_left)
+                self._init_position(e, n, max(std_e, std_n) + lever, fix.t)
+                c.last_gnss_t = fix.t
+                c.gnss_gated_run = 0
+            return
+        speed_ok = math.isfinite(fix.speed) and fix.speed > cfg.min_speed_for_course
+        if math.isfinite(fix.course) and speed_ok:
+            if not c.nu_init:
+                self._init_heading(fix.course, cfg.gnss_std_course * 3)
+            else:
+                std = fix.std_course if math.isfinite(fix.std_course) and fix.std_course > 0 else cfg.gnss_std_course
+                hx1 = np.empty(1)
+                H1 = self._H[1]
+                self.k.h_course(self.ekf.x, u, self._p, hx1, H1)
+                self._update("course", fix.t, np.array([fix.course]), hx1, H1, np.array([[std**2]]), angles=(0,),
+                             gate=cfg.gate_course)
+        if math.isfinite(fix.speed) and fix.speed > cfg.min_speed_for_speed and not c.locked:
+            std = fix.std_speed if math.isfinite(fix.std_speed) and fix.std_speed > 0 else cfg.gnss_std_speed
+            hx1 = np.empty(1)
+            H1 = self._H[1]
+            self.k.h_speed(self.ekf.x, u, self._p, hx1, H1)
+            self._update("speed", fix.t, np.array([fix.speed]), hx1, H1, np.array([[std**2]]), gate=cfg.gate_speed)
+        if math.isfinite(fix.heading):
+            std = fix.std_heading if math.isfinite(fix.std_heading) and fix.std_heading > 0 else 0.01
+            hx1 = np.empty(1)
+            H1 = self._H[1]
+            self.k.h_heading(self.ekf.x, u, self._p, hx1, H1)
+            self._update("heading", fix.t, np.array([fix.heading]), hx1, H1, np.array([[std**2]]), angles=(0,),
+                         gate=cfg.gate_heading)
+
+    def _update(self, kind, t, z, hx, H, Rm, *, angles=(), gate=0.999) -> UpdateResult:
+        res = self.ekf.update(kind, t, z, hx, H, Rm, angles=angles, gate_prob=gate)
+        self.diagnostics.append(res)
+        return res
+
+    def _init_position(self, e: float, n: float, std: float, t: float) -> None:
+        x = self.ekf.x
+        P = self.ekf.P
+        lf = self.car.antenna_forward
+        ll = self.car.antenna_left
+        if self.ctl.nu_init:
+            # the fix is of the antenna: step back along the lever arm
+            psi = x[L.NU]
+            e -= lf * math.cos(psi) - ll * math.sin(psi)
+            n -= lf * math.sin(psi) + ll * math.cos(psi)
+        x[L.X] = e
+        x[L.Y] = n
+        P[L.POS, :] = 0.0
+        P[:, L.POS] = 0.0
+        P[L.X, L.X] = P[L.Y, L.Y] = std * std
+        self.ctl.pos_init = True
+
+    def _init_heading(self, nu: float, std: float) -> None:
+        x = self.ekf.x
+        P = self.ekf.P
+        x[L.NU] = wrap_angle(nu)
+        P[L.NU, :] = 0.0
+        P[:, L.NU] = 0.0
+        P[L.NU, L.NU] = std * std
+        self.ctl.nu_init = True
+
+    def _clamp(self) -> None:
+        """Hold the parameters in their physical domain (the model divides by C)."""
+        x = self.ekf.x
+        cfg = self.cfg
+        for i in (L.CAF, L.CAR):
+            if x[i] < cfg.c_min:
+                x[i] = cfg.c_min
+            elif x[i] > cfg.c_max:
+                x[i] = cfg.c_max
+        rn = self.car.nominal_radius
+        if x[L.R] < cfg.r_rel_min * rn:
+            x[L.R] = cfg.r_rel_min * rn
+        elif x[L.R] > cfg.r_rel_max * rn:
+            x[L.R] = cfg.r_rel_max * rn
+        x[L.NU] = wrap_angle(x[L.NU])
+
+    # ------------------------------------------------------------------ outputs
+    def estimate(self) -> dict:
+        """The current estimate as a dict with STATE_FIELDS (SI units, radians ENU)."""
+        x = self.ekf.x
+        P = self.ekf.P
+        u = self._controls()
+        af, ar, beta, rho, v, yaw = aux(x, u, self._p)
+        H1 = np.empty((1, L.N_STATE))
+        z1 = np.empty(1)
+        self.k.h_heading(x, u, self._p, z1, H1)
+        var_psi = float(H1[0] @ P @ H1[0])
+        psi = float(z1[0])
+        self.k.h_speed(x, u, self._p, z1, H1)
+        var_v = float(H1[0] @ P @ H1[0])
+        z2 = np.empty(2)
+        H2 = np.empty((2, L.N_STATE))
+        self.k.h_gnss_position(x, u, self._p, self._lever, z2, H2)
+        out = {
+            "t": self.t if self.t is not None else math.nan,
+            "x": float(x[L.X]),
+            "y": float(x[L.Y]),
+            "lat": math.nan,
+            "lon": math.nan,
+            "heading": wrap_angle(psi),
+            "course": float(x[L.NU]),
+            "speed": float(v),
+            "yaw_rate": float(yaw),
+            "curvature": float(rho),
+            "beta": float(beta),
+            "R": float(x[L.R]),
+            "R_rel": float(x[L.R] / self.car.nominal_radius),
+            "C_af": float(x[L.CAF]),
+            "C_ar": float(x[L.CAR]),
+            "F_yf": float(x[L.FYF]),
+            "F_yr": float(x[L.FYR]),
+            "alpha_f": float(af),
+            "alpha_r": float(ar),
+            "std_x": math.sqrt(max(P[L.X, L.X], 0.0)),
+            "std_y": math.sqrt(max(P[L.Y, L.Y], 0.0)),
+            "std_heading": math.sqrt(max(var_psi, 0.0)),
+            "std_speed": math.sqrt(max(var_v, 0.0)),
+            "std_R": math.sqrt(max(P[L.R, L.R], 0.0)),
+            "antenna_x": float(z2[0]),
+            "antenna_y": float(z2[1]),
+            "antenna_lat": math.nan,
+            "antenna_lon": math.nan,
+            "delta": float(u[L.DELTA]),
+            "omega": float(u[L.OMEGA]),
+            "wheel_locked": bool(self.ctl.locked),
+            "gnss_mode": 0,
+        }
+        if self.frame is not None:
+            lat, lon, _ = self.frame.to_wgs84(out["x"], out["y"], 0.0)
+            out["lat"], out["lon"] = float(lat), float(lon)
+            lat, lon, _ = self.frame.to_wgs84(out["antenna_x"], out["antenna_y"], 0.0)
+            out["antenna_lat"], out["antenna_lon"] = float(lat), float(lon)
+        return out
+
+    def health(self) -> dict:
+        """Facts the alerts and the status message need besides the state."""
+        c = self.ctl
+        t = self.t if self.t is not None else math.nan
+        return {
+            "gnss_seen": c.gnss_seen,
+            "gnss_age_s": (t - c.last_gnss_t) if c.gnss_seen else math.inf,
+            "gnss_gated_run": c.gnss_gated_run,
+            "last_reset_t": self.last_reset_t,
+            "position_initialised": c.pos_init,
+            "heading_initialised": c.nu_init,
+            "resets": self.ekf.counters.resets,
+            "gate_rejections": self.ekf.counters.gated,
+            "nonfinite_measurements": self.ekf.counters.nonfinite,
+            "late_dropped": self.counters.late_dropped,
+            "late_applied": self.counters.late_applied,
+            "reinits": self.counters.reinits,
+        }
+
+    def evaluate_alerts(self, est: dict | None = None) -> list[tuple[str, bool, int]]:
+        """Update the alerts from an estimate (``estimate()`` if None); returns the changes."""
+        est = dict(est or self.estimate())
+        est.update(self.health())
+        return self.alerts.update(est["t"], est)
+
+    def learned(self) -> dict:
+        """The parameters worth keeping across restarts."""
+        x = self.ekf.x
+        return {"R": float(x[L.R]), "C_af": float(x[L.CAF]), "C_ar": float(x[L.CAR])}

@@ -1,0 +1,319 @@
+"""The hot arithmetic of a filter step, in two interchangeable backends.
+
+* ``numpy``: the model functions of :mod:`navd.model` run under CPython, the covariance algebra
+  in numpy. Always available.
+* ``numba``: the very same model functions compiled by numba (no second copy of the model), and
+  the covariance algebra written as explicit loops, which numba turns into tight machine code
+  (for 8x8 matrices, numpy's per-call overhead dominates: loops are ~10x faster compiled).
+
+Both backends compute the same numbers to rounding; ``tests/test_kernels.py`` checks it. The
+backend is chosen once at import: numba when importable, unless ``NAVD_NO_NUMBA=1``.
+Compilation is cached on disk (``cache=True``) so a restart does not pay for it again.
+
+Each backend is a ``Kernels`` namespace with:
+
+    f_and_jac(x, u, dt, p, x_out, F_out)
+    h_pose / h_gnss_position / h_course / h_speed / h_heading  (see navd.model)
+    predict_cov(P, F, Q, P_out)                      P_out = F P F^T + Q, symmetrised
+    update(x, P, y, H, Rm, x_out, P_out) -> nis   Joseph-form update with innovation y
+                                                      (nis < 0: S not positive definite)
+    chol_ok(P) -> bool                              P symmetric positive definite (Cholesky)
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import types
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from . import model
+
+_MODEL_FUNCS = ("arc_sc", "_beta_grad", "f_and_jac", "h_pose", "h_gnss_position", "h_course", "h_speed", "h_heading")
+
+
+@dataclass(frozen=True)
+class Kernels:
+    name: str
+    f_and_jac: Callable
+    h_pose: Callable
+    h_gnss_position: Callable
+    h_course: Callable
+    h_speed: Callable
+    h_heading: Callable
+    predict_cov: Callable
+    update: Callable
+    chol_ok: Callable
+
+
+# --------------------------------------------------------------------------------------------
+# numpy backend
+
+
+def _np_predict_cov(P: np.ndarray, F: np.ndarray, Q: np.ndarray, P_out: np.ndarray) -> None:
+    FP = F @ P
+    np.matmul(FP, F.T, out=P_out)
+    P_out += Q
+    # symmetrise: rounding in F P F^T drifts P off symmetry over thousands of steps
+    P_out += P_out.T
+    P_out *= 0.5
+
+
+def _np_update(
+    x: np.ndarray, P: np.ndarray, y: np.ndarray, H: np.ndarray, Rm: np.ndarray, x_out: np.ndarray, P_out: np.ndarray
+) -> float:
+    PHt = P @ H.T
+    S = H @ PHt + Rm
+    # K = P H^T S^-1 through a Cholesky solve (S is SPD): more accurate than inv(S)
+    try:
+        c = np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        return -1.0  # S not positive definite: the caller refuses the update
+    Kt = np.linalg.solve(c.T, np.linalg.solve(c, PHt.T))
+    K = Kt.T
+    w = np.linalg.solve(c, y)
+    nis = float(w @ w)
+    np.add(x, K @ y, out=x_out)
+    # Joseph form (I-KH) P (I-KH)^T + K R K^T: stays symmetric positive definite under
+    # rounding and for a suboptimal gain, where the short form P - K H P does not.
+    IKH = np.eye(P.shape[0]) - K @ H
+    Pj = IKH @ P @ IKH.T + K @ Rm @ K.T
+    P_out[:] = 0.5 * (Pj + Pj.T)
+    return nis
+
+
+def _np_chol_ok(P: np.ndarray) -> bool:
+    if not np.all(np.isfinite(P)):
+        return False
+    try:
+        np.linalg.cholesky(P)
+    except np.linalg.LinAlgError:
+        return False
+    return True
+
+
+NUMPY = Kernels(
+    name="numpy",
+    f_and_jac=model.f_and_jac,
+    h_pose=model.h_pose,
+    h_gnss_position=model.h_gnss_position,
+    h_course=model.h_course,
+    h_speed=model.h_speed,
+    h_heading=model.h_heading,
+    predict_cov=_np_predict_cov,
+    update=_np_update,
+    chol_ok=_np_chol_ok,
+)
+
+
+# --------------------------------------------------------------------------------------------
+# loop versions of the covariance algebra (for numba; correct but slow under CPython)
+
+
+def _loop_predict_cov(P, F, Q, P_out):
+    n = P.shape[0]
+    FP = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += F[i, k] * P[k, j]
+            FP[i, j] = acc
+    for i in range(n):
+        for j in range(i, n):
+            acc = 0.0
+            for k in range(n):
+                acc += FP[i, k] * F[j, k]
+            acc += 0.5 * (Q[i, j] + Q[j, i])
+            P_out[i, j] = acc
+            P_out[j, i] = acc
+
+
+def _loop_cholesky(A, Lc):
+    """Lower Cholesky factor of SPD A into Lc; returns False if A is not positive definite."""
+    n = A.shape[0]
+    for i in range(n):
+        for j in range(i + 1):
+            acc = A[i, j]
+            for k in range(j):
+                acc -= Lc[i, k] * Lc[j, k]
+            if i == j:
+                if not acc > 0.0:  # also catches NaN
+                    return False
+                Lc[i, i] = math.sqrt(acc)
+            else:
+                Lc[i, j] = acc / Lc[j, j]
+        for j in range(i + 1, n):
+            Lc[i, j] = 0.0
+    return True
+
+
+def _loop_update(x, P, y, H, Rm, x_out, P_out):
+    n = P.shape[0]
+    m = H.shape[0]
+    PHt = np.empty((n, m))
+    for i in range(n):
+        for j in range(m):
+            acc = 0.0
+            for k in range(n):
+                acc += P[i, k] * H[j, k]
+            PHt[i, j] = acc
+    S = np.empty((m, m))
+    for i in range(m):
+        for j in range(m):
+            acc = 0.5 * (Rm[i, j] + Rm[j, i])
+            for k in range(n):
+                acc += H[i, k] * PHt[k, j]
+            S[i, j] = acc
+    c = np.empty((m, m))
+    if not _loop_cholesky(S, c):
+        return -1.0
+    # w = c^-1 y (forward substitution); nis = |w|^2
+    w = np.empty(m)
+    for i in range(m):
+        acc = y[i]
+        for k in range(i):
+            acc -= c[i, k] * w[k]
+        w[i] = acc / c[i, i]
+    nis = 0.0
+    for i in range(m):
+        nis += w[i] * w[i]
+    # K = PHt S^-1: solve S K^T = PHt^T column by column (forward then back substitution)
+    K = np.empty((n, m))
+    v = np.empty(m)
+    for r in range(n):
+        for i in range(m):
+            acc = PHt[r, i]
+            for k in range(i):
+                acc -= c[i, k] * v[k]
+            v[i] = acc / c[i, i]
+        for i in range(m - 1, -1, -1):
+            acc = v[i]
+            for k in range(i + 1, m):
+                acc -= c[k, i] * v[k]
+            v[i] = acc / c[i, i]
+        for i in range(m):
+            K[r, i] = v[i]
+    for i in range(n):
+        acc = x[i]
+        for j in range(m):
+            acc += K[i, j] * y[j]
+        x_out[i] = acc
+    # Joseph form, see _np_update
+    IKH = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            acc = 1.0 if i == j else 0.0
+            for k in range(m):
+                acc -= K[i, k] * H[k, j]
+            IKH[i, j] = acc
+    T1 = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += IKH[i, k] * P[k, j]
+            T1[i, j] = acc
+    KR = np.empty((n, m))
+    for i in range(n):
+        for j in range(m):
+            acc = 0.0
+            for k in range(m):
+                acc += K[i, k] * Rm[k, j]
+            KR[i, j] = acc
+    for i in range(n):
+        for j in range(i, n):
+            acc = 0.0
+            for k in range(n):
+                acc += T1[i, k] * IKH[j, k]
+            for k in range(m):
+                acc += KR[i, k] * K[j, k]
+            P_out[i, j] = acc
+            P_out[j, i] = acc
+    return nis
+
+
+def _loop_chol_ok(P):
+    n = P.shape[0]
+    for i in range(n):
+        for j in range(n):
+            if not math.isfinite(P[i, j]):
+                return False
+    c = np.empty((n, n))
+    return _loop_cholesky(P, c)
+
+
+def _compile_numba() -> Kernels | None:
+    if os.environ.get("NAVD_NO_NUMBA", "") not in ("", "0"):
+        return None
+    try:
+        import numba
+    except ImportError:
+        return None
+    njit = numba.njit(cache=True, fastmath=False, nogil=True)
+    # Re-bind the model's functions to a namespace holding their compiled siblings, so that a
+    # compiled f_and_jac calls the compiled arc_sc: one source for both backends.
+    ns: dict = {"math": math, "np": np}
+    import navd.layout as layout
+
+    for name in dir(layout):
+        if name.isupper():
+            ns[name] = getattr(layout, name)
+    ns["_SERIES_LIMIT"] = model._SERIES_LIMIT
+    compiled = {}
+    for name in _MODEL_FUNCS:
+        fn = getattr(model, name)
+        clone = types.FunctionType(fn.__code__, ns, name, fn.__defaults__, fn.__closure__)
+        clone.__module__ = model.__name__
+        compiled[name] = njit(clone)
+        ns[name] = compiled[name]
+    lns: dict = {"math": math, "np": np}
+    loops = {}
+    for name, fn in (("_loop_cholesky", _loop_cholesky), ("_loop_predict_cov", _loop_predict_cov),
+                     ("_loop_update", _loop_update), ("_loop_chol_ok", _loop_chol_ok)):
+        clone = types.FunctionType(fn.__code__, lns, name, fn.__defaults__, fn.__closure__)
+        clone.__module__ = __name__
+        loops[name] = njit(clone)
+        lns[name] = loops[name]
+    return Kernels(
+        name="numba",
+        f_and_jac=compiled["f_and_jac"],
+        h_pose=compiled["h_pose"],
+        h_gnss_position=compiled["h_gnss_position"],
+        h_course=compiled["h_course"],
+        h_speed=compiled["h_speed"],
+        h_heading=compiled["h_heading"],
+        predict_cov=loops["_loop_predict_cov"],
+        update=loops["_loop_update"],
+        chol_ok=loops["_loop_chol_ok"],
+    )
+
+
+_NUMBA: Kernels | None = None
+_NUMBA_TRIED = False
+
+
+def numba_kernels() -> Kernels | None:
+    """The compiled backend, or None when numba is unavailable or disabled."""
+    global _NUMBA, _NUMBA_TRIED
+    if not _NUMBA_TRIED:
+        _NUMBA_TRIED = True
+        _NUMBA = _compile_numba()
+    return _NUMBA
+
+
+def get_kernels(name: str = "auto") -> Kernels:
+    """``"auto"`` (numba if available), ``"numba"`` (raises if unavailable) or ``"numpy"``."""
+    if name == "numpy":
+        return NUMPY
+    k = numba_kernels()
+    if k is None:
+        if name == "numba":
+            from .errors import EstimatorError
+
+            raise EstimatorError("backend 'numba' requested but numba is not installed (pip install 'navd[fast]')")
+        return NUMPY
+    return k

@@ -1,0 +1,370 @@
+"""Julier & Durrant-Whyte's 8-state vehicle process model, and its observation models.
+
+Pure functions: no state, no I/O. Each function has its analytic Jacobian beside it, and the
+tests check every Jacobian against central finite differences.
+
+The state layout is in :mod:`navd.layout`; the equations are restated (with the ones the scan of
+the paper lost, re-derived) in ``shared/design/process-model.md``. Equation numbers below are the
+paper's.
+
+Why the functions are written in scalar ``math`` and explicit loops, not numpy expressions:
+an 8-state step is dominated by per-call overhead, and this form is also what numba compiles
+(``navd.kernels`` jit-compiles these very functions when numba is installed). Without numba the
+same source runs under CPython and gives the same numbers, only slower.
+
+Two simplifications of the model, each derived rather than guessed:
+
+* With ``G = R*omega*cos(delta)`` (the front wheel's ground speed projected on the body) and
+  ``T = tan(delta - alpha_f) + tan(alpha_r)``, the course rate is ``rho*V_G = G*T/(a+b)`` and the
+  centripetal term of the force balance is ``m*V_G^2*rho*cos(beta) = m*G^2*T/(a+b)``: cos(beta)
+  cancels in both. That removes a division and makes the Jacobians shorter.
+* The arc (19)-(20) is written as ``x += D*(cos(nu)*S(s) - sin(nu)*C(s))``,
+  ``y += D*(sin(nu)*S(s) + cos(nu)*C(s))`` with ``s = rho*V_G*dT``, ``D = V_G*dT``,
+  ``S(s) = sin(s)/s`` and ``C(s) = (1 - cos(s))/s``. S and C (and their derivatives) are entire
+  functions: below |s| = 0.1 they are evaluated by their Taylor series (terms to s^12, error
+  below 1e-17), above it in closed form; the two agree to rounding at the switch, so the
+  straight-line limit rho -> 0 has no branch that jumps and no 0/0.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .layout import CAF, CAR, DELTA, FYF, FYR, N_STATE, NU, OMEGA, R, X, Y
+
+# Below this |s| (radians of course change in one step) the arc functions use their series.
+_SERIES_LIMIT = 0.1
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleParams:
+    """Constants of the two-wheel model.
+
+    a, b: distances (m) from the centre of mass G to the front and rear axle; mass (kg);
+    relax: the relaxation gain lambda of (24), 0 < lambda <= 1 (1 = reach the force equilibrium
+    of the current turn in one step).
+    """
+
+    a: float = 1.2
+    b: float = 1.4
+    mass: float = 1500.0
+    relax: float = 0.5
+
+    def as_array(self) -> np.ndarray:
+        """The packed parameter vector the kernels take: [a, b, mass, relax]."""
+        return np.array([self.a, self.b, self.mass, self.relax], dtype=np.float64)
+
+
+# --------------------------------------------------------------------------------------------
+# The arc functions S(s) = sin(s)/s, C(s) = (1 - cos s)/s and their derivatives.
+
+
+def arc_sc(s: float) -> tuple[float, float, float, float]:
+    """Return S(s), C(s), S'(s), C'(s), accurate for every s including 0."""
+    if abs(s) < _SERIES_LIMIT:
+        s2 = s * s
+        # S = sum (-1)^k s^2k / (2k+1)!,  C = sum (-1)^k s^(2k+1) / (2k+2)!
+        S = 1.0 + s2 * (-1.0 / 6 + s2 * (1.0 / 120 + s2 * (-1.0 / 5040 + s2 * (1.0 / 362880 + s2 * (-1.0 / 39916800)))))
+        C = s * (0.5 + s2 * (-1.0 / 24 + s2 * (1.0 / 720 + s2 * (-1.0 / 40320 + s2 * (1.0 / 3628800 + s2 * (-1.0 / 479001600))))))
+        dS = s * (-1.0 / 3 + s2 * (1.0 / 30 + s2 * (-1.0 / 840 + s2 * (1.0 / 45360 + s2 * (-1.0 / 3991680)))))
+        dC = 0.5 + s2 * (-1.0 / 8 + s2 * (1.0 / 144 + s2 * (-1.0 / 5760 + s2 * (1.0 / 403200 + s2 * (-1.0 / 43545600)))))
+        return S, C, dS, dC
+    sn = math.sin(s)
+    cs = math.cos(s)
+    half = math.sin(0.5 * s)
+    S = sn / s
+    C = 2.0 * half * half / s  # 1 - cos s without cancellation
+    dS = (cs - S) / s
+    dC = (sn - C) / s
+    return S, C, dS, dC
+
+
+# --------------------------------------------------------------------------------------------
+# Auxiliary quantities (9), (10), (14), (15).
+
+
+def aux(x: np.ndarray, u: np.ndarray, p: np.ndarray) -> tuple[float, float, float, float, float, float]:
+    """Return (alpha_f, alpha_r, beta, rho, V_G, yaw_rate) for state x and controls u.
+
+    alpha_f, alpha_r: slip angles (rad); beta: attitude angle nu - psi (rad); rho: path
+    curvature of G (1/m, positive = left); V_G: speed of G (m/s); yaw_rate (rad/s) of the steady
+    turn (the course rate rho*V_G).
+    """
+    a = p[0]
+    b = p[1]
+    L = a + b
+    af = x[FYF] / x[CAF]
+    ar = x[FYR] / x[CAR]
+    tf = math.tan(u[DELTA] - af)
+    tr = math.tan(ar)
+    q = (b * tf - a * tr) / L
+    root = math.sqrt(1.0 + q * q)  # = 1/cos(beta)
+    T = tf + tr
+    G = x[R] * u[OMEGA] * math.cos(u[DELTA])
+    beta = math.atan(q)
+    rho = T / (L * root)
+    return af, ar, beta, rho, G * root, G * T / L
+
+
+# --------------------------------------------------------------------------------------------
+# The process model f and its Jacobian F = df/dx.
+
+
+def f_and_jac(x: np.ndarray, u: np.ndarray, dt: float, p: np.ndarray, x_out: np.ndarray, F_out: np.ndarray) -> None:
+    """One step of the discrete-time model (19)-(21), (24): writes f(x, u, dt) into ``x_out``
+    and df/dx into ``F_out`` (8x8). ``p`` is ``VehicleParams.as_array()``.
+
+    Tyre forces are held over the step for the kinematics (the paper's scheme); the forces then
+    take one relaxation step towards the equilibrium of the current turn with
+    Omega = lambda * inv(A(delta=0)), which converges for the steer angles a car uses.
+    """
+    a = p[0]
+    b = p[1]
+    m = p[2]
+    lam = p[3]
+    L = a + b
+
+    delta = u[DELTA]
+    omega = u[OMEGA]
+    nu = x[NU]
+    Rr = x[R]
+    fyf = x[FYF]
+    fyr = x[FYR]
+    caf = x[CAF]
+    car = x[CAR]
+
+    cd = math.cos(delta)
+    af = fyf / caf
+    ar = fyr / car
+    tf = math.tan(delta - af)
+    tr = math.tan(ar)
+    sec2f = 1.0 + tf * tf
+    sec2r = 1.0 + tr * tr
+    q = (b * tf - a * tr) / L
+    root = math.sqrt(1.0 + q * q)
+    T = tf + tr
+    G = Rr * omega * cd  # front wheel ground speed along the body (m/s)
+    s = dt * G * T / L  # course change over the step (rad)
+    D = dt * G * root  # distance travelled by G over the step (m)
+    S, C, dS, dC = arc_sc(s)
+    cn = math.cos(nu)
+    sn = math.sin(nu)
+    P_ = cn * S - sn * C
+    Q_ = sn * S + cn * C
+    b1 = m * G * G * T / L  # m V_G^2 rho cos(beta), see module docstring
+    r1 = b1 - (cd * fyf + fyr)
+    r2 = -(a * cd * fyf - b * fyr)
+    k = lam / L
+
+    x_out[X] = x[X] + D * P_
+    x_out[Y] = x[Y] + D * Q_
+    x_out[NU] = nu + s
+    x_out[R] = Rr
+    x_out[FYF] = fyf + k * (b * r1 + r2)
+    x_out[FYR] = fyr + k * (a * r1 - r2)
+    x_out[CAF] = caf
+    x_out[CAR] = car
+
+    # ---- Jacobian. Start from identity; fill the columns of nu, R, F_yf, F_yr, C_af, C_ar.
+    for i in range(N_STATE):
+        for j in range(N_STATE):
+            F_out[i, j] = 0.0
+        F_out[i, i] = 1.0
+
+    # column nu: only the arc depends on it
+    F_out[X, NU] = D * (-sn * S - cn * C)
+    F_out[Y, NU] = D * (cn * S - sn * C)
+
+    dPds = cn * dS - sn * dC
+    dQds = sn * dS + cn * dC
+    # The five remaining columns share one pattern: each moves G, tan(delta-alpha_f) or
+    # tan(alpha_r); propagate those three derivatives through s, q, D and b1.
+    for j in range(5):
+        if j == 0:
+            col = R
+            dG = omega * cd
+            dtf = 0.0
+            dtr = 0.0
+        elif j == 1:
+            col = FYF
+            dG = 0.0
+            dtf = -sec2f / caf
+            dtr = 0.0
+        elif j == 2:
+            col = FYR
+            dG = 0.0
+            dtf = 0.0
+            dtr = sec2r / car
+        elif j == 3:
+            col = CAF
+            dG = 0.0
+            dtf = sec2f * fyf / (caf * caf)
+            dtr = 0.0
+        else:
+            col = CAR
+            dG = 0.0
+            dtf = 0.0
+            dtr = -sec2r * fyr / (car * car)
+        dT = dtf + dtr
+        ds = dt * (dG * T + G * dT) / L
+        dq = (b * dtf - a * dtr) / L
+        dD = dt * (dG * root + G * q / root * dq)
+        db1 = m * (2.0 * G * dG * T + G * G * dT) / L
+        dr1 = db1
+        dr2 = 0.0
+        if col == FYF:
+            dr1 -= cd
+            dr2 = -a * cd
+        elif col == FYR:
+            dr1 -= 1.0
+            dr2 = b
+        F_out[X, col] = dD * P_ + D * dPds * ds
+        F_out[Y, col] = dD * Q_ + D * dQds * ds
+        F_out[NU, col] = ds
+        F_out[FYF, col] += k * (b * dr1 + dr2)
+        F_out[FYR, col] += k * (a * dr1 - dr2)
+
+
+def f(x: np.ndarray, u: np.ndarray, dt: float, params: VehicleParams) -> np.ndarray:
+    """The process model x(k) = f(x(k-1), u, dT). Convenience wrapper: allocates."""
+    x_out = np.empty(N_STATE)
+    F = np.empty((N_STATE, N_STATE))
+    f_and_jac(x, u, dt, params.as_array(), x_out, F)
+    return x_out
+
+
+def jac_f(x: np.ndarray, u: np.ndarray, dt: float, params: VehicleParams) -> np.ndarray:
+    """df/dx (8x8). Convenience wrapper: allocates."""
+    x_out = np.empty(N_STATE)
+    F = np.empty((N_STATE, N_STATE))
+    f_and_jac(x, u, dt, params.as_array(), x_out, F)
+    return F
+
+
+# --------------------------------------------------------------------------------------------
+# Observation models. Each writes h(x) into ``z_out`` and dh/dx into ``H_out`` (rows x 8).
+# They depend on the controls too: heading psi = nu - beta, and beta depends on delta.
+
+
+def _beta_grad(x: np.ndarray, u: np.ndarray, p: np.ndarray, g_out: np.ndarray) -> tuple[float, float]:
+    """beta(x, u) and V_G(x, u), writing d(beta)/dx into g_out[0, :] and dV_G/dx into g_out[1, :]."""
+    a = p[0]
+    b = p[1]
+    L = a + b
+    delta = u[DELTA]
+    omega = u[OMEGA]
+    caf = x[CAF]
+    car = x[CAR]
+    af = x[FYF] / caf
+    ar = x[FYR] / car
+    tf = math.tan(delta - af)
+    tr = math.tan(ar)
+    sec2f = 1.0 + tf * tf
+    sec2r = 1.0 + tr * tr
+    q = (b * tf - a * tr) / L
+    root = math.sqrt(1.0 + q * q)
+    G = x[R] * omega * math.cos(delta)
+    for j in range(N_STATE):
+        g_out[0, j] = 0.0
+        g_out[1, j] = 0.0
+    dtf_fyf = -sec2f / caf
+    dtf_caf = sec2f * x[FYF] / (caf * caf)
+    dtr_fyr = sec2r / car
+    dtr_car = -sec2r * x[FYR] / (car * car)
+    # beta = atan(q): d beta = dq / (1 + q^2) = dq / root^2
+    w = 1.0 / (L * root * root)
+    g_out[0, FYF] = w * b * dtf_fyf
+    g_out[0, CAF] = w * b * dtf_caf
+    g_out[0, FYR] = -w * a * dtr_fyr
+    g_out[0, CAR] = -w * a * dtr_car
+    # V_G = G * root: d V_G = dG * root + G * q / root * dq
+    v = G * q / root / L
+    g_out[1, R] = omega * math.cos(delta) * root
+    g_out[1, FYF] = v * b * dtf_fyf
+    g_out[1, CAF] = v * b * dtf_caf
+    g_out[1, FYR] = -v * a * dtr_fyr
+    g_out[1, CAR] = -v * a * dtr_car
+    return math.atan(q), G * root
+
+
+def h_pose(x: np.ndarray, u: np.ndarray, p: np.ndarray, z_out: np.ndarray, H_out: np.ndarray) -> None:
+    """The paper's observation [x_G, y_G, psi] with psi = nu - beta (3 x 8)."""
+    g = np.empty((2, N_STATE))
+    beta, _ = _beta_grad(x, u, p, g)
+    z_out[0] = x[X]
+    z_out[1] = x[Y]
+    z_out[2] = x[NU] - beta
+    for j in range(N_STATE):
+        H_out[0, j] = 0.0
+        H_out[1, j] = 0.0
+        H_out[2, j] = -g[0, j]
+    H_out[0, X] = 1.0
+    H_out[1, Y] = 1.0
+    H_out[2, NU] = 1.0
+
+
+def h_gnss_position(
+    x: np.ndarray, u: np.ndarray, p: np.ndarray, lever: np.ndarray, z_out: np.ndarray, H_out: np.ndarray
+) -> None:
+    """Antenna position [east, north] (2 x 8). ``lever = [forward, left]`` (m) from G in the body
+    frame; it turns with the heading psi = nu - beta."""
+    g = np.empty((2, N_STATE))
+    beta, _ = _beta_grad(x, u, p, g)
+    psi = x[NU] - beta
+    c = math.cos(psi)
+    s = math.sin(psi)
+    fw = lever[0]
+    lf = lever[1]
+    z_out[0] = x[X] + fw * c - lf * s
+    z_out[1] = x[Y] + fw * s + lf * c
+    de = -fw * s - lf * c  # d east / d psi
+    dn = fw * c - lf * s  # d north / d psi
+    for j in range(N_STATE):
+        # d psi / dx_j = [j == NU] - d beta / dx_j
+        dpsi = -g[0, j]
+        H_out[0, j] = de * dpsi
+        H_out[1, j] = dn * dpsi
+    H_out[0, NU] += de
+    H_out[1, NU] += dn
+    H_out[0, X] += 1.0
+    H_out[1, Y] += 1.0
+
+
+def h_course(x: np.ndarray, u: np.ndarray, p: np.ndarray, z_out: np.ndarray, H_out: np.ndarray) -> None:
+    """Course over ground: the direction of travel of G, nu (1 x 8). (The antenna's own course
+    differs from nu by lever-arm terms of order yaw_rate*lever/V, neglected: below 0.2 deg for
+    a 1 m arm at 0.1 rad/s and 20 m/s.)"""
+    z_out[0] = x[NU]
+    for j in range(N_STATE):
+        H_out[0, j] = 0.0
+    H_out[0, NU] = 1.0
+
+
+def h_speed(x: np.ndarray, u: np.ndarray, p: np.ndarray, z_out: np.ndarray, H_out: np.ndarray) -> None:
+    """Speed over ground of G, V_G = R*omega*cos(delta)/cos(beta) (1 x 8)."""
+    g = np.empty((2, N_STATE))
+    _, v = _beta_grad(x, u, p, g)
+    z_out[0] = v
+    for j in range(N_STATE):
+        H_out[0, j] = g[1, j]
+
+
+def h_heading(x: np.ndarray, u: np.ndarray, p: np.ndarray, z_out: np.ndarray, H_out: np.ndarray) -> None:
+    """Heading of the body psi = nu - beta, for dual-antenna receivers (1 x 8)."""
+    g = np.empty((2, N_STATE))
+    beta, _ = _beta_grad(x, u, p, g)
+    z_out[0] = x[NU] - beta
+    for j in range(N_STATE):
+        H_out[0, j] = -g[0, j]
+    H_out[0, NU] += 1.0
+
+
+def textbook_turn_radius(params: VehicleParams, c_af: float, c_ar: float, speed: float, delta: float) -> float:
+    """Steady-state turn radius (m) of the linear bicycle model (the textbook form with the
+    understeer gradient K = m*(b/C_af - a/C_ar)/L): R = (L + K*V^2) / delta."""
+    L = params.a + params.b
+    K = params.mass * (params.b / c_af - params.a / c_ar) / L
+    return (L + K * speed * speed) / delta
