@@ -260,6 +260,7 @@ class NavLog:
         self._chunk_t0 = 0
         self._chunk_len = 0
         self._pending = 0
+        self._pending_frames = 0
         self._seq = 0
         self._next_try = 0
         self._suspended = False
@@ -271,6 +272,8 @@ class NavLog:
         self.disk_full = False
         #: messages not written (disk full or write error)
         self.dropped = 0
+        #: CAN frames among them (a batch message holds many)
+        self.dropped_frames = 0
         #: messages known to be on disk (fsync'ed chunks), over all files
         self.flushed_messages = 0
         #: messages handed to the MCAP writer, over all files
@@ -400,6 +403,7 @@ class NavLog:
         """The log's status: log_disk_full, log_dropped, log_error (errno name or None)."""
         err = self.last_error
         return {"log_disk_full": self.disk_full, "log_dropped": self.dropped,
+                "log_dropped_frames": self.dropped_frames,
                 "log_error": errno.errorcode.get(err.errno, str(err.errno)) if err and err.errno else None}
 
     @property
@@ -448,7 +452,7 @@ class NavLog:
 
     def _frame(self, topic: str, msg: Any) -> None:
         row = _frame_row(msg)
-        self._add(topic, to_ns(row[0]), dumps(dict(zip(CAN_KEYS, row))))
+        self._add(topic, to_ns(row[0]), dumps(dict(zip(CAN_KEYS, row))), 1)
 
     def _flush_batch(self, b: _Batch) -> None:
         if not b.rows:
@@ -466,14 +470,16 @@ class NavLog:
         except ValueError:  # a NaN timestamp: rare, so pay for the slow path only then
             body["t"] = [jsonable(t) for t in body["t"]]
             data = dumps(body)
-        self._add(b.topic, to_ns(b.t0), data)
+        self._add(b.topic, to_ns(b.t0), data, len(rows))
 
     # ---- the file -------------------------------------------------------------------------
-    def _add(self, topic: str, t_ns: int, data: bytes) -> None:
+    def _add(self, topic: str, t_ns: int, data: bytes, frames: int = 0) -> None:
+        """Hand one message to the writer; ``frames``: CAN frames it holds (for the counts)."""
         if self._closed:
             raise LogError(f"{self._path or self.directory}: message on {topic} after close()")
         if self._w is None and not self._open(t_ns):
             self.dropped += 1
+            self.dropped_frames += frames
             return
         ch = self._channels[topic]
         try:
@@ -481,10 +487,12 @@ class NavLog:
         except OSError as exc:
             self._abandon(exc, t_ns)
             self.dropped += 1
+            self.dropped_frames += frames
             return
         ch[1] += 1
         self.messages += 1
         self._pending += 1
+        self._pending_frames += frames
         self._chunk_len += len(data) + 31
         if self._pending == 1:
             self._chunk_t0 = t_ns
@@ -505,7 +513,7 @@ class NavLog:
             self._abandon(exc, t_ns if t_ns is not None else self._chunk_t0)
             return
         self.flushed_messages += self._pending
-        self._pending = 0
+        self._pending = self._pending_frames = 0
         self._chunk_len = 0
         t = t_ns if t_ns is not None else self._chunk_t0
         if self._free_bytes() < self._min_free:
@@ -590,7 +598,7 @@ class NavLog:
             return False
         self._w = w
         self._file_t0 = t_ns
-        self._pending = 0
+        self._pending = self._pending_frames = 0
         self._chunk_len = 0
         self.disk_full = self._suspended = False
         return True
@@ -613,7 +621,7 @@ class NavLog:
                 self._set_disk_full(self._file_t0)
             return
         self.flushed_messages += self._pending
-        self._pending = 0
+        self._pending = self._pending_frames = 0
         if self._single is None:
             self._enforce_retention()
 
@@ -621,7 +629,8 @@ class NavLog:
         """A write failed: keep what is on disk, drop the chunk in memory, retry later."""
         self.last_error = exc
         self.dropped += self._pending
-        self._pending = 0
+        self.dropped_frames += self._pending_frames
+        self._pending = self._pending_frames = 0
         self._chunk_len = 0
         if self._f is not None:
             self._close_quietly(self._f)
