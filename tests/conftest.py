@@ -1,0 +1,107 @@
+"""Shared fixtures and the rule for real-part tests.
+
+Markers (declared in pyproject.toml): ``uml`` (User-Mode Linux: real SocketCAN / systemd),
+``gpsd`` (gpsd + gpsfake), ``slow``.
+
+Outside CI a ``uml``/``gpsd`` test whose part is missing here is skipped with the reason. In CI
+(``CI`` set to true/1/yes) it must not skip: a missing part fails the test, and any such test
+that would end as skipped (for any reason) is reported failed instead.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+TESTS = Path(__file__).resolve().parent
+REPO = TESTS.parent
+# the harness package lives in tests/; make it importable whatever pytest's import mode
+if str(TESTS) not in sys.path:
+    sys.path.insert(0, str(TESTS))
+
+from harness import gpsd as _gpsd  # noqa: E402
+from harness import uml as _uml  # noqa: E402
+
+REAL_PART_MARKERS = ("uml", "gpsd")
+
+
+def in_ci() -> bool:
+    """True when running under CI (``CI=true``): real-part tests may not skip there."""
+    return os.environ.get("CI", "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def _unavailable(marker: str) -> str | None:
+    if marker == "uml":
+        return _uml.uml_unavailable_reason()
+    if marker == "gpsd":
+        return _gpsd.gpsfake_unavailable_reason()
+    return None
+
+
+def need_or_skip(reason: str) -> None:
+    """Skip with ``reason`` outside CI; fail with it in CI."""
+    if in_ci():
+        pytest.fail(f"CI must run this real-part test, but: {reason}", pytrace=False)
+    pytest.skip(reason)
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    for marker in REAL_PART_MARKERS:
+        if item.get_closest_marker(marker) is not None:
+            reason = _unavailable(marker)
+            if reason:
+                need_or_skip(reason)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
+    outcome = yield
+    report = outcome.get_result()
+    if not in_ci() or not report.skipped:
+        return
+    if any(item.get_closest_marker(m) for m in REAL_PART_MARKERS):
+        # a skip from inside the test, a skipif mark or a fixture: CI must not accept it
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else report.longrepr
+        report.outcome = "failed"
+        report.longrepr = f"real-part test skipped in CI (not allowed): {reason}"
+
+
+@pytest.fixture(scope="session")
+def repo_root() -> Path:
+    """The repository's root folder."""
+    return REPO
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """``<repo>/../shared/data/comma2k19-rav4``: skipped when absent, except in CI (fails)."""
+    path = REPO.parent / "shared" / "data" / "comma2k19-rav4"
+    if not path.is_dir():
+        reason = f"shared data not found at {path}"
+        if in_ci():
+            pytest.fail(f"CI needs the shared data: {reason}", pytrace=False)
+        pytest.skip(reason)
+    return path
+
+
+@pytest.fixture(scope="session")
+def uml():
+    """:func:`harness.uml.run_in_uml`, after checking UML can boot here (skip outside CI, fail
+    in CI)."""
+    reason = _uml.uml_unavailable_reason()
+    if reason:
+        need_or_skip(reason)
+    return _uml.run_in_uml
+
+
+@pytest.fixture(scope="session")
+def gpsfake():
+    """:class:`harness.gpsd.GpsFake`, after checking gpsd and gpsfake are here (skip outside
+    CI, fail in CI)."""
+    reason = _gpsd.gpsfake_unavailable_reason()
+    if reason:
+        need_or_skip(reason)
+    return _gpsd.GpsFake

@@ -1,0 +1,309 @@
+"""Run a shell script inside User-Mode Linux, where the kernel has real SocketCAN (vcan).
+
+The development and CI kernels have no CAN; ``linux.uml`` is a Linux kernel run as an ordinary
+process, with the host's root seen read-only through hostfs, so the host's Python, venv and
+can-utils run unchanged inside it. Recipe and measurements: ``shared/design/vcan-uml.md``.
+
+One run:
+
+1. the host writes ``uml-init.sh`` (from ``init_plain.sh.in``) and ``uml-script.sh`` to
+   ``outdir`` and starts ``linux.uml`` with the init script as PID 1;
+2. inside, the init mounts proc/sys/devtmpfs/devpts and tmpfs on /run, /tmp, /var/tmp, mounts
+   ``outdir`` (a host folder, writable), loads can, can-raw, can-bcm, can-dev and vcan, creates
+   and raises the asked vcan interfaces and ``lo``, runs the script with stdout/stderr to
+   ``outdir/uml-stdout.txt`` / ``uml-stderr.txt``, writes its exit status to
+   ``outdir/uml-status`` and halts;
+3. the host reads the status back: the UML process's own exit code does not carry it.
+
+Several runs may go at once: each has its own umid, its own ``uml_dir`` (mconsole socket, pid
+file) and its own memory file, which UML maps from ``$TMPDIR`` (picked by
+:func:`memory_dir`).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+from . import UmlBootError, UmlTimeout
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent.parent
+
+UML_KERNEL = "linux.uml"
+UML_MODULES = Path("/usr/lib/uml/modules")
+
+#: the CAN modules every run loads (relative to the modules' ``kernel/`` folder)
+CAN_MODULES = (
+    "net/can/can.ko",
+    "net/can/can-raw.ko",
+    "net/can/can-bcm.ko",
+    "drivers/net/can/dev/can-dev.ko",
+    "drivers/net/can/vcan.ko",
+)
+
+
+@dataclass
+class UmlResult:
+    """What one UML run left behind.
+
+    ``status`` is the script's exit status; ``boot_s`` is host start to the script's first line
+    (seconds, wall clock; UML's clock follows the host's), ``script_s`` the script's own run
+    time, ``elapsed_s`` host start to the UML process's exit.
+    """
+
+    status: int
+    stdout: str
+    stderr: str
+    console: str
+    outdir: Path
+    boot_s: float
+    script_s: float
+    elapsed_s: float
+
+    def check(self) -> "UmlResult":
+        """Raise AssertionError naming the status and the output tails unless status is 0."""
+        if self.status != 0:
+            raise AssertionError(
+                f"script inside UML exited {self.status} (outdir {self.outdir})\n"
+                f"--- stdout tail ---\n{_tail(self.stdout)}\n"
+                f"--- stderr tail ---\n{_tail(self.stderr)}"
+            )
+        return self
+
+
+def _tail(text: str, lines: int = 40) -> str:
+    return "\n".join(text.splitlines()[-lines:])
+
+
+def uml_kernel() -> str | None:
+    """Path of the UML kernel binary, or None."""
+    return shutil.which(UML_KERNEL) or (
+        "/usr/bin/linux.uml" if os.access("/usr/bin/linux.uml", os.X_OK) else None
+    )
+
+
+def uml_unavailable_reason() -> str | None:
+    """None when UML with the vcan module can run here, else why not (for a skip message)."""
+    if sys.platform != "linux":
+        return "User-Mode Linux needs a Linux host"
+    if uml_kernel() is None:
+        return "linux.uml not found (apt-get install user-mode-linux, or run ./dev setup as root)"
+    versions = sorted(UML_MODULES.glob("*/kernel")) if UML_MODULES.is_dir() else []
+    if not versions:
+        return f"no UML kernel modules under {UML_MODULES}"
+    missing = [m for m in CAN_MODULES if not (versions[0] / m).is_file()]
+    if missing:
+        return f"UML modules missing under {versions[0]}: {', '.join(missing)}"
+    if shutil.which("ip") is None and not os.access("/usr/sbin/ip", os.X_OK):
+        return "ip (iproute2) not found"
+    return None
+
+
+def uml_available() -> bool:
+    """True when :func:`run_in_uml` can boot here."""
+    return uml_unavailable_reason() is None
+
+
+def _parse_mem(mem: str) -> int:
+    units = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30}
+    mem = mem.strip().upper()
+    if mem and mem[-1] in units:
+        return int(float(mem[:-1]) * units[mem[-1]])
+    return int(mem)
+
+
+def memory_dir(mem: str = "1G") -> str:
+    """Folder for UML's memory file: UML maps its whole RAM, executable, from a file in $TMPDIR.
+
+    Prefer ``$NAVD_UML_TMPDIR``, then /dev/shm (tmpfs: no disk writes), then the system temp
+    folder; each must be writable, not ``noexec``, and have room for ``mem`` with a margin (the
+    file is sparse, so several runs can share one folder while their touched pages fit).
+    """
+    need = int(_parse_mem(mem) * 1.25)
+    candidates = [os.environ.get("NAVD_UML_TMPDIR"), "/dev/shm", tempfile.gettempdir(), "/var/tmp"]
+    for cand in candidates:
+        if not cand or not os.path.isdir(cand) or not os.access(cand, os.W_OK):
+            continue
+        st = os.statvfs(cand)
+        if st.f_flag & getattr(os, "ST_NOEXEC", 8):
+            continue
+        if st.f_bavail * st.f_frsize >= need:
+            return cand
+    raise UmlBootError(f"no folder with {need >> 20} MiB free and exec allowed for UML's memory "
+                       f"file among {[c for c in candidates if c]}; set NAVD_UML_TMPDIR")
+
+
+def default_path() -> str:
+    """PATH inside UML: the running Python's bin folder (the repo's .venv under ./dev test),
+    then the repo's .venv, then the system folders."""
+    parts = [str(Path(sys.executable).parent), str(REPO / ".venv" / "bin"),
+             "/usr/local/sbin", "/usr/local/bin", "/usr/sbin", "/usr/bin", "/sbin", "/bin"]
+    seen: list[str] = []
+    for p in parts:
+        if p not in seen:
+            seen.append(p)
+    return ":".join(seen)
+
+
+def render_template(name: str, values: dict[str, str]) -> str:
+    """Fill ``@KEY@`` placeholders of the template ``HERE/name``; every key must be used."""
+    text = (HERE / name).read_text()
+    for key, val in values.items():
+        tag = f"@{key}@"
+        if tag not in text:
+            raise KeyError(f"{name}: placeholder {tag} not in template")
+        text = text.replace(tag, val)
+    leftover = re.findall(r"@[A-Z_]+@", text)
+    if leftover:
+        raise KeyError(f"{name}: unfilled placeholders {leftover}")
+    return text
+
+
+def env_lines(env: dict[str, str] | None) -> str:
+    """``export K=V`` lines, shell-quoted."""
+    lines = []
+    for key, val in (env or {}).items():
+        if not key.isidentifier():
+            raise ValueError(f"environment variable name {key!r} is not a shell identifier")
+        lines.append(f"export {key}={shlex.quote(val)}")
+    return "\n".join(lines) or ":"
+
+
+def boot(init: Path, *, outdir: Path, timeout: float, mem: str, status_file: Path,
+         extra_args: tuple[str, ...] = ()) -> tuple[float, str]:
+    """Boot ``linux.uml`` with ``init`` as PID 1 and wait for it to exit.
+
+    Returns (elapsed seconds, console text). Raises :class:`UmlTimeout` (after killing the whole
+    UML process group) when it runs past ``timeout`` seconds, :class:`UmlBootError` when it
+    exits without ``status_file`` having been written.
+    """
+    kernel = uml_kernel()
+    if kernel is None:
+        raise UmlBootError(uml_unavailable_reason() or "linux.uml not found")
+    console_path = outdir / "uml-console.log"
+    umid = f"navd-{uuid.uuid4().hex[:12]}"
+    # short path: uml_dir holds the mconsole unix socket (108-byte limit on its path)
+    uml_dir = tempfile.mkdtemp(prefix="uml-", dir="/tmp" if os.path.isdir("/tmp") else None)
+    env = dict(os.environ)
+    env["TMPDIR"] = memory_dir(mem)
+    cmd = [kernel, f"mem={mem}", f"umid={umid}", f"uml_dir={uml_dir}", "root=/dev/root",
+           "rootfstype=hostfs", "hostfs=/", "ro", f"init={init}", "con=null",
+           "con0=fd:0,fd:1", *extra_args]
+    t0 = time.monotonic()
+    try:
+        with open(console_path, "wb") as console, open(os.devnull, "rb") as devnull:
+            proc = subprocess.Popen(cmd, stdin=devnull, stdout=console, stderr=subprocess.STDOUT,
+                                    env=env, start_new_session=True)
+            try:
+                proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                _kill_group(proc)
+                text = console_path.read_text(errors="replace")
+                raise UmlTimeout(
+                    f"UML run in {outdir} passed its {timeout:.0f} s timeout and was killed\n"
+                    f"--- console tail ({console_path}) ---\n{_tail(text)}"
+                    + _script_tails(outdir)
+                ) from None
+            # UML's helper processes share its group; make sure none outlives the run
+            _kill_group(proc, only_leftovers=True)
+    finally:
+        shutil.rmtree(uml_dir, ignore_errors=True)
+    elapsed = time.monotonic() - t0
+    text = console_path.read_text(errors="replace")
+    if not status_file.is_file():
+        raise UmlBootError(
+            f"UML exited with code {proc.returncode} after {elapsed:.1f} s without writing "
+            f"{status_file}\n--- console tail ({console_path}) ---\n{_tail(text)}"
+            + _script_tails(outdir)
+        )
+    return elapsed, text
+
+
+def _script_tails(outdir: Path) -> str:
+    out = ""
+    for name in ("uml-stdout.txt", "uml-stderr.txt"):
+        p = outdir / name
+        if p.is_file():
+            out += f"\n--- {name} tail ---\n{_tail(p.read_text(errors='replace'))}"
+    return out
+
+
+def _kill_group(proc: subprocess.Popen, only_leftovers: bool = False) -> None:
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+    if not only_leftovers:
+        proc.wait()
+
+
+def _read_float(path: Path) -> float | None:
+    try:
+        return float(path.read_text().strip())
+    except (OSError, ValueError):
+        return None
+
+
+def run_in_uml(script: str, *, outdir: Path, timeout: float = 300, mem: str = "1G",
+               vcan: tuple[str, ...] = ("vcan0",), env: dict[str, str] | None = None,
+               cwd: Path | None = None, extra_modules: tuple[str, ...] = ()) -> UmlResult:
+    """Run ``script`` (POSIX sh) as root inside a fresh UML kernel with real SocketCAN.
+
+    ``outdir`` (host folder, created) is the only writable host path inside, at the same path;
+    the script writes its results there. ``vcan`` names the vcan interfaces made and raised
+    before the script starts (``("vcan0", "vcan1")`` for two). ``env`` adds exported variables;
+    HOME=/tmp/home (tmpfs), TMPDIR=/tmp, PATH starts with the running Python's bin folder and the
+    repo's ``.venv/bin``, and NAVD_IN_UML=1. ``cwd`` defaults to ``outdir``. ``extra_modules``
+    are more ``.ko`` paths relative to the modules' ``kernel/`` folder (e.g.
+    ``"net/can/can-gw.ko"``). ``timeout`` is in seconds, host wall clock, boot included.
+
+    Returns the script's status and output; does not raise on a non-zero status (call
+    ``.check()``). Raises UmlTimeout / UmlBootError with the console tail.
+    """
+    outdir = Path(outdir).resolve()
+    outdir.mkdir(parents=True, exist_ok=True)
+    for name in ("uml-status", "uml-status.tmp", "uml-t-init", "uml-t-script", "uml-t-end",
+                 "uml-stdout.txt", "uml-stderr.txt"):
+        (outdir / name).unlink(missing_ok=True)
+    for name in vcan:
+        if not name.isidentifier() and not name.replace("-", "_").isidentifier():
+            raise ValueError(f"bad interface name {name!r}")
+    q = shlex.quote
+    init_text = render_template("init_plain.sh.in", {
+        "OUTDIR": q(str(outdir)),
+        "VCAN": " ".join(q(n) for n in vcan),
+        "EXTRA_MODULES": " ".join(q(m) for m in extra_modules),
+        "PATH": q(default_path()),
+        "ENV": env_lines(env),
+        "CWD": q(str(Path(cwd).resolve() if cwd else outdir)),
+    })
+    init = outdir / "uml-init.sh"
+    init.write_text(init_text)
+    init.chmod(0o755)
+    (outdir / "uml-script.sh").write_text(script)
+    t_host0 = time.time()
+    elapsed, console = boot(init, outdir=outdir, timeout=timeout, mem=mem,
+                            status_file=outdir / "uml-status")
+    t_script = _read_float(outdir / "uml-t-script")
+    t_end = _read_float(outdir / "uml-t-end")
+    return UmlResult(
+        status=int((outdir / "uml-status").read_text().strip()),
+        stdout=(outdir / "uml-stdout.txt").read_text(errors="replace"),
+        stderr=(outdir / "uml-stderr.txt").read_text(errors="replace"),
+        console=console,
+        outdir=outdir,
+        boot_s=(t_script - t_host0) if t_script else float("nan"),
+        script_s=(t_end - t_script) if (t_script and t_end) else float("nan"),
+        elapsed_s=elapsed,
+    )

@@ -1,0 +1,206 @@
+"""Real SocketCAN inside User-Mode Linux: python-can's socketcan bus on vcan0, candump, and what
+python-can does when the interface goes down, comes back, or is deleted and re-added.
+
+One UML boot (module fixture) runs both parts; the tests assert on what it wrote. The
+down/up/delete semantics asserted here are what the daemon's CAN layer must handle.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+from pathlib import Path
+
+import pytest
+
+pytestmark = [pytest.mark.uml, pytest.mark.slow]
+
+N_FRAMES = 1000
+
+
+def expected_frames() -> list[tuple[int, bool, bytes]]:
+    """(arbitration id, extended?, data) of the frames sent: every 5th one has a 29-bit id, the
+    lengths cycle through 0..8 bytes, the data differ frame to frame."""
+    frames = []
+    for i in range(N_FRAMES):
+        ext = i % 5 == 0
+        can_id = (0x18DA0000 | i) if ext else (i * 37) % 0x800
+        data = bytes((i * 7 + j * 31) & 0xFF for j in range(i % 9))
+        frames.append((can_id, ext, data))
+    return frames
+
+
+# Runs inside UML with the test's Python; argv[1] is the results folder.
+IN_UML = r'''
+import json, subprocess, sys, time
+from pathlib import Path
+import can
+
+out = Path(sys.argv[1])
+res = {}
+
+# --- part 1: 1000 frames sent by python-can, recorded by candump -L ---------------------------
+frames = json.loads((out / "frames.json").read_text())
+log = open(out / "candump.log", "w")
+# a 4 MiB receive buffer (SO_RCVBUFFORCE, root) holds all 1000 frames even when candump is
+# descheduled: with the default 208 KiB a slow, loaded UML loses frames, as a real kernel would
+dump = subprocess.Popen(["candump", "-L", "-r", "4194304", "-n", str(len(frames)), "vcan0"],
+                        stdout=log)
+# candump must have its CAN_RAW socket registered before the first frame goes out: wait until
+# the kernel's receive list for vcan0 shows it
+deadline = time.monotonic() + 10
+while time.monotonic() < deadline:
+    if "vcan0" in Path("/proc/net/can/rcvlist_all").read_text():
+        break
+    time.sleep(0.01)
+else:
+    res["candump_not_registered"] = True
+bus = can.Bus(interface="socketcan", channel="vcan0")
+t0 = time.monotonic()
+for can_id, ext, data_hex in frames:
+    bus.send(can.Message(arbitration_id=can_id, is_extended_id=ext, data=bytes.fromhex(data_hex)))
+res["send_s"] = time.monotonic() - t0
+try:
+    res["candump_rc"] = dump.wait(timeout=15)
+except subprocess.TimeoutExpired:
+    dump.send_signal(2)  # SIGINT: candump flushes what it has and exits
+    res["candump_rc"] = dump.wait(timeout=10)
+    res["candump_timed_out"] = True
+log.close()
+bus.shutdown()
+
+# --- part 2: interface down / up / deleted / re-added -----------------------------------------
+def attempt(fn):
+    try:
+        value = fn()
+    except Exception as exc:  # record exactly what python-can raised
+        cause = exc.__cause__ or exc.__context__
+        return {"raised": type(exc).__module__ + "." + type(exc).__qualname__,
+                "is_oserror": isinstance(exc, OSError),
+                "errno": getattr(exc, "errno", None),
+                "error_code": getattr(exc, "error_code", None),
+                "cause_errno": getattr(cause, "errno", None), "text": str(exc)}
+    if isinstance(value, can.Message):
+        return {"message": [value.arbitration_id, value.data.hex()]}
+    return {"value": None if value is None else repr(value)}
+
+def ip(*args):
+    subprocess.run(["ip", "link", *args], check=True)
+
+msg = can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False)
+old = can.Bus(interface="socketcan", channel="vcan0")
+ip("set", "vcan0", "down")
+res["recv_down_1"] = attempt(lambda: old.recv(timeout=0.5))
+res["recv_down_2"] = attempt(lambda: old.recv(timeout=0.5))
+res["send_down_1"] = attempt(lambda: old.send(msg))
+res["send_down_2"] = attempt(lambda: old.send(msg))
+ip("set", "vcan0", "up")
+peer = can.Bus(interface="socketcan", channel="vcan0")
+res["send_after_up"] = attempt(lambda: old.send(msg))
+res["peer_recv_after_up"] = attempt(lambda: peer.recv(timeout=1))
+peer.send(can.Message(arbitration_id=0x124, data=b"\x03", is_extended_id=False))
+res["recv_after_up"] = attempt(lambda: old.recv(timeout=1))
+peer.shutdown()
+ip("del", "vcan0")
+res["recv_deleted_1"] = attempt(lambda: old.recv(timeout=0.5))
+res["recv_deleted_2"] = attempt(lambda: old.recv(timeout=0.5))
+res["send_deleted"] = attempt(lambda: old.send(msg))
+res["new_bus_deleted"] = attempt(lambda: can.Bus(interface="socketcan", channel="vcan0"))
+ip("add", "dev", "vcan0", "type", "vcan")
+ip("set", "vcan0", "up")
+fresh = can.Bus(interface="socketcan", channel="vcan0")
+res["send_readded_old"] = attempt(lambda: old.send(msg))
+fresh.send(can.Message(arbitration_id=0x125, data=b"\x04", is_extended_id=False))
+res["recv_readded_old"] = attempt(lambda: old.recv(timeout=0.5))
+other = can.Bus(interface="socketcan", channel="vcan0")
+other.send(can.Message(arbitration_id=0x126, data=b"\x05", is_extended_id=False))
+res["recv_readded_fresh"] = attempt(lambda: fresh.recv(timeout=1))
+for b in (old, fresh, other):
+    b.shutdown()
+(out / "results.json").write_text(json.dumps(res, indent=1))
+'''
+
+
+def parse_candump_l(text: str) -> list[tuple[int, bool, bytes]]:
+    """Frames of a ``candump -L`` log: ``(sec.usec) IFACE ID#DATA``; a 29-bit id has 8 hex
+    digits, an 11-bit one 3."""
+    frames = []
+    for line in text.splitlines():
+        _ts, _iface, frame = line.split()
+        can_id, data = frame.split("#", 1)
+        frames.append((int(can_id, 16), len(can_id) == 8, bytes.fromhex(data)))
+    return frames
+
+
+@pytest.fixture(scope="module")
+def uml_run(tmp_path_factory, uml):
+    outdir = tmp_path_factory.mktemp("uml_socketcan")
+    frames = [[i, e, d.hex()] for i, e, d in expected_frames()]
+    (outdir / "frames.json").write_text(json.dumps(frames))
+    (outdir / "in_uml.py").write_text(IN_UML)
+    result = uml('python3 in_uml.py "$PWD"', outdir=outdir, timeout=240).check()
+    res = json.loads((outdir / "results.json").read_text())
+    print(f"UML boot {result.boot_s:.2f} s, script {result.script_s:.2f} s, "
+          f"1000 frames sent in {res['send_s']:.3f} s")
+    return result, res
+
+
+def test_uml_boots_quickly(uml_run):
+    result, _ = uml_run
+    # measured here: about 2.5-3 s from the host's Popen to the script's first line
+    assert 0 < result.boot_s < 60
+
+
+def test_all_1000_frames_reach_candump_exactly(uml_run):
+    result, res = uml_run
+    assert "candump_not_registered" not in res
+    assert "candump_timed_out" not in res
+    assert res["candump_rc"] == 0
+    got = parse_candump_l((result.outdir / "candump.log").read_text())
+    assert len(got) == N_FRAMES
+    assert got == expected_frames()
+
+
+def _raised_errno(r: dict, code: int) -> None:
+    # python-can wraps the socket's OSError in CanOperationError (not an OSError itself), with
+    # the errno in .error_code and the OSError as __cause__
+    assert r.get("raised") == "can.exceptions.CanOperationError", r
+    assert r["is_oserror"] is False
+    assert r["error_code"] == code, r
+    assert r["cause_errno"] == code, r
+
+
+def test_link_down_raises_enetdown_once_on_recv(uml_run):
+    _, res = uml_run
+    _raised_errno(res["recv_down_1"], errno.ENETDOWN)
+    # the kernel reports a socket error once: the next recv just times out
+    assert res["recv_down_2"] == {"value": None}
+
+
+def test_link_down_send_raises_enetdown_every_time(uml_run):
+    _, res = uml_run
+    _raised_errno(res["send_down_1"], errno.ENETDOWN)
+    _raised_errno(res["send_down_2"], errno.ENETDOWN)
+
+
+def test_same_socket_works_again_after_link_up(uml_run):
+    _, res = uml_run
+    assert res["send_after_up"] == {"value": None}
+    assert res["peer_recv_after_up"] == {"message": [0x123, "0102"]}
+    assert res["recv_after_up"] == {"message": [0x124, "03"]}
+
+
+def test_deleted_interface_needs_a_new_bus(uml_run):
+    _, res = uml_run
+    _raised_errno(res["recv_deleted_1"], errno.ENODEV)
+    assert res["recv_deleted_2"] == {"value": None}
+    # the kernel unbinds the socket from the vanished interface: send says ENXIO
+    _raised_errno(res["send_deleted"], errno.ENXIO)
+    # opening a bus on a missing interface raises a plain OSError, not a CanError
+    assert res["new_bus_deleted"]["raised"] == "builtins.OSError"
+    assert res["new_bus_deleted"]["errno"] == errno.ENODEV
+    # after the interface is re-added, the old socket stays unbound: it can neither send nor
+    # receive; only a new bus works
+    _raised_errno(res["send_readded_old"], errno.ENXIO)
+    assert res["recv_readded_old"] == {"value": None}
+    assert res["recv_readded_fresh"] == {"message": [0x126, "05"]}
