@@ -1,0 +1,266 @@
+"""navd's own CAN output (``dbc/navd.dbc``): encoder, receiver-side decoder, output schedule.
+
+Every navd frame is 8 bytes, little-endian (Intel) signals, and ends with:
+
+    COUNTER  bits 52..55   4-bit rolling counter, +1 mod 16 per frame of that message
+    CRC      byte 7        CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, xorout 0xFF, not reflected)
+                           over the frame id (2 bytes big-endian; 4 bytes for 29-bit ids)
+                           followed by bytes 0..6 of the payload
+
+NAVD_POS_LAT and NAVD_POS_LON are always sent together and carry the same counter value, so a
+receiver pairs them by counter. Values outside a signal's range are clipped to it (never an
+exception); NaN is sent as 0 (or the nearest end of the range). Either sets NAVD_STATUS.CLIPPED
+in the next status frame. The counts of NAVD_STATUS are sent modulo 2^bits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Optional
+
+import can
+
+from ..checksums import crc8_sae_j1850
+from ..config import OUTPUT_MESSAGES, OutputConfig, load_dbc
+from ..errors import ChecksumError, DbcError
+
+ALERTS = ("SKID", "SLIP_FRONT", "SLIP_REAR", "TRACTION_RISK_FRONT", "TRACTION_RISK_REAR",
+          "GNSS_LOST", "ESTIMATE_DEGRADED")
+
+#: state messages: DBC signal -> key of the estimate mapping given to encode_state
+STATE_SIGNALS: dict[str, dict[str, str]] = {
+    "NAVD_POS_LOCAL": {"X": "x", "Y": "y"},
+    "NAVD_POS_LAT": {"LAT": "lat"},
+    "NAVD_POS_LON": {"LON": "lon"},
+    "NAVD_MOTION": {"HEADING": "heading", "COURSE": "course", "SPEED": "speed", "YAW_RATE": "yaw_rate"},
+    "NAVD_TYRE_PARAMS": {"R": "R", "R_REL": "R_rel", "C_AF": "C_af", "C_AR": "C_ar"},
+    "NAVD_TYRE_FORCES": {"ALPHA_F": "alpha_f", "ALPHA_R": "alpha_r", "F_YF": "F_yf", "F_YR": "F_yr"},
+    "NAVD_UNCERTAINTY": {"STD_X": "std_x", "STD_Y": "std_y", "STD_HEADING": "std_heading"},
+}
+#: angles sent wrapped to (-pi, pi]
+_ANGLES = {"heading", "course"}
+
+STATUS_SIGNALS = {
+    "HEALTH": "health",  # 0 ok, 1 degraded, 2 fault
+    "GNSS_STATE": "gnss_state",  # 0 none, 1 lost, 2 ok, 3 dead reckoning
+    "INPUTS_VALID": "inputs_valid",  # bit 0 steering, 1 wheel speeds, 2 GNSS, 3 GNSS on CAN
+    "REJECTED_FRAMES": "rejected_frames",
+    "GATE_REJECTIONS": "gate_rejections",
+    "RESETS": "resets",
+    "UPTIME": "uptime",  # s
+}
+#: status signals sent modulo 2^bits rather than clipped (receivers take differences)
+_MODULAR = {"REJECTED_FRAMES", "GATE_REJECTIONS", "RESETS", "UPTIME"}
+
+
+def frame_crc(frame_id: int, data: bytes, extended: bool = False) -> int:
+    """navd's CRC: CRC-8/SAE-J1850 over id (2 bytes BE, 4 if extended) + data[0:7]."""
+    return crc8_sae_j1850(frame_id.to_bytes(4 if extended else 2, "big") + bytes(data[:7]))
+
+
+def _wrap(a: float) -> float:
+    w = math.remainder(a, 2.0 * math.pi)
+    return math.pi if w == -math.pi else w
+
+
+@dataclass
+class _Out:
+    name: str
+    frame_id: int
+    msg: Any  # cantools Message
+    ranges: dict[str, tuple[float, float]]
+    counter: int = 0
+
+
+class NavdEncoder:
+    """Encode navd's outputs into python-can messages on the configured ids.
+
+    ``clipped`` holds the (message, signal) pairs clipped since the last status frame.
+    """
+
+    def __init__(self, output: OutputConfig, dbc_path: Optional[Path] = None):
+        self.output = output
+        path = Path(dbc_path) if dbc_path is not None else output.dbc_path
+        self.db = load_dbc(path)
+        self.extended = output.extended
+        self._out: dict[str, _Out] = {}
+        for name, fid in output.frame_ids.items():
+            try:
+                msg = self.db.get_message_by_name(name)
+            except KeyError:
+                raise DbcError(f"{path}: no message {name}") from None
+            if msg.length != 8 or {"COUNTER", "CRC"} - {s.name for s in msg.signals}:
+                raise DbcError(f"{path}: {name} must be 8 bytes with COUNTER and CRC")
+            ranges = {s.name: (float(s.minimum), float(s.maximum)) for s in msg.signals}
+            self._out[name] = _Out(name, fid, msg, ranges)
+        self.clipped: set[tuple[str, str]] = set()
+        self._clipped_total = 0
+
+    @property
+    def frame_ids(self) -> dict[str, int]:
+        return {o.name: o.frame_id for o in self._out.values()}
+
+    @property
+    def clipped_total(self) -> int:
+        """Values clipped (or NaN) since start."""
+        return self._clipped_total
+
+    def _frame(self, name: str, values: dict[str, float], t: Optional[float]) -> can.Message:
+        o = self._out[name]
+        for sig, v in values.items():
+            lo, hi = o.ranges[sig]
+            if v != v:  # NaN
+                c = min(max(0.0, lo), hi)
+            else:
+                c = min(max(v, lo), hi)
+            if c != v:
+                values[sig] = c
+                self.clipped.add((name, sig))
+                self._clipped_total += 1
+        values["COUNTER"] = o.counter
+        values["CRC"] = 0
+        o.counter = (o.counter + 1) & 0xF
+        data = bytearray(o.msg.encode(values, scaling=True, strict=False))
+        data[7] = frame_crc(o.frame_id, data, self.extended)
+        return can.Message(
+            timestamp=0.0 if t is None else t,
+            arbitration_id=o.frame_id,
+            is_extended_id=self.extended,
+            data=bytes(data),
+        )
+
+    def encode_state(self, est: Mapping[str, float]) -> list[can.Message]:
+        """The 7 state frames (positions, motion, tyres, uncertainty) for one estimate.
+
+        ``est`` keys (SI units, radians, ENU angles counter-clockwise from east): t, x, y, lat,
+        lon (deg), heading, course, speed, yaw_rate, R, R_rel, C_af, C_ar, F_yf, F_yr,
+        alpha_f, alpha_r, std_x, std_y, std_heading. A missing key is sent as NaN is.
+        """
+        t = est.get("t")
+        out = []
+        for name, sigs in STATE_SIGNALS.items():
+            values = {}
+            for sig, key in sigs.items():
+                v = float(est.get(key, math.nan))
+                values[sig] = _wrap(v) if key in _ANGLES and math.isfinite(v) else v
+            out.append(self._frame(name, values, t))
+        return out
+
+    def encode_alerts(self, alerts: Mapping[str, tuple[bool, int]], t: Optional[float] = None) -> list[can.Message]:
+        """NAVD_ALERTS from {alert name: (active, level 0..3)}; absent alerts are sent inactive."""
+        values: dict[str, float] = {}
+        for name in alerts:
+            if name not in ALERTS:
+                raise KeyError(f"unknown alert {name!r}; navd.dbc has {', '.join(ALERTS)}")
+        for name in ALERTS:
+            active, level = alerts.get(name, (False, 0))
+            values[name] = 1.0 if active else 0.0
+            values[f"{name}_LEVEL"] = float(level)
+        return [self._frame("NAVD_ALERTS", values, t)]
+
+    def encode_status(self, status: Mapping[str, Any], t: Optional[float] = None) -> list[can.Message]:
+        """NAVD_STATUS from a mapping with health, gnss_state, inputs_valid (bits),
+        rejected_frames, gate_rejections, resets, uptime (s); CLIPPED is set by the encoder
+        when values were clipped since the previous status frame."""
+        o = self._out["NAVD_STATUS"]
+        values: dict[str, float] = {}
+        for sig, key in STATUS_SIGNALS.items():
+            v = status.get(key, 0)
+            if sig in _MODULAR:
+                top = int(o.ranges[sig][1]) + 1
+                v = int(v) % top
+            values[sig] = float(v)
+        # the value of CLIPPED describes the frames before this one: take it, then clear
+        values["CLIPPED"] = 1.0 if self.clipped else 0.0
+        self.clipped.clear()
+        return [self._frame("NAVD_STATUS", values, t)]
+
+
+@dataclass(frozen=True)
+class NavdFrame:
+    """One decoded navd frame: message name, physical values, counter, and whether the
+    counter followed the previous frame of that message (True for the first)."""
+
+    name: str
+    t: float
+    values: dict[str, float]
+    counter: int
+    counter_ok: bool
+
+
+class NavdDecoder:
+    """Receiver side of navd's output: checks CRC (ChecksumError) and the counter, decodes."""
+
+    def __init__(self, output: Optional[OutputConfig] = None, dbc_path: Optional[Path] = None):
+        output = output or OutputConfig()
+        self.db = load_dbc(Path(dbc_path) if dbc_path is not None else output.dbc_path)
+        self.extended = output.extended
+        self._by_id = {fid: self.db.get_message_by_name(n) for n, fid in output.frame_ids.items()}
+        self._names = {fid: n for n, fid in output.frame_ids.items()}
+        self._last: dict[int, int] = {}
+        self.counter_errors = 0
+
+    def decode(self, msg: can.Message) -> Optional[NavdFrame]:
+        m = self._by_id.get(msg.arbitration_id)
+        if m is None or msg.is_extended_id != self.extended:
+            return None
+        data = bytes(msg.data)
+        if len(data) != 8:
+            raise ChecksumError(f"{self._names[msg.arbitration_id]}: {len(data)} bytes, expected 8")
+        crc = frame_crc(msg.arbitration_id, data, self.extended)
+        if crc != data[7]:
+            raise ChecksumError(
+                f"{self._names[msg.arbitration_id]} (0x{msg.arbitration_id:X}): CRC 0x{data[7]:02X}, "
+                f"expected 0x{crc:02X}"
+            )
+        values = m.decode(data, decode_choices=False, scaling=True)
+        counter = int(values["COUNTER"])
+        last = self._last.get(msg.arbitration_id)
+        ok = last is None or counter == (last + 1) & 0xF
+        if not ok:
+            self.counter_errors += 1
+        self._last[msg.arbitration_id] = counter
+        return NavdFrame(m.name, msg.timestamp, values, counter, ok)
+
+
+@dataclass
+class OutputSchedule:
+    """When to send: state at state_hz, alerts at once on a change and at alerts_hz, status at
+    status_hz. Times in s on any monotonic clock."""
+
+    output: OutputConfig
+    _next: dict[str, float] = field(default_factory=dict)
+    _last_alerts: Optional[dict] = None
+
+    def _due(self, kind: str, now: float, hz: float) -> bool:
+        nxt = self._next.get(kind)
+        if nxt is not None and now < nxt:
+            return False
+        # schedule from the previous slot, not from now, so the rate does not drift; after a
+        # stall longer than a period, restart from now rather than bursting
+        period = 1.0 / hz
+        self._next[kind] = now + period if nxt is None or now - nxt > period else nxt + period
+        return True
+
+    def state_due(self, now: float) -> bool:
+        return self.output.enabled and self._due("state", now, self.output.state_hz)
+
+    def alerts_due(self, now: float, alerts: Mapping[str, tuple[bool, int]]) -> bool:
+        if not self.output.enabled:
+            return False
+        snapshot = dict(alerts)
+        changed = snapshot != self._last_alerts
+        self._last_alerts = snapshot
+        if changed:
+            self._next["alerts"] = now + 1.0 / self.output.alerts_hz
+            return True
+        return self._due("alerts", now, self.output.alerts_hz)
+
+    def status_due(self, now: float) -> bool:
+        return self.output.enabled and self._due("status", now, self.output.status_hz)
+
+
+__all__ = ["ALERTS", "OUTPUT_MESSAGES", "NavdDecoder", "NavdEncoder", "NavdFrame", "OutputSchedule",
+           "frame_crc"]
