@@ -45,6 +45,7 @@ def wait_for(pred, timeout: float) -> bool:
 
 
 @pytest.mark.gpsd
+@pytest.mark.slow
 @needs_rav4
 def test_rav4_fixes_through_gpsd_equal_the_nmea():
     GpsFake, _ = _gpsfake()
@@ -77,6 +78,7 @@ def test_rav4_fixes_through_gpsd_equal_the_nmea():
 
 
 @pytest.mark.gpsd
+@pytest.mark.slow
 @needs_rav4
 def test_gpsd_killed_and_restarted_source_reconnects():
     GpsFake, free_port = _gpsfake()

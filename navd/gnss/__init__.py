@@ -5,4 +5,5 @@
     stream.NmeaStreamSource  a serial device, pipe or file of NMEA, in a thread, into a queue
     sanity.FixSanity       hard checks before the filter's gate
     can.CanFixDecoder      a fix carried on the CAN bus, through the car's DBC
+    origin                 the local frame's origin: configured, else persisted in the state dir
 """

@@ -154,7 +154,11 @@ def make_sources(gnss_cfg: Any, out: queue.Queue, *, clock: Callable[[], float] 
     common = {
         "uere_m": float(_get(gnss_cfg, "uere_m", 3.0)),
         "default_std_m": float(_get(gnss_cfg, "default_std_m", 2.5)),
-        "stamp_latency_s": float(_get(gnss_cfg, "stamp_latency_s", 0.0)),
+        # ``stamp_latency_s`` (the brief's name) or ``latency_s`` (the config file's): how late
+        # the receiver stamps its fixes; applied once, here, never again downstream
+        "stamp_latency_s": float(_get(gnss_cfg, "stamp_latency_s", None)
+                                 if _get(gnss_cfg, "stamp_latency_s", None) is not None
+                                 else _get(gnss_cfg, "latency_s", 0.0) or 0.0),
         "lost_after_s": float(_get(gnss_cfg, "lost_after_s", 2.0)),
         "clock": clock,
     }
