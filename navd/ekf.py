@@ -95,7 +95,8 @@ class UpdateResult:
     """Diagnostics of one measurement update.
 
     verdict: "accepted", "gated" (NIS beyond the gate: not applied), "nonfinite" (NaN/inf in
-    the measurement: refused), "singular" (innovation covariance not positive definite).
+    the measurement: refused), "singular" (innovation covariance not positive definite, or an
+    update whose result would not be finite and positive definite: refused).
     """
 
     kind: str
@@ -170,10 +171,15 @@ class ExtendedKalmanFilter:
     def predict(self, x_pred: np.ndarray, F: np.ndarray, Q: np.ndarray) -> bool:
         """Accept the caller's f(x) and propagate P <- F P F^T + Q. Returns False (and resets)
         if the result is not usable."""
-        self.k.predict_cov(self.P, F, Q, self._P_tmp)
+        ok = self.k.predict_cov(x_pred, self.P, F, Q, self._P_tmp)
         self.x[:] = x_pred
         self.P, self._P_tmp = self._P_tmp, self.P
-        return self._check()
+        if ok:
+            self._good_x[:] = self.x
+            self._good_P[:] = self.P
+            return True
+        self.reset()
+        return False
 
     # ---- update
     def update(
@@ -197,23 +203,25 @@ class ExtendedKalmanFilter:
         m = z.shape[0]
         if H.shape != (m, self.n) or hx.shape != (m,) or Rm.shape != (m, m):
             raise EstimatorError(f"update {kind}: shapes z{z.shape} hx{hx.shape} H{H.shape} R{Rm.shape} do not fit n={self.n}")
-        gate = self.gate_threshold(gate_prob, m)
+        gate = self._gates.get((gate_prob, m))
+        if gate is None:
+            gate = self.gate_threshold(gate_prob, m)
         self.counters.updates += 1
-        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(Rm))):
-            self.counters.nonfinite += 1
-            res = UpdateResult(kind, t, np.full(m, np.nan), np.full(m, np.nan), math.nan, gate, "nonfinite")
-            self.last[kind] = res
-            return res
         y = z - hx
         for i in angles:
             y[i] = wrap_angle(y[i])
-        S_diag = np.einsum("ij,jk,ik->i", H, self.P, H) + np.diag(Rm)
-        # NIS before deciding: the kernels compute it with the gain; gating needs it first,
-        # so the update is computed into scratch buffers and committed only if accepted.
-        nis = self.k.update(self.x, self.P, y, H, Rm, self._x_tmp, self._P_tmp)
-        if nis < 0.0:
+        s_diag = np.empty(m)
+        # the kernel computes the update into scratch buffers with its NIS; it is committed
+        # below only if the gate accepts it
+        nis = self.k.update(self.x, self.P, y, H, Rm, self._x_tmp, self._P_tmp, s_diag)
+        if nis == -2.0:
+            self.counters.nonfinite += 1
+            verdict = "nonfinite"
+            nis = math.nan
+        elif nis < 0.0:
             self.counters.singular += 1
             verdict = "singular"
+            nis = math.nan
         elif nis > gate and not force:
             self.counters.gated += 1
             self.counters.gated_by_kind[kind] = self.counters.gated_by_kind.get(kind, 0) + 1
@@ -222,20 +230,13 @@ class ExtendedKalmanFilter:
             verdict = "accepted"
             self.x, self._x_tmp = self._x_tmp, self.x
             self.P, self._P_tmp = self._P_tmp, self.P
-            self._check()
-        res = UpdateResult(kind, t, y, S_diag, nis, gate, verdict)
+            self._good_x[:] = self.x
+            self._good_P[:] = self.P
+        res = UpdateResult(kind, t, y, s_diag, nis, gate, verdict)
         self.last[kind] = res
         return res
 
     # ---- recovery
-    def _check(self) -> bool:
-        if np.all(np.isfinite(self.x)) and self.k.chol_ok(self.P):
-            self._good_x[:] = self.x
-            self._good_P[:] = self.P
-            return True
-        self.reset()
-        return False
-
     def reset(self) -> None:
         """Back to the last good state, its covariance inflated (the estimate is now less
         certain than it was: the failure says the model left its domain)."""

@@ -14,9 +14,13 @@ Each backend is a ``Kernels`` namespace with:
 
     f_and_jac(x, u, dt, p, x_out, F_out)
     h_pose / h_gnss_position / h_course / h_speed / h_heading  (see navd.model)
-    predict_cov(P, F, Q, P_out)                      P_out = F P F^T + Q, symmetrised
-    update(x, P, y, H, Rm, x_out, P_out) -> nis   Joseph-form update with innovation y
-                                                      (nis < 0: S not positive definite)
+    predict_cov(x, P, F, Q, P_out) -> ok            P_out = F P F^T + Q, symmetrised; ok: x finite
+                                                    and P_out positive definite
+    update(x, P, y, H, Rm, x_out, P_out, s_diag) -> nis
+                                                    Joseph-form update with innovation y; writes
+                                                    diag(S) into s_diag. nis < 0 refuses: -1 S not
+                                                    positive definite, -2 y or Rm not finite,
+                                                    -3 the result not finite / not definite
     chol_ok(P) -> bool                              P symmetric positive definite (Cholesky)
 """
 
@@ -53,20 +57,25 @@ class Kernels:
 # numpy backend
 
 
-def _np_predict_cov(P: np.ndarray, F: np.ndarray, Q: np.ndarray, P_out: np.ndarray) -> None:
+def _np_predict_cov(x: np.ndarray, P: np.ndarray, F: np.ndarray, Q: np.ndarray, P_out: np.ndarray) -> bool:
     FP = F @ P
     np.matmul(FP, F.T, out=P_out)
     P_out += Q
     # symmetrise: rounding in F P F^T drifts P off symmetry over thousands of steps
     P_out += P_out.T
     P_out *= 0.5
+    return bool(np.all(np.isfinite(x))) and _np_chol_ok(P_out)
 
 
 def _np_update(
-    x: np.ndarray, P: np.ndarray, y: np.ndarray, H: np.ndarray, Rm: np.ndarray, x_out: np.ndarray, P_out: np.ndarray
+    x: np.ndarray, P: np.ndarray, y: np.ndarray, H: np.ndarray, Rm: np.ndarray, x_out: np.ndarray, P_out: np.ndarray,
+    s_diag: np.ndarray,
 ) -> float:
+    if not (np.all(np.isfinite(y)) and np.all(np.isfinite(Rm))):
+        return -2.0
     PHt = P @ H.T
     S = H @ PHt + Rm
+    s_diag[:] = np.diag(S)
     # K = P H^T S^-1 through a Cholesky solve (S is SPD): more accurate than inv(S)
     try:
         c = np.linalg.cholesky(S)
@@ -82,6 +91,8 @@ def _np_update(
     IKH = np.eye(P.shape[0]) - K @ H
     Pj = IKH @ P @ IKH.T + K @ Rm @ K.T
     P_out[:] = 0.5 * (Pj + Pj.T)
+    if not (np.all(np.isfinite(x_out)) and _np_chol_ok(P_out)):
+        return -3.0
     return nis
 
 
@@ -113,7 +124,7 @@ NUMPY = Kernels(
 # loop versions of the covariance algebra (for numba; correct but slow under CPython)
 
 
-def _loop_predict_cov(P, F, Q, P_out):
+def _loop_predict_cov(x, P, F, Q, P_out):
     n = P.shape[0]
     FP = np.empty((n, n))
     for i in range(n):
@@ -130,6 +141,7 @@ def _loop_predict_cov(P, F, Q, P_out):
             acc += 0.5 * (Q[i, j] + Q[j, i])
             P_out[i, j] = acc
             P_out[j, i] = acc
+    return _loop_finite_pd(x, P_out)
 
 
 def _loop_cholesky(A, Lc):
@@ -151,9 +163,15 @@ def _loop_cholesky(A, Lc):
     return True
 
 
-def _loop_update(x, P, y, H, Rm, x_out, P_out):
+def _loop_update(x, P, y, H, Rm, x_out, P_out, s_diag):
     n = P.shape[0]
     m = H.shape[0]
+    for i in range(m):
+        if not math.isfinite(y[i]):
+            return -2.0
+        for j in range(m):
+            if not math.isfinite(Rm[i, j]):
+                return -2.0
     PHt = np.empty((n, m))
     for i in range(n):
         for j in range(m):
@@ -168,6 +186,7 @@ def _loop_update(x, P, y, H, Rm, x_out, P_out):
             for k in range(n):
                 acc += H[i, k] * PHt[k, j]
             S[i, j] = acc
+        s_diag[i] = S[i, i]
     c = np.empty((m, m))
     if not _loop_cholesky(S, c):
         return -1.0
@@ -233,17 +252,25 @@ def _loop_update(x, P, y, H, Rm, x_out, P_out):
                 acc += KR[i, k] * K[j, k]
             P_out[i, j] = acc
             P_out[j, i] = acc
+    if not _loop_finite_pd(x_out, P_out):
+        return -3.0
     return nis
 
 
-def _loop_chol_ok(P):
+def _loop_finite_pd(x, P):
     n = P.shape[0]
     for i in range(n):
+        if not math.isfinite(x[i]):
+            return False
         for j in range(n):
             if not math.isfinite(P[i, j]):
                 return False
     c = np.empty((n, n))
     return _loop_cholesky(P, c)
+
+
+def _loop_chol_ok(P):
+    return _loop_finite_pd(np.zeros(P.shape[0]), P)
 
 
 def _compile_numba() -> Kernels | None:
@@ -272,7 +299,8 @@ def _compile_numba() -> Kernels | None:
         ns[name] = compiled[name]
     lns: dict = {"math": math, "np": np}
     loops = {}
-    for name, fn in (("_loop_cholesky", _loop_cholesky), ("_loop_predict_cov", _loop_predict_cov),
+    for name, fn in (("_loop_cholesky", _loop_cholesky), ("_loop_finite_pd", _loop_finite_pd),
+                     ("_loop_predict_cov", _loop_predict_cov),
                      ("_loop_update", _loop_update), ("_loop_chol_ok", _loop_chol_ok)):
         clone = types.FunctionType(fn.__code__, lns, name, fn.__defaults__, fn.__closure__)
         clone.__module__ = __name__

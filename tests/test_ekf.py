@@ -140,11 +140,12 @@ def test_backends_agree():
         res = []
         for k in (nb, npk):
             P1 = np.empty((8, 8))
-            k.predict_cov(P, outs[0][1], Q, P1)
+            assert k.predict_cov(x, P, outs[0][1], Q, P1)
             xo = np.empty(8)
             P2 = np.empty((8, 8))
-            nis = k.update(x, P1, y, outs[0][3], Rm, xo, P2)
-            res.append((P1, xo, P2, np.array([nis])))
+            sd = np.empty(3)
+            nis = k.update(x, P1, y, outs[0][3], Rm, xo, P2, sd)
+            res.append((P1, xo, P2, sd, np.array([nis])))
         for a, b in zip(*res):
             np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-9)
         assert nb.chol_ok(P) and npk.chol_ok(P)
