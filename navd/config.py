@@ -14,7 +14,8 @@ resolved against the directory of the file that contains them.
 
 The ``filter`` and ``alerts`` sections are typed by ``navd.core.FilterConfig`` and
 ``navd.alerts.AlertConfig``; they are imported lazily, and while they do not exist these two
-sections are kept as plain mappings.
+sections are kept as plain mappings. ``validate()`` may raise or return its problems as a list
+of ``(key, reason)`` (the convention of navd.core and navd.alerts).
 """
 
 from __future__ import annotations
@@ -683,13 +684,17 @@ def _validate(obj: Any, key: str, ctx: _Ctx) -> None:
         return
     prefix = f"{key}." if key else ""
     try:
-        check()
+        problems = check()
     except ConfigError as exc:
         if exc.file:  # already complete (e.g. raised inside a car file)
             raise
         raise ctx.error(f"{prefix}{exc.key}" if exc.key else key, exc.reason) from None
     except ValueError as exc:
         raise ctx.error(key, str(exc)) from None
+    # navd.core / navd.alerts return their problems as [(key, reason), ...] instead of raising
+    if problems:
+        sub, reason = problems[0]
+        raise ctx.error(f"{prefix}{sub}" if sub else key, reason)
 
 
 def _build_car(value: Any, key: str, ctx: _Ctx) -> CarConfig:
