@@ -462,9 +462,9 @@ class NavLog:
         body: dict[str, Any] = {"n": len(rows)}
         for k, col in zip(CAN_KEYS, cols):
             body[k] = col
-        ch = body["channel"]
-        if not all(c is None or isinstance(c, (str, int)) for c in ch):
-            body["channel"] = [c if c is None or isinstance(c, (str, int)) else str(c) for c in ch]
+        # a bus is named by a str (or an int index); check the few distinct values, not each frame
+        if not all(c is None or isinstance(c, (str, int)) for c in set(body["channel"])):
+            body["channel"] = [c if c is None or isinstance(c, (str, int)) else str(c) for c in body["channel"]]
         try:
             data = json.dumps(body, separators=(",", ":"), allow_nan=False).encode()
         except ValueError:  # a NaN timestamp: rare, so pay for the slow path only then
