@@ -1,7 +1,7 @@
-"""Incremental NMEA 0183 parser: GGA, RMC, GSA, VTG, HDT of one epoch -> one ``GnssFix``.
+"""Incremental NMEA 0183 parser: GGA, RMC, GST, GSA, VTG, HDT of one epoch -> one ``GnssFix``.
 
-A receiver sends several sentences per epoch (u-blox: RMC, VTG, GGA, GSA, ...). Only GGA and
-RMC carry the epoch's UTC time; GSA, VTG and HDT carry none and belong to the epoch of the
+A receiver sends several sentences per epoch (u-blox: RMC, VTG, GGA, GSA, ...). Only GGA,
+RMC and GST carry the epoch's UTC time; GSA, VTG and HDT carry none and belong to the epoch of the
 last timed sentence before them. An epoch is emitted when it is complete, i.e.
 
 * every sentence type of the expected set is in (given, or learned from the previous full
@@ -19,7 +19,8 @@ over at midnight), or failing that the UTC day of its arrival time nearest to it
 time (the caller's clock when the epoch's last sentence came in) is kept in
 ``fix.extra["t_arrival"]``.
 
-Accuracy: NMEA 0183 carries only dilutions of precision. HDOP is the ratio of the horizontal
+Accuracy: GST's standard deviations of latitude and longitude (m, 1 sigma) when present.
+Otherwise only dilutions of precision: HDOP is the ratio of the horizontal
 RMS error sqrt(s_e^2 + s_n^2) to the user range error (UERE), so each axis gets
 ``HDOP * uere_m / sqrt(2)``; without HDOP, ``default_std_m`` per axis.
 """
@@ -28,7 +29,6 @@ from __future__ import annotations
 
 import calendar
 import math
-import time
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -41,8 +41,8 @@ KNOT = 1852.0 / 3600.0  # m/s per knot
 #: talker ids accepted (GPS, multi-GNSS, GLONASS, Galileo, BeiDou in both spellings, QZSS)
 TALKERS = frozenset({"GP", "GN", "GL", "GA", "BD", "GB", "GQ"})
 #: sentence types parsed; others (GSV, GLL, TXT, ...) are counted in ``ignored``
-SUPPORTED = frozenset({"GGA", "RMC", "GSA", "VTG", "HDT"})
-_TIMED = frozenset({"GGA", "RMC"})
+SUPPORTED = frozenset({"GGA", "RMC", "GSA", "VTG", "HDT", "GST"})
+_TIMED = frozenset({"GGA", "RMC", "GST"})
 _HEX = frozenset("0123456789ABCDEFabcdef")
 LEARN_EPOCHS = 5  # epochs whose sentence types make the learned expected set
 MAX_LINE = 200  # NMEA says 82; u-blox proprietary lines run longer, real ones never this long
@@ -64,6 +64,7 @@ class _Epoch:
     gsa: dict | None = None
     vtg: dict | None = None
     hdt: float | None = None
+    gst: dict | None = None
     raw: list = field(default_factory=list)
 
 
@@ -326,6 +327,10 @@ class NmeaParser:
             return {"track": _f(g(1)),
                     "speed": kmh / 3.6 if math.isfinite(kmh) else _f(g(5)) * KNOT,
                     "valid": g(9) != "N"}
+        if stype == "GST":
+            if len(f) < 9:
+                raise _Malformed("GST")
+            return {"std_lat": _f(g(6)), "std_lon": _f(g(7)), "std_alt": _f(g(8))}
         if stype == "HDT":
             if len(f) < 2:
                 raise _Malformed("HDT")
@@ -356,6 +361,8 @@ class NmeaParser:
             ep.vtg = data
         elif stype == "HDT":
             ep.hdt = data["heading"]
+        elif stype == "GST":
+            ep.gst = data
         if count:
             self.accepted[stype] += 1
 
@@ -432,7 +439,16 @@ class NmeaParser:
             hdop = gsa["hdop"]
         elif gga is not None:
             hdop = gga["hdop"]
-        std = hdop * self.uere_m / math.sqrt(2.0) if math.isfinite(hdop) and hdop > 0 else self.default_std_m
+        gst = ep.gst
+        if gst is not None and gst["std_lat"] > 0 and gst["std_lon"] > 0:
+            # GST: the receiver's own 1-sigma errors, better than any DOP-based figure
+            std_e, std_n, std_from = gst["std_lon"], gst["std_lat"], "gst"
+        elif math.isfinite(hdop) and hdop > 0:
+            std_e = std_n = hdop * self.uere_m / math.sqrt(2.0)
+            std_from = "hdop"
+        else:
+            std_e = std_n = self.default_std_m
+            std_from = "default"
 
         speed = track = nan
         if rmc is not None:
@@ -449,7 +465,7 @@ class NmeaParser:
             "t_arrival_first": ep.t_first,
             "utc": utc,
             "hdop": hdop,
-            "std_from": "hdop" if math.isfinite(hdop) and hdop > 0 else "default",
+            "std_from": std_from,
             "raw": "\r\n".join(ep.raw),
             "sentences": sorted(ep.types),
         }
@@ -466,8 +482,8 @@ class NmeaParser:
             lat=lat,
             lon=lon,
             alt=alt,
-            std_east=std,
-            std_north=std,
+            std_east=std_e,
+            std_north=std_n,
             speed=speed,
             course=enu_course(track) if math.isfinite(track) else nan,
             heading=heading,
@@ -477,13 +493,13 @@ class NmeaParser:
         )
 
 
-def parse_file(path, **kwargs) -> tuple[list[GnssFix], NmeaParser]:
-    """Parse a whole NMEA file (arrival time = the file's mtime, only used for GGA-only
-    files); returns the fixes and the parser (for its counters)."""
-    import os
+def parse_file(path, t_arrival: float = math.nan, **kwargs) -> tuple[list[GnssFix], NmeaParser]:
+    """Parse a whole NMEA file; returns the fixes and the parser (for its counters).
 
+    A file has no arrival times: ``t_arrival`` (nan by default, so that no "stale" check
+    fires on a replay) is only needed to date a file of GGA without any RMC."""
     parser = NmeaParser(**kwargs)
-    t = os.path.getmtime(path) if os.path.exists(path) else time.time()
+    t = t_arrival
     with open(path, "rb") as fh:
         fixes = parser.feed_lines(fh, t)
     return fixes, parser
