@@ -277,3 +277,21 @@ def test_rotation_by_size(tmp_path):
     # a file ends at the first chunk end past the limit: over by at most one chunk + summary
     assert all(s < 20_000 + 25_000 for s in sizes)
     assert sum(sum(1 for _ in iter_can_frames(p)) for p in log.files) == 4000
+
+
+def test_nan_numpy_and_flags(tmp_path):
+    import numpy as np
+
+    with NavLog(tmp_path / "n.mcap") as log:
+        # not yet initialised: no position, so nothing on the map topics, and NaN as null
+        log.state({**state_at(T0, 0), "lat": math.nan, "lon": math.nan, "x": math.nan})
+        log.diagnostics(T0, {"innovation": np.array([1.5, np.nan]), "nis": np.float64(3.25),
+                             "count": np.int64(7), "gate": np.bool_(True)})
+        log.status(T0 + 0.5, {"mode": "init"})
+    got = {topic: m for topic, _, m in read_log(log.files[0])}
+    assert set(got) == {"/nav/state", "/nav/diagnostics", "/nav/status"}
+    assert got["/nav/state"]["lat"] is None and got["/nav/state"]["x"] is None
+    jsonschema.validate(got["/nav/state"], load_schema("navd.State"))
+    assert got["/nav/diagnostics"] == {"t": T0, "innovation": [1.5, None], "nis": 3.25, "count": 7, "gate": True}
+    assert got["/nav/status"]["log_disk_full"] is False and got["/nav/status"]["log_dropped"] == 0
+    assert got["/nav/status"]["mode"] == "init"

@@ -562,7 +562,8 @@ class NavLog:
             return False
         if self._single is not None and self.files:
             # one-file mode after a disk-full: never overwrite the first part
-            self._single = self._single.with_name(f"{self._single.stem}-{len(self.files):04d}.mcap")
+            first = self.files[0]
+            self._single = first.with_name(f"{first.stem}-{len(self.files):04d}.mcap")
         path = self._next_name(t_ns)
         try:
             f = open(path, "wb")
