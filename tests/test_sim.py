@@ -39,9 +39,9 @@ def _digest(d: Path) -> dict:
 
 def test_deterministic_given_seed(tmp_path):
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
-    write(simulate("urban", seed=7), a)
-    write(simulate("urban", seed=7), b)
-    write(simulate("urban", seed=8), c)
+    write(simulate("wet-slide", seed=7), a)
+    write(simulate("wet-slide", seed=7), b)
+    write(simulate("wet-slide", seed=8), c)
     assert _digest(a) == _digest(b)
     da, dc = _digest(a), _digest(c)
     assert da["truth.csv"] == dc["truth.csv"]  # the seed drives the sensors, not the car

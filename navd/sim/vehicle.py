@@ -26,7 +26,8 @@ Why each part exists (the filter must not be tested against itself):
 * a rolling radius that grows a little with speed: ``R0*(1 + kR*vx^2)``.
 
 The step is RK4 at 1 kHz (``DT``). ``integrate`` is compiled with numba when it is
-importable, else it runs as plain Python (same numbers, about 50x slower).
+importable, else it runs as plain Python (same numbers; the 42 s `paper` run takes
+about 4 s instead of 0.4 s).
 """
 
 from __future__ import annotations
