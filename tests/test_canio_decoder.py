@@ -234,3 +234,24 @@ def test_rav4_wheel_speed_offset_at_rest(rav4_car):
         else:
             assert out.fl == pytest.approx(expect, abs=1e-12) and out.rl == out.fl
     assert dec.counts["WHEEL_SPEEDS"]["range"] == 1
+
+
+def test_reference_car_simulator_frames():
+    """The simulator's CAN traffic for the reference car (CRC-8, counters, fault bit) passes
+    every check, and the decoded road-wheel angle follows the simulated truth."""
+    import numpy as np
+
+    from navd.sim.core import simulate
+
+    car = load_config(REPO / "config" / "examples" / "reference-car.yaml").car
+    sim = simulate("paper", seed=1)
+    dec = CarDecoder(car)
+    steer = [o for o in map(dec.feed, sim.can_frames) if isinstance(o, SteerAngle)]
+    assert dec.rejected == 0 and dec.ignored > 0
+    assert dec.counts["STEERING"]["ok"] == len(steer) > 1000
+    t = np.array([s.t for s in steer])
+    truth = np.interp(t, sim.truth["t"], sim.truth["delta"])
+    err = np.array([s.delta for s in steer]) - truth
+    # the simulator adds 0.04 deg of steering-wheel noise and quantises to 0.1 deg (ratio 15.3)
+    assert abs(err.mean()) < math.radians(0.01) / car.steering.ratio
+    assert err.std() < math.radians(0.1) / car.steering.ratio
