@@ -1,0 +1,234 @@
+"""From raw inputs to navd's outputs: decoder, sanity checks, estimator core, encoder, log.
+
+``Pipeline`` is what ``navd run`` wraps with sockets and ``navd replay`` with files: both hand
+it raw CAN frames (``on_frame``) and GNSS fixes (``on_fix``) in arrival order, and it returns
+the frames navd should transmit. No sockets here, no wall clock: the time is the inputs' own
+(CAN receive stamps, fix times), so a replay reproduces a drive exactly.
+
+Output timing (``navd.canio.encoder.OutputSchedule``): the state at ``output.state_hz``, the
+alerts on a change and at ``output.alerts_hz``, the status at ``output.status_hz``. Alerts are
+evaluated at every state output.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+
+from .alerts import ALERT_NAMES
+from .canio.decoder import INPUT_BITS, CarDecoder
+from .canio.encoder import NavdEncoder, OutputSchedule
+from .config import Config
+from .core import CarModel, Estimator
+from .gnss.sanity import FixSanity
+from .inputs import GnssFix
+
+#: GNSS_STATE values of the status message
+GNSS_NONE, GNSS_LOST, GNSS_OK, GNSS_DEAD_RECKONING = 0, 1, 2, 3
+HEALTH_OK, HEALTH_DEGRADED, HEALTH_FAULT = 0, 1, 2
+
+
+def car_model(config: Config) -> CarModel:
+    car = config.car
+    return CarModel(
+        a=car.geometry.a,
+        b=car.geometry.b,
+        mass=car.geometry.mass,
+        nominal_radius=car.wheel_speeds.nominal_radius,
+        antenna_forward=car.gnss_antenna.forward,
+        antenna_left=car.gnss_antenna.left,
+    )
+
+
+@dataclass
+class Outputs:
+    """What one input produced: frames to send, the state if one was due, alert changes."""
+
+    frames: list[can.Message] = field(default_factory=list)
+    state: dict | None = None
+    alert_changes: list[tuple[str, bool, int]] = field(default_factory=list)
+
+
+class Pipeline:
+    """Decoder -> estimator -> encoder (and log). See the module docstring.
+
+    config: the loaded navd configuration; log: a ``navd.mcaplog.NavLog`` or None; frame: the
+    local ENU frame (``navd.geo.LocalFrame``) or None (the first good fix); learned: parameters
+    persisted from an earlier run ({"R", "C_af", "C_ar"}) or None.
+    """
+
+    def __init__(self, config: Config, *, log: Any = None, frame: Any = None, learned: dict | None = None,
+                 gnss_expected: bool | None = None):
+        self.config = config
+        self.decoder = CarDecoder(config.car)
+        self.estimator = Estimator(car_model(config), config.filter, config.alerts, frame=frame, learned=learned)
+        self.encoder = NavdEncoder(config.output)
+        self.schedule = OutputSchedule(config.output)
+        self.sanity = FixSanity(config.gnss)
+        self.log = log
+        self.gnss_expected = bool(config.gnss.sources) if gnss_expected is None else gnss_expected
+        self.t_start: float | None = None
+        self.t_last: float | None = None
+        self.bus_state = "ok"
+        self.gnss_source_state = "none"
+        self.fixes_rejected = 0
+        self.frames_in = 0
+        self.last_state: dict | None = None
+
+    # ------------------------------------------------------------------ inputs
+    def on_frame(self, msg: can.Message) -> Outputs:
+        """One received CAN frame (any id): log it, decode it if it is one of the car's inputs,
+        feed the estimator, and return what is due."""
+        self.frames_in += 1
+        if self.log is not None:
+            self.log.can_rx(msg)
+        t = msg.timestamp
+        inp = self.decoder.feed(msg)
+        if inp is not None:
+            if isinstance(inp, GnssFix):
+                self._fix(inp, None)
+            else:
+                self.estimator.process(inp)
+        return self._outputs(t)
+
+    def on_fix(self, fix: GnssFix, raw: str | None = None, t_now: float | None = None) -> Outputs:
+        """One GNSS fix from a source (gpsd, NMEA). ``t_now``: the arrival time on navd's clock
+        (default: the fix's ``extra['t_arrival']``, else its time of validity)."""
+        self._fix(fix, raw)
+        if t_now is None:
+            t_now = fix.extra.get("t_arrival", fix.t) if fix.extra else fix.t
+        return self._outputs(max(t_now, self.t_last or t_now))
+
+    def _fix(self, fix: GnssFix, raw: str | None) -> None:
+        if self.log is not None:
+            self.log.gnss_fix(fix, raw)
+        reason = self.sanity.check(fix)
+        if reason is not None:
+            self.fixes_rejected += 1
+            if self.log is not None:
+                self.log.diagnostics(fix.t, {"kind": "gnss_rejected", "reason": reason, "source": fix.source})
+            return
+        self.estimator.process(fix)
+
+    # ------------------------------------------------------------------ outputs
+    def _outputs(self, now: float) -> Outputs:
+        if self.t_start is None:
+            self.t_start = now
+        self.t_last = now
+        out = Outputs()
+        est = self.estimator
+        if est.t is None:
+            return out
+        log = self.log
+        if log is not None and est.diagnostics:
+            for d in est.diagnostics:
+                log.diagnostics(d.t, {
+                    "kind": d.kind, "verdict": d.verdict, "nis": d.nis, "gate": d.gate,
+                    "innovation": [float(v) for v in d.innovation],
+                    "innovation_std": [math.sqrt(v) if v >= 0 else math.nan for v in d.S_diag],
+                })
+        est.diagnostics.clear()
+        if self.schedule.state_due(now):
+            state = est.estimate()
+            state["t"] = now  # the state is predicted to the latest input: stamp it with it
+            out.state = state
+            self.last_state = state
+            out.alert_changes = est.evaluate_alerts(state)
+            if log is not None:
+                log.state(state)
+                for name, active, level in out.alert_changes:
+                    log.alert(now, name, active, level, _alert_text(name, active, state))
+            out.frames.extend(self.encoder.encode_state(state))
+        alerts = est.alerts.state()
+        if self.schedule.alerts_due(now, alerts):
+            out.frames.extend(self.encoder.encode_alerts(alerts, now))
+        if self.schedule.status_due(now):
+            status = self.status(now)
+            if log is not None:
+                log.status(now, status)
+            out.frames.extend(self.encoder.encode_status(status, now))
+        if log is not None:
+            for f in out.frames:
+                log.can_tx(f)
+        return out
+
+    def tick(self, now: float) -> Outputs:
+        """Called by the daemon when no input arrived for a while: status and timeouts still go
+        out (the state does not: without inputs there is nothing new to say)."""
+        out = Outputs()
+        if self.schedule.status_due(now):
+            status = self.status(now)
+            if self.log is not None:
+                self.log.status(now, status)
+            out.frames.extend(self.encoder.encode_status(status, now))
+            if self.log is not None:
+                for f in out.frames:
+                    self.log.can_tx(f)
+        return out
+
+    # ------------------------------------------------------------------ status
+    def gnss_state(self, now: float) -> int:
+        h = self.estimator.health()
+        if not self.gnss_expected:
+            return GNSS_DEAD_RECKONING if not h["gnss_seen"] else GNSS_OK
+        if not h["gnss_seen"]:
+            return GNSS_NONE
+        if h["gnss_age_s"] > self.config.gnss.lost_after_s:
+            return GNSS_LOST
+        return GNSS_OK
+
+    def status(self, now: float) -> dict:
+        ds = self.decoder.status(now)
+        h = self.estimator.health()
+        bits = ds.inputs_valid
+        gstate = self.gnss_state(now)
+        if gstate == GNSS_OK:
+            bits |= 1 << 2
+        alerts = self.estimator.alerts.state()
+        health = HEALTH_OK
+        if alerts["ESTIMATE_DEGRADED"][0] or gstate in (GNSS_LOST, GNSS_NONE) or self.bus_state != "ok":
+            health = HEALTH_DEGRADED
+        if not (ds.valid.get("steering") and ds.valid.get("wheel_speeds")):
+            health = HEALTH_FAULT
+        return {
+            "t": now,
+            "health": health,
+            "gnss_state": gstate,
+            "inputs_valid": bits,
+            "inputs": {k: bool(v) for k, v in ds.valid.items()},
+            "rejected_frames": ds.rejected,
+            "ignored_frames": ds.ignored,
+            "rejected_by_message": self.decoder.counts,
+            "fixes_rejected": self.fixes_rejected,
+            "fix_rejections": dict(self.sanity.counts),
+            "gate_rejections": h["gate_rejections"],
+            "resets": h["resets"],
+            "reinits": h["reinits"],
+            "late_dropped": h["late_dropped"],
+            "uptime": 0.0 if self.t_start is None else now - self.t_start,
+            "bus": self.bus_state,
+            "gnss_source": self.gnss_source_state,
+            "dead_reckoning": gstate != GNSS_OK,
+            "alerts_active": [n for n in ALERT_NAMES if alerts[n][0]],
+        }
+
+
+def _alert_text(name: str, active: bool, s: dict) -> str:
+    if not active:
+        return f"{name} cleared"
+    detail = {
+        "SKID": f"R/nominal {s['R_rel']:.2f}, wheel locked {s['wheel_locked']}",
+        "SLIP_FRONT": f"alpha_f {math.degrees(s['alpha_f']):.1f} deg",
+        "SLIP_REAR": f"alpha_r {math.degrees(s['alpha_r']):.1f} deg",
+        "TRACTION_RISK_FRONT": f"C_af {s['C_af']:.0f} N/rad",
+        "TRACTION_RISK_REAR": f"C_ar {s['C_ar']:.0f} N/rad",
+        "GNSS_LOST": "no accepted GNSS position",
+        "ESTIMATE_DEGRADED": f"std {max(s['std_x'], s['std_y']):.1f} m",
+    }[name]
+    return f"{name}: {detail} at {s['speed']:.1f} m/s"
+
+
+__all__ = ["Pipeline", "Outputs", "car_model", "INPUT_BITS"]
