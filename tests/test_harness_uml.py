@@ -204,3 +204,47 @@ def test_deleted_interface_needs_a_new_bus(uml_run):
     _raised_errno(res["send_readded_old"], errno.ENXIO)
     assert res["recv_readded_old"] == {"value": None}
     assert res["recv_readded_fresh"] == {"message": [0x126, "05"]}
+
+
+def test_status_output_and_concurrent_runs(tmp_path, uml):
+    """Two UML runs at once (own umid, uml_dir, memory file): each gets its own status and
+    output back, and the script sees the environment the harness promises."""
+    import threading
+
+    results = {}
+
+    def run(name, script):
+        results[name] = uml(script, outdir=tmp_path / name, timeout=120, mem="512M",
+                            vcan=("vcan0", "vcan1"))
+
+    a = ('echo "$HOME $NAVD_IN_UML"; python3 -c "import sys; print(sys.prefix)"; '
+         'ip -o link show vcan1 | grep -q UP && exit 7')
+    b = 'echo out-b; echo err-b >&2; touch "$PWD/made-in-uml"; exit 0'
+    threads = [threading.Thread(target=run, args=(n, s)) for n, s in (("a", a), ("b", b))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert results["a"].status == 7
+    home, flag = results["a"].stdout.splitlines()[0].split()
+    assert (home, flag) == ("/tmp/home", "1")
+    import sys
+    assert results["a"].stdout.splitlines()[1] == sys.prefix
+    assert results["b"].status == 0
+    assert results["b"].stdout == "out-b\n" and results["b"].stderr == "err-b\n"
+    assert (tmp_path / "b" / "made-in-uml").is_file()
+    with pytest.raises(AssertionError, match="exited 7"):
+        results["a"].check()
+
+
+def test_timeout_kills_uml_and_shows_console(tmp_path, uml):
+    from harness import UmlTimeout
+    import time
+
+    t0 = time.monotonic()
+    with pytest.raises(UmlTimeout, match="console tail") as info:
+        uml("echo started; sleep 600", outdir=tmp_path, timeout=10, mem="256M")
+    assert time.monotonic() - t0 < 20
+    assert "Run " in str(info.value)  # the kernel's "Run /path/uml-init.sh as init process"
+    assert "started" in str(info.value)  # the script's stdout tail
+    assert not (tmp_path / "uml-status").exists()
