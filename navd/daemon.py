@@ -1,0 +1,613 @@
+"""The navd daemon: ``navd.pipeline.Pipeline`` plus the sockets (CAN, GNSS, systemd).
+
+One main thread does everything that touches the estimator (openpilot's and uvicorn's
+shape: no python-can Notifier, whose thread can die silently or spin on a failed socket)::
+
+    loop, at least every LOOP_S (25 Hz) even when the bus is silent:
+        msg = bus.recv(LOOP_S)       kernel filters: only the car's input ids (and error frames)
+        pipeline.on_frame(msg)       -> frames to send (navd's own ids only)
+        drain the GNSS queue         fix time mapped onto navd's clock (navd.gnss.clock)
+        pipeline.tick(now)           status even without inputs
+        timers                       human status line, sd_notify STATUS/WATCHDOG, learned params
+
+Time: navd's clock is the CAN receive timestamp (system UTC). ``clock`` (default
+``time.time``) is the same clock for what has no frame: ticks and GNSS arrivals.
+
+Bus failures (measured in tests/test_harness_uml.py on a real vcan0): link down -> recv raises
+``CanOperationError`` (errno ENETDOWN) once, then only times out, send raises every time;
+interface deleted -> ENODEV once, and the socket never works again, even when the interface
+comes back; opening a missing interface raises a plain ``OSError`` (ENODEV). So on any error
+the bus is closed and re-opened with exponential back-off (``can.reconnect_min_s`` ..
+``reconnect_max_s``); for socketcan the interface's IFF_UP flag is read at each open and once
+a second (the one-shot ENETDOWN is easy to miss). Error frames are counted; bus-off
+(CAN_ERR_BUSOFF) closes and re-opens the bus like a failure. The estimator is kept across an
+outage: predictions resume with the inputs, and the decoder's timeouts flag the gap.
+
+Signals (flags checked by the loop): SIGTERM/SIGINT -> ordered shutdown: stop receiving, stop
+the GNSS sources, send a final NAVD_STATUS, save the learned parameters, close the log. With
+``NAVD_TEST_HOOKS=1`` in the environment SIGUSR2 makes the loop hang (no more watchdog pings:
+the systemd watchdog test); otherwise SIGUSR2 is ignored.
+
+systemd (``navd.notify``): READY=1 once the bus is open and the pipeline built; STATUS= every
+status period; WATCHDOG=1 from this loop only, so a hung loop stops feeding the watchdog.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import math
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Callable, TextIO
+
+import can
+
+from .config import Config
+from .errors import BusError, LogError
+from .gnss.clock import GnssClock
+from .notify import Notifier
+from .pipeline import GNSS_DEAD_RECKONING, GNSS_LOST, GNSS_NONE, GNSS_OK, Pipeline
+
+log = logging.getLogger("navd.daemon")
+
+LOOP_S = 0.04  # s: the longest the loop blocks (timers, GNSS queue and signals at >= 25 Hz)
+SAVE_EVERY_S = 60.0  # s between two saves of the learned parameters
+LINK_CHECK_S = 1.0  # s between two reads of the interface's IFF_UP flag (socketcan)
+
+# linux/can/error.h: error class bits in the id of an error frame, controller state in data[1]
+CAN_ERR_BUSOFF = 0x00000040
+CAN_ERR_RESTARTED = 0x00000100
+CAN_ERR_CRTL = 0x00000004
+CAN_ERR_CRTL_PASSIVE = 0x10 | 0x20  # RX_PASSIVE | TX_PASSIVE
+CAN_ERR_CRTL_WARNING = 0x04 | 0x08
+CAN_ERR_CRTL_ACTIVE = 0x40
+IFF_UP = 0x1
+
+GNSS_NAMES = {GNSS_NONE: "none", GNSS_LOST: "lost", GNSS_OK: "ok", GNSS_DEAD_RECKONING: "dead reckoning"}
+
+#: errnos of send() that mean "try later", not "the bus is gone" (a full transmit queue)
+_TRANSIENT_SEND = {errno.ENOBUFS, errno.EAGAIN}
+
+
+def _errno_of(exc: BaseException) -> int | None:
+    code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
+    if code is None and exc.__cause__ is not None:
+        code = getattr(exc.__cause__, "errno", None)
+    return code if isinstance(code, int) else None
+
+
+def _describe(exc: BaseException) -> str:
+    code = _errno_of(exc)
+    name = errno.errorcode.get(code, "") if code else ""
+    return f"{name}: {exc}" if name else f"{type(exc).__name__}: {exc}"
+
+
+def apply_overrides(config: Config, *, interface: str | None = None, channel: str | None = None,
+                    log_dir: str | os.PathLike | None = None, state_dir: str | os.PathLike | None = None) -> Config:
+    """The config with the command line's overrides (the flags win over the file)."""
+    can_cfg = config.can
+    if interface is not None:
+        can_cfg = replace(can_cfg, interface=interface)
+    if channel is not None:
+        can_cfg = replace(can_cfg, channel=channel)
+    kw: dict[str, Any] = {"can": can_cfg}
+    if log_dir is not None:
+        kw["log"] = replace(config.log, dir=Path(log_dir).expanduser().resolve())
+    if state_dir is not None:
+        kw["state_dir"] = Path(state_dir).expanduser().resolve()
+    return replace(config, **kw)
+
+
+class Daemon:
+    """``navd run``: see the module docstring.
+
+    config: the loaded configuration (overrides applied); logging: False for ``--no-log``;
+    status_every: s between human status lines (None: 1 s on a TTY, else 10 s); quiet: no
+    lines on ``out``; max_seconds: ordered shutdown after this long (s, None = never);
+    exit_on_bus_error: raise BusError (exit 69) when the bus cannot be opened at start;
+    clock: navd's clock for ticks and GNSS arrivals (default ``time.time``; the demo runs a
+    faster one); bus_kwargs: extra ``can.Bus`` arguments; bus_factory: ``() -> can.BusABC``
+    instead of ``can.Bus(...)`` (tests); notifier: a ``navd.notify.Notifier`` (default: from
+    the environment); test_hooks: enable SIGUSR2 (default: ``NAVD_TEST_HOOKS=1``).
+    """
+
+    def __init__(self, config: Config, *, logging_enabled: bool = True, status_every: float | None = None,
+                 quiet: bool = False, max_seconds: float | None = None, exit_on_bus_error: bool = False,
+                 out: TextIO | None = None, clock: Callable[[], float] = time.time,
+                 bus_kwargs: dict | None = None, bus_factory: Callable[[], can.BusABC] | None = None,
+                 notifier: Notifier | None = None, test_hooks: bool | None = None):
+        self.config = config
+        self.logging_enabled = logging_enabled
+        self.out = out if out is not None else sys.stdout
+        if status_every is None:
+            status_every = 1.0 if getattr(self.out, "isatty", lambda: False)() else 10.0
+        self.status_every = float(status_every)
+        self.quiet = quiet
+        self.max_seconds = max_seconds
+        self.exit_on_bus_error = exit_on_bus_error
+        self.clock = clock
+        self.bus_kwargs = dict(bus_kwargs or {})
+        self.bus_factory = bus_factory
+        self.notifier = notifier if notifier is not None else Notifier()
+        self.test_hooks = (os.environ.get("NAVD_TEST_HOOKS") == "1") if test_hooks is None else test_hooks
+
+        self.bus: can.BusABC | None = None
+        self.pipeline: Pipeline | None = None
+        self.navlog: Any = None
+        self.sources: list = []
+        self.gnss_queue: queue.Queue = queue.Queue(maxsize=1000)
+        self.gnss_clock = GnssClock(config.gnss.latency_s)
+        self.own_ids = set(config.output.frame_ids.values())
+
+        #: bus state for the status: "ok", "down (reason)", "bus-off", "error-passive", ...
+        self.bus_state = "connecting"
+        self.counters: Counter[str] = Counter()
+        self.iterations = 0
+        self.open_attempts: list[float] = []  # monotonic times of the bus open attempts
+        self.ready_sent = False
+        self.stop_reason: str | None = None
+        self._signals = 0
+        self._hang = False
+        self._attempt = 0
+        self._next_open = 0.0
+        self._origin_saved = False
+        self._alert_lines: list[str] = []
+        self.final_status: dict | None = None
+
+    # ------------------------------------------------------------------ signals
+    def request_stop(self, reason: str = "requested") -> None:
+        """Ask the loop to shut down (thread-safe; also what the signal handlers do)."""
+        if self.stop_reason is None:
+            self.stop_reason = reason
+
+    def install_signal_handlers(self) -> None:
+        """SIGTERM/SIGINT -> ordered shutdown; SIGUSR2 -> hang (test hook) or ignored."""
+
+        def on_stop(signum, frame):
+            self._signals += 1
+            self.request_stop(signal.Signals(signum).name)
+
+        signal.signal(signal.SIGTERM, on_stop)
+        signal.signal(signal.SIGINT, on_stop)
+        if self.test_hooks:
+            signal.signal(signal.SIGUSR2, lambda s, f: setattr(self, "_hang", True))
+        else:
+            signal.signal(signal.SIGUSR2, signal.SIG_IGN)
+
+    # ------------------------------------------------------------------ set-up
+    def _open_log(self) -> None:
+        cfg = self.config
+        d = Path(cfg.log.dir)
+        try:
+            from .mcaplog import NavLog, find_unfinished, repair
+
+            for p in find_unfinished(d):
+                try:
+                    rep = repair(p)
+                    log.warning("%s: unfinished log %s (%d messages kept)", p, rep.action, rep.messages)
+                except LogError as exc:
+                    log.error("%s: cannot repair: %s", p, exc)
+            files = {}
+            for role, data in cfg.source_files.items():
+                name = {"config": "config.yaml", "car": "car.yaml", "car_dbc": "car.dbc",
+                        "output_dbc": "navd.dbc"}.get(role, role)
+                files[name] = data
+            self.navlog = NavLog(
+                d, config_files=files, compression=cfg.log.compression,
+                metadata={"car": cfg.car.name, "config_hash": cfg.hash,
+                          "config_file": str(cfg.file) if cfg.file else ""},
+                max_file_bytes=int(cfg.log.max_file_mb * 1e6), max_file_s=cfg.log.max_file_s,
+                retention_bytes=int(cfg.log.retention_mb * 1e6),
+                config_name="config.yaml" if "config.yaml" in files else None)
+            log.info("logging to %s", d)
+        except LogError as exc:
+            # no log is no reason to stop navigating
+            log.error("no MCAP log: %s", exc)
+            self.navlog = None
+            self.counters["log_open_failed"] += 1
+
+    def _build(self) -> None:
+        from .gnss.origin import resolve_origin
+        from .gnss.sources import make_sources
+        from .persist import load_learned
+
+        cfg = self.config
+        if self.logging_enabled:
+            self._open_log()
+        learned = load_learned(cfg.state_dir, cfg)
+        frame = resolve_origin(cfg.gnss.origin, cfg.state_dir)
+        self._origin_saved = frame is not None
+        self.pipeline = Pipeline(cfg, log=self.navlog, frame=frame, learned=learned)
+        self.learned_loaded = learned
+        self.sources = make_sources(cfg.gnss, self.gnss_queue, clock=self.clock)
+        for s in self.sources:
+            s.start()
+        if not self.sources and not any(s.type == "can" for s in cfg.gnss.sources):
+            log.warning("no GNSS source configured: dead reckoning only")
+
+    # ------------------------------------------------------------------ the bus
+    def _make_bus(self) -> can.BusABC:
+        if self.bus_factory is not None:
+            return self.bus_factory()
+        c = self.config.can
+        kw: dict[str, Any] = {"interface": c.interface, "channel": c.channel,
+                              "can_filters": self.pipeline.decoder.can_filters,
+                              "receive_own_messages": c.receive_own_messages}
+        if c.bitrate is not None:
+            kw["bitrate"] = c.bitrate
+        kw.update(self.bus_kwargs)
+        return can.Bus(**kw)
+
+    def _link_down_reason(self) -> str | None:
+        """For socketcan: 'interface down' when IFF_UP is clear, 'no such interface' when it
+        is gone; None otherwise (or for other interfaces)."""
+        c = self.config.can
+        if c.interface != "socketcan" or self.bus_factory is not None:
+            return None
+        try:
+            flags = int(Path(f"/sys/class/net/{c.channel}/flags").read_text(), 16)
+        except FileNotFoundError:
+            return "ENODEV: no such interface"
+        except (OSError, ValueError):
+            return None
+        return None if flags & IFF_UP else "ENETDOWN: interface down"
+
+    def _try_open(self, now_m: float) -> bool:
+        self.open_attempts.append(now_m)
+        self.counters["bus_open_attempts"] += 1
+        try:
+            down = self._link_down_reason()
+            if down is not None:
+                raise BusError(down)
+            bus = self._make_bus()
+        except (can.CanError, OSError, BusError, ValueError) as exc:
+            delay = min(self.config.can.reconnect_max_s, self.config.can.reconnect_min_s * 2.0 ** min(self._attempt, 30))
+            self._attempt += 1
+            self._next_open = now_m + delay
+            self._set_bus_state(f"down ({_describe(exc)})")
+            if self._attempt == 1 or self._attempt % 10 == 0:
+                log.warning("%s %s: cannot open (%s); retrying in %.1f s (attempt %d)",
+                            self.config.can.interface, self.config.can.channel, _describe(exc), delay, self._attempt)
+            return False
+        self.bus = bus
+        self._attempt = 0
+        self.counters["bus_opens"] += 1
+        self._next_link_check = now_m + LINK_CHECK_S
+        self._set_bus_state("ok")
+        log.info("bus %s %s open, receive filters %s", self.config.can.interface, self.config.can.channel,
+                 ", ".join(f"0x{f['can_id']:X}" for f in self.pipeline.decoder.can_filters))
+        return True
+
+    def _bus_failed(self, reason: str) -> None:
+        """Close the bus and schedule a re-open (the estimator is kept)."""
+        self.counters["bus_failures"] += 1
+        log.error("bus %s: %s; closing, re-opening with back-off", self.config.can.channel, reason)
+        self._close_bus()
+        self._set_bus_state(f"down ({reason})")
+        now_m = time.monotonic()
+        self._next_open = now_m + self.config.can.reconnect_min_s
+        self._attempt = 1
+        if self.navlog is not None:
+            self.navlog.event(self.clock(), "error", f"bus down: {reason}", name="navd.bus")
+
+    def _close_bus(self) -> None:
+        if self.bus is not None:
+            try:
+                self.bus.shutdown()
+            except Exception as exc:  # a failing bus may fail to close too
+                log.debug("bus shutdown: %s", exc)
+            self.bus = None
+
+    def _set_bus_state(self, st: str) -> None:
+        if st != self.bus_state:
+            log.info("bus %s: %s -> %s", self.config.can.channel, self.bus_state, st)
+        self.bus_state = st
+        if self.pipeline is not None:
+            self.pipeline.bus_state = st
+
+    def _error_frame(self, msg: can.Message) -> None:
+        self.counters["error_frames"] += 1
+        cls = msg.arbitration_id
+        data = bytes(msg.data)
+        if cls & CAN_ERR_BUSOFF:
+            self.counters["bus_off"] += 1
+            self._bus_failed("bus-off")
+            return
+        if cls & CAN_ERR_RESTARTED:
+            self._set_bus_state("ok")
+            return
+        if cls & CAN_ERR_CRTL and len(data) > 1:
+            if data[1] & CAN_ERR_CRTL_PASSIVE:
+                self._set_bus_state("error-passive")
+            elif data[1] & CAN_ERR_CRTL_WARNING:
+                self._set_bus_state("error-warning")
+            elif data[1] & CAN_ERR_CRTL_ACTIVE:
+                self._set_bus_state("ok")
+
+    def _send(self, frames: list[can.Message]) -> None:
+        for f in frames:
+            if f.arbitration_id not in self.own_ids:
+                # never transmit on an id that is not navd's own (a bug upstream must not reach the car)
+                self.counters["tx_refused"] += 1
+                continue
+            if self.bus is None:
+                self.counters["tx_dropped"] += 1
+                continue
+            try:
+                self.bus.send(f, timeout=0.01)
+                self.counters["tx"] += 1
+            except (can.CanError, OSError) as exc:
+                if _errno_of(exc) in _TRANSIENT_SEND or isinstance(exc, can.CanOperationError) and "timed out" in str(exc).lower():
+                    self.counters["tx_dropped"] += 1
+                    continue
+                self.counters["tx_dropped"] += 1
+                self._bus_failed(_describe(exc))
+                return
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> int:
+        """Run until a signal, ``request_stop`` or ``max_seconds``; returns the exit status (0).
+        Raises BusError when the bus cannot be opened at start and ``exit_on_bus_error``."""
+        self._build()
+        t0m = time.monotonic()
+        try:
+            if not self._try_open(t0m) and self.exit_on_bus_error:
+                raise BusError(f"{self.config.can.interface} {self.config.can.channel}: cannot open the bus: "
+                               f"{self.bus_state}")
+            self._loop(t0m)
+        finally:
+            self._shutdown()
+        return 0
+
+    def _loop(self, t0m: float) -> None:
+        pipe = self.pipeline
+        cfg = self.config
+        next_status_m = t0m + self.status_every
+        next_notify_m = t0m
+        wd = self.notifier.watchdog_interval()
+        next_wd_m = t0m
+        next_save_m = t0m + SAVE_EVERY_S
+        next_tick_m = t0m
+        self._next_link_check = t0m + LINK_CHECK_S
+        deadline_m = t0m + self.max_seconds if self.max_seconds is not None else math.inf
+        status_period = 1.0 / cfg.output.status_hz
+        while self.stop_reason is None:
+            self.iterations += 1
+            if self._hang:
+                log.warning("SIGUSR2 with NAVD_TEST_HOOKS=1: the main loop hangs now")
+                while True:  # the test hook: no more iterations, no more watchdog pings
+                    time.sleep(1.0)
+            now_m = time.monotonic()
+            if now_m >= deadline_m:
+                self.request_stop("max-seconds")
+                break
+            # 1. CAN
+            if self.bus is None:
+                if now_m >= self._next_open and self._try_open(now_m):
+                    self._on_bus_open()
+                else:
+                    time.sleep(max(0.0, min(LOOP_S, self._next_open - now_m)))
+            else:
+                try:
+                    msg = self.bus.recv(LOOP_S)
+                except (can.CanError, OSError, ValueError) as exc:
+                    self._bus_failed(_describe(exc))
+                    msg = None
+                if msg is not None:
+                    if msg.is_error_frame:
+                        self._error_frame(msg)
+                    else:
+                        out = pipe.on_frame(msg)
+                        if out.frames:
+                            self._send(out.frames)
+                        if out.alert_changes:
+                            self._alerts_changed(out)
+                        if self.bus_state != "ok" and self.bus_state.startswith("down"):
+                            self._set_bus_state("ok")
+                if self.bus is not None and now_m >= self._next_link_check:
+                    self._next_link_check = now_m + LINK_CHECK_S
+                    down = self._link_down_reason()
+                    if down is not None:
+                        self._bus_failed(down)
+            # 2. GNSS
+            self._drain_gnss()
+            # 3. timers
+            now_m = time.monotonic()
+            if now_m >= next_tick_m:
+                next_tick_m = now_m + LOOP_S
+                out = pipe.tick(self.clock())
+                if out.frames:
+                    self._send(out.frames)
+            if now_m >= next_status_m:
+                next_status_m = now_m + self.status_every
+                self._print(self.status_line())
+            if self._alert_lines:
+                for line in self._alert_lines:
+                    self._print(line)
+                self._alert_lines.clear()
+            if now_m >= next_notify_m:
+                next_notify_m = now_m + status_period
+                self.notifier.status(self.notify_text())
+                self._maybe_save_origin()
+            if wd is not None and now_m >= next_wd_m:
+                # only here, in the loop: a hung loop must stop feeding the watchdog
+                next_wd_m = now_m + wd
+                self.notifier.watchdog()
+                self.counters["watchdog_pings"] += 1
+            if now_m >= next_save_m:
+                next_save_m = now_m + SAVE_EVERY_S
+                self._save_learned()
+
+    def _on_bus_open(self) -> None:
+        if not self.ready_sent:
+            self.ready_sent = True
+            self.notifier.ready()
+            self.notifier.status(self.notify_text())
+        if self.navlog is not None:
+            self.navlog.event(self.clock(), "info", f"bus {self.config.can.channel} open", name="navd.bus")
+
+    def _drain_gnss(self) -> None:
+        pipe = self.pipeline
+        for _ in range(100):
+            try:
+                fix = self.gnss_queue.get_nowait()
+            except queue.Empty:
+                break
+            arrival = fix.extra.get("t_arrival", self.clock()) if fix.extra else self.clock()
+            fix = self.gnss_clock.map_fix(fix, arrival)
+            out = pipe.on_fix(fix, None, t_now=max(arrival, pipe.t_last or arrival))
+            if out.frames:
+                self._send(out.frames)
+            if out.alert_changes:
+                self._alerts_changed(out)
+        if self.sources:
+            pipe.gnss_source_state = ",".join(f"{s.name}:{s.state}" for s in self.sources)
+        elif any(s.type == "can" for s in self.config.gnss.sources):
+            pipe.gnss_source_state = "can"
+        else:
+            pipe.gnss_source_state = "none"
+
+    def _alerts_changed(self, out) -> None:
+        t = out.state["t"] if out.state else self.clock()
+        for name, active, level in out.alert_changes:
+            self.counters["alert_changes"] += 1
+            self._alert_lines.append(f"{_hms(t)} ALERT {name} {'ON' if active else 'off'} (level {level})"
+                                     + _alert_detail(name, out.state if active else None))
+
+    def _maybe_save_origin(self) -> None:
+        if self._origin_saved or self.pipeline.estimator.frame is None:
+            return
+        from .gnss.origin import save_origin
+
+        try:
+            save_origin(self.config.state_dir, self.pipeline.estimator.frame)
+            log.info("GNSS origin saved in %s", self.config.state_dir)
+        except OSError as exc:
+            log.warning("%s: cannot save the GNSS origin: %s", self.config.state_dir, exc)
+        self._origin_saved = True
+
+    def _save_learned(self) -> None:
+        from .persist import save_learned
+
+        est = self.pipeline.estimator
+        if est.t is None:
+            return  # nothing learned: keep what is on disk
+        try:
+            save_learned(self.config.state_dir, self.config, est.learned())
+            self.counters["learned_saves"] += 1
+        except OSError as exc:
+            self.counters["learned_save_failures"] += 1
+            log.warning("%s: cannot save the learned parameters: %s", self.config.state_dir, exc)
+
+    # ------------------------------------------------------------------ shutdown
+    def _shutdown(self) -> None:
+        """Ordered: stop receiving, stop GNSS, final status on the bus, save, close the log."""
+        log.info("shutting down (%s)", self.stop_reason or "error")
+        self.notifier.stopping()
+        for s in self.sources:
+            try:
+                s.stop()
+            except Exception as exc:
+                log.warning("stopping %s: %s", s, exc)
+        pipe = self.pipeline
+        if pipe is not None:
+            now = max(self.clock(), pipe.t_last or 0.0)
+            status = pipe.status(now)
+            status["stopping"] = True
+            self.final_status = status
+            if self.navlog is not None:
+                self.navlog.status(now, status)
+                self.navlog.event(now, "info", f"navd stopping ({self.stop_reason})", name="navd")
+            if self.config.output.enabled:
+                frames = pipe.encoder.encode_status(status, now)
+                if self.navlog is not None:
+                    for f in frames:
+                        self.navlog.can_tx(f)
+                self._send(frames)
+            self._save_learned()
+            self._maybe_save_origin()
+        self._close_bus()
+        if self.navlog is not None:
+            try:
+                self.navlog.close()
+                log.info("log closed: %s", ", ".join(str(p) for p in self.navlog.files))
+            except Exception as exc:  # closing must not hide the shutdown
+                log.error("closing the log: %s", exc)
+        self._print(self.status_line() + " | stopped")
+        self.notifier.close()
+
+    # ------------------------------------------------------------------ status text
+    def _gnss_text(self) -> str:
+        pipe = self.pipeline
+        g = GNSS_NAMES.get(pipe.gnss_state(self.clock()), "?")
+        if g == "ok":
+            return f"GNSS ok ({pipe.gnss_source_state})"
+        if not self.sources and pipe.gnss_source_state == "none":
+            return "GNSS none: dead reckoning"
+        return f"GNSS {g} ({pipe.gnss_source_state}): dead reckoning"
+
+    def _bus_text(self) -> str:
+        return f"bus {self.config.can.channel} {self.bus_state}"
+
+    def status_line(self) -> str:
+        """One human line: time, bus, GNSS, speed, heading, position std, active alerts."""
+        pipe = self.pipeline
+        now = self.clock()
+        parts = [_hms(now), self._bus_text(), self._gnss_text()]
+        s = pipe.last_state if pipe is not None else None
+        if s is not None:
+            parts.append(f"{s['speed']:5.1f} m/s hdg {math.degrees(s['heading']):6.1f} deg "
+                         f"std {max(s['std_x'], s['std_y']):.1f} m")
+        else:
+            parts.append("no estimate yet")
+        active = [n for n, (on, _) in pipe.estimator.alerts.state().items() if on] if pipe else []
+        parts.append("alerts: " + (", ".join(active) if active else "none"))
+        if self.navlog is not None:
+            fl = self.navlog.flags()
+            if fl["log_disk_full"] or fl["log_dropped"]:
+                parts.append(f"log: disk full, {fl['log_dropped']} dropped" if fl["log_disk_full"]
+                             else f"log: {fl['log_dropped']} dropped")
+        elif self.logging_enabled:
+            parts.append("log: off (cannot open)")
+        return " | ".join(parts)
+
+    def notify_text(self) -> str:
+        """The sd_notify STATUS= text: bus, GNSS, speed, alerts."""
+        pipe = self.pipeline
+        s = pipe.last_state
+        active = [n for n, (on, _) in pipe.estimator.alerts.state().items() if on]
+        speed = f"{s['speed']:.1f} m/s" if s is not None else "no estimate"
+        return " | ".join([self._bus_text(), self._gnss_text(), speed,
+                           "alerts: " + (", ".join(active) if active else "none")])
+
+    def _print(self, line: str) -> None:
+        if self.quiet:
+            return
+        try:
+            print(line, file=self.out, flush=True)
+        except (OSError, ValueError):
+            pass  # a closed terminal must not stop navd
+
+
+def _hms(t: float) -> str:
+    if not math.isfinite(t):
+        return "--:--:--.-"
+    return time.strftime("%H:%M:%S", time.gmtime(t)) + f".{int((t % 1) * 10)}"
+
+
+def _alert_detail(name: str, s: dict | None) -> str:
+    if s is None:
+        return ""
+    return f": {s['speed']:.1f} m/s, R/nominal {s['R_rel']:.2f}, wheel locked {s['wheel_locked']}" \
+        if name == "SKID" else f": {s['speed']:.1f} m/s"
+
+
+__all__ = ["Daemon", "apply_overrides", "LOOP_S"]
