@@ -1,0 +1,555 @@
+"""Replay: navd's ``Pipeline`` driven by recorded inputs instead of sockets.
+
+Three inputs, one loop (``run_events``):
+
+* files (``replay_files``): a CAN log in any format python-can's ``can.LogReader`` reads
+  (candump ``-L``, ASC, BLF, ...; receive stamps in UTC epoch seconds) and an NMEA 0183 file;
+* a navd MCAP log (``replay_mcap``): its raw ``/can/rx`` frames and ``/gnss/input`` fixes, with
+  the configuration and DBCs attached to it (``config_from_attachments``) or one given;
+* a directory of either (``replay_dir``), in parallel processes.
+
+Times. A CAN frame arrives at its receive stamp. An NMEA file has no arrival times: each fix
+is stamped with its time of validity ``t = UTC of the sentence - gnss.latency_s`` (the latency
+is applied once, by the NMEA parser, as ``make_sources`` does for a live source), and its
+arrival on navd's clock is taken as ``t + gnss.latency_s``, i.e. the sentence's UTC: the
+moment the receiver says it produced the fix. It is kept in ``fix.extra["t_arrival"]`` so that
+a replay of the output MCAP sees the same arrival time. A fix read back from an MCAP log
+arrives at its logged ``extra.t_arrival`` (the daemon's clock when it came in), else at ``t``.
+Events are merged in arrival order; on a tie the CAN frame goes first. Fixes that came over
+CAN (``source`` "can:...") are not re-fed from ``/gnss/input``: they come again from their
+frames.
+
+Determinism. Nothing here reads the wall clock or writes a path into the log: attachments are
+named ``<role>/<file name>`` (``log_attachments``), the metadata holds the car's name and what
+``NavLog`` derives from the inputs, so the same inputs give a byte-identical MCAP file, and so
+does a replay of that file.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import yaml
+
+from .config import Config, load_config
+from .errors import ConfigError, LogError, NavdError
+from .gnss.nmea import NmeaParser
+from .inputs import GnssFix
+from .pipeline import Pipeline
+
+#: roles of ``Config.sources`` and the attachment directory each is stored under
+ROLES = ("config", "car", "car_dbc", "output_dbc")
+
+#: GnssFix float fields (NaN is written as null in the log and read back as NaN)
+_FIX_FLOATS = ("t", "lat", "lon", "alt", "std_east", "std_north", "speed", "course", "heading",
+               "std_speed", "std_course", "std_heading")
+
+#: metadata keys that NavLog writes itself (not passed through from a replayed log)
+_NAVLOG_KEYS = frozenset({"version", "config_name", "config_sha256", "attachments_sha256",
+                          "start_utc", "file_index"})
+
+Progress = Callable[[int, int], None]
+
+
+# ---------------------------------------------------------------------------------------------
+# Configuration <-> attachments
+# ---------------------------------------------------------------------------------------------
+
+
+def log_attachments(config: Config) -> dict[str, bytes]:
+    """The files of ``config`` as MCAP attachments: ``{"<role>/<file name>": bytes}``, role one
+    of ``ROLES`` (config first, so NavLog takes it as the config). No directory of this machine
+    is in a name."""
+    names = {"config": config.file.name if config.file is not None else "navd.yaml",
+             "car_dbc": config.car.dbc.name, "output_dbc": config.output.dbc_path.name}
+    if "car" in config.sources:
+        names["car"] = _car_file_name(config)
+    out: dict[str, bytes] = {}
+    for role in ROLES:
+        if role in config.sources:
+            out[f"{role}/{names[role]}"] = bytes(config.sources[role])
+    return out
+
+
+def _car_file_name(config: Config) -> str:
+    raw = yaml.safe_load(config.sources.get("config", b"")) or {}
+    car = raw.get("car") if isinstance(raw, dict) else None
+    return Path(car).name if isinstance(car, str) else "car.yaml"
+
+
+def _role_of(name: str) -> tuple[str | None, str]:
+    head, _, base = name.rpartition("/")
+    return (head if head in ROLES else None), (base or name)
+
+
+def config_from_attachments(atts: Mapping[str, bytes], workdir: str | os.PathLike,
+                            config_name: str | None = None) -> Config:
+    """Rebuild the Config a log was written with from its attachments.
+
+    The YAML is rewritten into ``workdir`` with the car profile inline and its DBC paths
+    pointing to the attached DBCs written beside it, then loaded with ``load_config`` (so the
+    same validation applies). Attachments are matched by role (``<role>/<name>``, as
+    ``log_attachments`` writes them) and, for logs written otherwise, by the file names the
+    config refers to (``car: FILE``, ``car.dbc``, ``output.dbc``). Raises ConfigError naming
+    the attachment that is missing.
+    """
+    work = Path(workdir)
+    by_role: dict[str, tuple[str, bytes]] = {}
+    by_base: dict[str, tuple[str, bytes]] = {}
+    for name, data in atts.items():
+        role, base = _role_of(name)
+        if role is not None:
+            by_role.setdefault(role, (name, data))
+        by_base.setdefault(base, (name, data))
+    yamls = [n for n in atts if n.lower().endswith((".yaml", ".yml"))]
+
+    if "config" in by_role:
+        cname, cdata = by_role["config"]
+    elif config_name is not None and config_name in atts:
+        cname, cdata = config_name, atts[config_name]
+    else:
+        # the config is the YAML that is not a bare car file (a car file has only ``car:``)
+        cands = [n for n in yamls if not _is_car_file(atts[n])] or yamls
+        if not cands:
+            raise ConfigError("the log has no configuration attached (give one with --config)",
+                              key="attachments")
+        cname, cdata = cands[0], atts[cands[0]]
+    raw = _yaml(cdata, cname)
+    car = raw.get("car")
+    if isinstance(car, str):
+        hit = by_role.get("car") or by_base.get(Path(car).name)
+        if hit is None:
+            raise ConfigError(f"the config names car file {car!r}, which is not attached", key=cname)
+        car_raw = _yaml(hit[1], hit[0])
+        car = car_raw.get("car")
+    if not isinstance(car, dict):
+        raise ConfigError("car: must be a mapping or a car file", key=cname)
+    car = dict(car)
+    dbc_ref = car.get("dbc")
+    if not isinstance(dbc_ref, str):
+        raise ConfigError("car.dbc: missing", key=cname)
+    hit = by_role.get("car_dbc") or by_base.get(Path(dbc_ref).name)
+    if hit is None:
+        raise ConfigError(f"car.dbc {Path(dbc_ref).name!r} is not attached", key=cname)
+    work.mkdir(parents=True, exist_ok=True)
+    car_dbc = work / ("car-" + Path(dbc_ref).name)
+    car_dbc.write_bytes(hit[1])
+    car["dbc"] = str(car_dbc)
+    raw["car"] = car
+    out = dict(raw.get("output") or {})
+    if out.get("dbc"):
+        hit = by_role.get("output_dbc") or by_base.get(Path(out["dbc"]).name)
+        if hit is None:
+            raise ConfigError(f"output.dbc {Path(out['dbc']).name!r} is not attached", key=cname)
+        out_dbc = work / ("output-" + Path(out["dbc"]).name)
+        out_dbc.write_bytes(hit[1])
+        out["dbc"] = str(out_dbc)
+        raw["output"] = out
+    path = work / "config.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return load_config(path)
+
+
+def _yaml(data: bytes, name: str) -> dict:
+    try:
+        raw = yaml.safe_load(data)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"invalid YAML: {exc}".replace("\n", " "), key=name) from None
+    if not isinstance(raw, dict):
+        raise ConfigError("the top level must be a mapping", key=name)
+    return raw
+
+
+def _is_car_file(data: bytes) -> bool:
+    try:
+        raw = yaml.safe_load(data)
+    except yaml.YAMLError:
+        return False
+    return isinstance(raw, dict) and set(raw) == {"car"} and isinstance(raw["car"], dict)
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs
+# ---------------------------------------------------------------------------------------------
+
+
+def read_can_log(path: str | os.PathLike) -> list[can.Message]:
+    """Every frame of a python-can log file (any format ``can.LogReader`` knows), in file
+    order. Raises LogError naming the file.
+
+    A candump ``-L`` file (``.log``) of classic data frames is read by ``_read_candump``, which
+    gives the same messages as python-can's reader in a fifth of the time (1.0 s -> 0.2 s on
+    the 135,468-frame RAV4 log: at 100x real time the whole budget is 0.6 s); any other line
+    (CAN FD, remote, error frames, direction markers) sends the file to python-can's reader."""
+    try:
+        if str(path).lower().endswith(".log"):
+            fast = _read_candump(path)
+            if fast is not None:
+                return fast
+        return list(can.LogReader(str(path)))
+    except (OSError, ValueError, NotImplementedError) as exc:
+        raise LogError(f"{path}: cannot read the CAN log: {exc}") from exc
+
+
+_HEXDIGITS = frozenset("0123456789abcdefABCDEF")
+
+
+def _read_candump(path: str | os.PathLike) -> list[can.Message] | None:
+    """candump -L lines ``(t) chan ID#HEX`` -> messages as python-can builds them (is_rx, channel
+    a str unless all digits, extended for ids of more than 3 digits); None at any other line."""
+    Message = can.Message
+    out: list[can.Message] = []
+    append = out.append
+    with open(path, encoding="ascii", errors="replace") as fh:
+        for line in fh:
+            parts = line.split()
+            if not parts:
+                continue
+            if len(parts) != 3:
+                return None
+            ts, chan, frame = parts
+            cid, sep, data = frame.partition("#")
+            if not sep or len(data) % 2 or (data and data[0] in "#Rr") or not ts.startswith("("):
+                return None
+            can_id = int(cid, 16)
+            if can_id & 0x20000000:  # CAN_ERR_FLAG: python-can's own handling
+                return None
+            try:
+                payload = bytearray.fromhex(data)
+            except ValueError:
+                return None
+            append(Message(timestamp=float(ts[1:-1]), arbitration_id=can_id, is_extended_id=len(cid) > 3,
+                           dlc=len(payload), data=payload, channel=int(chan) if chan.isdigit() else chan,
+                           check=False))
+    return out
+
+
+def read_nmea(path: str | os.PathLike, config: Config) -> list[tuple[float, GnssFix, str]]:
+    """The fixes of an NMEA file as ``(arrival time, fix, raw sentences)``; ``fix.t`` is the
+    time of validity (sentence UTC - ``gnss.latency_s``), arrival = ``fix.t + latency`` (see
+    the module docstring), also stored in ``fix.extra["t_arrival"]``."""
+    lat = float(config.gnss.latency_s)
+    parser = NmeaParser(uere_m=config.gnss.uere_m, default_std_m=config.gnss.default_std_m,
+                        stamp_latency_s=lat, source="nmea")
+    try:
+        with open(path, "rb") as fh:
+            fixes = parser.feed_lines(fh, math.nan)
+    except OSError as exc:
+        raise LogError(f"{path}: cannot read the NMEA file: {exc}") from exc
+    out = []
+    for fix in fixes:
+        t_arr = fix.t + lat
+        fix.extra["t_arrival"] = t_arr
+        out.append((t_arr, fix, fix.extra.get("raw")))
+    return out
+
+
+def _num(v: Any) -> float:
+    return math.nan if v is None else float(v)
+
+
+def fix_from_log(d: Mapping[str, Any]) -> GnssFix:
+    """A GnssFix back from its ``/gnss/input`` message (null -> NaN)."""
+    kw = {k: _num(d.get(k)) for k in _FIX_FLOATS}
+    return GnssFix(**kw, mode=int(d.get("mode") or 0), source=str(d.get("source") or "gnss"),
+                   extra=dict(d.get("extra") or {}))
+
+
+def frame_from_log(f: Mapping[str, Any]) -> can.Message:
+    """A can.Message back from one ``/can/rx`` frame dict (``iter_can_frames``)."""
+    return can.Message(timestamp=float(f["t"]), arbitration_id=int(f["id"]),
+                       is_extended_id=bool(f["extended"]), dlc=int(f["dlc"]),
+                       data=bytes.fromhex(f["data"]), channel=f.get("channel"),
+                       is_error_frame=bool(f.get("error")), is_remote_frame=bool(f.get("remote")),
+                       check=False)
+
+
+def read_mcap_inputs(path: str | os.PathLike) -> tuple[list[can.Message], list[tuple[float, GnssFix, str | None]]]:
+    """The raw inputs of a navd log: /can/rx frames sorted by receive time (stable), and the
+    /gnss/input fixes not from CAN as (arrival, fix, raw)."""
+    from .mcaplog.reader import expand_can, read_log
+
+    frames: list[can.Message] = []
+    fixes: list[tuple[float, GnssFix, str | None]] = []
+    for topic, _, msg in read_log(path, topics=("/can/rx", "/gnss/input")):
+        if topic == "/can/rx":
+            frames.extend(frame_from_log(f) for f in expand_can(msg))
+        else:
+            fix = fix_from_log(msg)
+            if fix.source.startswith("can:"):
+                continue
+            t_arr = fix.extra.get("t_arrival")
+            t_arr = float(t_arr) if isinstance(t_arr, (int, float)) and math.isfinite(t_arr) else fix.t
+            fixes.append((t_arr, fix, msg.get("raw")))
+    frames.sort(key=lambda m: m.timestamp)
+    fixes.sort(key=lambda e: e[0])
+    return frames, fixes
+
+
+def merge(frames: list[can.Message], fixes: list[tuple[float, GnssFix, Any]]) -> Iterator[tuple[bool, Any]]:
+    """Events in arrival order: ``(True, msg)`` for a frame, ``(False, (t, fix, raw))`` for a
+    fix; a frame goes before a fix arriving at the same time."""
+    i = 0
+    n = len(frames)
+    for ev in fixes:
+        t = ev[0]
+        while i < n and frames[i].timestamp <= t:
+            yield True, frames[i]
+            i += 1
+        yield False, ev
+    while i < n:
+        yield True, frames[i]
+        i += 1
+
+
+# ---------------------------------------------------------------------------------------------
+# The loop
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ReplayResult:
+    """What one replay did. Times in UTC epoch s, distance in m (integrated ``speed`` of the
+    state outputs), wall_s the processing time."""
+
+    source: str
+    out: str | None = None
+    frames: int = 0
+    fixes: int = 0
+    states: int = 0
+    alerts_raised: int = 0
+    t_first: float = math.nan
+    t_last: float = math.nan
+    distance_m: float = 0.0
+    wall_s: float = 0.0
+    error: str | None = None
+    alert_changes: list = field(default_factory=list)  # (t, name, active)
+
+    @property
+    def duration_s(self) -> float:
+        return self.t_last - self.t_first if math.isfinite(self.t_first) else 0.0
+
+    @property
+    def speed_x(self) -> float:
+        """Recorded time per processing time."""
+        return self.duration_s / self.wall_s if self.wall_s > 0 else math.nan
+
+
+def run_events(config: Config, frames: list[can.Message], fixes: list[tuple[float, GnssFix, Any]],
+               out: str | os.PathLike | None = None, *, attachments: Mapping[str, bytes] | None = None,
+               metadata: Mapping[str, Any] | None = None, progress: Progress | None = None,
+               on_state: Callable[[dict], None] | None = None, source: str = "") -> ReplayResult:
+    """Feed frames and fixes through a ``Pipeline`` in arrival order, logging to ``out`` (an
+    ``.mcap`` path, or None for no log). ``on_state`` sees every state output;
+    ``progress(done, total)`` is called every few thousand events."""
+    from .mcaplog import NavLog
+
+    res = ReplayResult(source=source, out=str(out) if out is not None else None)
+    log = None
+    if out is not None:
+        md = {"car": config.car.name, **(metadata or {})}
+        atts = dict(attachments) if attachments is not None else log_attachments(config)
+        cname = next((n for n in atts if _role_of(n)[0] == "config"), None)
+        log = NavLog(out, config_files=atts, metadata=md, compression=config.log.compression,
+                     config_name=cname)
+    w0 = time.perf_counter()
+    pipe = Pipeline(config, log=log, gnss_expected=bool(fixes) or None)
+    total = len(frames) + len(fixes)
+    step = 4096
+    done = 0
+    last_t = None
+    last_v = 0.0
+    dist = 0.0
+    states = raised = 0
+    changes = res.alert_changes
+    on_frame, on_fix = pipe.on_frame, pipe.on_fix
+    try:
+        for is_frame, ev in merge(frames, fixes):
+            if is_frame:
+                o = on_frame(ev)
+            else:
+                o = on_fix(ev[1], ev[2], ev[0])
+            st = o.state
+            if st is not None:
+                states += 1
+                t, v = st["t"], st["speed"]
+                if last_t is not None and math.isfinite(v):
+                    dist += 0.5 * (v + last_v) * (t - last_t)
+                last_t, last_v = t, (v if math.isfinite(v) else 0.0)
+                for name, active, _ in o.alert_changes:
+                    changes.append((t, name, active))
+                    raised += bool(active)
+                if on_state is not None:
+                    on_state(st)
+            done += 1
+            if progress is not None and done % step == 0:
+                progress(done, total)
+    finally:
+        if log is not None:
+            log.close()
+    if progress is not None:
+        progress(total, total)
+    res.wall_s = time.perf_counter() - w0
+    res.frames = len(frames)
+    res.fixes = len(fixes)
+    res.states = states
+    res.alerts_raised = raised
+    res.distance_m = dist
+    ts = [x for x in ((frames[0].timestamp if frames else None), (fixes[0][0] if fixes else None)) if x is not None]
+    te = [x for x in ((frames[-1].timestamp if frames else None), (fixes[-1][0] if fixes else None)) if x is not None]
+    if ts:
+        res.t_first, res.t_last = min(ts), max(te)
+    return res
+
+
+def replay_files(config: Config | str | os.PathLike, can_log: str | os.PathLike,
+                 nmea: str | os.PathLike | None = None, out: str | os.PathLike | None = None,
+                 **kw: Any) -> ReplayResult:
+    """Replay a CAN log file and an NMEA file (optional) with ``config`` (a Config or a
+    path); see ``run_events`` for the keywords."""
+    cfg = config if isinstance(config, Config) else load_config(config)
+    frames = read_can_log(can_log)
+    fixes = read_nmea(nmea, cfg) if nmea is not None else []
+    return run_events(cfg, frames, fixes, out, source=str(can_log), **kw)
+
+
+def replay_mcap(log_path: str | os.PathLike, out: str | os.PathLike | None = None,
+                config: Config | str | os.PathLike | None = None, **kw: Any) -> ReplayResult:
+    """Re-run the estimator over the raw inputs of a navd MCAP log, with the configuration
+    attached to it (or ``config``). The output keeps the log's attachments and metadata when
+    its own configuration is used, so a replay of a replay is byte-identical."""
+    from .mcaplog.reader import attachments as read_atts
+    from .mcaplog.reader import metadata as read_md
+
+    atts = read_atts(log_path)
+    md = read_md(log_path).get("navd", {})
+    extra = {k: v for k, v in md.items() if k not in _NAVLOG_KEYS}
+    frames, fixes = read_mcap_inputs(log_path)
+    if config is not None:
+        cfg = config if isinstance(config, Config) else load_config(config)
+        extra.pop("car", None)
+        kw.setdefault("metadata", extra)
+        return run_events(cfg, frames, fixes, out, source=str(log_path), **kw)
+    # the DBCs are opened again by the decoder and encoder: keep the directory for the run
+    with tempfile.TemporaryDirectory(prefix="navd-replay-") as tmp:
+        cfg = config_from_attachments(atts, tmp, md.get("config_name"))
+        kw.setdefault("attachments", atts)
+        kw.setdefault("metadata", extra)
+        return run_events(cfg, frames, fixes, out, source=str(log_path), **kw)
+
+
+# ---------------------------------------------------------------------------------------------
+# To a bus
+# ---------------------------------------------------------------------------------------------
+
+
+def play_to_bus(frames: Iterable[can.Message], bus: can.BusABC, *, realtime: bool = False,
+                sleep: Callable[[float], None] = time.sleep, clock: Callable[[], float] = time.monotonic) -> int:
+    """Send ``frames`` on ``bus`` in order; with ``realtime``, paced by their receive-time
+    deltas (against ``clock``, so a slow send does not accumulate drift). Returns the count."""
+    n = 0
+    t0_log = t0_wall = None
+    for msg in frames:
+        if realtime:
+            if t0_log is None:
+                t0_log, t0_wall = msg.timestamp, clock()
+            else:
+                delay = (msg.timestamp - t0_log) - (clock() - t0_wall)
+                if delay > 0:
+                    sleep(delay)
+        bus.send(can.Message(arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                             dlc=msg.dlc, data=msg.data, is_remote_frame=msg.is_remote_frame,
+                             is_error_frame=msg.is_error_frame, check=False))
+        n += 1
+    return n
+
+
+def frames_of(path: str | os.PathLike) -> list[can.Message]:
+    """The received frames of a navd MCAP log, or of any python-can log file, in time order."""
+    if str(path).endswith(".mcap"):
+        return read_mcap_inputs(path)[0]
+    return read_can_log(path)
+
+
+# ---------------------------------------------------------------------------------------------
+# A directory
+# ---------------------------------------------------------------------------------------------
+
+
+def _one(args: tuple[str, str, str | None]) -> ReplayResult:
+    path, out, config = args
+    try:
+        return replay_mcap(path, out, config)
+    except (NavdError, OSError, ValueError, KeyError) as exc:
+        return ReplayResult(source=path, out=out, error=f"{type(exc).__name__}: {exc}")
+
+
+def replay_dir(directory: str | os.PathLike, outdir: str | os.PathLike, *, jobs: int = 1,
+               config: str | os.PathLike | None = None) -> list[ReplayResult]:
+    """Replay every ``*.mcap`` of ``directory`` into ``outdir`` (same names), ``jobs``
+    processes at a time; a failing file gives a result with ``error`` set and does not stop
+    the others. Results in file-name order."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    src = Path(directory)
+    files = sorted(p for p in src.glob("*.mcap") if p.is_file())
+    if not files:
+        raise LogError(f"{src}: no .mcap files")
+    dst = Path(outdir)
+    dst.mkdir(parents=True, exist_ok=True)
+    if dst.resolve() == src.resolve():
+        raise LogError(f"{dst}: the output directory must not be the input directory")
+    work = [(str(p), str(dst / p.name), str(config) if config is not None else None) for p in files]
+    if jobs <= 1:
+        return [_one(w) for w in work]
+    with ProcessPoolExecutor(max_workers=jobs) as ex:
+        return list(ex.map(_one, work))
+
+
+def summary_table(results: list[ReplayResult]) -> str:
+    """A plain-text table: file, duration, frames, distance, alerts raised, error."""
+    rows = [("file", "duration_s", "frames", "distance_m", "alerts", "error")]
+    for r in results:
+        rows.append((Path(r.source).name, f"{r.duration_s:.1f}", str(r.frames), f"{r.distance_m:.0f}",
+                     str(r.alerts_raised), r.error or "-"))
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]) - 1)]
+    lines = []
+    for row in rows:
+        lines.append("  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths)))
+                     + "  " + row[-1])
+    return "\n".join(lines)
+
+
+def tty_progress(stream: Any = None) -> Progress | None:
+    """A one-line \\r progress bar on ``stream`` (stderr) if it is a terminal, else None."""
+    stream = stream if stream is not None else sys.stderr
+    if not (hasattr(stream, "isatty") and stream.isatty()):
+        return None
+    w0 = time.perf_counter()
+
+    def show(done: int, total: int) -> None:
+        frac = done / total if total else 1.0
+        bar = "#" * int(30 * frac)
+        el = time.perf_counter() - w0
+        stream.write(f"\r[{bar:<30s}] {100 * frac:5.1f} % {done}/{total} events {el:.1f} s")
+        if done >= total:
+            stream.write("\n")
+        stream.flush()
+
+    return show
+
+
+__all__ = [
+    "ReplayResult", "run_events", "replay_files", "replay_mcap", "replay_dir", "summary_table",
+    "read_can_log", "read_nmea", "read_mcap_inputs", "merge", "fix_from_log", "frame_from_log",
+    "log_attachments", "config_from_attachments", "play_to_bus", "frames_of", "tty_progress",
+]
