@@ -1,0 +1,187 @@
+"""Host side of the end-to-end tests: prepare a drive (log slice, NMEA, config, spec), run
+``drive.py`` inside UML, and read back what navd put on vcan0.
+
+Clocks: the simulator's logs are stamped on their own clock (UTC 2026-06-01 12:00 + t);
+canplayer re-stamps frames to "now" keeping their spacing. ``Capture.offset`` is the median of
+(candump receive time - log time) over the played input frames, so ``t_rx - offset`` is a
+navd frame's time on the log's (and truth's) clock.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shlex
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+import yaml
+
+E2E = Path(__file__).resolve().parent
+REPO = E2E.parent.parent
+REFERENCE_CAR = REPO / "config" / "examples" / "reference-car.yaml"
+TOYOTA_CAR = REPO / "config" / "examples" / "toyota-rav4.yaml"
+
+
+def navd_argv(config: Path, extra: tuple[str, ...] = ()) -> list[str]:
+    """``navd run`` as the test runs it inside UML: the running Python's ``-m navd`` (the repo's
+    .venv under ./dev test; navd is installed editable there). ``$NAVD_E2E_RUN`` (a shell-split
+    command line) replaces ``python -m navd run`` to test another build of the daemon."""
+    head = shlex.split(os.environ.get("NAVD_E2E_RUN", "")) or [sys.executable, "-m", "navd", "run"]
+    return [*head, "--config", str(config), "--channel", "vcan0", "--quiet", *extra]
+
+
+def write_config(path: Path, car: Path, **overrides) -> Path:
+    """A test config: ``car:`` the profile's path, then the given sections."""
+    doc = {"car": str(car), **overrides}
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+def read_candump(path: Path) -> list[can.Message]:
+    """Every frame of a candump ``-L`` file (python-can's reader for that format)."""
+    return list(can.CanutilsLogReader(str(path)))
+
+
+def slice_log(frames: list[can.Message], t0: float, t1: float, channel: str = "vcan0") -> str:
+    """candump -L text of the frames with t0 <= timestamp < t1 (log clock)."""
+    lines = []
+    for m in frames:
+        if t0 <= m.timestamp < t1:
+            lines.append(f"({m.timestamp:.6f}) {channel} {m.arbitration_id:03X}#{bytes(m.data).hex().upper()}")
+    return "\n".join(lines) + "\n"
+
+
+def run_drive(uml, outdir: Path, spec: dict, timeout: float = 300):
+    """Write ``spec.json`` and run drive.py inside one UML boot; returns (UmlResult, result
+    dict). The boot and the script must succeed. With ``spec["gateway"]`` the run has vcan1 and
+    can-gw too."""
+    extra = {"vcan": ("vcan0", "vcan1"), "extra_modules": ("net/can/can-gw.ko",)} \
+        if spec.get("gateway") else {}
+    return _run(uml, outdir, spec, timeout, extra)
+
+
+def _run(uml, outdir: Path, spec: dict, timeout: float, extra: dict):
+    outdir = Path(outdir).resolve()
+    outdir.mkdir(parents=True, exist_ok=True)
+    spec = dict(spec, outdir=str(outdir))
+    (outdir / "spec.json").write_text(json.dumps(spec))
+    script = f"exec {shlex.quote(sys.executable)} {shlex.quote(str(E2E / 'drive.py'))} " \
+             f"{shlex.quote(str(outdir / 'spec.json'))}\n"
+    r = uml(script, outdir=outdir, timeout=timeout, **extra)
+    r.check()
+    return r, json.loads((outdir / "result.json").read_text())
+
+
+@dataclass
+class Capture:
+    """navd's frames from a candump capture, decoded (CRC checked) and put on the log clock."""
+
+    frames: list[can.Message]
+    input_ids: set[int]
+    navd_ids: dict[str, int]
+    offset: float  # s: candump time - log time of the played inputs
+    decoded: dict[str, list] = field(default_factory=dict)  # message name -> [(t_log, values)]
+    crc_errors: int = 0
+    counter_errors: int = 0
+    foreign: dict[int, int] = field(default_factory=dict)  # ids neither played nor navd's
+
+    def series(self, name: str, key: str) -> tuple[np.ndarray, np.ndarray]:
+        rows = self.decoded.get(name, [])
+        return (np.array([t for t, _ in rows]), np.array([v[key] for _, v in rows]))
+
+
+def capture(candump: Path, played: list[can.Message], output_cfg) -> Capture:
+    """Decode a candump capture. ``played``: the frames canplayer played (log clock), in order;
+    ``output_cfg``: navd's ``OutputConfig`` (ids, DBC)."""
+    from navd.canio.encoder import NavdDecoder
+    from navd.errors import ChecksumError
+
+    frames = read_candump(candump)
+    navd_ids = dict(output_cfg.frame_ids)
+    by_id = set(navd_ids.values())
+    input_ids = {m.arbitration_id for m in played}
+    # the played frames come back in order: match the first ones by (id, data) to get the offset
+    rx_in = [m for m in frames if m.arbitration_id in input_ids and m.arbitration_id not in by_id]
+    diffs = []
+    j = 0
+    for m in rx_in[:2000]:
+        while j < len(played) and (played[j].arbitration_id != m.arbitration_id
+                                   or bytes(played[j].data) != bytes(m.data)):
+            j += 1
+        if j >= len(played):
+            break
+        diffs.append(m.timestamp - played[j].timestamp)
+        j += 1
+    if not diffs:
+        raise AssertionError(f"{candump}: none of the played frames was captured")
+    # canplayer sends late, never early: the smallest gaps are the truest (the median is robust
+    # to the odd scheduling stall of UML)
+    offset = float(np.percentile(diffs, 10))
+    cap = Capture(frames, input_ids, navd_ids, offset)
+    dec = NavdDecoder(output_cfg)
+    for m in frames:
+        fid = m.arbitration_id
+        if fid in by_id:
+            try:
+                f = dec.decode(m)
+            except ChecksumError:
+                cap.crc_errors += 1
+                continue
+            if f is not None:
+                cap.decoded.setdefault(f.name, []).append((m.timestamp - offset, f.values))
+        elif fid not in input_ids:
+            cap.foreign[fid] = cap.foreign.get(fid, 0) + 1
+    cap.counter_errors = dec.counter_errors
+    return cap
+
+
+def alert_edges(cap: Capture, name: str) -> list[tuple[float, bool]]:
+    """(log time, active) at every change of alert ``name`` in NAVD_ALERTS, first frame included."""
+    edges = []
+    last = None
+    for t, v in cap.decoded.get("NAVD_ALERTS", []):
+        a = bool(v[name])
+        if a != last:
+            edges.append((t, a))
+            last = a
+    return edges
+
+
+def position_errors(cap: Capture, truth: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(log time, |estimate - truth| in m) for every NAVD_POS_LOCAL frame in the truth's span."""
+    t, x = cap.series("NAVD_POS_LOCAL", "X")
+    _, y = cap.series("NAVD_POS_LOCAL", "Y")
+    sel = (t >= truth["t"][0]) & (t <= truth["t"][-1])
+    t, x, y = t[sel], x[sel], y[sel]
+    tx = np.interp(t, truth["t"], truth["x"])
+    ty = np.interp(t, truth["t"], truth["y"])
+    return t, np.hypot(x - tx, y - ty)
+
+
+def sim_files(scenario: str, outdir: Path, seed: int = 0):
+    """simulate + write into ``outdir``; returns the SimResult."""
+    from navd.sim import simulate, write
+
+    r = simulate(scenario, seed=seed)
+    write(r, outdir)
+    return r
+
+
+def nmea_schedule(sim, t0: float, t1: float) -> list[list]:
+    """[[t_emit, sentence]] of the simulated receiver between t0 and t1 (log clock)."""
+    return [[float(t), s] for t, s in sim.nmea if t0 <= t < t1]
+
+
+def origin_of(sim) -> dict:
+    lat, lon = sim.origin[0], sim.origin[1]
+    alt = sim.origin[2] if len(sim.origin) > 2 else 0.0
+    return {"lat": float(lat), "lon": float(lon), "alt": float(alt)}
+
+
+def fmt(x: float) -> str:
+    return "nan" if x is None or not math.isfinite(x) else f"{x:.3f}"

@@ -1,0 +1,173 @@
+"""One end-to-end drive inside User-Mode Linux: ``navd run`` on vcan0 while canplayer plays a
+log, candump records the bus, NMEA is paced into a FIFO (or gpsfake feeds a private gpsd), and
+scheduled faults happen (link down/up, gpsd killed and restarted).
+
+Run inside UML by ``tests/e2e/common.py`` as ``python drive.py SPEC.json``. The spec (JSON)::
+
+    outdir        folder for every result (the hostfs folder of the run)
+    navd          argv of navd, e.g. [python, -m, navd, run, --config, FILE, ...]
+    can_log       candump -L file to play; map      canplayer mapping, e.g. "vcan0=vcan0"
+    nmea_fifo     FIFO path navd reads (config gnss.sources: [{type: nmea, path: ...}]) or null
+    nmea_lines    [[t_emit_log_s, line], ...] written to the FIFO at their log time
+    gpsfake       null or {"log": FILE, "port": N, "cycle": s, "start_s": s}
+    t_log0        log time (s) that maps to the start of canplayer (its first frame)
+    events        [[at_s, action], ...]: link_down, link_up, gpsd_kill, gpsd_start; at_s after
+                  the start of canplayer (wall clock)
+    tail_s        s to keep navd running after canplayer ends, then SIGTERM
+
+Writes ``candump.log`` (every frame on vcan0, ``-L``), ``navd-stdout.txt``/``navd-stderr.txt``,
+and ``result.json`` (navd's exit status, its CPU seconds, the wall times of the start and of
+every event, in UTC epoch s: the clock candump stamps with).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+
+def rcvlist_count(iface: str = "vcan0") -> int:
+    """Receive filters registered on ``iface`` (one per CAN_RAW socket with the default
+    filter): lets the driver wait until candump and navd listen before playing."""
+    try:
+        text = Path("/proc/net/can/rcvlist_all").read_text()
+    except OSError:
+        return 0
+    return sum(1 for line in text.splitlines() if line.strip().startswith(iface))
+
+
+def wait_for(cond, timeout: float, what: str) -> float:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if cond():
+            return time.monotonic() - t0
+        time.sleep(0.02)
+    raise SystemExit(f"drive.py: timed out after {timeout} s waiting for {what}")
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """utime + stime of ``pid`` in s (``/proc/PID/stat`` fields 14, 15)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def main() -> int:
+    spec = json.loads(Path(sys.argv[1]).read_text())
+    out = Path(spec["outdir"])
+    res: dict = {"events": []}
+    base = rcvlist_count()
+    dump_f = open(out / "candump.log", "w")
+    # 8 MiB receive buffer: candump must not lose frames while UML deschedules it
+    dump = subprocess.Popen(["candump", "-L", "-r", str(8 << 20), "vcan0"], stdout=dump_f)
+    wait_for(lambda: rcvlist_count() > base, 10, "candump's socket on vcan0")
+
+    gpsfake = None
+
+    def start_gpsfake():
+        g = spec["gpsfake"]
+        return subprocess.Popen(
+            ["gpsfake", "-q", "-n", "-1", "-P", str(g["port"]), "-c", repr(float(g["cycle"])),
+             g["log"]], stdout=open(out / "gpsfake.log", "a"), stderr=subprocess.STDOUT,
+            start_new_session=True)
+
+    if spec.get("nmea_fifo"):
+        os.mkfifo(spec["nmea_fifo"])
+    n_before = rcvlist_count()
+    t_navd = time.time()
+    navd = subprocess.Popen(spec["navd"], stdout=open(out / "navd-stdout.txt", "w"),
+                            stderr=open(out / "navd-stderr.txt", "w"))
+    # navd is ready when its CAN socket is registered (numba's cache makes start-up a few s)
+    res["navd_ready_s"] = wait_for(lambda: rcvlist_count() > n_before or navd.poll() is not None,
+                                   90, "navd's socket on vcan0")
+    if navd.poll() is not None:
+        res["navd_rc"] = navd.returncode
+        res["error"] = "navd exited before listening"
+        (out / "result.json").write_text(json.dumps(res, indent=1))
+        dump.send_signal(signal.SIGINT)
+        return 1
+    res["t_navd_start"] = t_navd
+
+    fifo_thread = None
+    t_start = time.time() + 0.2
+    t_log0 = float(spec["t_log0"])
+
+    def feed_fifo():
+        # opening blocks until navd's source opened its end
+        with open(spec["nmea_fifo"], "w") as f:
+            for t_emit, line in spec["nmea_lines"]:
+                delay = t_start + (t_emit - t_log0) - time.time()
+                if delay > 0:
+                    time.sleep(delay)
+                f.write(line + "\r\n")
+                f.flush()
+
+    if spec.get("nmea_fifo"):
+        fifo_thread = threading.Thread(target=feed_fifo, daemon=True)
+        fifo_thread.start()
+    if spec.get("gpsfake") and spec["gpsfake"].get("start_s", 0) <= 0:
+        gpsfake = start_gpsfake()
+    if spec.get("gateway"):
+        # canplayer plays onto vcan1 and can-gw forwards to vcan0 (echo on, so local sockets see
+        # it): taking vcan0 down then drops frames as a cut bus would, and canplayer, which
+        # stops at its first failed write, keeps going
+        subprocess.run(["cangw", "-A", "-s", "vcan1", "-d", "vcan0", "-e"], check=True)
+    time.sleep(max(0.0, t_start - time.time()))
+    res["t_start"] = time.time()
+    player = subprocess.Popen(["canplayer", "-I", spec["can_log"], spec["map"]],
+                              stdout=open(out / "canplayer.log", "w"), stderr=subprocess.STDOUT)
+    cpu0 = cpu_seconds(navd.pid)
+    pending = sorted(spec.get("events", []))
+    if spec.get("gpsfake") and spec["gpsfake"].get("start_s", 0) > 0:
+        pending = sorted(pending + [[spec["gpsfake"]["start_s"], "gpsd_start"]])
+    while player.poll() is None or pending:
+        if pending and time.time() - res["t_start"] >= pending[0][0]:
+            _, action = pending.pop(0)
+            t = time.time()
+            if action == "link_down":
+                subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
+            elif action == "link_up":
+                subprocess.run(["ip", "link", "set", "vcan0", "up"], check=True)
+            elif action == "gpsd_kill" and gpsfake is not None:
+                os.killpg(gpsfake.pid, signal.SIGKILL)  # gpsfake and its gpsd: a crash
+                gpsfake.wait()
+                gpsfake = None
+            elif action == "gpsd_start":
+                gpsfake = start_gpsfake()
+            res["events"].append([t, action])
+            continue
+        if player.poll() is not None and pending and pending[0][0] > time.time() - res["t_start"] + 30:
+            break
+        time.sleep(0.005)
+    res["t_player_end"] = time.time()
+    res["canplayer_rc"] = player.returncode
+    time.sleep(float(spec.get("tail_s", 1.0)))
+    res["navd_cpu_s"] = (cpu_seconds(navd.pid) or 0.0) - (cpu0 or 0.0)
+    res["t_sigterm"] = time.time()
+    navd.send_signal(signal.SIGTERM)
+    try:
+        res["navd_rc"] = navd.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        navd.kill()
+        res["navd_rc"] = "killed after 30 s"
+    res["t_navd_exit"] = time.time()
+    if gpsfake is not None:
+        os.killpg(gpsfake.pid, signal.SIGKILL)
+    time.sleep(0.3)  # candump reads what is still queued
+    dump.send_signal(signal.SIGINT)
+    dump.wait(timeout=10)
+    dump_f.close()
+    (out / "result.json").write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,171 @@
+"""``navd run`` on a real vcan0 (User-Mode Linux) while canplayer plays a simulated drive.
+
+paper (one boot, the whole 42 s drive): canplayer plays onto vcan1, can-gw forwards to vcan0;
+vcan0 is taken down for 1.5 s at 6 s (straight, accelerating) and raised again. NMEA is paced
+into a FIFO navd reads as its GNSS source, at the receiver's own emission times. Asserted from
+candump's capture of vcan0, decoded with dbc/navd.dbc: CRC of every navd frame, counters
+continuous except across the outage, no frame on an id that is neither played nor navd's, the
+position error against truth (mean < 2x what the same filter reaches off-line on the same drive,
+``navd.evaluate.gnss_experiment``), state frames again within 1 s of link-up, SKID raised within
+0.3 s of the front lock-up and not before, a final status frame after SIGTERM and exit 0.
+
+slalom (cut to 10..45 s: the slalom and the double lane change): no SKID/SLIP/TRACTION alert,
+position error bounded the same way.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from e2e import common as C
+
+pytestmark = [pytest.mark.uml, pytest.mark.slow]
+
+LINK_DOWN_AT, LINK_DOWN_FOR = 6.0, 1.5  # s after canplayer's start
+NO_SLIDE_ALERTS = ("SKID", "SLIP_FRONT", "SLIP_REAR", "TRACTION_RISK_FRONT", "TRACTION_RISK_REAR")
+
+
+def _drive(uml, tmp: Path, scenario: str, t_from: float, t_to: float, events=(), gateway=False):
+    from navd.config import load_config
+
+    sim = C.sim_files(scenario, tmp / "sim")
+    # inside UML only the run folder (hostfs) is visible of the host's /tmp: everything navd and
+    # canplayer read goes there
+    tmp = tmp / "run"
+    tmp.mkdir()
+    t0 = sim.truth["t"][0]
+    lo, hi = t0 + t_from, t0 + t_to
+    played = [m for m in sim.can_frames if lo <= m.timestamp < hi]
+    (tmp / "play.log").write_text(C.slice_log(played, lo, hi))
+    cfg_path = C.write_config(
+        tmp / "navd.yaml", C.REFERENCE_CAR,
+        can={"channel": "vcan0"},
+        gnss={"sources": [{"type": "nmea", "path": "/tmp/nmea.fifo"}], "origin": C.origin_of(sim)},
+        log={"dir": "/tmp/navd-log"}, state_dir="/tmp/navd-state")
+    spec = {
+        "navd": C.navd_argv(cfg_path, ("--no-log", "--state-dir", "/tmp/navd-state")),
+        "can_log": str(tmp / "play.log"),
+        "map": "vcan1=vcan0" if gateway else "vcan0=vcan0",
+        "gateway": gateway,
+        "nmea_fifo": "/tmp/nmea.fifo",
+        "nmea_lines": C.nmea_schedule(sim, lo, hi),
+        "t_log0": played[0].timestamp,
+        "events": [list(e) for e in events],
+        "tail_s": 1.0,
+    }
+    uml_res, res = C.run_drive(uml, tmp, spec, timeout=240)
+    cfg = load_config(cfg_path)
+    cap = C.capture(tmp / "candump.log", played, cfg.output)
+    return sim, cap, res, uml_res
+
+
+def _counter_breaks(cap: C.Capture, max_gap: float = 0.5) -> int:
+    """Counter breaks between successive frames of one navd message closer than ``max_gap`` s
+    (frames navd could not send while the link was down leave gaps longer than that)."""
+    breaks = 0
+    for name, rows in cap.decoded.items():
+        for (ta, va), (tb, vb) in zip(rows, rows[1:]):
+            if tb - ta < max_gap and int(vb["COUNTER"]) != (int(va["COUNTER"]) + 1) % 16:
+                breaks += 1
+    return breaks
+
+
+@pytest.fixture(scope="module")
+def paper(uml, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("e2e-paper")
+    events = [(LINK_DOWN_AT, "link_down"), (LINK_DOWN_AT + LINK_DOWN_FOR, "link_up")]
+    return _drive(uml, tmp, "paper", 0.0, 42.0, events=events, gateway=True)
+
+
+@pytest.fixture(scope="module")
+def offline():
+    from navd.evaluate import gnss_experiment
+
+    return {s: gnss_experiment(s) for s in ("paper", "slalom")}
+
+
+def test_paper_frames_crc_counters_ids(paper):
+    sim, cap, res, _ = paper
+    assert res["navd_rc"] == 0, res
+    assert cap.crc_errors == 0
+    assert cap.foreign == {}, {hex(k): v for k, v in cap.foreign.items()}
+    assert _counter_breaks(cap) == 0
+    n_state = len(cap.decoded.get("NAVD_POS_LOCAL", []))
+    # 50 Hz over 42 s less the 1.5 s outage; allow start-up (first fix) and UML's stalls
+    assert n_state > 0.85 * 50 * (42.0 - LINK_DOWN_FOR - 1.0), n_state
+    # NAVD_POS_LAT and _LON carry the same counter, frame for frame
+    lat = [int(v["COUNTER"]) for _, v in cap.decoded["NAVD_POS_LAT"]]
+    lon = [int(v["COUNTER"]) for _, v in cap.decoded["NAVD_POS_LON"]]
+    assert lat == lon
+
+
+def test_paper_link_down_and_up(paper):
+    sim, cap, res, _ = paper
+    ev = {a: t for t, a in res["events"]}
+    t_down = ev["link_down"] - cap.offset
+    t_up = ev["link_up"] - cap.offset
+    t, _ = cap.series("NAVD_POS_LOCAL", "X")
+    during = t[(t > t_down + 0.05) & (t < t_up - 0.05)]
+    assert len(during) == 0  # nothing crosses a downed link
+    after = t[t > t_up]
+    assert len(after) and after[0] - t_up < 1.0, (after[:3], t_up)
+    # and it goes on at the state rate: 5 s after recovery, >= 90 % of 50 Hz
+    n5 = int(np.sum((t > t_up + 1.0) & (t < t_up + 6.0)))
+    assert n5 >= 0.9 * 250, n5
+
+
+def test_paper_position_vs_truth(paper, offline):
+    sim, cap, res, _ = paper
+    ev = {a: t for t, a in res["events"]}
+    t, err = C.position_errors(cap, sim.truth)
+    t_first = t[0]
+    ok = (t > t_first + 2.0) & ~((t > ev["link_down"] - cap.offset)
+                                  & (t < ev["link_up"] - cap.offset + 3.0))
+    mean = float(np.mean(err[ok]))
+    ref = offline["paper"].mean_err_m
+    print(f"paper e2e: position error mean {mean:.2f} m (off-line {ref:.2f} m), "
+          f"p95 {np.percentile(err[ok], 95):.2f} m, {ok.sum()} frames")
+    assert mean < 2.0 * ref, (mean, ref)
+
+
+def test_paper_skid_timing(paper):
+    sim, cap, res, _ = paper
+    events = sim.events
+    lock = min(e["t_start"] for e in events if e["kind"] == "front_lock")
+    edges = C.alert_edges(cap, "SKID")
+    on = [t for t, a in edges if a]
+    assert on, edges
+    print(f"paper e2e: SKID raised {on[0] - lock:+.3f} s after the lock-up onset")
+    assert lock <= on[0] <= lock + 0.3, (on[0] - lock, edges)
+
+
+def test_paper_shutdown(paper):
+    sim, cap, res, _ = paper
+    assert res["navd_rc"] == 0
+    status = [m for m in cap.frames if m.arbitration_id == cap.navd_ids["NAVD_STATUS"]]
+    assert any(res["t_sigterm"] <= m.timestamp <= res["t_navd_exit"] + 0.3 for m in status), \
+        ([m.timestamp for m in status[-3:]], res["t_sigterm"], res["t_navd_exit"])
+    print(f"paper e2e: navd CPU {res['navd_cpu_s']:.1f} s over the drive; exit "
+          f"{res['t_navd_exit'] - res['t_sigterm']:.2f} s after SIGTERM")
+
+
+@pytest.fixture(scope="module")
+def slalom(uml, tmp_path_factory):
+    return _drive(uml, tmp_path_factory.mktemp("e2e-slalom"), "slalom", 10.0, 45.0)
+
+
+def test_slalom_no_slide_alerts(slalom, offline):
+    sim, cap, res, _ = slalom
+    assert res["navd_rc"] == 0
+    assert cap.crc_errors == 0 and _counter_breaks(cap) == 0
+    assert cap.foreign == {}
+    for name in NO_SLIDE_ALERTS:
+        assert not any(a for _, a in C.alert_edges(cap, name)), (name, C.alert_edges(cap, name))
+    t, err = C.position_errors(cap, sim.truth)
+    ok = t > t[0] + 3.0
+    mean = float(np.mean(err[ok]))
+    print(f"slalom e2e: position error mean {mean:.2f} m (off-line {offline['slalom'].mean_err_m:.2f} m)")
+    assert mean < 2.0 * offline["slalom"].mean_err_m
