@@ -60,8 +60,8 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
 def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
     outcome = yield
     report = outcome.get_result()
-    if not in_ci() or not report.skipped:
-        return
+    if not in_ci() or not report.skipped or hasattr(report, "wasxfail"):
+        return  # an expected failure (xfail) is reported as skipped too: leave it
     if any(item.get_closest_marker(m) for m in REAL_PART_MARKERS):
         # a skip from inside the test, a skipif mark or a fixture: CI must not accept it
         reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else report.longrepr

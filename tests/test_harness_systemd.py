@@ -50,13 +50,14 @@ time.sleep(3600)
 TEST_SCRIPT = r'''
 set -u
 S=notify-demo.service
-# wait (up to 60 s) for the restart after the watchdog fired
-i=0
-while [ $i -lt 600 ]; do
+# wait (up to 60 s, wall clock: each systemctl call is slow in UML) for the restart after
+# the watchdog fired
+end=$(( $(date +%s) + 60 ))
+while [ "$(date +%s)" -lt $end ]; do
     n=$(systemctl show -p NRestarts --value $S)
     st=$(systemctl show -p ActiveState --value $S)
     [ "${n:-0}" -ge 1 ] && [ "$st" = active ] && break
-    sleep 0.1; i=$((i+1))
+    sleep 0.2
 done
 systemctl status --no-pager -l $S > status.txt 2>&1
 systemctl show -p NRestarts -p ActiveState -p SubState -p StatusText -p Result -p WatchdogUSec \
