@@ -43,7 +43,7 @@ import signal
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable, TextIO
@@ -61,6 +61,7 @@ log = logging.getLogger("navd.daemon")
 LOOP_S = 0.04  # s: the longest the loop blocks (timers, GNSS queue and signals at >= 25 Hz)
 SAVE_EVERY_S = 60.0  # s between two saves of the learned parameters
 LINK_CHECK_S = 1.0  # s between two reads of the interface's IFF_UP flag (socketcan)
+MAX_PENDING_FIXES = 100  # fixes held back while the loop catches up with the bus
 
 # linux/can/error.h: error class bits in the id of an error frame, controller state in data[1]
 CAN_ERR_BUSOFF = 0x00000040
@@ -145,6 +146,7 @@ class Daemon:
         self.sources: list = []
         self.gnss_queue: queue.Queue = queue.Queue(maxsize=1000)
         self.gnss_clock = GnssClock(config.gnss.latency_s)
+        self._pending_fixes: deque = deque()
         self.own_ids = set(config.output.frame_ids.values())
 
         #: bus state for the status: "ok", "down (reason)", "bus-off", "error-passive", ...
@@ -389,6 +391,7 @@ class Daemon:
             if now_m >= deadline_m:
                 self.request_stop("max-seconds")
                 break
+            idle = True
             # 1. CAN
             if self.bus is None:
                 if now_m >= self._next_open and self._try_open(now_m):
@@ -402,6 +405,7 @@ class Daemon:
                     self._bus_failed(_describe(exc))
                     msg = None
                 if msg is not None:
+                    idle = False
                     if msg.is_error_frame:
                         self._error_frame(msg)
                     else:
@@ -410,20 +414,21 @@ class Daemon:
                             self._send(out.frames)
                         if out.alert_changes:
                             self._alerts_changed(out)
-                        if self.bus_state != "ok" and self.bus_state.startswith("down"):
-                            self._set_bus_state("ok")
                 if self.bus is not None and now_m >= self._next_link_check:
                     self._next_link_check = now_m + LINK_CHECK_S
                     down = self._link_down_reason()
                     if down is not None:
                         self._bus_failed(down)
             # 2. GNSS
-            self._drain_gnss()
+            self._drain_gnss(idle)
             # 3. timers
             now_m = time.monotonic()
-            if now_m >= next_tick_m:
+            if idle or now_m >= next_tick_m + 1.0:
+                # the bus is quiet (or a stream of frames navd cannot use): status still goes
+                # out, on navd's clock; while frames flow, the pipeline's own times drive it
                 next_tick_m = now_m + LOOP_S
-                out = pipe.tick(self.clock())
+                t_tick = max(self.clock(), pipe.t_last or 0.0) if idle or pipe.t_last is None else pipe.t_last
+                out = pipe.tick(t_tick)
                 if out.frames:
                     self._send(out.frames)
             if now_m >= next_status_m:
@@ -454,20 +459,35 @@ class Daemon:
         if self.navlog is not None:
             self.navlog.event(self.clock(), "info", f"bus {self.config.can.channel} open", name="navd.bus")
 
-    def _drain_gnss(self) -> None:
+    def _drain_gnss(self, idle: bool) -> None:
+        """Take the sources' fixes, map their times onto navd's clock, and hand each to the
+        pipeline once the CAN stream has reached its time of validity (in real time that is at
+        once: a fix arrives ~latency after its time; when the loop is behind on the bus, the
+        fix waits for the frames before it, so that the filter never runs ahead of its inputs).
+        ``idle``: the bus had nothing; then navd's clock stands in for the CAN stream's."""
         pipe = self.pipeline
-        for _ in range(100):
+        pending = self._pending_fixes
+        while True:
             try:
                 fix = self.gnss_queue.get_nowait()
             except queue.Empty:
                 break
-            arrival = fix.extra.get("t_arrival", self.clock()) if fix.extra else self.clock()
-            fix = self.gnss_clock.map_fix(fix, arrival)
-            out = pipe.on_fix(fix, None, t_now=max(arrival, pipe.t_last or arrival))
-            if out.frames:
-                self._send(out.frames)
-            if out.alert_changes:
-                self._alerts_changed(out)
+            arrival = fix.extra.get("t_arrival", math.nan) if fix.extra else math.nan
+            if not math.isfinite(arrival):
+                arrival = self.clock()
+            pending.append(self.gnss_clock.map_fix(fix, arrival))
+            if len(pending) > MAX_PENDING_FIXES:
+                pending.popleft()
+                self.counters["fixes_dropped_pending"] += 1
+        if pending:
+            ref = pipe.t_last if pipe.t_last is not None and not idle else max(self.clock(), pipe.t_last or 0.0)
+            while pending and pending[0].t <= ref:
+                fix = pending.popleft()
+                out = pipe.on_fix(fix, None, t_now=max(ref if pipe.t_last is None else pipe.t_last, fix.t))
+                if out.frames:
+                    self._send(out.frames)
+                if out.alert_changes:
+                    self._alerts_changed(out)
         if self.sources:
             pipe.gnss_source_state = ",".join(f"{s.name}:{s.state}" for s in self.sources)
         elif any(s.type == "can" for s in self.config.gnss.sources):
