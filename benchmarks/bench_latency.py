@@ -1,0 +1,182 @@
+"""Latency from an input frame to the state frame computed from it (navd issue 5).
+
+The reference car's STEERING and WHEEL_SPEEDS frames of the simulated ``paper`` drive are sent
+at their own 100 Hz spacing; navd's state goes out at 50 Hz, each NAVD_MOTION computed from the
+input frame just before it (inputs are 5 ms apart, far more than the latency). Latency = receive
+time of NAVD_MOTION - send time of the last input frame sent before it.
+
+Two buses:
+
+* ``virtual``: python-can's in-process virtual bus, ``navd.daemon.Daemon`` in a thread of this
+  process (no kernel);
+* ``vcan``: a real vcan0 inside User-Mode Linux, ``navd run`` as its own process, this script
+  re-run inside UML as the sender/receiver (python-can socketcan). UML system calls are slow
+  (about 4,000 frames/s): this is an upper bound of what a real kernel gives.
+
+Prints p50/p99 (ms) of both; the headline (last line) is the vcan figure, the real kernel path:
+``latency_p99_ms: N``. ``--only virtual`` skips UML.
+
+    python benchmarks/bench_latency.py [--seconds S] [--only virtual|vcan]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+REFERENCE_CAR = REPO / "config" / "examples" / "reference-car.yaml"
+INPUT_IDS = (0x120, 0x1A0)
+
+
+def input_frames(seconds: float) -> list[can.Message]:
+    from navd.sim import simulate
+
+    sim = simulate("paper", seed=0)
+    t0 = sim.can_frames[0].timestamp
+    return [m for m in sim.can_frames if m.arbitration_id in INPUT_IDS and m.timestamp - t0 < seconds]
+
+
+def measure(tx_bus: can.BusABC, rx_bus: can.BusABC, frames: list[can.Message], motion_id: int) -> np.ndarray:
+    """Send ``frames`` at their spacing on ``tx_bus``; latencies (s) of NAVD_MOTION on ``rx_bus``."""
+    sent: list[float] = []
+    got: list[float] = []
+    done = threading.Event()
+
+    def rx():
+        while not done.is_set():
+            m = rx_bus.recv(timeout=0.1)
+            if m is not None and m.arbitration_id == motion_id:
+                got.append(time.perf_counter())
+
+    th = threading.Thread(target=rx, daemon=True)
+    th.start()
+    t_start = time.perf_counter() + 0.1
+    t_log0 = frames[0].timestamp
+    for m in frames:
+        delay = t_start + (m.timestamp - t_log0) - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        msg = can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False)
+        sent.append(time.perf_counter())
+        tx_bus.send(msg)
+    time.sleep(0.3)
+    done.set()
+    th.join()
+    s = np.array(sent)
+    lat = []
+    for t in got:
+        k = np.searchsorted(s, t) - 1
+        if k >= 0:
+            lat.append(t - s[k])
+    return np.array(lat)
+
+
+def config_file(tmp: Path, interface: str, channel: str) -> Path:
+    import yaml
+
+    p = tmp / "navd.yaml"
+    p.write_text(yaml.safe_dump({"car": str(REFERENCE_CAR), "can": {"interface": interface, "channel": channel},
+                                 "gnss": {"sources": []}, "log": {"dir": str(tmp / "log")},
+                                 "state_dir": str(tmp / "state")}))
+    return p
+
+
+def bench_virtual(seconds: float) -> np.ndarray:
+    from navd.config import load_config
+    from navd.daemon import Daemon
+
+    with tempfile.TemporaryDirectory() as d:
+        cfg = load_config(config_file(Path(d), "virtual", "navd-bench-latency"))
+        daemon = Daemon(cfg, logging_enabled=False, quiet=True)
+        th = threading.Thread(target=daemon.run, daemon=True)
+        th.start()
+        tx = can.Bus(interface="virtual", channel="navd-bench-latency")
+        rx = can.Bus(interface="virtual", channel="navd-bench-latency")
+        time.sleep(2.0)  # the daemon opens its bus (and numba's cache loads)
+        try:
+            lat = measure(tx, rx, input_frames(seconds), cfg.output.frame_ids["NAVD_MOTION"])
+        finally:
+            daemon.request_stop("bench done")
+            th.join(timeout=10)
+            tx.shutdown()
+            rx.shutdown()
+    return lat
+
+
+def inside_uml(seconds: float, out: Path) -> None:
+    """Runs inside UML: navd run as a process on vcan0, this process sends and receives."""
+    from navd.config import load_config
+
+    cfg_path = config_file(Path("/tmp"), "socketcan", "vcan0")
+    cfg = load_config(cfg_path)
+    navd = subprocess.Popen([sys.executable, "-m", "navd", "run", "--config", str(cfg_path), "--no-log", "--quiet"])
+    tx = can.Bus(interface="socketcan", channel="vcan0")
+    rx = can.Bus(interface="socketcan", channel="vcan0")
+    # navd is listening when a NAVD_STATUS shows up (it sends one a second even without inputs)
+    deadline = time.monotonic() + 90
+    status_id = cfg.output.frame_ids["NAVD_STATUS"]
+    while time.monotonic() < deadline:
+        m = rx.recv(timeout=0.5)
+        if m is not None and m.arbitration_id == status_id:
+            break
+    lat = measure(tx, rx, input_frames(seconds), cfg.output.frame_ids["NAVD_MOTION"])
+    navd.terminate()
+    navd.wait(timeout=30)
+    (out / "latency.json").write_text(json.dumps({"lat": lat.tolist(), "rc": navd.returncode}))
+
+
+def bench_vcan(seconds: float) -> np.ndarray:
+    sys.path.insert(0, str(REPO / "tests"))
+    from harness.uml import run_in_uml
+
+    with tempfile.TemporaryDirectory(prefix="navd-bench-") as d:
+        out = Path(d)
+        script = (f"exec {shlex.quote(sys.executable)} {shlex.quote(str(Path(__file__).resolve()))} "
+                  f"--in-uml {shlex.quote(str(out))} --seconds {seconds}\n")
+        r = run_in_uml(script, outdir=out, timeout=120 + 2 * seconds)
+        r.check()
+        return np.array(json.loads((out / "latency.json").read_text())["lat"])
+
+
+def report(name: str, lat: np.ndarray) -> None:
+    ms = lat * 1e3
+    print(f"{name}: {len(ms)} state frames, latency p50 {np.percentile(ms, 50):.3f} ms, "
+          f"p99 {np.percentile(ms, 99):.3f} ms, max {ms.max():.3f} ms")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=20.0, help="s of the drive to send (default 20)")
+    ap.add_argument("--only", choices=("virtual", "vcan"))
+    ap.add_argument("--in-uml", metavar="OUTDIR", help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.in_uml:
+        inside_uml(a.seconds, Path(a.in_uml))
+        return 0
+    headline = None
+    if a.only in (None, "virtual"):
+        lat = bench_virtual(a.seconds)
+        report("python-can virtual bus, in-process", lat)
+        headline = lat
+    if a.only in (None, "vcan"):
+        lat = bench_vcan(a.seconds)
+        report("vcan0 in User-Mode Linux, navd run as a process", lat)
+        headline = lat
+    print(f"latency_p99_ms: {np.percentile(headline * 1e3, 99):.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
