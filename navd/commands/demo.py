@@ -137,15 +137,18 @@ def _rav4_drive():
 
 
 def run_demo(*, scenario: str = "paper", rav4: bool = False, speed: float = 1.0, out: str | os.PathLike = "out/demo",
-             seed: int = 0, quiet: bool = False, status_every: float | None = None, stream=None) -> dict:
-    """Run the demo; returns {log_files, states, sim, t0, mean_err_m, skid_t, lock_t, daemon}."""
+             seed: int = 0, quiet: bool = False, status_every: float | None = None, stream=None,
+             channel: str | None = None, sim=None) -> dict:
+    """Run the demo; returns {log_files, states, alerts, sim, t0, drive_t0, mean_err_m, skid_t,
+    lock_t (s from the drive's start), daemon}. channel: the virtual channel (default: one
+    named after the process); sim: an already simulated ``SimResult`` to play."""
     from ..config import GnssSourceConfig, OriginConfig, load_config
     from ..daemon import Daemon
 
     stream = stream if stream is not None else sys.stdout
     out = Path(out).resolve()
-    sim = None
     if rav4:
+        sim = None
         if not (RAV4_DIR / "can.log").is_file():
             from ..errors import ConfigError
 
@@ -155,8 +158,10 @@ def run_demo(*, scenario: str = "paper", rav4: bool = False, speed: float = 1.0,
     else:
         from ..sim import simulate
 
-        print(f"simulating '{scenario}' (seed {seed}) ...", file=stream, flush=True)
-        sim = simulate(scenario, seed=seed)
+        if sim is None:
+            print(f"simulating '{scenario}' (seed {seed}) ...", file=stream, flush=True)
+            sim = simulate(scenario, seed=seed)
+        scenario = sim.scenario
         cfg_path = REPO / "config" / "examples" / "reference-car.yaml"
         frames, lines, drive_t0 = sim.can_frames, [(float(t), s) for t, s in sim.nmea], sim.t0
         duration = float(sim.truth["t"][-1] - sim.t0)
@@ -164,7 +169,7 @@ def run_demo(*, scenario: str = "paper", rav4: bool = False, speed: float = 1.0,
     tmp = tempfile.mkdtemp(prefix="navd-demo-")
     fifo = os.path.join(tmp, "gnss.nmea")
     os.mkfifo(fifo)
-    channel = f"navd-demo-{os.getpid()}"
+    channel = channel or f"navd-demo-{os.getpid()}"
     cfg = load_config(cfg_path)
     gnss = dataclasses.replace(cfg.gnss, sources=(GnssSourceConfig(type="nmea", path=Path(fifo)),))
     if sim is not None:
