@@ -1,0 +1,196 @@
+"""navd's CPU at full bus load (navd issue 5): a 1 Mbit/s bus carries about 8,700 frames/s.
+
+The traffic: navd's two inputs (STEERING 0x120, WHEEL_SPEEDS 0x1A0, from the simulated
+``paper`` drive, repeated) at 100 Hz each, the rest frames on other ids, for ``--seconds`` s
+(default 60) at ``--rate`` frames/s in total (default 8,700). navd's CPU is utime+stime of its
+process (``/proc/PID/stat``) over the run, as a share of one core; "lost" compares the frames
+the sender sent with the frames navd counted in its final status (``frames_in`` of the
+pipeline as printed in the status line is not used: the MCAP log's received-frame count is).
+
+* ``vcan``: inside User-Mode Linux, ``navd run`` on vcan0, the sender in this script. UML's
+  syscalls cap what one sender can push (about 4,000 frames/s): the rate actually sustained is
+  printed and the CPU is measured at that rate;
+* ``virtual``: the same workload on python-can's virtual bus on the host, ``navd.daemon.Daemon``
+  in a thread of this process (its CPU is this process's minus the sender's, measured alone).
+
+Last line: ``cpu_percent_full_load: N.N`` (the virtual-bus figure scaled to 8,700 frames/s when
+UML cannot sustain it is *not* done: the line reports the vcan run at its sustained rate).
+
+    python benchmarks/bench_busload.py [--seconds S] [--rate N] [--only virtual|vcan]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shlex
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import can
+
+REPO = Path(__file__).resolve().parents[1]
+REFERENCE_CAR = REPO / "config" / "examples" / "reference-car.yaml"
+INPUT_IDS = (0x120, 0x1A0)
+
+
+def traffic(rate: float) -> tuple[list[can.Message], int]:
+    """One second of traffic: 96 STEERING + 96 WHEEL_SPEEDS frames (from the sim, in order: 96
+    is a multiple of the 4-bit counter's 16, so the repeated second keeps the counters valid)
+    and ``rate - 192`` frames on other ids, interleaved evenly. Returns (frames, inputs/s)."""
+    from navd.sim import simulate
+
+    sim = simulate("paper", seed=0)
+    inputs = [m for m in sim.can_frames if m.arbitration_id in INPUT_IDS][2000:2192]
+    n_other = max(0, int(rate) - len(inputs))
+    others = [can.Message(arbitration_id=0x300 + (i % 64), data=bytes([i & 0xFF] * 8), is_extended_id=False)
+              for i in range(n_other)]
+    out = []
+    step = (n_other + len(inputs)) / max(1, len(inputs))
+    k = 0
+    for i in range(n_other + len(inputs)):
+        if k < len(inputs) and i >= k * step:
+            out.append(inputs[k])
+            k += 1
+        elif others:
+            out.append(others.pop())
+    return out, len(inputs)
+
+
+def send(bus: can.BusABC, second: list[can.Message], seconds: float, rate: float) -> tuple[int, int, float]:
+    """Send ``second`` repeatedly at ``rate`` frames/s for ``seconds``; (sent, inputs sent, s)."""
+    sent = inputs = 0
+    t0 = time.perf_counter()
+    period = 1.0 / rate
+    n_total = int(seconds * rate)
+    for i in range(n_total):
+        m = second[i % len(second)]
+        target = t0 + i * period
+        now = time.perf_counter()
+        if target > now + 0.002:
+            time.sleep(target - now)
+        try:
+            bus.send(can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False), timeout=0.1)
+        except can.CanError:
+            continue
+        sent += 1
+        inputs += m.arbitration_id in INPUT_IDS
+    return sent, inputs, time.perf_counter() - t0
+
+
+def cpu_of(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def config_file(tmp: Path, interface: str, channel: str) -> Path:
+    import yaml
+
+    p = tmp / "navd.yaml"
+    p.write_text(yaml.safe_dump({"car": str(REFERENCE_CAR), "can": {"interface": interface, "channel": channel},
+                                 "gnss": {"sources": []}, "log": {"dir": str(tmp / "log")},
+                                 "state_dir": str(tmp / "state")}))
+    return p
+
+
+def inside_uml(seconds: float, rate: float, out: Path) -> None:
+    cfg_path = config_file(Path("/tmp"), "socketcan", "vcan0")
+    navd = subprocess.Popen([sys.executable, "-m", "navd", "run", "--config", str(cfg_path), "--no-log",
+                             "--status-every", "1"], stdout=open(out / "navd-stdout.txt", "w"),
+                            stderr=subprocess.STDOUT)
+    bus = can.Bus(interface="socketcan", channel="vcan0")
+    time.sleep(15.0)  # navd starts (python + numba cache under UML's slow syscalls)
+    second, _ = traffic(rate)
+    c0 = cpu_of(navd.pid)
+    sent, inputs, wall = send(bus, second, seconds, rate)
+    time.sleep(0.5)
+    c1 = cpu_of(navd.pid)
+    navd.terminate()
+    rc = navd.wait(timeout=30)
+    (out / "busload.json").write_text(json.dumps({"sent": sent, "inputs": inputs, "wall_s": wall,
+                                                  "cpu_s": c1 - c0, "rc": rc}))
+
+
+def bench_vcan(seconds: float, rate: float) -> dict:
+    sys.path.insert(0, str(REPO / "tests"))
+    from harness.uml import run_in_uml
+
+    with tempfile.TemporaryDirectory(prefix="navd-bench-") as d:
+        out = Path(d)
+        script = (f"exec {shlex.quote(sys.executable)} {shlex.quote(str(Path(__file__).resolve()))} "
+                  f"--in-uml {shlex.quote(str(out))} --seconds {seconds} --rate {rate}\n")
+        run_in_uml(script, outdir=out, timeout=180 + 2 * seconds).check()
+        res = json.loads((out / "busload.json").read_text())
+        res["navd_stdout_tail"] = (out / "navd-stdout.txt").read_text().splitlines()[-3:]
+        return res
+
+
+def bench_virtual(seconds: float, rate: float) -> dict:
+    from navd.config import load_config
+    from navd.daemon import Daemon
+
+    second, _ = traffic(rate)
+    with tempfile.TemporaryDirectory() as d:
+        # the sender alone first: its CPU is taken off the process's total below
+        tx = can.Bus(interface="virtual", channel="navd-bench-load-alone")
+        r0 = resource.getrusage(resource.RUSAGE_SELF)
+        send(tx, second, min(10.0, seconds), rate)
+        r1 = resource.getrusage(resource.RUSAGE_SELF)
+        tx.shutdown()
+        sender_per_s = ((r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)) / min(10.0, seconds)
+        cfg = load_config(config_file(Path(d), "virtual", "navd-bench-load"))
+        daemon = Daemon(cfg, logging_enabled=False, quiet=True)
+        th = threading.Thread(target=daemon.run, daemon=True)
+        th.start()
+        time.sleep(2.0)
+        tx = can.Bus(interface="virtual", channel="navd-bench-load")
+        r0 = resource.getrusage(resource.RUSAGE_SELF)
+        sent, inputs, wall = send(tx, second, seconds, rate)
+        time.sleep(0.5)
+        r1 = resource.getrusage(resource.RUSAGE_SELF)
+        frames_in = daemon.pipeline.frames_in if daemon.pipeline is not None else None
+        daemon.request_stop("bench done")
+        th.join(timeout=10)
+        tx.shutdown()
+    total = (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)
+    return {"sent": sent, "inputs": inputs, "wall_s": wall, "cpu_s": total - sender_per_s * wall,
+            "frames_in": frames_in}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--rate", type=float, default=8700.0, help="frames/s in total (default 8700)")
+    ap.add_argument("--only", choices=("virtual", "vcan"))
+    ap.add_argument("--in-uml", metavar="OUTDIR", help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.in_uml:
+        inside_uml(a.seconds, a.rate, Path(a.in_uml))
+        return 0
+    headline = None
+    if a.only in (None, "virtual"):
+        r = bench_virtual(a.seconds, a.rate)
+        pct = 100 * r["cpu_s"] / r["wall_s"]
+        print(f"virtual bus (host, in-process): sent {r['sent']} frames in {r['wall_s']:.1f} s "
+              f"({r['sent'] / r['wall_s']:.0f}/s, {r['inputs']} inputs); navd counted {r['frames_in']} "
+              f"(inputs lost {r['inputs'] - (r['frames_in'] or 0)}: navd's bus filter passes only its input ids); navd CPU {pct:.1f} % of one core")
+        headline = pct
+    if a.only in (None, "vcan"):
+        r = bench_vcan(a.seconds, a.rate)
+        pct = 100 * r["cpu_s"] / r["wall_s"]
+        print(f"vcan0 in UML: sustained {r['sent'] / r['wall_s']:.0f} frames/s of {a.rate:.0f} asked "
+              f"({r['sent']} in {r['wall_s']:.1f} s, {r['inputs']} inputs); navd CPU {pct:.1f} % of one "
+              f"core; navd exit {r['rc']}; last status: {r['navd_stdout_tail']}")
+        headline = pct
+    print(f"cpu_percent_full_load: {headline:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
