@@ -10,7 +10,8 @@ that instant in UTC); positions are ENU metres about the estimator's origin (x e
 headings are degrees counter-clockwise from east, as navd's state (``navd.State``); slip angles in
 degrees; stiffnesses in N/rad; R in metres and as R/nominal (``R_rel``).
 
-Facts come from the estimate (``/nav/state``): distance is the integral of the estimated speed
+The duration is the span of the received CAN traffic (the car's clock; GNSS arrives a receiver
+latency later), else of the estimates. Facts come from the estimate (``/nav/state``): distance is the integral of the estimated speed
 over time (a sum of noisy positions would grow with the noise), the speed range its min and max.
 GNSS outages are gaps between received fixes longer than ``OUTAGE_GAP_S`` (and a drive with no fix
 at all); a rejected fix is one the sanity checks refused (``gnss_rejected``) or the filter gated
@@ -88,6 +89,8 @@ class LogData:
     can_frames: dict[str, int]
     t_first: float | None
     t_last: float | None
+    #: topic -> (first, last) log time
+    spans: dict[str, tuple[float, float]]
     state: dict[str, np.ndarray]
     fixes: dict[str, np.ndarray]
     #: (t, reason) of fixes refused by the sanity checks
@@ -123,6 +126,7 @@ def load(path: str | os.PathLike) -> LogData:
     events: list[tuple[float, int, str]] = []
     statuses: list[dict] = []
     t_first = t_last = None
+    spans: dict[str, tuple[float, float]] = {}
     import json
 
     from mcap.records import Message
@@ -140,6 +144,8 @@ def load(path: str | os.PathLike) -> LogData:
             if rec.log_time > 0:
                 t_first = t if t_first is None else min(t_first, t)
                 t_last = t if t_last is None else max(t_last, t)
+                a, b = spans.get(topic, (t, t))
+                spans[topic] = (min(a, t), max(b, t))
             if topic.startswith("/can/"):
                 # a batch starts with its frame count: read that, not the whole columns
                 m = _CAN_N.match(rec.data)
@@ -199,7 +205,7 @@ def load(path: str | os.PathLike) -> LogData:
     return LogData(
         path=path, complete=scan.complete, error=scan.error, metadata=md,
         attachments={a.name: a.data for a in scan.attachments}, counts=counts, can_frames=can_frames,
-        t_first=t_first, t_last=t_last, state=state, fixes=fx, fix_rejections=rejections,
+        t_first=t_first, t_last=t_last, spans=spans, state=state, fixes=fx, fix_rejections=rejections,
         innovations=innovations, alert_changes=alerts, events=events,
         status_t=np.array([s["t"] for s in statuses], dtype=float),
         status_inputs={k: np.array(v) for k, v in inputs.items() if len(v) == len(statuses)},
@@ -309,6 +315,19 @@ def _config_hash(data: LogData) -> str:
     return md.get("attachments_sha256", "")
 
 
+def _duration(data: LogData) -> float:
+    """The drive's length (s): the span of the received CAN traffic, the car's own clock (GNSS
+    arrives a receiver latency later and would lengthen it), else of the estimates, else of the
+    whole log."""
+    for topic in ("/can/rx", "/nav/state"):
+        if topic in data.spans:
+            a, b = data.spans[topic]
+            return b - a
+    if data.t_first is None or data.t_last is None:
+        return 0.0
+    return data.t_last - data.t_first
+
+
 def summarize_drive(data: LogData) -> DriveFacts:
     """The facts of ``data`` (see the module docstring for how each is computed)."""
     st = data.state
@@ -342,7 +361,7 @@ def summarize_drive(data: LogData) -> DriveFacts:
         file=str(data.path), complete=data.complete, stop_reason=data.error,
         car=data.metadata.get("car", ""), version=data.metadata.get("version", ""),
         config_sha256=_config_hash(data), start_utc=data.metadata.get("start_utc", ""),
-        duration_s=t_end - t0, distance_m=distance, speed_min=vmin, speed_max=vmax, speed_mean=vmean,
+        duration_s=_duration(data), distance_m=distance, speed_min=vmin, speed_max=vmax, speed_mean=vmean,
         counts=dict(sorted(data.counts.items())), can_frames=dict(sorted(data.can_frames.items())),
         alerts=alert_intervals(data.alert_changes, t0, t_end),
         n_fixes=int(len(tf)), fix_rate_hz=(len(tf) - 1) / span if span > 0 else 0.0,
