@@ -33,13 +33,17 @@ from pathlib import Path
 
 
 def rcvlist_count(iface: str = "vcan0") -> int:
-    """Receive filters registered on ``iface`` (one per CAN_RAW socket with the default
-    filter): lets the driver wait until candump and navd listen before playing."""
-    try:
-        text = Path("/proc/net/can/rcvlist_all").read_text()
-    except OSError:
-        return 0
-    return sum(1 for line in text.splitlines() if line.strip().startswith(iface))
+    """Receive filters registered on ``iface``: lets the driver wait until candump and navd
+    listen before playing. candump's catch-all filter is in ``rcvlist_all``; navd's exact-id
+    filters (its input ids) are in ``rcvlist_sff`` (``_fil``/``_eff`` for masks, 29-bit)."""
+    n = 0
+    for name in ("rcvlist_all", "rcvlist_fil", "rcvlist_sff", "rcvlist_eff"):
+        try:
+            text = Path("/proc/net/can", name).read_text()
+        except OSError:
+            continue
+        n += sum(1 for line in text.splitlines() if line.strip().startswith(iface))
+    return n
 
 
 def wait_for(cond, timeout: float, what: str) -> float:
