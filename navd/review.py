@@ -521,12 +521,15 @@ class _Plots:
         if len(fx["t"]) == 0:
             return None
         fig, (ax,) = self._fig()
-        tf = fx["t"] - self.t0
+        # only fixes with a position: a "no fix" report's nominal std would flatten the scale
+        pos = np.isfinite(fx["lat"]) & np.isfinite(fx["lon"]) & (np.nan_to_num(fx["mode"], nan=3) >= 2)
+        tf = fx["t"][pos] - self.t0
+        se, sn = fx["std_east"][pos], fx["std_north"][pos]
         sl = decimate(len(tf))
         _shade_outages(ax, self.f)
-        ax.plot(tf[sl], fx["std_east"][sl], ".", ms=3, label="std east (m)")
-        ax.plot(tf[sl], fx["std_north"][sl], ".", ms=3, label="std north (m)")
-        top = np.nanmax(np.concatenate([fx["std_east"], fx["std_north"], [1.0]]))
+        ax.plot(tf[sl], se[sl], ".", ms=3, label="std east (m)")
+        ax.plot(tf[sl], sn[sl], ".", ms=3, label="std north (m)")
+        top = np.nanmax(np.concatenate([se, sn, [1.0]]))
         if self.d.fix_rejections:
             tr = np.array([r[0] for r in self.d.fix_rejections]) - self.t0
             ax.plot(tr, np.full(len(tr), top * 1.05), "rx", ms=7, label="rejected (sanity)")
@@ -550,9 +553,13 @@ class _Plots:
             sl = decimate(len(fe))
             ax.plot(fe[sl], fn[sl], ".", ms=3, color="C0", alpha=0.6, label="GNSS fixes (antenna)")
         ax.plot(self.s("x"), self.s("y"), "-", lw=1.6, color="C3", label="estimate (G)")
+        named: set[str] = set()
         for a in self.f.alerts:
             i = int(np.clip(np.searchsorted(st["t"], a.t_on + self.t0), 0, len(st["t"]) - 1))
             ax.plot(st["x"][i], st["y"][i], "o", ms=8, mfc="none", mew=1.5, color=_ALERT_COLOURS.get(a.name, "k"))
+            if a.name in named:  # one label per alert name: repeated labels pile up unreadably
+                continue
+            named.add(a.name)
             ax.annotate(a.name, (st["x"][i], st["y"][i]), xytext=(6, 6), textcoords="offset points", fontsize=8,
                         color=_ALERT_COLOURS.get(a.name, "k"))
         ax.plot(st["x"][0], st["y"][0], "k^", ms=8, label="start")
@@ -561,7 +568,7 @@ class _Plots:
         ax.set_ylabel("north (m)")
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize=8)
-        ax.set_title("Trajectory (ENU about the estimator's origin); circles: alerts raised")
+        ax.set_title("Trajectory (ENU about the estimator's origin); circles: alerts raised (first one labelled)")
         fig.tight_layout()
         return _png(fig)
 
