@@ -61,7 +61,8 @@ log = logging.getLogger("navd.daemon")
 LOOP_S = 0.04  # s: the longest the loop blocks (timers, GNSS queue and signals at >= 25 Hz)
 SAVE_EVERY_S = 60.0  # s between two saves of the learned parameters
 LINK_CHECK_S = 1.0  # s between two reads of the interface's IFF_UP flag (socketcan)
-MAX_PENDING_FIXES = 100  # fixes held back while the loop catches up with the bus
+IDLE_GAP_S = 0.5  # s on navd's clock without a frame before ticks run on the clock, not the frames
+MAX_PENDING_FIXES = 1000  # fixes held back while the loop catches up with the bus (100 s at 10 Hz)
 
 # linux/can/error.h: error class bits in the id of an error frame, controller state in data[1]
 CAN_ERR_BUSOFF = 0x00000040
@@ -117,14 +118,18 @@ class Daemon:
     clock: navd's clock for ticks and GNSS arrivals (default ``time.time``; the demo runs a
     faster one); bus_kwargs: extra ``can.Bus`` arguments; bus_factory: ``() -> can.BusABC``
     instead of ``can.Bus(...)`` (tests); notifier: a ``navd.notify.Notifier`` (default: from
-    the environment); test_hooks: enable SIGUSR2 (default: ``NAVD_TEST_HOOKS=1``).
+    the environment); test_hooks: enable SIGUSR2 (default: ``NAVD_TEST_HOOKS=1``);
+    time_scale: how much faster than the wall clock ``clock`` runs (the demo's ``--speed``):
+    the tolerances on navd's clock (GNSS sync error, bus idle gap) grow by as much, since a
+    thread descheduled for 50 ms is 1 s late at 20x.
     """
 
     def __init__(self, config: Config, *, logging_enabled: bool = True, status_every: float | None = None,
                  quiet: bool = False, max_seconds: float | None = None, exit_on_bus_error: bool = False,
                  out: TextIO | None = None, clock: Callable[[], float] = time.time,
                  bus_kwargs: dict | None = None, bus_factory: Callable[[], can.BusABC] | None = None,
-                 notifier: Notifier | None = None, test_hooks: bool | None = None):
+                 notifier: Notifier | None = None, test_hooks: bool | None = None,
+                 time_scale: float = 1.0):
         self.config = config
         self.logging_enabled = logging_enabled
         self.out = out if out is not None else sys.stdout
@@ -145,7 +150,9 @@ class Daemon:
         self.navlog: Any = None
         self.sources: list = []
         self.gnss_queue: queue.Queue = queue.Queue(maxsize=1000)
-        self.gnss_clock = GnssClock(config.gnss.latency_s)
+        self.time_scale = float(time_scale)
+        self.gnss_clock = GnssClock(config.gnss.latency_s, max_sync_error_s=1.0 * max(1.0, self.time_scale))
+        self.idle_gap_s = IDLE_GAP_S * max(1.0, self.time_scale)
         self._pending_fixes: deque = deque()
         self.own_ids = set(config.output.frame_ids.values())
 
@@ -228,6 +235,9 @@ class Daemon:
         frame = resolve_origin(cfg.gnss.origin, cfg.state_dir)
         self._origin_saved = frame is not None
         self.pipeline = Pipeline(cfg, log=self.navlog, frame=frame, learned=learned)
+        if self.time_scale > 1.0:
+            # "stale" is arrival minus time of validity on navd's clock: scaled as well
+            self.pipeline.sanity.max_age_s *= self.time_scale
         self.learned_loaded = learned
         self.sources = make_sources(cfg.gnss, self.gnss_queue, clock=self.clock)
         for s in self.sources:
@@ -424,10 +434,15 @@ class Daemon:
             # 3. timers
             now_m = time.monotonic()
             if idle or now_m >= next_tick_m + 1.0:
-                # the bus is quiet (or a stream of frames navd cannot use): status still goes
-                # out, on navd's clock; while frames flow, the pipeline's own times drive it
+                # status goes out even without inputs. While frames flow (the last one less
+                # than idle_gap_s ago) their stamps are the time, so that the schedule never
+                # sees two clocks; only a quiet bus hands the time over to navd's clock
                 next_tick_m = now_m + LOOP_S
-                t_tick = max(self.clock(), pipe.t_last or 0.0) if idle or pipe.t_last is None else pipe.t_last
+                t_clk = self.clock()
+                if idle and (pipe.t_last is None or t_clk - pipe.t_last > self.idle_gap_s):
+                    t_tick = max(t_clk, pipe.t_last or t_clk)
+                else:
+                    t_tick = pipe.t_last
                 out = pipe.tick(t_tick)
                 if out.frames:
                     self._send(out.frames)

@@ -50,13 +50,26 @@ def test_window_forgets_old_minimum():
     assert c.offset == pytest.approx(shift + 0.2, abs=1e-6)
 
 
-def test_clock_jump_resyncs_and_counts():
+def test_one_late_fix_keeps_the_mapping_a_run_of_them_resyncs():
+    c = GnssClock(latency_s=0.1, late_resync=5)
+    c.map_time(T, T + 500.1)
+    assert c.offset == pytest.approx(500.0) and c.resyncs == 1
+    # one fix 3 s late (a descheduled reader): still mapped with the old offset
+    assert c.map_time(T + 1, T + 1 + 503.1) == pytest.approx(T + 1 + 500.0, abs=1e-6)
+    assert c.late == 1 and c.resyncs == 1
+    assert c.map_time(T + 2, T + 2 + 500.12) == pytest.approx(T + 2 + 500.0, abs=1e-6)
+    # the replay restarts 300 s later: after 5 late fixes in a row the mapping is rebuilt
+    for i in range(3, 8):
+        t = c.map_time(T + i, T + i + 800.1)
+    assert c.resyncs == 2
+    assert t == pytest.approx(T + 7 + 800.0, abs=1e-6)
+
+
+def test_early_fix_resyncs_at_once_and_ntp_sync_returns_to_fix_times():
     c = GnssClock(latency_s=0.1)
     c.map_time(T, T + 500.1)
-    assert c.offset == pytest.approx(500.0)
-    # the replay restarts 300 s later: the mapping is rebuilt, not averaged
-    t = c.map_time(T + 1, T + 1 + 800.1)
-    assert t == pytest.approx(T + 1 + 800.0)
+    # a fix earlier than the mapping allows: the clock jumped back, re-sync at once
+    assert c.map_time(T + 1, T + 1 + 200.1) == pytest.approx(T + 1 + 200.0, abs=1e-6)
     assert c.resyncs == 2
     # the system clock gets synchronised (NTP): back to fix times as they are
     assert c.map_time(T + 2, T + 2.1) == T + 2

@@ -180,7 +180,7 @@ def run_demo(*, scenario: str = "paper", rav4: bool = False, speed: float = 1.0,
                               gnss=gnss, log=dataclasses.replace(cfg.log, dir=out), state_dir=out / "state")
 
     clock = ScaledClock(speed, start_in=0.2)
-    daemon = Daemon(cfg, clock=clock, bus_kwargs={"preserve_timestamps": True}, quiet=quiet,
+    daemon = Daemon(cfg, clock=clock, bus_kwargs={"preserve_timestamps": True}, quiet=quiet, time_scale=speed,
                     status_every=status_every if status_every is not None else max(0.1, 1.0 / speed),
                     out=stream, max_seconds=duration / speed + 30.0)
     can_player = CanPlayer(frames, drive_t0, channel, clock)
@@ -188,13 +188,17 @@ def run_demo(*, scenario: str = "paper", rav4: bool = False, speed: float = 1.0,
 
     def stop_at_end():
         can_player.done.wait()
-        # let navd take in what is still queued on the bus (it may be behind on a busy machine)
+        # let navd take in what is still queued on the bus (it may be behind on a busy
+        # machine): all the frames its filters pass, or no progress for 3 s
+        wanted = daemon.pipeline.decoder.frame_ids.values()
+        expected = sum(1 for m in frames if m.arbitration_id in wanted)
         last, still = -1, 0
-        while still < 5:
+        while still < 30 and daemon.pipeline.frames_in < expected:
             time.sleep(0.1)
-            n = daemon.pipeline.frames_in if daemon.pipeline is not None else 0
+            n = daemon.pipeline.frames_in
             still = still + 1 if n == last else 0
             last = n
+        time.sleep(0.2)
         daemon.request_stop("end of drive")
 
     print(f"playing {'the RAV4 drive' if rav4 else scenario} ({duration:.0f} s) at {speed:g}x on virtual "

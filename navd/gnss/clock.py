@@ -14,9 +14,11 @@ transport). They do not when
 fix time is used as is (``synced``). Otherwise it estimates the clock offset as the minimum of
 ``(arrival - fix_time)`` over the last ``window`` fixes, minus ``latency_s`` (the minimum,
 because transport delays only ever add: the least-delayed fix is the best sample of the
-offset), and maps ``t = fix_time + offset``. The offset is re-estimated from scratch when a
-fix falls outside ``max_sync_error_s`` of the current mapping (the clock jumped, the replay
-restarted): each such event is a re-sync, counted in ``resyncs``.
+offset), and maps ``t = fix_time + offset``. The offset is re-estimated from scratch (a
+re-sync, counted in ``resyncs``; the first mapping counts as one) when a fix arrives earlier
+than the current mapping allows by ``max_sync_error_s`` (the clock jumped, the replay
+restarted), or when ``late_resync`` fixes in a row arrive later than it by as much (one late
+fix is a transport delay, not a new offset).
 
 All times in UTC epoch seconds.
 """
@@ -35,10 +37,12 @@ class GnssClock:
 
     latency_s: the expected delay from a fix's time of validity to its arrival (s, >= 0);
     max_sync_error_s: the largest |arrival - fix_time - latency| still taken as "in sync";
-    window: the number of recent fixes whose minimum delay gives the offset.
+    window: the number of recent fixes whose minimum delay gives the offset;
+    late_resync: this many fixes in a row later than the mapping by ``max_sync_error_s`` make
+    a re-sync (fewer are taken as transport delays and counted in ``late``).
     """
 
-    def __init__(self, latency_s: float, max_sync_error_s: float = 1.0, window: int = 20):
+    def __init__(self, latency_s: float, max_sync_error_s: float = 1.0, window: int = 100, late_resync: int = 5):
         if not (math.isfinite(latency_s) and latency_s >= 0):
             raise ValueError(f"latency_s must be finite and >= 0, got {latency_s!r}")
         if not (math.isfinite(max_sync_error_s) and max_sync_error_s > 0):
@@ -57,6 +61,10 @@ class GnssClock:
         #: fixes mapped
         self.fixes: int = 0
         self._have_mapping = False
+        #: fixes later than the mapping by max_sync_error_s or more (delayed in transport)
+        self.late: int = 0
+        self.late_resync = int(late_resync)
+        self._late_run = 0
 
     def map_time(self, fix_time: float, arrival: float) -> float:
         """navd time of a fix with time of validity ``fix_time`` that arrived at ``arrival``."""
@@ -72,10 +80,25 @@ class GnssClock:
             self.offset = 0.0
             self._have_mapping = True
             return fix_time
-        # out of sync: does the fix fit the current mapping?
-        if self.synced or not self._have_mapping or abs(delay - self.latency_s - self.offset) >= self.max_sync_error_s:
+        # out of sync. A fix earlier than the mapping allows (beyond max_sync_error_s) means
+        # the clocks jumped: re-sync at once. A later one is most likely just delayed in
+        # transport (a descheduled thread, a buffering gpsd): only a run of late_resync of them
+        # in a row means the offset really grew.
+        resync = self.synced or not self._have_mapping
+        if not resync:
+            err = delay - self.latency_s - self.offset
+            if err <= -self.max_sync_error_s:
+                resync = True
+            elif err >= self.max_sync_error_s:
+                self._late_run += 1
+                self.late += 1
+                resync = self._late_run >= self.late_resync
+            else:
+                self._late_run = 0
+        if resync:
             self.resyncs += 1
             self._delays.clear()
+            self._late_run = 0
             self.synced = False
             self._have_mapping = True
         self._delays.append(delay)

@@ -1,0 +1,128 @@
+"""The daemon on a python-can virtual channel fed the simulated 'paper' drive at 20x real time
+(``navd demo``'s machinery: player thread, NMEA through a FIFO, scaled clock), with a second bus
+on the channel recording everything navd transmits."""
+
+from __future__ import annotations
+
+import io
+import math
+import threading
+
+import can
+import numpy as np
+import pytest
+
+from navd.canio.encoder import NavdDecoder
+from navd.commands.demo import run_demo
+from navd.config import OUTPUT_MESSAGES, OutputConfig
+from navd.evaluate import gnss_experiment
+from navd.sim import simulate
+
+SPEED = 20.0
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    sim = simulate("paper", seed=0)
+    channel = "navd-test-daemon"
+    rx = can.Bus(interface="virtual", channel=channel)
+    got: list[can.Message] = []
+    stop = threading.Event()
+
+    def listen():
+        while not stop.is_set():
+            m = rx.recv(0.05)
+            if m is not None:
+                got.append(m)
+
+    th = threading.Thread(target=listen, daemon=True)
+    th.start()
+    out = tmp_path_factory.mktemp("demo")
+    res = run_demo(sim=sim, speed=SPEED, out=out, quiet=False, status_every=0.5, stream=io.StringIO(),
+                   channel=channel)
+    stop.set()
+    th.join(2)
+    rx.shutdown()
+    res["received"] = got
+    res["reference"] = gnss_experiment(sim=sim)  # the same pipeline without sockets
+    return res
+
+
+def _navd_frames(res):
+    player_ids = {m.arbitration_id for m in res["sim"].can_frames}
+    return [m for m in res["received"] if m.arbitration_id not in player_ids]
+
+
+def test_sends_only_on_its_own_ids(drive):
+    own = set(OutputConfig().frame_ids.values())
+    ids = {m.arbitration_id for m in _navd_frames(drive)}
+    assert ids and ids <= own, sorted(map(hex, ids - own))
+    assert ids == own  # and every one of its nine messages went out
+    assert drive["daemon"].counters["tx_refused"] == 0
+
+
+def test_frames_decode_with_valid_crc_and_counters(drive):
+    dec = NavdDecoder(OutputConfig())
+    names = [dec.decode(m).name for m in _navd_frames(drive)]  # ChecksumError on a bad CRC
+    assert set(names) == set(OUTPUT_MESSAGES)
+    assert dec.counter_errors == 0
+
+
+def _series(res, name):
+    dec = NavdDecoder(OutputConfig())
+    return [f for f in (dec.decode(m) for m in _navd_frames(res)) if f is not None and f.name == name]
+
+
+def test_state_rate_50hz_and_status_1hz(drive):
+    # rates on the drive's clock (the frames carry the CAN receive time they answer)
+    pos = _series(drive, "NAVD_POS_LOCAL")
+    t = np.array([f.t for f in pos])
+    rate = (len(t) - 1) / (t[-1] - t[0])
+    assert 45.0 <= rate <= 55.0, rate
+    st = _series(drive, "NAVD_STATUS")
+    # during the drive (after it, the bus is quiet and the status runs on the demo's clock)
+    ts = np.array([f.t for f in st if t[0] - 1.0 <= f.t <= t[-1]])
+    srate = (len(ts) - 1) / (ts[-1] - ts[0])
+    assert 0.9 <= srate <= 1.1, srate
+    # and the drive (42 s) was covered from start to end
+    assert t[-1] - t[0] == pytest.approx(42.0, abs=1.0)
+
+
+def test_positions_on_the_bus_match_the_truth(drive):
+    sim, ref = drive["sim"], drive["reference"]
+    shift = drive["t0"] - drive["drive_t0"]
+    pos = _series(drive, "NAVD_POS_LOCAL")
+    t = np.array([f.t for f in pos]) - shift
+    x = np.array([f.values["X"] for f in pos])
+    y = np.array([f.values["Y"] for f in pos])
+    tr = sim.truth
+    sel = t >= float(sim.nmea_valid[0]) + 2.0
+    err = np.hypot(x[sel] - np.interp(t[sel], tr["t"], tr["x"]), y[sel] - np.interp(t[sel], tr["t"], tr["y"]))
+    # the socket-less pipeline on the same drive (navd.evaluate) is the yardstick: the daemon
+    # may lose a little to quantised output and thread timing, not more
+    assert np.mean(err) <= 1.15 * ref.mean_err_m + 0.3, (np.mean(err), ref.mean_err_m)
+    assert np.percentile(err, 95) <= 1.15 * ref.p95_err_m + 0.5
+    assert drive["mean_err_m"] == pytest.approx(np.mean(err), abs=0.5)  # the log says the same
+
+
+def test_skid_alert_follows_the_lock_up(drive):
+    assert drive["lock_t"] is not None and drive["skid_t"] is not None
+    assert 0.0 <= drive["skid_t"] - drive["lock_t"] <= 0.5
+
+
+def test_gnss_clock_mapped_the_replayed_nmea(drive):
+    d = drive["daemon"]
+    # the NMEA carries 2026-06-01 times, the bus "now": one mapping, offset = the shift
+    assert not d.gnss_clock.synced and d.gnss_clock.resyncs == 1
+    assert d.gnss_clock.offset == pytest.approx(drive["t0"] - drive["drive_t0"], abs=0.05 * SPEED)
+    assert d.pipeline.fixes_rejected == 0, dict(d.pipeline.sanity.counts)
+
+
+def test_ordered_shutdown_left_a_finalised_log(drive):
+    from navd.mcaplog import is_finalised, read_log
+
+    files = drive["log_files"]
+    assert len(files) == 1 and is_finalised(files[0])
+    last = [m for _, _, m in read_log(files[0], topics=("/nav/status",))][-1]
+    assert last["stopping"] is True
+    assert not math.isnan(drive["mean_err_m"])
