@@ -59,6 +59,12 @@ _NAVLOG_KEYS = frozenset({"version", "config_name", "config_sha256", "attachment
 
 Progress = Callable[[int, int], None]
 
+#: chunks of the replay's log: NavLog fsyncs at every chunk end, which the daemon needs (a
+#: kill -9 loses one chunk) but a replay does not (it can be run again). At the daemon's 1 s,
+#: 60 fsyncs took 8 of 12 s wall on the RAV4 log on a busy machine; 10 s / 4 MiB keeps 6.
+REPLAY_CHUNK_S = 10.0
+REPLAY_CHUNK_BYTES = 4 * 1024 * 1024
+
 
 # ---------------------------------------------------------------------------------------------
 # Configuration <-> attachments
@@ -360,7 +366,7 @@ def run_events(config: Config, frames: list[can.Message], fixes: list[tuple[floa
         atts = dict(attachments) if attachments is not None else log_attachments(config)
         cname = next((n for n in atts if _role_of(n)[0] == "config"), None)
         log = NavLog(out, config_files=atts, metadata=md, compression=config.log.compression,
-                     config_name=cname)
+                     config_name=cname, chunk_s=REPLAY_CHUNK_S, chunk_bytes=REPLAY_CHUNK_BYTES)
     w0 = time.perf_counter()
     pipe = Pipeline(config, log=log, gnss_expected=bool(fixes) or None)
     total = len(frames) + len(fixes)
