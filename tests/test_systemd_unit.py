@@ -92,8 +92,9 @@ def test_unit_settings_the_issue_asks_for():
     assert one["IPAddressDeny"] == "any" and one["IPAddressAllow"] == "localhost"
     assert s["SystemCallFilter"][0] == "@system-service"
     assert "PrivateNetwork" not in s  # it would hide can0
-    # numba's JIT cannot run under MemoryDenyWriteExecute: the unit asks for the numpy backend
-    assert one["MemoryDenyWriteExecute"] == "yes" and "NAVD_NO_NUMBA=1" in s["Environment"]
+    # numba cannot even be imported under MemoryDenyWriteExecute, and navd imports it at start
+    # (measured in UML): MDWE stays off until that import is lazy; the estimator runs on numpy
+    assert "MemoryDenyWriteExecute" not in s and "NAVD_NO_NUMBA=1" in s["Environment"]
 
 
 def test_install_renders_exec_channel_and_home_binds(installed):
