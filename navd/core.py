@@ -65,13 +65,13 @@ class FilterConfig:
     init_std_nu: float = 0.5
     init_std_r_rel: float = 0.02
     init_std_force: float = 500.0
-    init_std_c_rel: float = 0.3
+    init_std_c_rel: float = 0.15
     #: process noise (std per sqrt(s))
     q_pos: float = 0.05
-    q_nu: float = 0.01
-    q_r: float = 0.0002
+    q_nu: float = 0.02
+    q_r: float = 0.003
     q_force: float = 3000.0
-    q_c: float = 3000.0
+    q_c: float = 1000.0
     #: R's process noise while a wheel lock is detected (m per sqrt(s))
     q_r_lock: float = 0.3
     #: wheel lock: front wheel speed below this fraction of the reference speed ...
@@ -80,6 +80,9 @@ class FilterConfig:
     lock_min_speed: float = 2.0
     #: the fastest plausible deceleration of a sliding car (m/s^2), for the reference speed
     lock_max_decel: float = 10.0
+    #: wheel spin: front wheel speed above spin_ratio x rear + spin_margin (m/s)
+    spin_ratio: float = 1.15
+    spin_margin: float = 0.5
     #: gate probabilities (chi-square) per observation kind; 1.0 disables a gate
     gate_gnss_pos: float = 0.9999
     gate_course: float = 0.999
@@ -99,8 +102,10 @@ class FilterConfig:
     reinit_after_gated: int = 10
     reinit_after_s: float = 2.0
     #: bounds the estimate is held within (stiffness N/rad; R relative to nominal)
-    c_min: float = 5000.0
+    c_min: float = 15000.0
     c_max: float = 1.0e6
+    #: the largest slip angle (rad) the linear-tyre state may express: |F_y| <= C * max_slip
+    max_slip: float = 0.3
     r_rel_min: float = 0.5
     r_rel_max: float = 5.0
 
@@ -111,8 +116,8 @@ class FilterConfig:
         if not 0 < self.relax <= 1:
             out.append(("relax", "must be in (0, 1]"))
         for key in ("history_s", "max_step_s", "c_af", "c_ar", "init_std_pos", "init_std_nu", "init_std_r_rel",
-                    "init_std_force", "init_std_c_rel", "lock_min_speed", "lock_max_decel", "gnss_std_course",
-                    "gnss_std_speed", "c_min", "c_max", "r_rel_min", "r_rel_max", "reinit_after_s"):
+                    "init_std_force", "init_std_c_rel", "lock_min_speed", "lock_max_decel", "spin_ratio", "gnss_std_course",
+                    "gnss_std_speed", "c_min", "c_max", "r_rel_min", "r_rel_max", "reinit_after_s", "max_slip"):
             if not getattr(self, key) > 0:
                 out.append((key, "must be > 0"))
         for key in ("q_pos", "q_nu", "q_r", "q_force", "q_c", "q_r_lock", "min_speed_for_course", "min_speed_for_speed"):
@@ -149,7 +154,7 @@ STATE_FIELDS = (
     "R", "R_rel", "C_af", "C_ar", "F_yf", "F_yr", "alpha_f", "alpha_r",
     "std_x", "std_y", "std_heading", "std_speed", "std_R",
     "antenna_x", "antenna_y", "antenna_lat", "antenna_lon",
-    "delta", "omega", "wheel_locked", "gnss_mode",
+    "delta", "omega", "wheel_locked", "wheel_spin", "gnss_mode",
 )
 
 
@@ -161,6 +166,7 @@ class CoreCounters:
     nonfinite_inputs: int = 0
     reinits: int = 0
     lock_events: int = 0
+    spin_events: int = 0
     gnss_fixes: int = 0
     gnss_gated: int = 0
 
@@ -175,6 +181,7 @@ class _Ctl:
     have_steer: bool = False
     have_wheels: bool = False
     locked: bool = False
+    spinning: bool = False
     ref_speed: float = 0.0  # the reference speed while locked
     ref_t: float = -math.inf
     good_speed: float = 0.0  # the last speed estimate outside a lock
@@ -345,7 +352,12 @@ class Estimator:
         c = self.ctl
         u = self._u
         u[L.DELTA] = c.delta
-        v = c.ref_speed if c.locked else c.wheel_speed
+        if c.locked:
+            v = c.ref_speed
+        elif c.spinning:
+            v = c.rear_speed
+        else:
+            v = c.wheel_speed
         u[L.OMEGA] = v / self.car.nominal_radius
         return u
 
@@ -397,22 +409,39 @@ class Estimator:
             refs.append(c.ref_speed)
         ref = max(refs)
         locked_now = ref > cfg.lock_min_speed and front < cfg.lock_ratio * ref
+        # a driven front wheel spinning on a slippery road says the car is faster than it is;
+        # the free-rolling rear wheels say how fast it really goes
+        spinning_now = (not locked_now and math.isfinite(rear) and rear >= 0.0
+                        and front > cfg.spin_ratio * rear + cfg.spin_margin)
+        if spinning_now:
+            # front faster than rear: the driven front spins, or the undriven rear is braked
+            # to a slide (a handbrake turn). A recent GNSS speed says which; without one, a
+            # rear wheel collapsing below lock_ratio of the front is a locked rear.
+            if t - c.gnss_speed_t < 0.5 and math.isfinite(c.gnss_speed):
+                spinning_now = abs(front - c.gnss_speed) > abs(rear - c.gnss_speed)
+            else:
+                spinning_now = rear >= cfg.lock_ratio * front
+        was_slipping = c.locked or c.spinning
         if locked_now and not c.locked:
-            c.locked = True
             c.ref_speed = ref
+            self.counters.lock_events += 1
+        elif c.locked and locked_now:
+            c.ref_speed = max(ref, c.ref_speed) if math.isfinite(rear) and rear > front else c.ref_speed
+        if spinning_now and not c.spinning:
+            self.counters.spin_events += 1
+        c.locked = locked_now
+        c.spinning = spinning_now
+        slipping = locked_now or spinning_now
+        if slipping and not was_slipping:
             c.r_saved = self.ekf.x[L.R]
             c.r_var_saved = self.ekf.P[L.R, L.R]
-            self.counters.lock_events += 1
-        elif c.locked and not locked_now:
-            c.locked = False
-            # the radius learned before the slide is the tyre's; what R took in since is not
+        elif was_slipping and not slipping:
+            # the radius learned before the slip is the tyre's; what R took in since is not
             self.ekf.x[L.R] = c.r_saved
             self.ekf.P[L.R, :] = 0.0
             self.ekf.P[:, L.R] = 0.0
             self.ekf.P[L.R, L.R] = c.r_var_saved
-        elif c.locked:
-            c.ref_speed = max(ref, c.ref_speed) if math.isfinite(rear) and rear > front else c.ref_speed
-        if not c.locked:
+        if not (c.locked or c.spinning):
             # the speed the model predicts from the wheels, kept as evidence for a later lock
             c.good_speed = front * self.ekf.x[L.R] / self.car.nominal_radius
             c.good_speed_t = t
@@ -487,23 +516,28 @@ class Estimator:
                 c.last_gnss_t = fix.t
                 c.gnss_gated_run = 0
             return
+        # course and speed over ground are the antenna's: h_gnss_velocity carries the lever arm
         speed_ok = math.isfinite(fix.speed) and fix.speed > cfg.min_speed_for_course
+        hv = np.empty(2)
+        Hv = np.empty((2, L.N_STATE))
+        self.k.h_gnss_velocity(self.ekf.x, u, self._p, self._lever, hv, Hv)
+        if hv[1] < 0.5 * cfg.min_speed_for_course:
+            # the model says (nearly) standing while the receiver says moving: the course is
+            # undefined in the model; the position updates will bring the speed
+            speed_ok = False
         if math.isfinite(fix.course) and speed_ok:
             if not c.nu_init:
                 self._init_heading(fix.course, cfg.gnss_std_course * 3)
             else:
                 std = fix.std_course if math.isfinite(fix.std_course) and fix.std_course > 0 else cfg.gnss_std_course
-                hx1 = np.empty(1)
-                H1 = self._H[1]
-                self.k.h_course(self.ekf.x, u, self._p, hx1, H1)
-                self._update("course", fix.t, np.array([fix.course]), hx1, H1, np.array([[std**2]]), angles=(0,),
-                             gate=cfg.gate_course)
+                self.k.h_gnss_velocity(self.ekf.x, u, self._p, self._lever, hv, Hv)
+                self._update("course", fix.t, np.array([fix.course]), hv[:1], Hv[:1].copy(), np.array([[std**2]]),
+                             angles=(0,), gate=cfg.gate_course)
         if math.isfinite(fix.speed) and fix.speed > cfg.min_speed_for_speed and not c.locked:
             std = fix.std_speed if math.isfinite(fix.std_speed) and fix.std_speed > 0 else cfg.gnss_std_speed
-            hx1 = np.empty(1)
-            H1 = self._H[1]
-            self.k.h_speed(self.ekf.x, u, self._p, hx1, H1)
-            self._update("speed", fix.t, np.array([fix.speed]), hx1, H1, np.array([[std**2]]), gate=cfg.gate_speed)
+            self.k.h_gnss_velocity(self.ekf.x, u, self._p, self._lever, hv, Hv)
+            self._update("speed", fix.t, np.array([fix.speed]), hv[1:], Hv[1:].copy(), np.array([[std**2]]),
+                         gate=cfg.gate_speed)
         if math.isfinite(fix.heading):
             std = fix.std_heading if math.isfinite(fix.std_heading) and fix.std_heading > 0 else 0.01
             hx1 = np.empty(1)
@@ -552,6 +586,14 @@ class Estimator:
                 x[i] = cfg.c_min
             elif x[i] > cfg.c_max:
                 x[i] = cfg.c_max
+        # a slip angle beyond the tyre's physical range means the update went astray (e.g.
+        # a stiffness pushed to its floor): hold the force where the model still makes sense
+        for fi, ci in ((L.FYF, L.CAF), (L.FYR, L.CAR)):
+            lim = x[ci] * cfg.max_slip
+            if x[fi] > lim:
+                x[fi] = lim
+            elif x[fi] < -lim:
+                x[fi] = -lim
         rn = self.car.nominal_radius
         if x[L.R] < cfg.r_rel_min * rn:
             x[L.R] = cfg.r_rel_min * rn
@@ -608,6 +650,7 @@ class Estimator:
             "delta": float(u[L.DELTA]),
             "omega": float(u[L.OMEGA]),
             "wheel_locked": bool(self.ctl.locked),
+            "wheel_spin": bool(self.ctl.spinning),
             "gnss_mode": 0,
         }
         if self.frame is not None:

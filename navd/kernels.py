@@ -13,7 +13,7 @@ Compilation is cached on disk (``cache=True``) so a restart does not pay for it 
 Each backend is a ``Kernels`` namespace with:
 
     f_and_jac(x, u, dt, p, x_out, F_out)
-    h_pose / h_gnss_position / h_course / h_speed / h_heading  (see navd.model)
+    h_pose / h_gnss_position / h_gnss_velocity / h_course / h_speed / h_heading  (see navd.model)
     predict_cov(x, P, F, Q, P_out) -> ok            P_out = F P F^T + Q, symmetrised; ok: x finite
                                                     and P_out positive definite
     update(x, P, y, H, Rm, x_out, P_out, s_diag) -> nis
@@ -36,7 +36,8 @@ import numpy as np
 
 from . import model
 
-_MODEL_FUNCS = ("arc_sc", "_beta_grad", "f_and_jac", "h_pose", "h_gnss_position", "h_course", "h_speed", "h_heading")
+_MODEL_FUNCS = ("arc_sc", "_beta_grad", "_yaw_grad", "f_and_jac", "h_pose", "h_gnss_position", "h_gnss_velocity",
+                "h_course", "h_speed", "h_heading")
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,7 @@ class Kernels:
     f_and_jac: Callable
     h_pose: Callable
     h_gnss_position: Callable
+    h_gnss_velocity: Callable
     h_course: Callable
     h_speed: Callable
     h_heading: Callable
@@ -111,6 +113,7 @@ NUMPY = Kernels(
     f_and_jac=model.f_and_jac,
     h_pose=model.h_pose,
     h_gnss_position=model.h_gnss_position,
+    h_gnss_velocity=model.h_gnss_velocity,
     h_course=model.h_course,
     h_speed=model.h_speed,
     h_heading=model.h_heading,
@@ -311,6 +314,7 @@ def _compile_numba() -> Kernels | None:
         f_and_jac=compiled["f_and_jac"],
         h_pose=compiled["h_pose"],
         h_gnss_position=compiled["h_gnss_position"],
+        h_gnss_velocity=compiled["h_gnss_velocity"],
         h_course=compiled["h_course"],
         h_speed=compiled["h_speed"],
         h_heading=compiled["h_heading"],

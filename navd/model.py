@@ -18,6 +18,15 @@ Two simplifications of the model, each derived rather than guessed:
   ``T = tan(delta - alpha_f) + tan(alpha_r)``, the course rate is ``rho*V_G = G*T/(a+b)`` and the
   centripetal term of the force balance is ``m*V_G^2*rho*cos(beta) = m*G^2*T/(a+b)``: cos(beta)
   cancels in both. That removes a division and makes the Jacobians shorter.
+* The relaxation (24) with a fixed Omega = lambda*inv(A(delta=0)) (the design page's choice)
+  diverges once the stiffnesses are low or the speed high: the centripetal demand b depends on
+  the forces through the slip angles, with a loop gain
+  ``kappa = m*G^2/L^2 * (b*sec^2(delta-alpha_f)/C_af - a*sec^2(alpha_r)/C_ar)`` (the understeer
+  term K*V^2/L of the linear bicycle). The iteration's slow eigenvalue is
+  ``1 - lambda_e*(1 + kappa)``: with lambda = 0.5 and C_af = 16 kN/rad at 15 m/s (a wet front
+  slide) it is -1.2 and the forces oscillate without bound. navd uses
+  ``lambda_e = lambda / sqrt(1 + kappa^2)``, smooth in the state, which keeps that eigenvalue in
+  (-0.42, 1) for every kappa and lambda <= 1, and equals lambda at kappa = 0.
 * The arc (19)-(20) is written as ``x += D*(cos(nu)*S(s) - sin(nu)*C(s))``,
   ``y += D*(sin(nu)*S(s) + cos(nu)*C(s))`` with ``s = rho*V_G*dT``, ``D = V_G*dT``,
   ``S(s) = sin(s)/s`` and ``C(s) = (1 - cos(s))/s``. S and C (and their derivatives) are entire
@@ -157,14 +166,23 @@ def f_and_jac(x: np.ndarray, u: np.ndarray, dt: float, p: np.ndarray, x_out: np.
     b1 = m * G * G * T / L  # m V_G^2 rho cos(beta), see module docstring
     r1 = b1 - (cd * fyf + fyr)
     r2 = -(a * cd * fyf - b * fyr)
-    k = lam / L
+    # The relaxation gain, made safe for every speed and stiffness (see the module docstring):
+    # kappa is the loop gain of the centripetal demand through the slip angles.
+    mg2 = m * G * G / (L * L)
+    ks = b * sec2f / caf - a * sec2r / car
+    kappa = mg2 * ks
+    root_k = math.sqrt(1.0 + kappa * kappa)
+    lam_e = lam / root_k
+    k = lam_e / L
+    rf = b * r1 + r2
+    rr = a * r1 - r2
 
     x_out[X] = x[X] + D * P_
     x_out[Y] = x[Y] + D * Q_
     x_out[NU] = nu + s
     x_out[R] = Rr
-    x_out[FYF] = fyf + k * (b * r1 + r2)
-    x_out[FYR] = fyr + k * (a * r1 - r2)
+    x_out[FYF] = fyf + k * rf
+    x_out[FYR] = fyr + k * rr
     x_out[CAF] = caf
     x_out[CAR] = car
 
@@ -221,11 +239,19 @@ def f_and_jac(x: np.ndarray, u: np.ndarray, dt: float, p: np.ndarray, x_out: np.
         elif col == FYR:
             dr1 -= 1.0
             dr2 = b
+        # d kappa: through G, sec^2 of both slip terms, and the stiffnesses themselves
+        dks = b * 2.0 * tf * dtf / caf - a * 2.0 * tr * dtr / car
+        if col == CAF:
+            dks -= b * sec2f / (caf * caf)
+        elif col == CAR:
+            dks += a * sec2r / (car * car)
+        dkappa = m * 2.0 * G * dG / (L * L) * ks + mg2 * dks
+        dk = -lam * kappa * dkappa / (root_k * root_k * root_k) / L
         F_out[X, col] = dD * P_ + D * dPds * ds
         F_out[Y, col] = dD * Q_ + D * dQds * ds
         F_out[NU, col] = ds
-        F_out[FYF, col] += k * (b * dr1 + dr2)
-        F_out[FYR, col] += k * (a * dr1 - dr2)
+        F_out[FYF, col] += k * (b * dr1 + dr2) + dk * rf
+        F_out[FYR, col] += k * (a * dr1 - dr2) + dk * rr
 
 
 def f(x: np.ndarray, u: np.ndarray, dt: float, params: VehicleParams) -> np.ndarray:
@@ -331,6 +357,79 @@ def h_gnss_position(
     H_out[1, NU] += dn
     H_out[0, X] += 1.0
     H_out[1, Y] += 1.0
+
+
+def _yaw_grad(x: np.ndarray, u: np.ndarray, p: np.ndarray, g_out: np.ndarray) -> float:
+    """Yaw rate of the steady turn, G*T/(a+b) (rad/s), writing d(yaw)/dx into g_out[:]."""
+    a = p[0]
+    b = p[1]
+    L = a + b
+    delta = u[DELTA]
+    omega = u[OMEGA]
+    caf = x[CAF]
+    car = x[CAR]
+    tf = math.tan(delta - x[FYF] / caf)
+    tr = math.tan(x[FYR] / car)
+    sec2f = 1.0 + tf * tf
+    sec2r = 1.0 + tr * tr
+    cd = math.cos(delta)
+    G = x[R] * omega * cd
+    T = tf + tr
+    for j in range(N_STATE):
+        g_out[j] = 0.0
+    g_out[R] = omega * cd * T / L
+    g_out[FYF] = G * (-sec2f / caf) / L
+    g_out[CAF] = G * (sec2f * x[FYF] / (caf * caf)) / L
+    g_out[FYR] = G * (sec2r / car) / L
+    g_out[CAR] = G * (-sec2r * x[FYR] / (car * car)) / L
+    return G * T / L
+
+
+def h_gnss_velocity(
+    x: np.ndarray, u: np.ndarray, p: np.ndarray, lever: np.ndarray, z_out: np.ndarray, H_out: np.ndarray
+) -> None:
+    """Course and speed over ground of the GNSS antenna, [course (rad, ENU), speed (m/s)] (2 x 8).
+
+    The antenna sits at the lever arm r from G, so its velocity is v_G + yaw_rate x r: in a
+    junction turn at 5 m/s and 0.4 rad/s, a 0.8 m arm turns the antenna's course 3.6 degrees
+    away from G's. Singular at a standstill: use only above a minimum speed."""
+    g = np.empty((2, N_STATE))
+    beta, V = _beta_grad(x, u, p, g)
+    gy = np.empty(N_STATE)
+    yaw = _yaw_grad(x, u, p, gy)
+    nu = x[NU]
+    psi = nu - beta
+    cp = math.cos(psi)
+    sp = math.sin(psi)
+    fw = lever[0]
+    lf = lever[1]
+    rx = fw * cp - lf * sp
+    ry = fw * sp + lf * cp
+    cn = math.cos(nu)
+    sn = math.sin(nu)
+    ve = V * cn - yaw * ry
+    vn = V * sn + yaw * rx
+    sp2 = ve * ve + vn * vn
+    spd = math.sqrt(sp2)
+    z_out[0] = math.atan2(vn, ve)
+    z_out[1] = spd
+    if spd < 1e-6:
+        # standing still: the course is undefined; zero rows tell the caller nothing is known
+        for j in range(N_STATE):
+            H_out[0, j] = 0.0
+            H_out[1, j] = 0.0
+        return
+    for j in range(N_STATE):
+        dpsi = -g[0, j]
+        dnu = 0.0
+        if j == NU:
+            dpsi += 1.0
+            dnu = 1.0
+        dV = g[1, j]
+        dve = dV * cn - V * sn * dnu - gy[j] * ry - yaw * rx * dpsi
+        dvn = dV * sn + V * cn * dnu + gy[j] * rx - yaw * ry * dpsi
+        H_out[0, j] = (ve * dvn - vn * dve) / sp2
+        H_out[1, j] = (ve * dve + vn * dvn) / spd
 
 
 def h_course(x: np.ndarray, u: np.ndarray, p: np.ndarray, z_out: np.ndarray, H_out: np.ndarray) -> None:

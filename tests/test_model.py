@@ -192,3 +192,35 @@ def test_relaxation_example_from_design_page():
     _, _, _, rho, v, _ = model.aux(x, u, PA)
     assert 1.0 / rho == pytest.approx(71.3, abs=0.15)
     assert model.textbook_turn_radius(P, 80000.0, 90000.0, 20.0, 0.05) == pytest.approx(71.2, abs=0.1)
+
+
+def test_antenna_velocity_jacobian_and_lever_arm_effect():
+    lever = np.array([0.8, 0.3])
+
+    def hx(xx, u):
+        z = np.empty(2)
+        H = np.empty((2, L.N_STATE))
+        model.h_gnss_velocity(xx, u, PA, lever, z, H)
+        return z, H
+
+    worst = 0.0
+    for x, u, _ in random_cases(1000, seed=17):
+        u[L.OMEGA] = max(u[L.OMEGA], 10.0)  # the course is singular at a standstill
+        _, H = hx(x, u)
+        Hd = fd_jacobian(lambda xx: hx(xx, u)[0], x, 2)
+        worst = max(worst, rel_err(H, Hd, np.array([0.1, 1.0])))
+    assert worst < 1e-6, worst
+    # a junction turn: steady 5 m/s, 0.2 rad of steer, no tyre forces for simplicity:
+    # the antenna 0.8 m ahead moves at v + yaw x r, its course turned by atan(yaw*0.8/5)
+    x = np.array([0.0, 0.0, 0.0, 0.3, 0.0, 0.0, 1e5, 1e5])
+    u = np.array([0.2, 5.0 / 0.3])
+    _, _, beta, _, v, yaw = model.aux(x, u, PA)
+    z, _ = hx(x, u)
+    lv = np.array([0.8, 0.0])
+    zz = np.empty(2)
+    model.h_gnss_velocity(x, u, PA, lv, zz, np.empty((2, L.N_STATE)))
+    psi = -beta
+    ve = v - yaw * 0.8 * math.sin(psi)
+    vn = yaw * 0.8 * math.cos(psi)
+    assert zz[0] == pytest.approx(math.atan2(vn, ve), abs=1e-12)
+    assert math.degrees(zz[0]) > 3.0  # the effect h_course alone would miss
