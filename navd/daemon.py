@@ -371,7 +371,9 @@ class Daemon:
         self._build()
         t0m = time.monotonic()
         try:
-            if not self._try_open(t0m) and self.exit_on_bus_error:
+            if self._try_open(t0m):
+                self._on_bus_open()
+            elif self.exit_on_bus_error:
                 raise BusError(f"{self.config.can.interface} {self.config.can.channel}: cannot open the bus: "
                                f"{self.bus_state}")
             self._loop(t0m)
