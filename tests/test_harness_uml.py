@@ -41,16 +41,31 @@ res = {}
 
 # --- part 1: 1000 frames sent by python-can, recorded by candump -L ---------------------------
 frames = json.loads((out / "frames.json").read_text())
+
+def softnet_dropped():
+    # second column of each CPU's line: packets dropped because the input backlog was full
+    return sum(int(line.split()[1], 16)
+               for line in Path("/proc/net/softnet_stat").read_text().splitlines())
+
+# vcan hands every sent frame to netif_rx(): the per-CPU input backlog (default 1000 packets)
+# overflows when the sender outruns the softirq, as on a slow or loaded machine; a real kernel
+# drops those frames the same way. Room for all 1000 makes the count exact.
+Path("/proc/sys/net/core/netdev_max_backlog").write_text("10000")
+res["softnet_dropped_before"] = softnet_dropped()
 log = open(out / "candump.log", "w")
 # a 4 MiB receive buffer (SO_RCVBUFFORCE, root) holds all 1000 frames even when candump is
 # descheduled: with the default 208 KiB a slow, loaded UML loses frames, as a real kernel would
 dump = subprocess.Popen(["candump", "-L", "-r", "4194304", "-n", str(len(frames)), "vcan0"],
                         stdout=log)
 # candump must have its CAN_RAW socket registered before the first frame goes out: wait until
-# the kernel's receive list for vcan0 shows it
+# the kernel's receive list has an entry row for vcan0 (an empty list says "(vcan0: no entry)")
+def registered():
+    rows = Path("/proc/net/can/rcvlist_all").read_text().splitlines()
+    return any(row.split()[:1] == ["vcan0"] for row in rows)
+
 deadline = time.monotonic() + 10
 while time.monotonic() < deadline:
-    if "vcan0" in Path("/proc/net/can/rcvlist_all").read_text():
+    if registered():
         break
     time.sleep(0.01)
 else:
@@ -68,6 +83,7 @@ except subprocess.TimeoutExpired:
     res["candump_timed_out"] = True
 log.close()
 bus.shutdown()
+res["softnet_dropped_after"] = softnet_dropped()
 
 # --- part 2: interface down / up / deleted / re-added -----------------------------------------
 def attempt(fn):
@@ -154,11 +170,12 @@ def test_uml_boots_quickly(uml_run):
 def test_all_1000_frames_reach_candump_exactly(uml_run):
     result, res = uml_run
     assert "candump_not_registered" not in res
+    got = parse_candump_l((result.outdir / "candump.log").read_text())
+    dropped = res["softnet_dropped_after"] - res["softnet_dropped_before"]
+    assert (len(got), dropped) == (N_FRAMES, 0)
+    assert got == expected_frames()
     assert "candump_timed_out" not in res
     assert res["candump_rc"] == 0
-    got = parse_candump_l((result.outdir / "candump.log").read_text())
-    assert len(got) == N_FRAMES
-    assert got == expected_frames()
 
 
 def _raised_errno(r: dict, code: int) -> None:
