@@ -8,6 +8,13 @@ the frames navd should transmit. No sockets here, no wall clock: the time is the
 Output timing (``navd.canio.encoder.OutputSchedule``): the state at ``output.state_hz``, the
 alerts on a change and at ``output.alerts_hz``, the status at ``output.status_hz``. Alerts are
 evaluated at every state output.
+
+Cost. On the RAV4 log 93 % of the frames are ids navd does not read, so ``on_frame`` has a fast
+path that gives exactly what the full path would: an ignored frame (or a wanted one that left no
+diagnostics) arriving before the earliest output deadline (``OutputSchedule.next_due``) is
+logged and counted, and returns the shared empty ``NO_OUTPUTS``. The alerts can only change
+where they are evaluated (at a state output), so their change check runs only then or when
+their periodic slot is due.
 """
 
 from __future__ import annotations
@@ -52,6 +59,11 @@ class Outputs:
     alert_changes: list[tuple[str, bool, int]] = field(default_factory=list)
 
 
+#: what an input that produced nothing returns: one shared instance (a fresh one costs ~0.5 us,
+#: a tenth of the per-frame budget at 100x real time). Read it, never append to it.
+NO_OUTPUTS = Outputs(frames=[], state=None, alert_changes=[])
+
+
 class Pipeline:
     """Decoder -> estimator -> encoder (and log). See the module docstring.
 
@@ -77,21 +89,35 @@ class Pipeline:
         self.fixes_rejected = 0
         self.frames_in = 0
         self.last_state: dict | None = None
+        self._wanted = self.decoder.wanted_ids
+        # before this time (input clock, s) nothing can be due: see the module docstring
+        self._deadline = -math.inf
+        # the alerts were evaluated since the schedule last saw them
+        self._alerts_dirty = True
 
     # ------------------------------------------------------------------ inputs
     def on_frame(self, msg: can.Message) -> Outputs:
         """One received CAN frame (any id): log it, decode it if it is one of the car's inputs,
         feed the estimator, and return what is due."""
         self.frames_in += 1
-        if self.log is not None:
-            self.log.can_rx(msg)
+        log = self.log
+        if log is not None:
+            log.can_rx(msg)
         t = msg.timestamp
-        inp = self.decoder.feed(msg)
-        if inp is not None:
-            if isinstance(inp, GnssFix):
-                self._fix(inp, None)
-            else:
-                self.estimator.process(inp)
+        if msg.arbitration_id in self._wanted:
+            inp = self.decoder.feed(msg)
+            if inp is not None:
+                if isinstance(inp, GnssFix):
+                    self._fix(inp, None)
+                else:
+                    self.estimator.process(inp)
+                if self.estimator.diagnostics:
+                    return self._outputs(t)
+        else:
+            self.decoder.ignored += 1
+        if t < self._deadline:
+            self.t_last = t
+            return NO_OUTPUTS
         return self._outputs(t)
 
     def on_fix(self, fix: GnssFix, raw: str | None = None, t_now: float | None = None) -> Outputs:
@@ -118,10 +144,11 @@ class Pipeline:
         if self.t_start is None:
             self.t_start = now
         self.t_last = now
-        out = Outputs()
         est = self.estimator
         if est.t is None:
-            return out
+            return NO_OUTPUTS
+        out = Outputs()
+        sched = self.schedule
         log = self.log
         if log is not None and est.diagnostics:
             for d in est.diagnostics:
@@ -131,21 +158,24 @@ class Pipeline:
                     "innovation_std": [math.sqrt(v) if v >= 0 else math.nan for v in d.S_diag],
                 })
         est.diagnostics.clear()
-        if self.schedule.state_due(now):
+        if sched.state_due(now):
             state = est.estimate()
             state["t"] = now  # the state is predicted to the latest input: stamp it with it
             out.state = state
             self.last_state = state
             out.alert_changes = est.evaluate_alerts(state)
+            self._alerts_dirty = True
             if log is not None:
                 log.state(state)
                 for name, active, level in out.alert_changes:
                     log.alert(now, name, active, level, _alert_text(name, active, state))
             out.frames.extend(self.encoder.encode_state(state))
-        alerts = est.alerts.state()
-        if self.schedule.alerts_due(now, alerts):
-            out.frames.extend(self.encoder.encode_alerts(alerts, now))
-        if self.schedule.status_due(now):
+        if self._alerts_dirty or not now < sched.next_alerts:
+            self._alerts_dirty = False
+            alerts = est.alerts.state()
+            if sched.alerts_due(now, alerts):
+                out.frames.extend(self.encoder.encode_alerts(alerts, now))
+        if sched.status_due(now):
             status = self.status(now)
             if log is not None:
                 log.status(now, status)
@@ -153,6 +183,7 @@ class Pipeline:
         if log is not None:
             for f in out.frames:
                 log.can_tx(f)
+        self._deadline = -math.inf if self._alerts_dirty else sched.next_due()
         return out
 
     def tick(self, now: float) -> Outputs:
@@ -167,6 +198,8 @@ class Pipeline:
             if self.log is not None:
                 for f in out.frames:
                     self.log.can_tx(f)
+        if self._deadline != -math.inf:
+            self._deadline = self.schedule.next_due()
         return out
 
     # ------------------------------------------------------------------ status
@@ -231,4 +264,4 @@ def _alert_text(name: str, active: bool, s: dict) -> str:
     return f"{name}: {detail} at {s['speed']:.1f} m/s"
 
 
-__all__ = ["Pipeline", "Outputs", "car_model", "INPUT_BITS"]
+__all__ = ["Pipeline", "Outputs", "NO_OUTPUTS", "car_model", "INPUT_BITS"]

@@ -248,6 +248,12 @@ class CarDecoder:
         ]
 
     @property
+    def wanted_ids(self) -> frozenset[int]:
+        """The arbitration ids ``feed`` decodes; a frame of any other id is only counted in
+        ``ignored`` (a caller may count it there itself and skip ``feed``)."""
+        return frozenset(self._handlers)
+
+    @property
     def frame_ids(self) -> dict[str, int]:
         """Input kind -> frame id."""
         return {h.kind: h.frame_id for h in self._handlers.values()}

@@ -261,6 +261,22 @@ class OutputSchedule:
     def status_due(self, now: float) -> bool:
         return self.output.enabled and self._due("status", now, self.output.status_hz)
 
+    @property
+    def next_alerts(self) -> float:
+        """The time of the next periodic alerts frame (-inf before the first)."""
+        return self._next.get("alerts", -math.inf)
+
+    def next_due(self) -> float:
+        """The earliest time at which anything periodic is due: -inf before every kind has
+        gone out once, inf when output is disabled. Before it, the *_due checks of the
+        periodic kinds are all False (an alerts change is the caller's to notice)."""
+        if not self.output.enabled:
+            return math.inf
+        nxt = self._next
+        if len(nxt) < 3:
+            return -math.inf
+        return min(nxt.values())
+
 
 __all__ = ["ALERTS", "OUTPUT_MESSAGES", "NavdDecoder", "NavdEncoder", "NavdFrame", "OutputSchedule",
            "frame_crc"]
