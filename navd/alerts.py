@@ -21,7 +21,9 @@ TRACTION_RISK_FRONT / TRACTION_RISK_REAR
     stiffnesses are unobservable and an alert would be a false alarm. The learned value is a
     slow average of the estimate taken only under that same excitation.
 GNSS_LOST
-    No accepted GNSS position for ``gnss_lost_s`` after GNSS had been seen.
+    No GNSS fix (one that passed the sanity checks) for ``gnss_lost_s`` after GNSS had been
+    seen. Fixes that arrive but are gated (multipath) do not count as lost: they raise
+    ESTIMATE_DEGRADED when they go on.
 ESTIMATE_DEGRADED
     Position standard deviation above ``degraded_std_m``, ``degraded_gated`` consecutive gate
     rejections of GNSS positions, or a filter reset in the last ``degraded_reset_hold_s``.
@@ -68,7 +70,7 @@ class AlertConfig:
     traction_min_off_s: float = 1.0
     #: time constant (s) of the learned stiffness average
     traction_learn_tau_s: float = 30.0
-    #: GNSS_LOST: no accepted position for this long (s)
+    #: GNSS_LOST: no fix for this long (s)
     gnss_lost_s: float = 2.0
     #: ESTIMATE_DEGRADED thresholds
     degraded_std_m: float = 5.0

@@ -19,9 +19,11 @@ stopped. The paper sees this as R rising to an absurd value; a filter that keeps
 wheel falls metres behind the car. So the core watches for the lock (front wheel speed collapsing
 below ``lock_ratio`` of a reference: the free-rolling rear wheels, a recent GNSS speed, or the
 pre-lock speed decaying at ``lock_max_decel``), and while locked (a) drives the model with the
-reference speed instead of the locked wheel, (b) lets R move freely (``q_R_lock``) so position
-observations carry the speed, and (c) on release restores R and its variance to their pre-lock
-values: whatever R absorbed during the slide says nothing about the tyre.
+reference speed instead of the locked wheel: the rear wheels when they still roll, else the
+pre-lock speed decaying at ``lock_max_decel`` with R free to move (``q_r_lock``) so the position
+and speed fixes carry the speed; and (c) on release restores R and its variance to their
+pre-lock values: whatever R absorbed during the slide says nothing about the tyre. A driven
+front wheel spinning on a slippery road is handled the same way, with the rear wheels' speed.
 """
 
 from __future__ import annotations
@@ -72,8 +74,11 @@ class FilterConfig:
     q_r: float = 0.003
     q_force: float = 3000.0
     q_c: float = 1000.0
-    #: R's process noise while a wheel lock is detected (m per sqrt(s))
+    #: R's process noise during a lock-up with no rolling wheel to tell the speed (m per sqrt(s))
     q_r_lock: float = 0.3
+    #: detect wheel lock and spin and drive the model with the wheels still rolling (off: trust
+    #: the front wheels whatever they say, as the paper's filter does)
+    slip_handling: bool = True
     #: wheel lock: front wheel speed below this fraction of the reference speed ...
     lock_ratio: float = 0.5
     #: ... with the reference above this speed (m/s)
@@ -98,9 +103,11 @@ class FilterConfig:
     gnss_std_course: float = 0.02
     gnss_std_speed: float = 0.2
     #: re-initialise the position after this many consecutive gated GNSS positions spanning
-    #: at least reinit_after_s (a persistent disagreement, e.g. after a long tunnel)
+    #: at least reinit_after_s (a persistent disagreement, e.g. after a long tunnel). Shorter
+    #: spells of gated fixes are multipath, which the gate is there to reject: jumps of a few
+    #: seconds must not move the estimate.
     reinit_after_gated: int = 10
-    reinit_after_s: float = 2.0
+    reinit_after_s: float = 10.0
     #: bounds the estimate is held within (stiffness N/rad; R relative to nominal)
     c_min: float = 15000.0
     c_max: float = 1.0e6
@@ -190,7 +197,8 @@ class _Ctl:
     r_var_saved: float = math.nan
     gnss_speed: float = math.nan
     gnss_speed_t: float = -math.inf
-    last_gnss_t: float = -math.inf
+    last_gnss_t: float = -math.inf  # last accepted position
+    last_fix_t: float = -math.inf  # last fix that reached the core (accepted or gated)
     gnss_seen: bool = False
     gnss_gated_run: int = 0
     gnss_gated_since: float = math.nan
@@ -353,13 +361,18 @@ class Estimator:
         u = self._u
         u[L.DELTA] = c.delta
         if c.locked:
-            v = c.ref_speed
+            v = c.rear_speed if self._rear_rolling() else c.ref_speed
         elif c.spinning:
             v = c.rear_speed
         else:
             v = c.wheel_speed
         u[L.OMEGA] = v / self.car.nominal_radius
         return u
+
+    def _rear_rolling(self) -> bool:
+        """During a front lock: do the rear wheels still roll (and so measure the speed)?"""
+        c = self.ctl
+        return math.isfinite(c.rear_speed) and c.rear_speed >= self.cfg.lock_ratio * c.ref_speed
 
     def _predict_to(self, t: float) -> None:
         dt_total = t - self.t
@@ -370,14 +383,15 @@ class Estimator:
         q = self._Q
         for i in range(L.N_STATE):
             q[i, i] = self._qdiag[i] * dt
-        if self.ctl.locked:
+        blind = self.ctl.locked and not self._rear_rolling()
+        if blind:
+            # no wheel tells the speed: let R carry what the position fixes say
             q[L.R, L.R] = self.cfg.q_r_lock**2 * dt
         for _ in range(n):
-            if self.ctl.locked:
+            if blind:
                 c = self.ctl
                 # the reference speed of a slide decays at most at lock_max_decel
-                c.ref_speed = max(c.rear_speed if math.isfinite(c.rear_speed) and c.rear_speed > c.wheel_speed else 0.0,
-                                  c.ref_speed - self.cfg.lock_max_decel * dt, 0.0)
+                c.ref_speed = max(c.ref_speed - self.cfg.lock_max_decel * dt, 0.0)
             u = self._controls()
             self.k.f_and_jac(self.ekf.x, u, dt, self._p, self._x, self._F)
             self._x[L.NU] = wrap_angle(self._x[L.NU])
@@ -408,10 +422,10 @@ class Estimator:
         else:
             refs.append(c.ref_speed)
         ref = max(refs)
-        locked_now = ref > cfg.lock_min_speed and front < cfg.lock_ratio * ref
+        locked_now = cfg.slip_handling and ref > cfg.lock_min_speed and front < cfg.lock_ratio * ref
         # a driven front wheel spinning on a slippery road says the car is faster than it is;
         # the free-rolling rear wheels say how fast it really goes
-        spinning_now = (not locked_now and math.isfinite(rear) and rear >= 0.0
+        spinning_now = (cfg.slip_handling and not locked_now and math.isfinite(rear) and rear >= 0.0
                         and front > cfg.spin_ratio * rear + cfg.spin_margin)
         if spinning_now:
             # front faster than rear: the driven front spins, or the undriven rear is braked
@@ -425,8 +439,8 @@ class Estimator:
         if locked_now and not c.locked:
             c.ref_speed = ref
             self.counters.lock_events += 1
-        elif c.locked and locked_now:
-            c.ref_speed = max(ref, c.ref_speed) if math.isfinite(rear) and rear > front else c.ref_speed
+        elif c.locked and locked_now and math.isfinite(rear) and rear >= cfg.lock_ratio * c.ref_speed:
+            c.ref_speed = rear  # the rear wheels still roll: they are the reference
         if spinning_now and not c.spinning:
             self.counters.spin_events += 1
         c.locked = locked_now
@@ -484,6 +498,7 @@ class Estimator:
             c.gnss_speed = fix.speed
             c.gnss_speed_t = fix.t
         c.gnss_seen = True
+        c.last_fix_t = fix.t
         if not c.pos_init:
             lever = math.hypot(self.car.antenna_forward, self.car.antenna_left)
             self._init_position(e, n, max(std_e, std_n) + lever, fix.t)
@@ -533,7 +548,7 @@ class Estimator:
                 self.k.h_gnss_velocity(self.ekf.x, u, self._p, self._lever, hv, Hv)
                 self._update("course", fix.t, np.array([fix.course]), hv[:1], Hv[:1].copy(), np.array([[std**2]]),
                              angles=(0,), gate=cfg.gate_course)
-        if math.isfinite(fix.speed) and fix.speed > cfg.min_speed_for_speed and not c.locked:
+        if math.isfinite(fix.speed) and fix.speed > cfg.min_speed_for_speed:
             std = fix.std_speed if math.isfinite(fix.std_speed) and fix.std_speed > 0 else cfg.gnss_std_speed
             self.k.h_gnss_velocity(self.ekf.x, u, self._p, self._lever, hv, Hv)
             self._update("speed", fix.t, np.array([fix.speed]), hv[1:], Hv[1:].copy(), np.array([[std**2]]),
@@ -666,7 +681,8 @@ class Estimator:
         t = self.t if self.t is not None else math.nan
         return {
             "gnss_seen": c.gnss_seen,
-            "gnss_age_s": (t - c.last_gnss_t) if c.gnss_seen else math.inf,
+            "gnss_age_s": (t - c.last_fix_t) if c.gnss_seen else math.inf,
+            "gnss_accepted_age_s": (t - c.last_gnss_t) if c.gnss_seen else math.inf,
             "gnss_gated_run": c.gnss_gated_run,
             "last_reset_t": self.last_reset_t,
             "position_initialised": c.pos_init,

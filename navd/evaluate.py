@@ -125,7 +125,8 @@ def _feed_can_and(sim, pipe: Pipeline, extra: list, on_extra, sample_state) -> l
     return changes
 
 
-def paper_experiment(seed: int = 0, sigma_xy: float = 1.0, sigma_psi: float = math.radians(2.0), sim=None) -> PaperReport:
+def paper_experiment(seed: int = 0, sigma_xy: float = 1.0, sigma_psi: float = math.radians(2.0), sim=None,
+                     config: Config | None = None) -> PaperReport:
     from .model import h_pose
 
     if sim is None:
@@ -133,7 +134,7 @@ def paper_experiment(seed: int = 0, sigma_xy: float = 1.0, sigma_psi: float = ma
 
         sim = simulate("paper", seed=seed)
     tr = sim.truth
-    cfg = reference_config()
+    cfg = config or reference_config()
     pipe = Pipeline(cfg, frame=_frame(sim), gnss_expected=False)
     est = pipe.estimator
     rng = np.random.default_rng(1000 + seed)
@@ -208,11 +209,11 @@ class GnssReport:
             f"estimated antenna vs true antenna: mean {self.antenna_mean_err_m:.2f} m",
             f"estimate of G vs truth:           mean {self.mean_err_m:.2f} m, p95 {self.p95_err_m:.2f} m, "
             f"max {self.max_err_m:.2f} m",
-            f"heading error RMS:                {self.heading_rms_deg:.2f} deg",
+            f"heading error RMS (above 3 m/s):  {self.heading_rms_deg:.2f} deg",
         ]
 
 
-def gnss_experiment(scenario: str = "paper", seed: int = 0, sim=None) -> GnssReport:
+def gnss_experiment(scenario: str = "paper", seed: int = 0, sim=None, config: Config | None = None) -> GnssReport:
     from .gnss.nmea import NmeaParser
 
     if sim is None:
@@ -220,7 +221,7 @@ def gnss_experiment(scenario: str = "paper", seed: int = 0, sim=None) -> GnssRep
 
         sim = simulate(scenario, seed=seed)
     tr = sim.truth
-    cfg = reference_config()
+    cfg = config or reference_config()
     pipe = Pipeline(cfg, frame=_frame(sim), gnss_expected=True)
     parser = NmeaParser(uere_m=cfg.gnss.uere_m, default_std_m=cfg.gnss.default_std_m, source="nmea")
     extra = [(float(t), line) for t, line in sim.nmea]
@@ -252,7 +253,9 @@ def gnss_experiment(scenario: str = "paper", seed: int = 0, sim=None) -> GnssRep
     tya = np.interp(st_t, t_tr, tr["y_ant"])
     err = np.hypot(ex - tx, ey - ty)[sel]
     aerr = np.hypot(ax_ - txa, ay_ - tya)[sel]
-    herr = np.degrees(np.vectorize(wrap_angle)(eh - tpsi))[sel]
+    # heading only while moving: at a standstill before the first course it is unknown
+    moving = np.interp(st_t, t_tr, tr["speed"]) > 3.0
+    herr = np.degrees(np.vectorize(wrap_angle)(eh - tpsi))[sel & moving]
     frame = _frame(sim)
     rerr = []
     for fx in raw:
