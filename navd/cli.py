@@ -21,6 +21,7 @@ COMMANDS = (
     "run",
     "replay",
     "sim",
+    "evaluate",
     "review",
     "check_config",
     "install_service",
