@@ -22,6 +22,7 @@ from typing import Any, Mapping, Optional
 
 import can
 
+from ..checksums import _table as _crc_table
 from ..checksums import crc8_sae_j1850
 from ..config import OUTPUT_MESSAGES, OutputConfig, load_dbc
 from ..errors import ChecksumError, DbcError
@@ -65,6 +66,46 @@ def _wrap(a: float) -> float:
     return math.pi if w == -math.pi else w
 
 
+#: CRC-8/SAE-J1850 lookup table (poly 0x1D)
+_CRC = _crc_table(0x1D)
+
+
+@dataclass(frozen=True, slots=True)
+class _Sig:
+    """One integer signal compiled for packing: ``raw = round((v - offset) / scale)`` (what
+    cantools' conversions compute, exactly: see ``_compile_sig``), two's complement in
+    ``mask``, shifted to ``shift`` in the little-endian (``little``) or big-endian integer of
+    the payload."""
+
+    name: str
+    little: bool
+    shift: int
+    mask: int
+    scale: float
+    offset: float
+    lo: float
+    hi: float
+
+
+def _compile_sig(sig: Any, length: int) -> Optional[_Sig]:
+    """None for what the fast path does not do (float or multiplexed signals): cantools then."""
+    if sig.is_float or sig.multiplexer_ids or sig.is_multiplexer:
+        return None
+    if sig.byte_order == "little_endian":
+        little, shift = True, sig.start
+    else:
+        # as navd.canio.decoder._compile: cantools' big-endian start is the msb, numbered from
+        # bit 7 of byte 0; in int.from_bytes(data, "big") it is bit (length-1-byte)*8 + bit
+        msb = (length - 1 - sig.start // 8) * 8 + sig.start % 8
+        little, shift = False, msb - (sig.length - 1)
+    # cantools: LinearConversion rounds (v - offset) / scale; LinearIntegerConversion divides
+    # exactly when divmod leaves no remainder, which is the same float (the division is
+    # correctly rounded and the exact quotient is representable); IdentityConversion rounds v
+    lo = -math.inf if sig.minimum is None else float(sig.minimum)
+    hi = math.inf if sig.maximum is None else float(sig.maximum)
+    return _Sig(sig.name, little, shift, (1 << sig.length) - 1, sig.scale, sig.offset, lo, hi)
+
+
 @dataclass
 class _Out:
     name: str
@@ -72,6 +113,11 @@ class _Out:
     msg: Any  # cantools Message
     ranges: dict[str, tuple[float, float]]
     counter: int = 0
+    #: the value signals (all but COUNTER and CRC), in DBC order; None: cantools encodes
+    sigs: Optional[tuple[_Sig, ...]] = None
+    counter_sig: Optional[_Sig] = None
+    #: CRC register after the id bytes (they are the same in every frame of the message)
+    crc_init: int = 0xFF
 
 
 class NavdEncoder:
@@ -94,9 +140,28 @@ class NavdEncoder:
             if msg.length != 8 or {"COUNTER", "CRC"} - {s.name for s in msg.signals}:
                 raise DbcError(f"{path}: {name} must be 8 bytes with COUNTER and CRC")
             ranges = {s.name: (float(s.minimum), float(s.maximum)) for s in msg.signals}
-            self._out[name] = _Out(name, fid, msg, ranges)
+            o = _Out(name, fid, msg, ranges)
+            compiled = {s.name: _compile_sig(s, msg.length) for s in msg.signals}
+            if all(c is not None for c in compiled.values()) and not msg.is_container:
+                o.sigs = tuple(c for n, c in compiled.items() if n not in ("COUNTER", "CRC"))
+                o.counter_sig = compiled["COUNTER"]
+            crc = 0xFF
+            for b in fid.to_bytes(4 if self.extended else 2, "big"):
+                crc = _CRC[crc ^ b]
+            o.crc_init = crc
+            self._out[name] = o
         self.clipped: set[tuple[str, str]] = set()
         self._clipped_total = 0
+        # per state message: (out, estimate keys, signal names), in the compiled signal order
+        self._state_plan: list[tuple[_Out, tuple[str, ...], tuple[str, ...]]] = []
+        for name, sig_keys in STATE_SIGNALS.items():
+            if name not in self._out:
+                continue
+            o = self._out[name]
+            if o.sigs is not None and {c.name for c in o.sigs} != set(sig_keys):
+                o.sigs = None  # a DBC with other signals: cantools says what is wrong
+            order = tuple(c.name for c in o.sigs) if o.sigs is not None else tuple(sig_keys)
+            self._state_plan.append((o, tuple(sig_keys[n] for n in order), order))
 
     @property
     def frame_ids(self) -> dict[str, int]:
@@ -109,6 +174,8 @@ class NavdEncoder:
 
     def _frame(self, name: str, values: dict[str, float], t: Optional[float]) -> can.Message:
         o = self._out[name]
+        if o.sigs is not None:
+            return self._pack(o, [values[s.name] for s in o.sigs], t)
         for sig, v in values.items():
             lo, hi = o.ranges[sig]
             if v != v:  # NaN
@@ -131,6 +198,44 @@ class NavdEncoder:
             data=bytes(data),
         )
 
+    def _pack(self, o: _Out, vals: list[float], t: Optional[float]) -> can.Message:
+        """The compiled encoder: ``vals`` in ``o.sigs`` order, physical units. Gives the bytes
+        cantools gives (tests/test_canio_encoder.py checks it) in ~1/10 of its time."""
+        le = be = 0
+        for s, v in zip(o.sigs, vals):  # type: ignore[arg-type]
+            lo, hi = s.lo, s.hi
+            if v != v:  # NaN
+                c = min(max(0.0, lo), hi)
+            elif v < lo:
+                c = lo
+            elif v > hi:
+                c = hi
+            else:
+                c = v
+            if c != v:
+                self.clipped.add((o.name, s.name))
+                self._clipped_total += 1
+            raw = round((c - s.offset) / s.scale) & s.mask
+            if s.little:
+                le |= raw << s.shift
+            else:
+                be |= raw << s.shift
+        cs = o.counter_sig
+        if cs is not None:
+            if cs.little:
+                le |= (o.counter & cs.mask) << cs.shift
+            else:
+                be |= (o.counter & cs.mask) << cs.shift
+        o.counter = (o.counter + 1) & 0xF
+        data = bytearray((le | int.from_bytes(be.to_bytes(8, "big"), "little")).to_bytes(8, "little"))
+        crc = o.crc_init
+        table = _CRC
+        for b in data[:7]:
+            crc = table[crc ^ b]
+        data[7] = crc ^ 0xFF
+        return can.Message(timestamp=0.0 if t is None else t, arbitration_id=o.frame_id,
+                           is_extended_id=self.extended, dlc=8, data=data, check=False)
+
     def encode_state(self, est: Mapping[str, float]) -> list[can.Message]:
         """The 7 state frames (positions, motion, tyres, uncertainty) for one estimate.
 
@@ -140,12 +245,18 @@ class NavdEncoder:
         """
         t = est.get("t")
         out = []
-        for name, sigs in STATE_SIGNALS.items():
-            values = {}
-            for sig, key in sigs.items():
-                v = float(est.get(key, math.nan))
-                values[sig] = _wrap(v) if key in _ANGLES and math.isfinite(v) else v
-            out.append(self._frame(name, values, t))
+        nan = math.nan
+        for o, keys, sigs in self._state_plan:
+            vals = []
+            for key in keys:
+                v = float(est.get(key, nan))
+                if key in _ANGLES and math.isfinite(v):
+                    v = _wrap(v)
+                vals.append(v)
+            if o.sigs is not None:
+                out.append(self._pack(o, vals, t))
+            else:
+                out.append(self._frame(o.name, dict(zip(sigs, vals)), t))
         return out
 
     def encode_alerts(self, alerts: Mapping[str, tuple[bool, int]], t: Optional[float] = None) -> list[can.Message]:
