@@ -65,7 +65,13 @@ def test_pty_garbage_and_bad_checksums_counted_dropped():
             else:
                 stream.append(ln)
         stream.append(corrupt(good[-1]))
-        time.sleep(0.2)
+        # write only once the source has the tty open and configured: bytes written before
+        # that may be flushed by the open (a fixed sleep raced with a loaded machine)
+        deadline = time.monotonic() + 10.0
+        while src.state == "connecting" and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert src.state != "connecting"
+        time.sleep(0.1)
         for chunk in stream:
             os.write(master, chunk)
         # the last epoch is complete once the parser learned the set {GGA, RMC}

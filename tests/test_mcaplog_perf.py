@@ -1,10 +1,9 @@
 """The RAV4 drive's 135,468 CAN frames (60 s) through NavLog: every frame comes back exactly
-(id, payload, bus, receive time), and the cost per frame leaves room for replay at >= 100x real
-time. Prints the measured figures (run with -s to see them)."""
+(id, payload, bus, receive time), in a file of bounded size. The cost per frame is measured in
+benchmarks/bench_mcaplog.py (speed belongs in benchmarks, not in timed tests)."""
 
 from __future__ import annotations
 
-import statistics
 import time
 from pathlib import Path
 
@@ -55,28 +54,11 @@ def test_rav4_can_log_round_trip_and_size(tmp_path, rav4_frames, compression):
     assert mb_per_min < {"zstd": 2.5, "lz4": 3.5}[compression]
 
 
-def test_rav4_can_rx_cost(tmp_path, rav4_frames):
-    """Median cost of one can_rx call, and the mean per frame including batch encoding, chunk
-    compression and fsync: best of 3 runs (the machine is shared; the best run is the cost)."""
-    runs = [_write(tmp_path / f"r{k}.mcap", rav4_frames) for k in range(3)]
-    median_us = min(statistics.median(c) for _, c, _ in runs) / 1e3
-    best = min(w for _, _, w in runs)
-    mean_us = best / len(rav4_frames) * 1e6
-    drive_s = rav4_frames[-1].timestamp - rav4_frames[0].timestamp
-    print(f"\ncan_rx median {median_us:.2f} us; mean incl. flushes {mean_us:.2f} us/frame; "
-          f"{best:.2f} s for {drive_s:.1f} s of drive ({drive_s / best:.0f}x real time, logging alone)")
-    assert median_us < 2.0  # the call the CAN loop waits for: an append
-    # measured 2.9 us/frame on an idle 2-CPU machine, 4.9 with two other jobs running: the bound
-    # leaves room for a loaded CI machine and still fails a per-frame encoding (8-30 us)
-    assert mean_us < 8.0
-
-
-def test_per_frame_json_is_the_slow_choice(tmp_path, rav4_frames):
-    """The measurement behind the batch encoding: one message per frame costs several times more."""
+def test_per_frame_encoding_round_trips(tmp_path, rav4_frames):
+    """The per-frame encoding (navd.CanFrame, one message each) keeps every frame too. Its cost
+    against the batch encoding is measured side by side in benchmarks/bench_mcaplog.py."""
     frames = rav4_frames[:30_000]
-    _, batch_calls, batch_wall = _write(tmp_path / "b.mcap", frames)
-    _, frame_calls, frame_wall = _write(tmp_path / "f.mcap", frames, can_encoding="frame")
-    print(f"\nper-frame JSON: median {statistics.median(frame_calls) / 1e3:.2f} us, "
-          f"mean {frame_wall / len(frames) * 1e6:.2f} us/frame; batch: mean {batch_wall / len(frames) * 1e6:.2f} us/frame")
-    assert statistics.median(frame_calls) > 5 * statistics.median(batch_calls)
-    assert sum(1 for _ in iter_can_frames(tmp_path / "f.mcap")) == len(frames)
+    _write(tmp_path / "f.mcap", frames, can_encoding="frame")
+    back = list(iter_can_frames(tmp_path / "f.mcap"))
+    assert len(back) == len(frames)
+    assert all(f["t"] == m.timestamp and bytes.fromhex(f["data"]) == bytes(m.data) for m, f in zip(frames, back))
