@@ -4,6 +4,11 @@ Exact WGS84 (through ECEF), not a flat-earth approximation: a local frame 100 km
 round trips well under a millimetre. Every function takes scalars or numpy arrays (broadcast
 elementwise) and returns the same kind. Pure functions, no I/O.
 
+Scalars (Python or numpy floats, ints; not 0-d arrays) take a pure-``math`` path with the same
+formulas: numpy's per-call overhead made a scalar ``to_wgs84`` cost ~10 us (two per state
+output); the math path costs ~2.6 us and agrees with the array path within 1e-6 m
+(tests/test_geo.py).
+
 Units: latitudes and longitudes in degrees, heights in metres above the WGS84 ellipsoid
 (heights above mean sea level, as NMEA GGA gives them, only differ by a constant geoid
 separation over a local frame: harmless for east/north), ENU in metres.
@@ -33,8 +38,48 @@ def _out(x):
     return float(x) if x.ndim == 0 else x
 
 
+_SCALARS = (float, int, np.floating, np.integer)
+
+
+def _scalars(*vals) -> bool:
+    for v in vals:
+        if not isinstance(v, _SCALARS) or isinstance(v, bool):
+            return False
+    return True
+
+
+def _geodetic_to_ecef_s(lat: float, lon: float, alt: float) -> tuple[float, float, float]:
+    phi, lam = math.radians(lat), math.radians(lon)
+    sphi, cphi = math.sin(phi), math.cos(phi)
+    n = A / math.sqrt(1.0 - E2 * sphi * sphi)
+    return (n + alt) * cphi * math.cos(lam), (n + alt) * cphi * math.sin(lam), (n * (1.0 - E2) + alt) * sphi
+
+
+def _ecef_to_geodetic_s(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """The scalar twin of ``ecef_to_geodetic`` (same iteration, same height forms)."""
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        return tuple(float(v) for v in ecef_to_geodetic(np.asarray(x), np.asarray(y), np.asarray(z)))
+    p = math.hypot(x, y)
+    lam = math.atan2(y, x)
+    sin, cos, atan2 = math.sin, math.cos, math.atan2
+    beta = atan2(z, (1.0 - F) * p)
+    for _ in range(4):
+        sb, cb = sin(beta), cos(beta)
+        phi = atan2(z + EP2 * B * sb * sb * sb, p - E2 * A * cb * cb * cb)
+        beta = atan2((1.0 - F) * sin(phi), cos(phi))
+    sphi, cphi = sin(phi), cos(phi)
+    n = A / math.sqrt(1.0 - E2 * sphi * sphi)
+    if abs(cphi) > 0.7:
+        h = p / (cphi if cphi != 0.0 else 1.0) - n
+    else:
+        h = z / (sphi if sphi != 0.0 else 1.0) - n * (1.0 - E2)
+    return math.degrees(phi), math.degrees(lam), h
+
+
 def geodetic_to_ecef(lat, lon, alt=0.0):
     """WGS84 geodetic (deg, deg, m) to ECEF (x, y, z) in metres."""
+    if _scalars(lat, lon, alt):
+        return _geodetic_to_ecef_s(float(lat), float(lon), float(alt))
     phi = np.radians(np.asarray(lat, dtype=np.float64))
     lam = np.radians(np.asarray(lon, dtype=np.float64))
     h = np.asarray(alt, dtype=np.float64)
@@ -52,6 +97,8 @@ def ecef_to_geodetic(x, y, z):
     Bowring's parametric-latitude iteration: it converges cubically, so three passes reach
     1e-15 rad anywhere near the earth's surface; a fixed count keeps it vectorisable.
     """
+    if _scalars(x, y, z):
+        return _ecef_to_geodetic_s(float(x), float(y), float(z))
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
     z = np.asarray(z, dtype=np.float64)
@@ -79,7 +126,7 @@ class LocalFrame:
     x east, y north, z up, metres; the frame of navd's state (``navd.layout``).
     """
 
-    __slots__ = ("lat0", "lon0", "alt0", "_o", "_r")
+    __slots__ = ("lat0", "lon0", "alt0", "_o", "_r", "_os", "_rs")
 
     def __init__(self, lat0: float, lon0: float, alt0: float = 0.0):
         lat0, lon0, alt0 = float(lat0), float(lon0), float(alt0)
@@ -91,6 +138,7 @@ class LocalFrame:
             raise ValueError(f"LocalFrame: origin altitude {alt0!r} is not finite")
         self.lat0, self.lon0, self.alt0 = lat0, lon0, alt0
         self._o = np.array(geodetic_to_ecef(lat0, lon0, alt0))
+        self._os = tuple(float(v) for v in self._o)
         sp, cp = math.sin(math.radians(lat0)), math.cos(math.radians(lat0))
         sl, cl = math.sin(math.radians(lon0)), math.cos(math.radians(lon0))
         # rows: the east, north and up unit vectors of the origin, in ECEF
@@ -101,12 +149,19 @@ class LocalFrame:
                 [cp * cl, cp * sl, sp],
             ]
         )
+        self._rs = tuple(tuple(float(v) for v in row) for row in self._r)
 
     def __repr__(self) -> str:
         return f"LocalFrame({self.lat0!r}, {self.lon0!r}, {self.alt0!r})"
 
     def to_enu(self, lat, lon, alt=0.0):
         """WGS84 (deg, deg, m) to (east, north, up) metres in this frame."""
+        if _scalars(lat, lon, alt):
+            x, y, z = _geodetic_to_ecef_s(float(lat), float(lon), float(alt))
+            ox, oy, oz = self._os
+            (r00, r01, _), (r10, r11, r12), (r20, r21, r22) = self._rs
+            dx, dy, dz = x - ox, y - oy, z - oz
+            return (r00 * dx + r01 * dy, r10 * dx + r11 * dy + r12 * dz, r20 * dx + r21 * dy + r22 * dz)
         x, y, z = geodetic_to_ecef(lat, lon, alt)
         # Subtract the origin before rotating: differences of ~6e6 m numbers lose nothing
         # here, while rotating first would.
@@ -121,6 +176,12 @@ class LocalFrame:
 
     def to_wgs84(self, e, n, u=0.0):
         """(east, north, up) metres in this frame to WGS84 (lat deg, lon deg, alt m)."""
+        if _scalars(e, n, u):
+            e, n, u = float(e), float(n), float(u)
+            ox, oy, oz = self._os
+            (r00, r01, _), (r10, r11, r12), (r20, r21, r22) = self._rs
+            return _ecef_to_geodetic_s(ox + r00 * e + r10 * n + r20 * u, oy + r01 * e + r11 * n + r21 * u,
+                                       oz + r12 * n + r22 * u)
         e = np.asarray(e, dtype=np.float64)
         n = np.asarray(n, dtype=np.float64)
         u = np.asarray(u, dtype=np.float64)

@@ -121,3 +121,48 @@ def test_course_vectorised_round_trip():
     c = enu_course(t)
     assert np.all(c >= -math.pi) and np.all(c < math.pi)
     np.testing.assert_allclose(track_from_enu(c), t, atol=1e-9)
+
+
+def _m_per_deg(lat: float) -> tuple[float, float]:
+    """Metres per degree of latitude and of longitude at ``lat`` (an upper bound is enough)."""
+    return 111_700.0, 111_700.0 * max(math.cos(math.radians(lat)), 1e-12)
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    lat0=st.floats(-89.5, 89.5),
+    lon0=st.floats(-180.0, 180.0),
+    e=st.floats(-1e5, 1e5),
+    n=st.floats(-1e5, 1e5),
+    u=st.floats(-500.0, 9000.0),
+)
+def test_scalar_path_matches_the_array_path(lat0, lon0, e, n, u):
+    """The pure-math scalar path against the numpy path (the exact formulas as arrays): within
+    1e-6 m, both directions, anywhere within 100 km of any origin."""
+    f = LocalFrame(lat0, lon0, 10.0)
+    lat_s, lon_s, alt_s = f.to_wgs84(e, n, u)
+    lat_a, lon_a, alt_a = (float(v[0]) for v in f.to_wgs84(np.array([e]), np.array([n]), np.array([u])))
+    assert type(lat_s) is float and type(alt_s) is float
+    my, mx = _m_per_deg(lat_a)
+    assert abs(lat_s - lat_a) * my < 1e-6
+    assert abs(math.remainder(lon_s - lon_a, 360.0)) * mx < 1e-6
+    assert abs(alt_s - alt_a) < 1e-6
+    es = f.to_enu(lat_s, lon_s, alt_s)
+    ea = [float(v[0]) for v in f.to_enu(np.array([lat_s]), np.array([lon_s]), np.array([alt_s]))]
+    assert math.dist(es, ea) < 1e-6
+    assert math.dist(es, (e, n, u)) < 1e-3
+
+
+def test_scalar_path_kinds_and_non_finite():
+    f = LocalFrame(48.1, 11.5)
+    # numpy scalars and ints take the scalar path and give Python floats
+    for args in ((np.float64(100.0), np.float32(-50.0), 0), (100, -50, 0.0)):
+        out = f.to_wgs84(*args)
+        assert all(type(v) is float for v in out)
+        assert out == pytest.approx(f.to_wgs84(100.0, -50.0, 0.0), abs=1e-9)
+    assert all(type(v) is float for v in geo.geodetic_to_ecef(48, 11))
+    lat, lon, alt = f.to_wgs84(math.nan, 0.0)
+    assert math.isnan(lat) and math.isnan(alt)
+    assert all(math.isnan(v) for v in f.to_enu(math.nan, 11.5))
+    # a 0-d array stays on the array path (and still gives floats)
+    assert all(type(v) is float for v in f.to_wgs84(np.array(1.0), np.array(2.0)))
