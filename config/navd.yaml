@@ -26,20 +26,77 @@ gnss:
   latency_s: 0.1               # s, receiver latency taken off fix times; default 0.1
   uere_m: 3.0                  # m, position std = uere_m x HDOP when no accuracy is given; default 3.0
   default_std_m: 2.5           # m, std when neither accuracy nor HDOP is given; default 2.5
-  min_speed_for_course: 3.0    # m/s, course over ground not used below; default 3.0
   origin: null                 # {lat: deg, lon: deg, alt: m} of the local plane; null = first fix (default)
   max_speed: 100.0             # m/s, fixes implying a faster speed are rejected; default 100.0
   lost_after_s: 2.0            # s without a fix before GNSS is lost; default 2.0
 
-# filter: {}    # the estimator (navd.core.FilterConfig); defaults documented there
-# alerts: {}    # the alert thresholds (navd.alerts.AlertConfig); defaults documented there
+filter:                        # the estimator (navd.core.FilterConfig)
+  backend: auto                # auto (numba when installed) | numba | numpy; default auto
+  relax: 0.5                   # relaxation gain lambda of the tyre-force update, (0, 1]; default 0.5
+  history_s: 1.0               # s, how late a measurement may be and still be applied at its own time; default 1.0
+  max_step_s: 0.05             # s, longest single prediction step (longer gaps are split); default 0.05
+  c_af: 100000.0               # N/rad, initial front cornering stiffness (axle); default 100000
+  c_ar: 110000.0               # N/rad, initial rear cornering stiffness (axle); default 110000
+  init_std_pos: 10.0           # m, initial position std (before the first fix); default 10
+  init_std_nu: 0.5             # rad, initial course std once observed; default 0.5
+  init_std_r_rel: 0.02         # initial std of R as a fraction of the nominal radius; default 0.02
+  init_std_force: 500.0        # N, initial std of the lateral forces; default 500
+  init_std_c_rel: 0.15         # initial std of the stiffnesses as a fraction; default 0.15
+  q_pos: 0.05                  # m/sqrt(s), process noise on position; default 0.05
+  q_nu: 0.02                   # rad/sqrt(s), process noise on course; default 0.02
+  q_r: 0.003                   # m/sqrt(s), random walk of R (acceleration shows as R drift); default 0.003
+  q_force: 3000.0              # N/sqrt(s), process noise on the lateral forces; default 3000
+  q_c: 1000.0                  # (N/rad)/sqrt(s), random walk of the stiffnesses; default 1000
+  q_r_lock: 0.3                # m/sqrt(s), R's noise in a lock-up with no rolling wheel; default 0.3
+  slip_handling: true          # detect wheel lock/spin and drive the model with the rolling wheels; default true
+  lock_ratio: 0.5              # wheel lock: front speed below this fraction of the reference; default 0.5
+  lock_min_speed: 2.0          # m/s, wheel lock judged only above this reference speed; default 2.0
+  lock_max_decel: 10.0         # m/s^2, fastest plausible deceleration of a sliding car; default 10
+  spin_ratio: 1.15             # wheel spin: front above spin_ratio x rear + spin_margin; default 1.15
+  spin_margin: 0.5             # m/s; default 0.5
+  gate_gnss_pos: 0.9999        # chi-square gate probability, GNSS position (1.0 = no gate); default 0.9999
+  gate_course: 0.999           # ... course over ground; default 0.999
+  gate_speed: 0.999            # ... speed over ground; default 0.999
+  gate_heading: 0.999          # ... dual-antenna heading; default 0.999
+  gate_pose: 0.99999           # ... direct pose observations (the paper's experiment); default 0.99999
+  min_speed_for_course: 3.0    # m/s, course over ground used only above; default 3.0
+  min_speed_for_speed: 1.0     # m/s, GNSS speed used only above; default 1.0
+  gnss_std_course: 0.02        # rad, course std when the receiver gives none; default 0.02
+  gnss_std_speed: 0.2          # m/s, speed std when the receiver gives none; default 0.2
+  reinit_after_gated: 10       # re-initialise position after this many consecutive gated fixes ...; default 10
+  reinit_after_s: 10.0         # s, ... spanning at least this long (shorter spells are multipath); default 10
+  c_min: 15000.0               # N/rad, lower bound of the stiffnesses; default 15000
+  c_max: 1000000.0             # N/rad, upper bound; default 1000000
+  max_slip: 0.3                # rad, largest slip angle the state may express (|F| <= C max_slip); default 0.3
+  r_rel_min: 0.5               # lower bound of R / nominal radius; default 0.5
+  r_rel_max: 5.0               # upper bound of R / nominal radius; default 5.0
+
+alerts:                        # alert thresholds (navd.alerts.AlertConfig); times in s
+  min_speed: 3.0               # m/s, slip and traction alerts judged only above; default 3.0
+  skid_r_rel: 1.3              # SKID when R / nominal exceeds this (the paper's signature); default 1.3
+  skid_r_rate: 1.0             # 1/s, ... or when R / nominal rises faster than this; default 1.0
+  skid_min_on_s: 0.02          # s, SKID raised after this long (or on a detected wheel lock); default 0.02
+  skid_min_off_s: 0.5          # s, SKID cleared after this long without; default 0.5
+  slip_deg: 4.0                # deg, SLIP_FRONT/REAR beyond this slip angle; default 4.0
+  slip_hysteresis_deg: 0.5     # deg, cleared below slip_deg minus this; default 0.5
+  slip_min_on_s: 0.2           # s; default 0.2
+  slip_min_off_s: 0.5          # s; default 0.5
+  traction_ratio: 0.5          # TRACTION_RISK when a stiffness is below this fraction of its learned value ...; default 0.5
+  traction_min_lat_acc: 2.0    # m/s^2, ... judged only above this lateral acceleration; default 2.0
+  traction_min_on_s: 0.5       # s; default 0.5
+  traction_min_off_s: 1.0      # s; default 1.0
+  traction_learn_tau_s: 30.0   # s, time constant of the learned stiffness average; default 30
+  gnss_lost_s: 2.0             # s without a fix before GNSS_LOST; default 2.0
+  degraded_std_m: 5.0          # m, ESTIMATE_DEGRADED above this position std; default 5.0
+  degraded_gated: 5            # ... or after this many consecutive gated GNSS positions; default 5
+  degraded_reset_hold_s: 5.0   # s, ... or this long after a filter reset; default 5.0
 
 output:
   enabled: true                # transmit navd's messages; default true
   dbc: null                    # navd's output DBC; null = dbc/navd.dbc shipped with navd (default)
-  base_id: 0x6A0               # frame id of NAVD_POS_LOCAL; the others follow in dbc/navd.dbc order
-                               # (POS_LAT, POS_LON, MOTION, TYRE_PARAMS, TYRE_FORCES, UNCERTAINTY,
-                               # ALERTS, STATUS = 0x6A1..0x6A8); default 0x6A0
+  base_id: 0x6A0               # frame id of NAVD_POS_LOCAL, the others follow; default 0x6A0
+                               # (in dbc/navd.dbc order: POS_LAT, POS_LON, MOTION, TYRE_PARAMS,
+                               # TYRE_FORCES, UNCERTAINTY, ALERTS, STATUS = 0x6A1..0x6A8)
   ids: {}                      # per-message override, e.g. {NAVD_STATUS: 0x6B0}; default {}
   extended: false              # 29-bit identifiers; default false
   state_hz: 50.0               # Hz, position/motion/tyres/uncertainty; default 50

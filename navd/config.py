@@ -359,14 +359,12 @@ class GnssConfig:
     latency_s: float = 0.1  # s, receiver latency subtracted from fix times when not stamped
     uere_m: float = 3.0  # m, user equivalent range error: std = uere * HDOP
     default_std_m: float = 2.5  # m, std when the receiver gives neither accuracy nor HDOP
-    min_speed_for_course: float = 3.0  # m/s, below it the course over ground is not used
     origin: Optional[OriginConfig] = None
     max_speed: float = 100.0  # m/s, faster fixes are rejected
     lost_after_s: float = 2.0  # s without a fix -> GNSS lost
 
     def validate(self) -> None:
         _positive(self, "latency_s", strict=False)
-        _positive(self, "min_speed_for_course", strict=False)
         _positive(self, "uere_m", "default_std_m", "max_speed", "lost_after_s")
 
 
