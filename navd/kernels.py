@@ -283,6 +283,26 @@ def _compile_numba() -> Kernels | None:
         import numba
     except ImportError:
         return None
+    except Exception as exc:  # noqa: BLE001 - any failure here must leave navd on numpy
+        # e.g. under systemd's MemoryDenyWriteExecute=yes llvmlite cannot map executable memory
+        # and the import itself raises; or numba's cache=True finds no writable cache folder
+        import logging
+
+        logging.getLogger("navd.kernels").warning(
+            "numba unusable (%s: %s): the estimator runs on numpy", type(exc).__name__, exc)
+        return None
+    try:
+        return _compile_with(numba)
+    except Exception as exc:  # noqa: BLE001
+        import logging
+
+        logging.getLogger("navd.kernels").warning(
+            "numba failed to compile navd's kernels (%s: %s): the estimator runs on numpy",
+            type(exc).__name__, exc)
+        return None
+
+
+def _compile_with(numba) -> Kernels:
     njit = numba.njit(cache=True, fastmath=False, nogil=True)
     # Re-bind the model's functions to a namespace holding their compiled siblings, so that a
     # compiled f_and_jac calls the compiled arc_sc: one source for both backends.

@@ -284,8 +284,16 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_subparser(subparsers) -> None:
+def _scenarios_epilog() -> str:
     from ..sim.scenarios import SCENARIOS
+
+    return ("scenarios: " + "; ".join(f"{s.name} ({s.duration:.0f} s)" for s in SCENARIOS.values())
+            + ". Example: navd demo --speed 10")
+
+
+def add_subparser(subparsers) -> None:
+    # no navd.sim import here (it imports numba): see navd.commands.sim.LazyEpilogFormatter
+    from .sim import LazyEpilogFormatter, scenario_name
 
     p = subparsers.add_parser(
         "demo", help="navd on a virtual bus fed by a simulated drive (start here)",
@@ -294,12 +302,10 @@ def add_subparser(subparsers) -> None:
                     "drive), with its GNSS as NMEA through a FIFO. Prints the live state and "
                     "alerts, then where the MCAP log is and how far the estimate was from the "
                     "simulator's truth.",
-        epilog="scenarios: " + "; ".join(f"{s.name} ({s.duration:.0f} s)" for s in SCENARIOS.values())
-               + ". Example: navd demo --speed 10",
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        epilog=_scenarios_epilog, formatter_class=LazyEpilogFormatter)
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--scenario", default="paper", choices=list(SCENARIOS), metavar="NAME",
-                   help="simulated scenario (default paper, 42 s): " + ", ".join(SCENARIOS))
+    g.add_argument("--scenario", default="paper", type=scenario_name, metavar="NAME",
+                   help="simulated scenario (default paper, 42 s; the others are listed below)")
     g.add_argument("--rav4", action="store_true",
                    help="play the recorded Toyota RAV4 drive (../shared/data/comma2k19-rav4) instead")
     p.add_argument("--speed", type=float, default=1.0, metavar="X",

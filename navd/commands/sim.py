@@ -36,17 +36,36 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_subparser(subparsers) -> None:
+class LazyEpilogFormatter(argparse.RawDescriptionHelpFormatter):
+    """RawDescriptionHelpFormatter that accepts a callable epilog (or description), called only
+    when help is printed: building the parser must not import ``navd.sim``, whose vehicle model
+    imports numba, because ``navd run`` builds every command's parser and numba cannot even be
+    imported under systemd's ``MemoryDenyWriteExecute=yes``."""
+
+    def add_text(self, text):
+        super().add_text(text() if callable(text) else text)
+
+
+def scenario_name(name: str) -> str:
+    """argparse ``type=`` for a scenario name, checked (and ``navd.sim`` imported) only when a
+    scenario is actually parsed."""
     from ..sim.scenarios import SCENARIOS
 
+    if name not in SCENARIOS:
+        raise argparse.ArgumentTypeError(
+            f"invalid choice: {name!r} (choose from {', '.join(map(repr, SCENARIOS))})")
+    return name
+
+
+def add_subparser(subparsers) -> None:
     p = subparsers.add_parser(
         "sim", help="simulate the reference car: CAN log, NMEA and truth for a scenario",
         description="Simulate the reference car (planar dynamic bicycle, magic-formula tyres, "
                     "RK4 at 1 kHz) driving a named scenario, and write what its bus and GNSS "
                     "receiver would give, with the truth beside it.",
-        epilog=_scenario_help(), formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("scenario", choices=list(SCENARIOS), metavar="SCENARIO",
-                   help="one of: " + ", ".join(SCENARIOS))
+        epilog=_scenario_help, formatter_class=LazyEpilogFormatter)
+    p.add_argument("scenario", type=scenario_name, metavar="SCENARIO",
+                   help="one of the scenarios listed below")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created)")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default 0)")
     p.set_defaults(func=_run)
