@@ -90,7 +90,7 @@ def wrap_angle(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-@dataclass
+@dataclass(slots=True)
 class UpdateResult:
     """Diagnostics of one measurement update.
 
@@ -145,8 +145,6 @@ class ExtendedKalmanFilter:
         self.P = 0.5 * (P0 + P0.T)
         self._x_tmp = np.empty(n)
         self._P_tmp = np.empty((n, n))
-        self._good_x = self.x.copy()
-        self._good_P = self.P.copy()
         self.reset_inflation = reset_inflation
         self.last: dict[str, UpdateResult] = {}
         self.counters = FilterCounters()
@@ -171,12 +169,11 @@ class ExtendedKalmanFilter:
     def predict(self, x_pred: np.ndarray, F: np.ndarray, Q: np.ndarray) -> bool:
         """Accept the caller's f(x) and propagate P <- F P F^T + Q. Returns False (and resets)
         if the result is not usable."""
-        ok = self.k.predict_cov(x_pred, self.P, F, Q, self._P_tmp)
-        self.x[:] = x_pred
-        self.P, self._P_tmp = self._P_tmp, self.P
-        if ok:
-            self._good_x[:] = self.x
-            self._good_P[:] = self.P
+        # the kernel writes into scratch: (x, P) stay the last good state until the result is
+        # known to be finite and positive definite
+        if self.k.predict_cov(x_pred, self.P, F, Q, self._P_tmp):
+            self.x[:] = x_pred
+            self.P, self._P_tmp = self._P_tmp, self.P
             return True
         self.reset()
         return False
@@ -212,12 +209,18 @@ class ExtendedKalmanFilter:
             y[i] = wrap_angle(y[i])
         s_diag = np.empty(m)
         # the kernel computes the update into scratch buffers with its NIS; it is committed
-        # below only if the gate accepts it
+        # below only if the gate accepts it (and only if it is finite and positive definite)
         nis = self.k.update(self.x, self.P, y, H, Rm, self._x_tmp, self._P_tmp, s_diag)
         if nis == -2.0:
             self.counters.nonfinite += 1
             verdict = "nonfinite"
             nis = math.nan
+        elif nis == -3.0:
+            # the update itself broke the state: stay at the last good one, less certain
+            self.counters.singular += 1
+            verdict = "singular"
+            nis = math.nan
+            self.reset()
         elif nis < 0.0:
             self.counters.singular += 1
             verdict = "singular"
@@ -230,16 +233,14 @@ class ExtendedKalmanFilter:
             verdict = "accepted"
             self.x, self._x_tmp = self._x_tmp, self.x
             self.P, self._P_tmp = self._P_tmp, self.P
-            self._good_x[:] = self.x
-            self._good_P[:] = self.P
         res = UpdateResult(kind, t, y, s_diag, nis, gate, verdict)
         self.last[kind] = res
         return res
 
     # ---- recovery
     def reset(self) -> None:
-        """Back to the last good state, its covariance inflated (the estimate is now less
-        certain than it was: the failure says the model left its domain)."""
+        """Stay at the last good state (every operation computes into scratch buffers and
+        commits only a finite, positive definite result, so (x, P) always is one) with its
+        covariance inflated: the failure says the model left its domain."""
         self.counters.resets += 1
-        self.x = self._good_x.copy()
-        self.P = self._good_P * self.reset_inflation
+        self.P *= self.reset_inflation

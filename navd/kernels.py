@@ -303,7 +303,10 @@ def _compile_numba() -> Kernels | None:
 
 
 def _compile_with(numba) -> Kernels:
-    njit = numba.njit(cache=True, fastmath=False, nogil=True)
+    # error_model="numpy": a division by zero gives inf/nan instead of raising, which spares a
+    # branch per division (2 us of the 5 us of an update); every division here has a guarded
+    # denominator, and the finiteness checks after each step catch anything that slips through
+    njit = numba.njit(cache=True, fastmath=False, nogil=True, error_model="numpy")
     # Re-bind the model's functions to a namespace holding their compiled siblings, so that a
     # compiled f_and_jac calls the compiled arc_sc: one source for both backends.
     ns: dict = {"math": math, "np": np}
