@@ -13,9 +13,10 @@ config, its gpsd source refused: gpsd is masked), ``systemctl enable --now navd`
 * ``systemctl stop navd`` leaves finalised MCAP files in /var/log/navd (the restarted navd
   repaired the watchdog-killed run's file), read back with navd's reader, state messages in.
 
-The test-only drop-in also sets ``PrivateUsers=no``: the harness starts systemd with
-``chroot``, and the kernel refuses CLONE_NEWUSER to a chrooted process (EPERM, measured: the
-unit fails at step USER). Every other setting is the shipped one.
+The test-only drop-in only sets ``NAVD_TEST_HOOKS=1``: every other setting is the shipped one,
+``PrivateUsers=yes`` (the harness hands PID 1 over switch_root-style, so user namespaces work;
+navd's uid_map holds root and its dynamic user only) and ``MemoryDenyWriteExecute=yes`` (navd
+runs on numpy: no numba/llvmlite mapped in its process).
 """
 
 from __future__ import annotations
@@ -42,7 +43,8 @@ TEST_SCRIPT = r'''
 set -u
 log() { echo "$1 $(date +%s.%N)" >> steps.txt; }
 show() { systemctl show -p Type -p ActiveState -p SubState -p Result -p StatusText -p MainPID \
-    -p NRestarts -p WatchdogUSec -p User -p DynamicUser -p ExecMainStatus navd > "$1"; }
+    -p NRestarts -p WatchdogUSec -p User -p DynamicUser -p ExecMainStatus -p PrivateUsers \
+    -p MemoryDenyWriteExecute navd > "$1"; }
 restarted() {
     [ "$(systemctl show -p NRestarts --value navd)" -ge 1 ] &&
     [ "$(systemctl show -p SubState --value navd)" = running ] &&
@@ -66,7 +68,6 @@ mkdir -p /etc/systemd/system/navd.service.d
 cat > /etc/systemd/system/navd.service.d/50-test.conf <<EOF
 [Service]
 Environment=NAVD_TEST_HOOKS=1
-PrivateUsers=no
 EOF
 systemctl daemon-reload
 systemctl show -p ActiveState -p SubState sys-subsystem-net-devices-vcan0.device > device.txt
@@ -74,6 +75,9 @@ log enable
 systemctl enable --now navd > enable.txt 2>&1 || exit 12
 log ready
 show show-ready.txt
+PID0=$(systemctl show -p MainPID --value navd)
+cat /proc/"$PID0"/uid_map > uid_map.txt
+grep -c -e llvmlite -e numba /proc/"$PID0"/maps > jit-maps.txt
 wait_for 20 has_status || exit 13
 systemctl status --no-pager -l navd > status.txt 2>&1
 
@@ -160,6 +164,16 @@ def test_navd_reaches_ready_under_the_hardened_unit(boot):
     assert ready["Type"] == "notify"
     assert (ready["ActiveState"], ready["SubState"]) == ("active", "running")
     assert ready["DynamicUser"] == "yes" and ready["WatchdogUSec"] == "5s"
+    assert ready["PrivateUsers"] == "yes" and ready["MemoryDenyWriteExecute"] == "yes"
+    # a private user namespace: root and the dynamic user mapped one to one, nothing else
+    uid_map = [l.split() for l in (outdir / "uid_map.txt").read_text().splitlines()]
+    print(f"navd's uid_map: {uid_map}")
+    assert len(uid_map) == 2 and all(l[2] == "1" and l[0] == l[1] for l in uid_map), uid_map
+    assert {l[0] for l in uid_map} >= {"0"}
+    # no JIT in the process MDWE protects (numba would not even import)
+    assert (outdir / "jit-maps.txt").read_text().strip() == "0"
+    journal = (outdir / "journal.txt").read_text()
+    assert "numba" not in journal and "Failed at step" not in journal
     assert _props(outdir / "device.txt") == {"ActiveState": "active", "SubState": "plugged"}
     unit = (outdir / "installed.service").read_text()
     assert "BindsTo=sys-subsystem-net-devices-vcan0.device" in unit

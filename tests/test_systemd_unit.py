@@ -8,6 +8,7 @@ ExecStart= must exist, so it is rendered first), and the installed tree loads wi
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -92,9 +93,23 @@ def test_unit_settings_the_issue_asks_for():
     assert one["IPAddressDeny"] == "any" and one["IPAddressAllow"] == "localhost"
     assert s["SystemCallFilter"][0] == "@system-service"
     assert "PrivateNetwork" not in s  # it would hide can0
-    # numba cannot even be imported under MemoryDenyWriteExecute, and navd imports it at start
-    # (measured in UML): MDWE stays off until that import is lazy; the estimator runs on numpy
-    assert "MemoryDenyWriteExecute" not in s and "NAVD_NO_NUMBA=1" in s["Environment"]
+    # numba cannot even be imported under MemoryDenyWriteExecute (measured in UML): navd run
+    # imports none of it (test_run_imports_no_jit) and the estimator runs on numpy
+    assert one["MemoryDenyWriteExecute"] == "yes" and "NAVD_NO_NUMBA=1" in s["Environment"]
+    assert one["PrivateUsers"] == "yes"
+
+
+def test_run_imports_no_jit():
+    """What ``navd run`` loads before it starts: the whole CLI (every command's parser) and
+    the daemon with its estimator, as systemd's MemoryDenyWriteExecute=yes will run it."""
+    code = ("import sys; from navd import cli, daemon; cli.build_parser(); "
+            "from navd.kernels import get_kernels; k = get_kernels(); "
+            "print(k.name, sorted(m for m in sys.modules if m.split('.')[0] in "
+            "('numba', 'llvmlite', 'scipy', 'matplotlib') or m.startswith('navd.sim')))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60, env={**os.environ, "NAVD_NO_NUMBA": "1"})
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split(" ", 1) == ["numpy", "[]\n"], done.stdout
 
 
 def test_install_renders_exec_channel_and_home_binds(installed):
