@@ -176,3 +176,30 @@ def test_cli_prints_the_systemctl_commands(tmp_path):
     refused = subprocess.run([sys.executable, "-m", "navd", "install-service", "--root",
                               str(root), "--enable"], capture_output=True, text=True, timeout=60)
     assert refused.returncode == 1 and "error: --enable" in refused.stderr
+
+
+MDWE_CHILD = r'''
+import ctypes, sys
+PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN = 65, 1
+if ctypes.CDLL(None, use_errno=True).prctl(PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN, 0, 0, 0) != 0:
+    print("no-mdwe", ctypes.get_errno()); sys.exit(0)
+from navd import cli, daemon
+cli.build_parser()
+from navd.kernels import get_kernels
+print(get_kernels().name)
+'''
+
+
+def test_numba_under_real_mdwe_falls_back_to_numpy():
+    """The kernel's own W^X (prctl PR_SET_MDWE, what MemoryDenyWriteExecute=yes sets up, Linux
+    >= 6.3) with numba allowed: ``import numba`` raises PermissionError (not ImportError), and
+    navd must carry on with numpy and say so, not crash at start."""
+    env = {k: v for k, v in os.environ.items() if k != "NAVD_NO_NUMBA"}
+    done = subprocess.run([sys.executable, "-c", MDWE_CHILD], capture_output=True, text=True,
+                          timeout=60, env=env)
+    assert done.returncode == 0, done.stderr
+    if done.stdout.startswith("no-mdwe"):
+        pytest.skip(f"this kernel has no PR_SET_MDWE (errno {done.stdout.split()[1]})")
+    assert done.stdout.strip() == "numpy"
+    assert "numba unusable (PermissionError" in done.stderr
+    assert "the estimator runs on numpy" in done.stderr
