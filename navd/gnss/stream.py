@@ -87,7 +87,10 @@ class NmeaStreamSource(ThreadSource):
         ser = None
         if not regular and os.isatty(fd):
             os.close(fd)
-            import serial  # pyserial: baud rate, raw mode, no echo
+            try:
+                import serial  # pyserial: baud rate, raw mode, no echo
+            except ImportError as exc:  # a dependency of navd: say so rather than die silently
+                raise OSError(f"{self.path} is a tty and reading it needs pyserial (pip install pyserial)") from exc
 
             ser = serial.Serial(self.path, self.baudrate, timeout=0, exclusive=False)
             fd = ser.fileno()
