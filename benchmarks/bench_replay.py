@@ -2,12 +2,14 @@
 
     python benchmarks/bench_replay.py [DATA_DIR] [--runs 3] [--profile]
 
-Each run reads the files (``navd.replay.read_can_log``, ``read_nmea``) and runs the Pipeline,
-with the MCAP output and without it (to show the log's share); the figure is the median of
-``--runs`` runs, after one warm-up run (numba's compiled kernels load on first use). Wall
-time and process CPU time are both reported: on a shared machine the CPU figure is the
-steadier one. ``--profile`` prints the top functions (cProfile) of one run with MCAP output.
-The last line is ``replay_speed_x_realtime: N`` (wall, with MCAP output).
+Each run reads the files as ``navd replay`` does (``navd.replay.read_can_rows``, else
+``read_can_log``; ``read_nmea``) and runs the Pipeline, with the MCAP output and without it (to
+show the log's share); the figure is the median of ``--runs`` runs, after one warm-up run
+(numba's compiled kernels load on first use). Wall time and process CPU time are both
+reported. The last line is ``replay_speed_x_realtime: N``, drive time over the median *CPU*
+time with MCAP output: on a shared machine the wall time is hostage to the other jobs (it was
+twice the CPU time under a load of 3.6 on 2 CPUs), the CPU time much less so. ``--profile``
+prints the top functions (cProfile) of one run with MCAP output.
 """
 
 from __future__ import annotations
@@ -26,10 +28,10 @@ CONFIG = REPO / "config" / "examples" / "toyota-rav4.yaml"
 
 def one(cfg, data: Path, out: Path | None) -> tuple[float, float, float]:
     """(wall s, cpu s, drive s) of reading the inputs and replaying them."""
-    from navd.replay import read_can_log, read_nmea, run_events
+    from navd.replay import read_can_log, read_can_rows, read_nmea, run_events
 
     w0, c0 = time.perf_counter(), time.process_time()
-    frames = read_can_log(data / "can.log")
+    frames = read_can_rows(data / "can.log") or read_can_log(data / "can.log")
     fixes = read_nmea(data / "gnss_ublox.nmea", cfg)
     res = run_events(cfg, frames, fixes, out)
     return time.perf_counter() - w0, time.process_time() - c0, res.duration_s
@@ -62,17 +64,17 @@ def main(argv: list[str] | None = None) -> int:
             import cProfile
             import pstats
 
-            from navd.replay import read_can_log, read_nmea, run_events
+            from navd.replay import read_can_log, read_can_rows, read_nmea, run_events
 
-            frames = read_can_log(args.data / "can.log")
+            frames = read_can_rows(args.data / "can.log") or read_can_log(args.data / "can.log")
             fixes = read_nmea(args.data / "gnss_ublox.nmea", cfg)
             pr = cProfile.Profile()
             pr.enable()
             run_events(cfg, frames, fixes, out)
             pr.disable()
             pstats.Stats(pr).sort_stats("tottime").print_stats(20)
-    wall, _, drive = res["with MCAP"]
-    print(f"replay_speed_x_realtime: {drive / wall:.0f}")
+    _, cpu, drive = res["with MCAP"]
+    print(f"replay_speed_x_realtime: {drive / cpu:.0f}")
     return 0
 
 

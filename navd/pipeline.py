@@ -105,20 +105,49 @@ class Pipeline:
             log.can_rx(msg)
         t = msg.timestamp
         if msg.arbitration_id in self._wanted:
-            inp = self.decoder.feed(msg)
-            if inp is not None:
-                if isinstance(inp, GnssFix):
-                    self._fix(inp, None)
-                else:
-                    self.estimator.process(inp)
-                if self.estimator.diagnostics:
-                    return self._outputs(t)
+            if self._feed(msg):
+                return self._outputs(t)
         else:
             self.decoder.ignored += 1
         if t < self._deadline:
             self.t_last = t
             return NO_OUTPUTS
         return self._outputs(t)
+
+    def on_raw(self, t: float, can_id: int, extended: bool, data_hex: str,
+               channel: str | int | None = None) -> Outputs:
+        """``on_frame`` for a classic data frame given by its fields (receive time s, id, 29-bit
+        flag, payload as lowercase hex, bus): the replay's path from a candump file, where
+        building a ``can.Message`` for each of the 93 % of frames navd ignores cost more than
+        the rest of their handling. Same outputs, same log as ``on_frame``."""
+        self.frames_in += 1
+        log = self.log
+        if log is not None:
+            log.can_rx_row(t, can_id, extended, len(data_hex) >> 1, data_hex, channel)
+        if can_id in self._wanted:
+            data = bytes.fromhex(data_hex)
+            msg = can.Message(timestamp=t, arbitration_id=can_id, is_extended_id=extended, dlc=len(data),
+                              data=data, channel=channel, check=False)
+            if self._feed(msg):
+                return self._outputs(t)
+        else:
+            self.decoder.ignored += 1
+        if t < self._deadline:
+            self.t_last = t
+            return NO_OUTPUTS
+        return self._outputs(t)
+
+    def _feed(self, msg: can.Message) -> bool:
+        """Decode a frame of a wanted id and hand its input to the estimator; True when that
+        left diagnostics to log (the outputs must then be looked at whatever the deadline)."""
+        inp = self.decoder.feed(msg)
+        if inp is None:
+            return False
+        if isinstance(inp, GnssFix):
+            self._fix(inp, None)
+        else:
+            self.estimator.process(inp)
+        return bool(self.estimator.diagnostics)
 
     def on_fix(self, fix: GnssFix, raw: str | None = None, t_now: float | None = None) -> Outputs:
         """One GNSS fix from a source (gpsd, NMEA). ``t_now``: the arrival time on navd's clock

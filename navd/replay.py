@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import sys
 import tempfile
 import time
@@ -64,6 +65,11 @@ Progress = Callable[[int, int], None]
 #: 60 fsyncs took 8 of 12 s wall on the RAV4 log on a busy machine; 10 s / 4 MiB keeps 6.
 REPLAY_CHUNK_S = 10.0
 REPLAY_CHUNK_BYTES = 4 * 1024 * 1024
+#: CAN batches of the replay's log: mcap's writer costs ~5 us per message whatever its size, so
+#: 100 ms batches (~230 frames on the RAV4 bus) instead of the daemon's 10 ms take 0.1 s CPU
+#: off the RAV4 replay (same navd.CanFrameBatch messages, more frames in each)
+REPLAY_CAN_BATCH_S = 0.1
+REPLAY_CAN_BATCH_MAX = 1024
 
 
 # ---------------------------------------------------------------------------------------------
@@ -239,6 +245,51 @@ def _read_candump(path: str | os.PathLike) -> list[can.Message] | None:
     return out
 
 
+#: one received frame as the replay carries it: (receive time s, id, 29-bit, payload as
+#: lowercase hex, bus: str, or int when all digits as python-can gives it)
+CanRow = tuple[float, int, bool, str, "str | int"]
+
+
+def read_can_rows(path: str | os.PathLike) -> list[CanRow] | None:
+    """The frames of a candump ``-L`` file as ``CanRow`` tuples, in file order; None when the
+    file holds anything but classic data frames (then ``read_can_log`` is the reader). The
+    same frames as python-can's reader gives, without a ``can.Message`` for each: 0.25 s
+    instead of 0.5 s for the RAV4 log (``Pipeline.on_raw`` takes the rows). Raises LogError
+    naming the file when it cannot be read."""
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read()
+    except OSError as exc:
+        raise LogError(f"{path}: cannot read the CAN log: {exc}") from exc
+    out: list[CanRow] = []
+    append = out.append
+    fromhex = bytes.fromhex
+    chans: dict[str, str | int] = {}
+    try:
+        for line in raw.decode("ascii").splitlines():
+            if not line:
+                continue
+            ts, chan, frame = line.split()  # ValueError: a direction marker, a comment...
+            cid, _, data = frame.partition("#")
+            # validates the payload: an FD ("##"), remote ("R") or odd-length one raises
+            fromhex(data)
+            if ts[0] != "(" or ts[-1] != ")":
+                return None
+            ch = chans.get(chan)
+            if ch is None:
+                ch = chans[chan] = int(chan) if chan.isdigit() else chan
+            can_id = int(cid, 16)
+            if len(cid) > 3:
+                if can_id & 0x20000000:  # CAN_ERR_FLAG: python-can's own handling
+                    return None
+                append((float(ts[1:-1]), can_id, True, data.lower(), ch))
+            else:
+                append((float(ts[1:-1]), can_id, False, data.lower(), ch))
+    except (ValueError, UnicodeDecodeError):
+        return None
+    return out
+
+
 def read_nmea(path: str | os.PathLike, config: Config) -> list[tuple[float, GnssFix, str]]:
     """The fixes of an NMEA file as ``(arrival time, fix, raw sentences)``; ``fix.t`` is the
     time of validity (sentence UTC - ``gnss.latency_s``), arrival = ``fix.t + latency`` (see
@@ -301,20 +352,29 @@ def read_mcap_inputs(path: str | os.PathLike) -> tuple[list[can.Message], list[t
     return frames, fixes
 
 
-def merge(frames: list[can.Message], fixes: list[tuple[float, GnssFix, Any]]) -> Iterator[tuple[bool, Any]]:
-    """Events in arrival order: ``(True, msg)`` for a frame, ``(False, (t, fix, raw))`` for a
-    fix; a frame goes before a fix arriving at the same time."""
+def merge(frames: list[can.Message] | list[CanRow],
+          fixes: list[tuple[float, GnssFix, Any]]) -> Iterator[tuple[bool, Any]]:
+    """Events in arrival order: ``(True, frame)`` for a frame (a ``can.Message`` or a
+    ``CanRow``), ``(False, (t, fix, raw))`` for a fix; a frame goes before a fix arriving at
+    the same time."""
+    times = _frame_times(frames)
     i = 0
     n = len(frames)
     for ev in fixes:
         t = ev[0]
-        while i < n and frames[i].timestamp <= t:
+        while i < n and times[i] <= t:
             yield True, frames[i]
             i += 1
         yield False, ev
     while i < n:
         yield True, frames[i]
         i += 1
+
+
+def _frame_times(frames: list) -> list[float]:
+    if frames and isinstance(frames[0], tuple):
+        return [r[0] for r in frames]
+    return [m.timestamp for m in frames]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -350,12 +410,13 @@ class ReplayResult:
         return self.duration_s / self.wall_s if self.wall_s > 0 else math.nan
 
 
-def run_events(config: Config, frames: list[can.Message], fixes: list[tuple[float, GnssFix, Any]],
+def run_events(config: Config, frames: list[can.Message] | list[CanRow], fixes: list[tuple[float, GnssFix, Any]],
                out: str | os.PathLike | None = None, *, attachments: Mapping[str, bytes] | None = None,
                metadata: Mapping[str, Any] | None = None, progress: Progress | None = None,
                on_state: Callable[[dict], None] | None = None, source: str = "") -> ReplayResult:
-    """Feed frames and fixes through a ``Pipeline`` in arrival order, logging to ``out`` (an
-    ``.mcap`` path, or None for no log). ``on_state`` sees every state output;
+    """Feed frames (``can.Message`` objects, or ``CanRow`` tuples from ``read_can_rows``: the
+    same outputs and log) and fixes through a ``Pipeline`` in arrival order, logging to
+    ``out`` (an ``.mcap`` path, or None for no log). ``on_state`` sees every state output;
     ``progress(done, total)`` is called every few thousand events."""
     from .mcaplog import NavLog
 
@@ -366,7 +427,8 @@ def run_events(config: Config, frames: list[can.Message], fixes: list[tuple[floa
         atts = dict(attachments) if attachments is not None else log_attachments(config)
         cname = next((n for n in atts if _role_of(n)[0] == "config"), None)
         log = NavLog(out, config_files=atts, metadata=md, compression=config.log.compression,
-                     config_name=cname, chunk_s=REPLAY_CHUNK_S, chunk_bytes=REPLAY_CHUNK_BYTES)
+                     config_name=cname, chunk_s=REPLAY_CHUNK_S, chunk_bytes=REPLAY_CHUNK_BYTES,
+                     can_batch_s=REPLAY_CAN_BATCH_S, can_batch_max=REPLAY_CAN_BATCH_MAX)
     w0 = time.perf_counter()
     pipe = Pipeline(config, log=log, gnss_expected=bool(fixes) or None)
     total = len(frames) + len(fixes)
@@ -377,11 +439,12 @@ def run_events(config: Config, frames: list[can.Message], fixes: list[tuple[floa
     dist = 0.0
     states = raised = 0
     changes = res.alert_changes
-    on_frame, on_fix = pipe.on_frame, pipe.on_fix
+    on_frame, on_raw, on_fix = pipe.on_frame, pipe.on_raw, pipe.on_fix
+    rows = bool(frames) and isinstance(frames[0], tuple)
     try:
         for is_frame, ev in merge(frames, fixes):
             if is_frame:
-                o = on_frame(ev)
+                o = on_raw(*ev) if rows else on_frame(ev)
             else:
                 o = on_fix(ev[1], ev[2], ev[0])
             st = o.state
@@ -410,8 +473,11 @@ def run_events(config: Config, frames: list[can.Message], fixes: list[tuple[floa
     res.states = states
     res.alerts_raised = raised
     res.distance_m = dist
-    ts = [x for x in ((frames[0].timestamp if frames else None), (fixes[0][0] if fixes else None)) if x is not None]
-    te = [x for x in ((frames[-1].timestamp if frames else None), (fixes[-1][0] if fixes else None)) if x is not None]
+    f_first = f_last = None
+    if frames:
+        f_first, f_last = (frames[0][0], frames[-1][0]) if rows else (frames[0].timestamp, frames[-1].timestamp)
+    ts = [x for x in (f_first, (fixes[0][0] if fixes else None)) if x is not None]
+    te = [x for x in (f_last, (fixes[-1][0] if fixes else None)) if x is not None]
     if ts:
         res.t_first, res.t_last = min(ts), max(te)
     return res
@@ -423,7 +489,9 @@ def replay_files(config: Config | str | os.PathLike, can_log: str | os.PathLike,
     """Replay a CAN log file and an NMEA file (optional) with ``config`` (a Config or a
     path); see ``run_events`` for the keywords."""
     cfg = config if isinstance(config, Config) else load_config(config)
-    frames = read_can_log(can_log)
+    frames = read_can_rows(can_log) if str(can_log).lower().endswith(".log") else None
+    if frames is None:
+        frames = read_can_log(can_log)
     fixes = read_nmea(nmea, cfg) if nmea is not None else []
     return run_events(cfg, frames, fixes, out, source=str(can_log), **kw)
 
@@ -556,6 +624,6 @@ def tty_progress(stream: Any = None) -> Progress | None:
 
 __all__ = [
     "ReplayResult", "run_events", "replay_files", "replay_mcap", "replay_dir", "summary_table",
-    "read_can_log", "read_nmea", "read_mcap_inputs", "merge", "fix_from_log", "frame_from_log",
+    "read_can_log", "read_can_rows", "CanRow", "read_nmea", "read_mcap_inputs", "merge", "fix_from_log", "frame_from_log",
     "log_attachments", "config_from_attachments", "play_to_bus", "frames_of", "tty_progress",
 ]

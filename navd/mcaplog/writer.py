@@ -134,9 +134,25 @@ def to_ns(t: float) -> int:
 
 def jsonable(v: Any) -> Any:
     """A JSON-ready copy of v: NaN/inf -> None, numpy scalars and arrays -> Python values."""
+    tv = type(v)
+    if tv is float:  # the common cases first, by exact type (a state is ~40 floats per output)
+        return v if v - v == 0.0 else None
+    if tv is str or tv is bool or tv is int or v is None:
+        return v
+    if tv is dict:
+        out = {}
+        for k, x in v.items():
+            tx = type(x)
+            if tx is float:
+                out[k if type(k) is str else str(k)] = x if x - x == 0.0 else None
+            elif tx is str or tx is bool or tx is int or x is None:
+                out[k if type(k) is str else str(k)] = x
+            else:
+                out[k if type(k) is str else str(k)] = jsonable(x)
+        return out
     if isinstance(v, float):
         return float(v) if math.isfinite(v) else None
-    if v is None or isinstance(v, (bool, int, str)):
+    if isinstance(v, (bool, int, str)):
         return v if not isinstance(v, int) or isinstance(v, bool) else int(v)
     if isinstance(v, Mapping):
         return {str(k): jsonable(x) for k, x in v.items()}
@@ -152,8 +168,21 @@ def jsonable(v: Any) -> Any:
     return str(v)
 
 
+try:
+    from json.encoder import c_make_encoder as _c_make_encoder
+except ImportError:  # pragma: no cover - CPython always has it
+    _c_make_encoder = None
+
+# json.dumps with options builds a JSONEncoder and a C encoder per call: ~4 us of a state's
+# 23 us. Built once: no circular check (navd's messages are trees), NaN refused as before.
+_ENCODE = (_c_make_encoder(None, None, json.encoder.encode_basestring_ascii, None, ":", ",", False, False, False)
+           if _c_make_encoder is not None else None)
+
+
 def dumps(obj: Any) -> bytes:
-    """Deterministic compact JSON of an already jsonable object."""
+    """Deterministic compact JSON of an already jsonable object (ValueError on NaN/inf)."""
+    if _ENCODE is not None:
+        return "".join(_ENCODE(obj, 0)).encode()
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
 
 
@@ -315,6 +344,22 @@ class NavLog:
         b.rows.append((t, msg.arbitration_id, msg.is_extended_id, msg.dlc, msg.data.hex(),
                        msg.channel, msg.is_error_frame, msg.is_remote_frame))
 
+    def can_rx_row(self, t: float, can_id: int, extended: bool, dlc: int, data_hex: str,
+                   channel: str | int | None = None, error: bool = False, remote: bool = False) -> None:
+        """One received CAN frame given by its fields (``data_hex``: the payload as lowercase
+        hex), as the replay reads them from a candump file without building a ``can.Message``;
+        logged exactly as ``can_rx`` logs the message with those fields."""
+        if self._per_frame:
+            self._add("/can/rx", to_ns(t), dumps(dict(zip(CAN_KEYS, (t, can_id, extended, dlc, data_hex,
+                                                                      channel, error, remote)))), 1)
+            return
+        b = self._rx
+        if b.rows and (t - b.t0 >= self._batch_s or len(b.rows) >= self._batch_max):
+            self._flush_batch(b)
+        if not b.rows:
+            b.t0 = t
+        b.rows.append((t, can_id, extended, dlc, data_hex, channel, error, remote))
+
     def can_tx(self, msg: Any) -> None:
         """One CAN frame navd sent (``can.Message``, timestamp = time sent, UTC epoch s)."""
         if self._per_frame:
@@ -466,7 +511,9 @@ class NavLog:
         if not all(c is None or isinstance(c, (str, int)) for c in set(body["channel"])):
             body["channel"] = [c if c is None or isinstance(c, (str, int)) else str(c) for c in body["channel"]]
         try:
-            data = json.dumps(body, separators=(",", ":"), allow_nan=False).encode()
+            # json's C encoder: a hand-written column join measured no faster (0.96 us/frame
+            # both, 200-frame batches): the cost is float repr of the epoch times (0.7 us)
+            data = dumps(body)
         except ValueError:  # a NaN timestamp: rare, so pay for the slow path only then
             body["t"] = [jsonable(t) for t in body["t"]]
             data = dumps(body)

@@ -1,0 +1,118 @@
+"""The pipeline's fast paths give exactly what the full path gives.
+
+* ``Pipeline.on_frame`` skips the output checks before ``OutputSchedule.next_due`` and the alert
+  change check between evaluations: against a pipeline that runs every check on every frame
+  (the behaviour before the fast path), every output frame's bytes and time, every state and
+  alert change are the same, on the simulator's paper drive (a SKID, GNSS outage).
+* ``read_can_rows`` + ``Pipeline.on_raw`` (no ``can.Message`` per frame) against
+  ``read_can_log`` + ``on_frame``: the same rows as python-can's reader, a byte-identical MCAP
+  log, and None (python-can's reader) for FD, remote and error frames.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import can
+import pytest
+
+from navd import replay as R
+from navd.config import load_config
+from navd.pipeline import NO_OUTPUTS, Pipeline
+
+REPO = Path(__file__).resolve().parents[1]
+REF_CAR = REPO / "config" / "examples" / "reference-car.yaml"
+
+
+class FullPathPipeline(Pipeline):
+    """Every frame through the decoder and every output check, as before the fast path."""
+
+    def on_frame(self, msg):
+        self.frames_in += 1
+        if self.log is not None:
+            self.log.can_rx(msg)
+        inp = self.decoder.feed(msg)
+        if inp is not None:
+            if hasattr(inp, "lat"):
+                self._fix(inp, None)
+            else:
+                self.estimator.process(inp)
+        self._alerts_dirty = True  # the snapshot comparison on every call
+        return self._outputs(msg.timestamp)
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    from navd.sim import simulate, write
+
+    d = tmp_path_factory.mktemp("fast")
+    sim = simulate("paper", seed=0)
+    paths = write(sim, d)
+    cfg = load_config(REF_CAR)
+    frames = R.read_can_log(paths["can"])
+    fixes = R.read_nmea(paths["nmea"], cfg)
+    return cfg, paths, frames, fixes
+
+
+def _run(pipe, frames, fixes):
+    out = []
+    for is_frame, ev in R.merge(frames, fixes):
+        o = pipe.on_frame(ev) if is_frame else pipe.on_fix(ev[1], ev[2], ev[0])
+        out.append(([(m.timestamp, m.arbitration_id, bytes(m.data)) for m in o.frames],
+                    None if o.state is None else sorted(o.state.items()), list(o.alert_changes)))
+    return out
+
+
+def _same(a, b):
+    """Exact equality, NaN equal to NaN."""
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or (math.isnan(a) and math.isnan(b))
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+def test_fast_path_outputs_are_the_full_paths(drive):
+    cfg, _, frames, fixes = drive
+    fast, full = Pipeline(cfg), FullPathPipeline(cfg)
+    a, b = _run(fast, frames, fixes), _run(full, frames, fixes)
+    assert len(a) == len(b) == len(frames) + len(fixes)
+    n_frames = sum(len(x[0]) for x in a)
+    n_states = sum(x[1] is not None for x in a)
+    n_changes = sum(len(x[2]) for x in a)
+    assert n_states > 1000 and n_frames > 7 * n_states and n_changes >= 2  # the SKID raised and cleared
+    assert all(_same(x, y) for x, y in zip(a, b))
+    assert fast.decoder.ignored == full.decoder.ignored and fast.decoder.counts == full.decoder.counts
+    assert fast.t_last == full.t_last and fast.t_start == full.t_start
+    s_fast, s_full = fast.status(fast.t_last), full.status(full.t_last)
+    assert s_fast == s_full
+    # the shared empty result is what most frames get, and it stays empty
+    assert NO_OUTPUTS.frames == [] and NO_OUTPUTS.state is None and NO_OUTPUTS.alert_changes == []
+
+
+def test_candump_rows_are_python_cans_frames(drive, tmp_path):
+    _, paths, _, _ = drive
+    rows = R.read_can_rows(paths["can"])
+    theirs = list(can.LogReader(paths["can"]))
+    assert rows is not None and len(rows) == len(theirs)
+    assert rows == [(m.timestamp, m.arbitration_id, m.is_extended_id, m.data.hex(), m.channel) for m in theirs]
+    mixed = tmp_path / "mixed.log"
+    mixed.write_text("(1.000000) can0 1A2#DEADbeef\n\n(1.500000) 3 12345678#\n")
+    assert R.read_can_rows(mixed) == [(1.0, 0x1A2, False, "deadbeef", "can0"), (1.5, 0x12345678, True, "", 3)]
+    for line in ("(1.0) vcan0 123#R", "(1.0) vcan0 123##10102", "(1.0) vcan0 20000080#0000000000000000",
+                 "(1.0) vcan0 123#0", "(1.0) vcan0 123#0102 R", "1.0 vcan0 123#01"):
+        odd = tmp_path / "odd.log"
+        odd.write_text("(0.5) vcan0 100#00\n" + line + "\n")
+        assert R.read_can_rows(odd) is None, line
+
+
+def test_rows_replay_is_the_message_replay_byte_for_byte(drive, tmp_path):
+    cfg, paths, frames, fixes = drive
+    rows = R.read_can_rows(paths["can"])
+    a, b = tmp_path / "msgs.mcap", tmp_path / "rows.mcap"
+    ra = R.run_events(cfg, frames, fixes, a)
+    rb = R.run_events(cfg, rows, fixes, b)
+    assert a.read_bytes() == b.read_bytes()
+    assert (ra.frames, ra.states, ra.alerts_raised, ra.t_first, ra.t_last, ra.distance_m) == \
+        (rb.frames, rb.states, rb.alerts_raised, rb.t_first, rb.t_last, rb.distance_m)
