@@ -439,8 +439,12 @@ class Estimator:
         if locked_now and not c.locked:
             c.ref_speed = ref
             self.counters.lock_events += 1
-        elif c.locked and locked_now and math.isfinite(rear) and rear >= cfg.lock_ratio * c.ref_speed:
-            c.ref_speed = rear  # the rear wheels still roll: they are the reference
+        elif c.locked and locked_now:
+            if math.isfinite(rear) and rear >= cfg.lock_ratio * c.ref_speed:
+                c.ref_speed = rear  # the rear wheels still roll: they are the reference
+            elif t - c.gnss_speed_t < 0.5 and math.isfinite(c.gnss_speed):
+                c.ref_speed = c.gnss_speed  # no wheel rolls: the receiver's speed is the best
+            # else: ref_speed decays at lock_max_decel in the prediction
         if spinning_now and not c.spinning:
             self.counters.spin_events += 1
         c.locked = locked_now

@@ -199,3 +199,59 @@ def test_gnss_lost_raised_and_cleared():
     assert eng.update(1.9, dict(base, gnss_age_s=1.9)) == []
     assert eng.update(2.1, dict(base, gnss_age_s=2.1)) == [("GNSS_LOST", True, 2)]
     assert eng.update(5.0, dict(base, gnss_age_s=0.05)) == [("GNSS_LOST", False, 0)]
+
+
+def _drive_east(est, t0, seconds, v=15.0, frame=None, fix_offset=(0.0, 0.0), fixes=True, x0=0.0):
+    """Straight east at v m/s with fixes at 10 Hz (optionally offset), wheels at 100 Hz."""
+    t = t0
+    n = int(seconds * 100)
+    for k in range(n):
+        t = t0 + k * 0.01
+        est.process(SteerAngle(t, 0.0))
+        est.process(WheelSpeeds(t, v, v, v, v))
+        if fixes and k % 10 == 0:
+            e = x0 + v * (t - T0) + fix_offset[0] + CAR.antenna_forward
+            lat, lon, _ = frame.to_wgs84(e, fix_offset[1])
+            est.process(GnssFix(t, lat, lon, std_east=1.0, std_north=1.0, speed=v, course=0.0))
+    return t
+
+
+def test_persistent_disagreement_reinitialises_position():
+    """After a long outage the fixes come back 40 m away (the dead reckoning drifted, or the
+    receiver was wrong before): the gate rejects them at first, then after reinit_after_s of
+    consistent disagreement the position is re-initialised, counted and reported."""
+    frame = LocalFrame(48.0, 11.0)
+    est = Estimator(CAR, FilterConfig(reinit_after_s=10.0), frame=frame)
+    t = _drive_east(est, T0, 20.0, frame=frame)
+    assert est.counters.reinits == 0
+    t = _drive_east(est, t + 0.01, 30.0, frame=frame, fix_offset=(0.0, 40.0))
+    h = est.health()
+    assert h["reinits"] == 1
+    e = est.estimate()
+    assert abs(e["y"] - 40.0) < 2.0  # it follows the fixes again
+    # the first 10 s of the offset fixes were gated, not applied
+    assert est.counters.gnss_gated >= 95
+
+
+def test_lock_with_no_rolling_wheel_lets_the_fixes_carry_the_speed():
+    """All four wheels lock at 20 m/s (no ABS, rear brakes too): nothing on the car measures the
+    speed; the core drives the model with the pre-lock speed decaying and lets R move, so the
+    GNSS fixes and speed carry the car's real deceleration (6 m/s^2 here)."""
+    frame = LocalFrame(48.0, 11.0)
+    est = Estimator(CAR, frame=frame)
+    t = _drive_east(est, T0, 10.0, v=20.0, frame=frame)
+    x_lock = 20.0 * (t - T0)
+    v = 20.0
+    x = x_lock
+    for k in range(1, 201):  # 2 s sliding at 6 m/s^2
+        tt = t + k * 0.01
+        v -= 0.06
+        x += v * 0.01
+        est.process(WheelSpeeds(tt, 0.0, 0.0, 0.0, 0.0))
+        if k % 10 == 0:
+            lat, lon, _ = frame.to_wgs84(x + CAR.antenna_forward, 0.0)
+            est.process(GnssFix(tt, lat, lon, std_east=0.5, std_north=0.5, speed=v, course=0.0))
+    e = est.estimate()
+    assert e["wheel_locked"]
+    assert abs(e["x"] - x) < 1.5, (e["x"], x)
+    assert e["speed"] == pytest.approx(v, abs=1.5)
