@@ -27,7 +27,6 @@ import time
 import numpy as np
 
 from navd import kernels
-from navd import layout as L
 from navd.core import CarModel, Estimator, FilterConfig
 from navd.ekf import ExtendedKalmanFilter
 from navd.inputs import PoseObservation, SteerAngle, WheelSpeeds

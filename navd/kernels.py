@@ -36,7 +36,7 @@ import numpy as np
 
 from . import model
 
-_MODEL_FUNCS = ("arc_sc", "_beta_grad", "_yaw_grad", "f_and_jac", "h_pose", "h_gnss_position", "h_gnss_velocity",
+_MODEL_FUNCS = ("arc_sc", "_slip_partials", "_beta_grad", "_yaw_grad", "f_and_jac", "h_pose", "h_gnss_position", "h_gnss_velocity",
                 "h_course", "h_speed", "h_heading")
 
 
@@ -316,6 +316,7 @@ def _compile_with(numba) -> Kernels:
         if name.isupper():
             ns[name] = getattr(layout, name)
     ns["_SERIES_LIMIT"] = model._SERIES_LIMIT
+    ns["_SLIP_COLS"] = model._SLIP_COLS
     compiled = {}
     for name in _MODEL_FUNCS:
         fn = getattr(model, name)

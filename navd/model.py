@@ -119,6 +119,41 @@ def aux(x: np.ndarray, u: np.ndarray, p: np.ndarray) -> tuple[float, float, floa
 
 
 # --------------------------------------------------------------------------------------------
+# The slip-angle terms every function below shares, and their partial derivatives.
+
+
+def _slip_partials(x: np.ndarray, u: np.ndarray, d_out: np.ndarray) -> tuple[float, float, float, float, float]:
+    """Return (G, tf, tr, sec2f, sec2r) with G = R*omega*cos(delta) (the front wheel's ground
+    speed along the body), tf = tan(delta - alpha_f), tr = tan(alpha_r) and sec2 = 1 + tan^2;
+    write their partials into ``d_out`` (3 x 8): row 0 dG/dx, row 1 d tf/dx, row 2 d tr/dx.
+    Only R, F_yf, F_yr, C_af and C_ar move them (alpha = F/C)."""
+    delta = u[DELTA]
+    omega = u[OMEGA]
+    fyf = x[FYF]
+    fyr = x[FYR]
+    caf = x[CAF]
+    car = x[CAR]
+    cd = math.cos(delta)
+    tf = math.tan(delta - fyf / caf)
+    tr = math.tan(fyr / car)
+    sec2f = 1.0 + tf * tf
+    sec2r = 1.0 + tr * tr
+    for i in range(3):
+        for j in range(N_STATE):
+            d_out[i, j] = 0.0
+    d_out[0, R] = omega * cd
+    d_out[1, FYF] = -sec2f / caf
+    d_out[1, CAF] = sec2f * fyf / (caf * caf)
+    d_out[2, FYR] = sec2r / car
+    d_out[2, CAR] = -sec2r * fyr / (car * car)
+    return x[R] * omega * cd, tf, tr, sec2f, sec2r
+
+
+#: the state columns the slip terms depend on (all others enter f only through the arc)
+_SLIP_COLS = (R, FYF, FYR, CAF, CAR)
+
+
+# --------------------------------------------------------------------------------------------
 # The process model f and its Jacobian F = df/dx.
 
 
@@ -128,7 +163,7 @@ def f_and_jac(x: np.ndarray, u: np.ndarray, dt: float, p: np.ndarray, x_out: np.
 
     Tyre forces are held over the step for the kinematics (the paper's scheme); the forces then
     take one relaxation step towards the equilibrium of the current turn with
-    Omega = lambda * inv(A(delta=0)), which converges for the steer angles a car uses.
+    Omega = lambda_e * inv(A(delta=0)), lambda_e made safe for every stiffness (module docstring).
     """
     a = p[0]
     b = p[1]
@@ -137,7 +172,6 @@ def f_and_jac(x: np.ndarray, u: np.ndarray, dt: float, p: np.ndarray, x_out: np.
     L = a + b
 
     delta = u[DELTA]
-    omega = u[OMEGA]
     nu = x[NU]
     Rr = x[R]
     fyf = x[FYF]
@@ -146,16 +180,11 @@ def f_and_jac(x: np.ndarray, u: np.ndarray, dt: float, p: np.ndarray, x_out: np.
     car = x[CAR]
 
     cd = math.cos(delta)
-    af = fyf / caf
-    ar = fyr / car
-    tf = math.tan(delta - af)
-    tr = math.tan(ar)
-    sec2f = 1.0 + tf * tf
-    sec2r = 1.0 + tr * tr
+    dsl = np.empty((3, N_STATE))
+    G, tf, tr, sec2f, sec2r = _slip_partials(x, u, dsl)
     q = (b * tf - a * tr) / L
     root = math.sqrt(1.0 + q * q)
     T = tf + tr
-    G = Rr * omega * cd  # front wheel ground speed along the body (m/s)
     s = dt * G * T / L  # course change over the step (rad)
     D = dt * G * root  # distance travelled by G over the step (m)
     S, C, dS, dC = arc_sc(s)
@@ -200,32 +229,10 @@ def f_and_jac(x: np.ndarray, u: np.ndarray, dt: float, p: np.ndarray, x_out: np.
     dQds = sn * dS + cn * dC
     # The five remaining columns share one pattern: each moves G, tan(delta-alpha_f) or
     # tan(alpha_r); propagate those three derivatives through s, q, D and b1.
-    for j in range(5):
-        if j == 0:
-            col = R
-            dG = omega * cd
-            dtf = 0.0
-            dtr = 0.0
-        elif j == 1:
-            col = FYF
-            dG = 0.0
-            dtf = -sec2f / caf
-            dtr = 0.0
-        elif j == 2:
-            col = FYR
-            dG = 0.0
-            dtf = 0.0
-            dtr = sec2r / car
-        elif j == 3:
-            col = CAF
-            dG = 0.0
-            dtf = sec2f * fyf / (caf * caf)
-            dtr = 0.0
-        else:
-            col = CAR
-            dG = 0.0
-            dtf = 0.0
-            dtr = -sec2r * fyr / (car * car)
+    for col in _SLIP_COLS:
+        dG = dsl[0, col]
+        dtf = dsl[1, col]
+        dtr = dsl[2, col]
         dT = dtf + dtr
         ds = dt * (dG * T + G * dT) / L
         dq = (b * dtf - a * dtr) / L
@@ -280,39 +287,16 @@ def _beta_grad(x: np.ndarray, u: np.ndarray, p: np.ndarray, g_out: np.ndarray) -
     a = p[0]
     b = p[1]
     L = a + b
-    delta = u[DELTA]
-    omega = u[OMEGA]
-    caf = x[CAF]
-    car = x[CAR]
-    af = x[FYF] / caf
-    ar = x[FYR] / car
-    tf = math.tan(delta - af)
-    tr = math.tan(ar)
-    sec2f = 1.0 + tf * tf
-    sec2r = 1.0 + tr * tr
+    dsl = np.empty((3, N_STATE))
+    G, tf, tr, _, _ = _slip_partials(x, u, dsl)
     q = (b * tf - a * tr) / L
     root = math.sqrt(1.0 + q * q)
-    G = x[R] * omega * math.cos(delta)
-    for j in range(N_STATE):
-        g_out[0, j] = 0.0
-        g_out[1, j] = 0.0
-    dtf_fyf = -sec2f / caf
-    dtf_caf = sec2f * x[FYF] / (caf * caf)
-    dtr_fyr = sec2r / car
-    dtr_car = -sec2r * x[FYR] / (car * car)
     # beta = atan(q): d beta = dq / (1 + q^2) = dq / root^2
-    w = 1.0 / (L * root * root)
-    g_out[0, FYF] = w * b * dtf_fyf
-    g_out[0, CAF] = w * b * dtf_caf
-    g_out[0, FYR] = -w * a * dtr_fyr
-    g_out[0, CAR] = -w * a * dtr_car
     # V_G = G * root: d V_G = dG * root + G * q / root * dq
-    v = G * q / root / L
-    g_out[1, R] = omega * math.cos(delta) * root
-    g_out[1, FYF] = v * b * dtf_fyf
-    g_out[1, CAF] = v * b * dtf_caf
-    g_out[1, FYR] = -v * a * dtr_fyr
-    g_out[1, CAR] = -v * a * dtr_car
+    for j in range(N_STATE):
+        dq = (b * dsl[1, j] - a * dsl[2, j]) / L
+        g_out[0, j] = dq / (root * root)
+        g_out[1, j] = dsl[0, j] * root + G * q / root * dq
     return math.atan(q), G * root
 
 
@@ -361,27 +345,12 @@ def h_gnss_position(
 
 def _yaw_grad(x: np.ndarray, u: np.ndarray, p: np.ndarray, g_out: np.ndarray) -> float:
     """Yaw rate of the steady turn, G*T/(a+b) (rad/s), writing d(yaw)/dx into g_out[:]."""
-    a = p[0]
-    b = p[1]
-    L = a + b
-    delta = u[DELTA]
-    omega = u[OMEGA]
-    caf = x[CAF]
-    car = x[CAR]
-    tf = math.tan(delta - x[FYF] / caf)
-    tr = math.tan(x[FYR] / car)
-    sec2f = 1.0 + tf * tf
-    sec2r = 1.0 + tr * tr
-    cd = math.cos(delta)
-    G = x[R] * omega * cd
+    L = p[0] + p[1]
+    dsl = np.empty((3, N_STATE))
+    G, tf, tr, _, _ = _slip_partials(x, u, dsl)
     T = tf + tr
     for j in range(N_STATE):
-        g_out[j] = 0.0
-    g_out[R] = omega * cd * T / L
-    g_out[FYF] = G * (-sec2f / caf) / L
-    g_out[CAF] = G * (sec2f * x[FYF] / (caf * caf)) / L
-    g_out[FYR] = G * (sec2r / car) / L
-    g_out[CAR] = G * (-sec2r * x[FYR] / (car * car)) / L
+        g_out[j] = (dsl[0, j] * T + G * (dsl[1, j] + dsl[2, j])) / L
     return G * T / L
 
 

@@ -5,11 +5,9 @@ from __future__ import annotations
 import bisect
 import csv
 import math
-import textwrap
 from pathlib import Path
 
 import can
-import cantools
 import pytest
 
 from navd.canio.decoder import CarDecoder

@@ -11,7 +11,6 @@ import pytest
 from scipy import stats
 
 from navd import kernels
-from navd import layout as L
 from navd import model
 from navd.ekf import ExtendedKalmanFilter, chi2_ppf, wrap_angle
 

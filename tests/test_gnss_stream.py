@@ -10,7 +10,6 @@ from pathlib import Path
 
 import pytest
 
-from navd.checksums import nmea_checksum
 from navd.gnss.stream import NmeaStreamSource
 
 REPO = Path(__file__).resolve().parents[1]

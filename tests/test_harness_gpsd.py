@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from harness.gpsd import GpsFake, gpsfake_shell, read_reports
+from harness.gpsd import gpsfake_shell, read_reports
 
 pytestmark = pytest.mark.gpsd
 

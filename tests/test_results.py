@@ -7,7 +7,6 @@ NMEA through the parser as it arrives, the same ``Pipeline`` as the daemon."""
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest

@@ -27,13 +27,12 @@ from __future__ import annotations
 import argparse
 import os
 import re
-import shutil
 import subprocess
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..errors import ConfigError, NavdError
+from ..errors import NavdError
 
 #: the source tree's root (an editable install or a checkout): systemd/, config/, dbc/
 SOURCE_ROOT = Path(__file__).resolve().parents[2]

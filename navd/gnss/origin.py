@@ -5,7 +5,6 @@ x/y of the state and the logs stay comparable from one run to the next."""
 from __future__ import annotations
 
 import json
-import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
