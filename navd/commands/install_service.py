@@ -32,7 +32,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..errors import NavdError
+from ..errors import ConfigError, NavdError  # noqa: F401 (ConfigError: part of this module's API)
 
 #: the source tree's root (an editable install or a checkout): systemd/, config/, dbc/
 SOURCE_ROOT = Path(__file__).resolve().parents[2]
