@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Optional
+from typing import Any, Callable, Mapping, Optional
 
 import can
 
@@ -106,6 +106,44 @@ def _compile_sig(sig: Any, length: int) -> Optional[_Sig]:
     return _Sig(sig.name, little, shift, (1 << sig.length) - 1, sig.scale, sig.offset, lo, hi)
 
 
+def _make_packer(sigs: tuple[_Sig, ...], counter: Optional[_Sig], crc_init: int) -> Callable:
+    """Python source for one message, compiled once: ``pack(vals, counter, clip) -> bytes``.
+
+    Per signal, in ``sigs`` order: clip to [lo, hi] (NaN to the value nearest 0, calling
+    ``clip(name)`` for either), ``raw = round((v - offset) / scale) & mask`` shifted into
+    place; then the counter, and the CRC of bytes 0..6 (continuing ``crc_init``, the register
+    after the id bytes) into byte 7. Unrolled, with the constants bound as globals of the
+    function: a loop over ``_Sig`` objects cost ~2 us per frame in attribute lookups alone."""
+    ns: dict[str, Any] = {"T": _CRC}
+    src = ["def pack(vals, counter, clip):"]
+    if sigs:
+        src.append(f"    {', '.join(f'v{i}' for i in range(len(sigs)))}, = vals")
+    le_terms, be_terms = [], []
+    for i, s in enumerate(sigs):
+        ns[f"lo{i}"], ns[f"hi{i}"] = s.lo, s.hi
+        ns[f"nan{i}"] = min(max(0.0, s.lo), s.hi)
+        ns[f"off{i}"], ns[f"sc{i}"] = s.offset, s.scale
+        src += [f"    if not (lo{i} <= v{i} <= hi{i}):",  # NaN fails both comparisons
+                f"        v{i} = nan{i} if v{i} != v{i} else (lo{i} if v{i} < lo{i} else hi{i})",
+                f"        clip({s.name!r})"]
+        term = f"((round((v{i} - off{i}) / sc{i}) & {s.mask}) << {s.shift})"
+        (le_terms if s.little else be_terms).append(term)
+    if counter is not None:
+        term = f"((counter & {counter.mask}) << {counter.shift})"
+        (le_terms if counter.little else be_terms).append(term)
+    src.append(f"    le = {' | '.join(le_terms) or '0'}")
+    if be_terms:
+        src.append(f"    le |= int.from_bytes(({' | '.join(be_terms)}).to_bytes(8, 'big'), 'little')")
+    # byte 7 is the CRC's whatever a signal put there (as the cantools path overwrites it)
+    src.append("    le &= 0xFFFFFFFFFFFFFF")
+    src.append(f"    c = {crc_init}")
+    for k in range(7):
+        src.append(f"    c = T[c ^ ((le >> {8 * k}) & 0xFF)]")
+    src.append("    return (le | ((c ^ 0xFF) << 56)).to_bytes(8, 'little')")
+    exec(compile("\n".join(src), "<navd.canio.encoder packer>", "exec"), ns)  # noqa: S102 - our own source
+    return ns["pack"]
+
+
 @dataclass
 class _Out:
     name: str
@@ -118,6 +156,9 @@ class _Out:
     counter_sig: Optional[_Sig] = None
     #: CRC register after the id bytes (they are the same in every frame of the message)
     crc_init: int = 0xFF
+    #: ``_make_packer``'s function, and the callback that records a clipped signal
+    packer: Optional[Callable] = None
+    clip: Optional[Callable] = None
 
 
 class NavdEncoder:
@@ -149,11 +190,15 @@ class NavdEncoder:
             for b in fid.to_bytes(4 if self.extended else 2, "big"):
                 crc = _CRC[crc ^ b]
             o.crc_init = crc
+            if o.sigs is not None:
+                o.packer = _make_packer(o.sigs, o.counter_sig, crc)
+                o.clip = self._clip_recorder(name)
             self._out[name] = o
         self.clipped: set[tuple[str, str]] = set()
         self._clipped_total = 0
-        # per state message: (out, estimate keys, signal names), in the compiled signal order
-        self._state_plan: list[tuple[_Out, tuple[str, ...], tuple[str, ...]]] = []
+        # per state message: (out, estimate keys, signal names, indexes of the angles), in the
+        # compiled signal order
+        self._state_plan: list[tuple[_Out, tuple[str, ...], tuple[str, ...], tuple[int, ...]]] = []
         for name, sig_keys in STATE_SIGNALS.items():
             if name not in self._out:
                 continue
@@ -161,7 +206,8 @@ class NavdEncoder:
             if o.sigs is not None and {c.name for c in o.sigs} != set(sig_keys):
                 o.sigs = None  # a DBC with other signals: cantools says what is wrong
             order = tuple(c.name for c in o.sigs) if o.sigs is not None else tuple(sig_keys)
-            self._state_plan.append((o, tuple(sig_keys[n] for n in order), order))
+            keys = tuple(sig_keys[n] for n in order)
+            self._state_plan.append((o, keys, order, tuple(i for i, k in enumerate(keys) if k in _ANGLES)))
 
     @property
     def frame_ids(self) -> dict[str, int]:
@@ -200,41 +246,18 @@ class NavdEncoder:
 
     def _pack(self, o: _Out, vals: list[float], t: Optional[float]) -> can.Message:
         """The compiled encoder: ``vals`` in ``o.sigs`` order, physical units. Gives the bytes
-        cantools gives (tests/test_canio_encoder.py checks it) in ~1/10 of its time."""
-        le = be = 0
-        for s, v in zip(o.sigs, vals):  # type: ignore[arg-type]
-            lo, hi = s.lo, s.hi
-            if v != v:  # NaN
-                c = min(max(0.0, lo), hi)
-            elif v < lo:
-                c = lo
-            elif v > hi:
-                c = hi
-            else:
-                c = v
-            if c != v:
-                self.clipped.add((o.name, s.name))
-                self._clipped_total += 1
-            raw = round((c - s.offset) / s.scale) & s.mask
-            if s.little:
-                le |= raw << s.shift
-            else:
-                be |= raw << s.shift
-        cs = o.counter_sig
-        if cs is not None:
-            if cs.little:
-                le |= (o.counter & cs.mask) << cs.shift
-            else:
-                be |= (o.counter & cs.mask) << cs.shift
+        cantools gives (tests/test_canio_encoder_fast.py checks it) in a fraction of its time."""
+        data = o.packer(vals, o.counter, o.clip)  # type: ignore[misc]
         o.counter = (o.counter + 1) & 0xF
-        data = bytearray((le | int.from_bytes(be.to_bytes(8, "big"), "little")).to_bytes(8, "little"))
-        crc = o.crc_init
-        table = _CRC
-        for b in data[:7]:
-            crc = table[crc ^ b]
-        data[7] = crc ^ 0xFF
         return can.Message(timestamp=0.0 if t is None else t, arbitration_id=o.frame_id,
                            is_extended_id=self.extended, dlc=8, data=data, check=False)
+
+    def _clip_recorder(self, name: str) -> Callable[[str], None]:
+        def clip(sig: str) -> None:
+            self.clipped.add((name, sig))
+            self._clipped_total += 1
+
+        return clip
 
     def encode_state(self, est: Mapping[str, float]) -> list[can.Message]:
         """The 7 state frames (positions, motion, tyres, uncertainty) for one estimate.
@@ -245,14 +268,14 @@ class NavdEncoder:
         """
         t = est.get("t")
         out = []
+        get = est.get
         nan = math.nan
-        for o, keys, sigs in self._state_plan:
-            vals = []
-            for key in keys:
-                v = float(est.get(key, nan))
-                if key in _ANGLES and math.isfinite(v):
-                    v = _wrap(v)
-                vals.append(v)
+        isfinite = math.isfinite
+        for o, keys, sigs, angles in self._state_plan:
+            vals = [float(get(k, nan)) for k in keys]
+            for i in angles:
+                if isfinite(vals[i]):
+                    vals[i] = _wrap(vals[i])
             if o.sigs is not None:
                 out.append(self._pack(o, vals, t))
             else:
