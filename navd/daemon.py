@@ -61,6 +61,7 @@ log = logging.getLogger("navd.daemon")
 LOOP_S = 0.04  # s: the longest the loop blocks (timers, GNSS queue and signals at >= 25 Hz)
 SAVE_EVERY_S = 60.0  # s between two saves of the learned parameters
 LINK_CHECK_S = 1.0  # s between two reads of the interface's IFF_UP flag (socketcan)
+LINK_POLL_S = 0.05  # s between two reads of IFF_UP while waiting for a downed link to come back
 IDLE_GAP_S = 0.5  # s on navd's clock without a frame before ticks run on the clock, not the frames
 MAX_PENDING_FIXES = 1000  # fixes held back while the loop catches up with the bus (100 s at 10 Hz)
 
@@ -121,7 +122,8 @@ class Daemon:
     the environment); test_hooks: enable SIGUSR2 (default: ``NAVD_TEST_HOOKS=1``);
     time_scale: how much faster than the wall clock ``clock`` runs (the demo's ``--speed``):
     the tolerances on navd's clock (GNSS sync error, bus idle gap) grow by as much, since a
-    thread descheduled for 50 ms is 1 s late at 20x.
+    thread descheduled for 50 ms is 1 s late at 20x; warm_up: run ``warm_up_estimator``
+    before the bus is opened (default True).
     """
 
     def __init__(self, config: Config, *, logging_enabled: bool = True, status_every: float | None = None,
@@ -129,8 +131,9 @@ class Daemon:
                  out: TextIO | None = None, clock: Callable[[], float] = time.time,
                  bus_kwargs: dict | None = None, bus_factory: Callable[[], can.BusABC] | None = None,
                  notifier: Notifier | None = None, test_hooks: bool | None = None,
-                 time_scale: float = 1.0):
+                 time_scale: float = 1.0, warm_up: bool = True):
         self.config = config
+        self.warm_up = warm_up
         self.logging_enabled = logging_enabled
         self.out = out if out is not None else sys.stdout
         if status_every is None:
@@ -167,6 +170,10 @@ class Daemon:
         self._hang = False
         self._attempt = 0
         self._next_open = 0.0
+        # the bus went down because the interface did (IFF_UP clear or gone): waiting for it
+        # to come back is a cheap flag read, so it is polled and the bus re-opened at once
+        self._wait_link = False
+        self._next_link_poll = 0.0
         self._origin_saved = False
         self._alert_lines: list[str] = []
         self.final_status: dict | None = None
@@ -229,6 +236,10 @@ class Daemon:
         from .persist import load_learned
 
         cfg = self.config
+        if self.warm_up:
+            t0 = time.monotonic()
+            warm_up_estimator(cfg)
+            log.info("estimator warmed up in %.2f s", time.monotonic() - t0)
         if self.logging_enabled:
             self._open_log()
         learned = load_learned(cfg.state_dir, cfg)
@@ -275,6 +286,7 @@ class Daemon:
     def _try_open(self, now_m: float) -> bool:
         self.open_attempts.append(now_m)
         self.counters["bus_open_attempts"] += 1
+        down = None
         try:
             down = self._link_down_reason()
             if down is not None:
@@ -283,6 +295,7 @@ class Daemon:
         except (can.CanError, OSError, BusError, ValueError) as exc:
             delay = min(self.config.can.reconnect_max_s, self.config.can.reconnect_min_s * 2.0 ** min(self._attempt, 30))
             self._attempt += 1
+            self._wait_link = isinstance(exc, BusError) and down is not None
             self._next_open = now_m + delay
             self._set_bus_state(f"down ({_describe(exc)})")
             if self._attempt == 1 or self._attempt % 10 == 0:
@@ -291,6 +304,7 @@ class Daemon:
             return False
         self.bus = bus
         self._attempt = 0
+        self._wait_link = False
         self.counters["bus_opens"] += 1
         self._next_link_check = now_m + LINK_CHECK_S
         self._set_bus_state("ok")
@@ -307,6 +321,7 @@ class Daemon:
         now_m = time.monotonic()
         self._next_open = now_m + self.config.can.reconnect_min_s
         self._attempt = 1
+        self._wait_link = self._link_down_reason() is not None
         if self.navlog is not None:
             self.navlog.event(self.clock(), "error", f"bus down: {reason}", name="navd.bus")
 
@@ -406,10 +421,17 @@ class Daemon:
             idle = True
             # 1. CAN
             if self.bus is None:
+                if self._wait_link and now_m < self._next_open and now_m >= self._next_link_poll:
+                    # the back-off is for opens that fail; a link coming back up is seen here
+                    # within LINK_POLL_S instead of up to reconnect_max_s later
+                    self._next_link_poll = now_m + LINK_POLL_S
+                    if self._link_down_reason() is None:
+                        self._next_open = now_m
                 if now_m >= self._next_open and self._try_open(now_m):
                     self._on_bus_open()
                 else:
-                    time.sleep(max(0.0, min(LOOP_S, self._next_open - now_m)))
+                    time.sleep(max(0.0, min(LINK_POLL_S if self._wait_link else LOOP_S,
+                                            self._next_open - now_m)))
             else:
                 try:
                     msg = self.bus.recv(LOOP_S)
@@ -634,6 +656,41 @@ class Daemon:
             pass  # a closed terminal must not stop navd
 
 
+def warm_up_estimator(config: Config, seconds: float = 3.0) -> None:
+    """Run a throwaway pipeline over a synthetic drive (steering and wheels at 100 Hz, fixes
+    with speed, course and heading at 10 Hz, ``seconds`` long, 10 m/s east with a gentle
+    weave) so that the filter's compiled kernels are loaded before the first real frame.
+
+    Why: numba loads each kernel from its on-disk cache at its first call. That is ~0.1 s on
+    a PC but ~15 s inside User-Mode Linux (measured: the first frame 3.2 s, the first fix
+    6.0 s), and a daemon that stalls that long on its first inputs overflows its socket's
+    receive queue and then runs seconds behind the bus. Nothing of the throwaway pipeline is
+    kept: the real estimator starts fresh."""
+    from .geo import LocalFrame
+    from .inputs import GnssFix, SteerAngle, WheelSpeeds
+
+    pipe = Pipeline(config, log=None, frame=LocalFrame(48.0, 11.0, 500.0), learned=None,
+                    gnss_expected=True)
+    est = pipe.estimator
+    frame = est.frame
+    v, t0 = 10.0, 1.0e9
+    n = int(round(seconds * 100))
+    for i in range(n + 1):
+        t = t0 + 0.01 * i
+        delta = 0.03 * math.sin(0.5 * (t - t0))
+        est.process(SteerAngle(t, delta))
+        est.process(WheelSpeeds(t, v, v, v, v))
+        if i % 10 == 0:
+            x = v * (t - t0)
+            lat, lon, _ = frame.to_wgs84(x, 0.0, 0.0)
+            fix = GnssFix(t, lat, lon, 500.0, std_east=1.0, std_north=1.0, speed=v, course=0.0,
+                          heading=0.0, std_speed=0.1, std_course=0.05, std_heading=0.05,
+                          source="warm-up")
+            pipe.on_fix(fix, None, t_now=t)
+    pipe.tick(t0 + seconds + 1.0)
+    pipe.status(t0 + seconds + 1.0)
+
+
 def _hms(t: float) -> str:
     if not math.isfinite(t):
         return "--:--:--.-"
@@ -647,4 +704,4 @@ def _alert_detail(name: str, s: dict | None) -> str:
         if name == "SKID" else f": {s['speed']:.1f} m/s"
 
 
-__all__ = ["Daemon", "apply_overrides", "LOOP_S"]
+__all__ = ["Daemon", "apply_overrides", "warm_up_estimator", "LOOP_S"]

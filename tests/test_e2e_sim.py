@@ -104,13 +104,16 @@ def test_paper_frames_crc_counters_ids(paper):
 
 def test_paper_link_down_and_up(paper):
     sim, cap, res, _ = paper
-    ev = {a: t for t, a in res["events"]}
-    t_down = ev["link_down"] - cap.offset
-    t_up = ev["link_up"] - cap.offset
+    ev = {e[1]: e for e in res["events"]}  # [before, action, after]
+    t_down = ev["link_down"][2] - cap.offset  # certainly down from here
+    t_up0 = ev["link_up"][0] - cap.offset  # ... to here
+    t_up = ev["link_up"][2] - cap.offset  # certainly up from here
     t, _ = cap.series("NAVD_POS_LOCAL", "X")
-    during = t[(t > t_down + 0.05) & (t < t_up - 0.05)]
-    assert len(during) == 0  # nothing crosses a downed link
-    after = t[t > t_up]
+    during = t[(t > t_down + 0.05) & (t < t_up0 - 0.05)]
+    assert len(during) == 0, during  # nothing crosses a downed link
+    after = t[t > t_up0]
+    print(f"paper e2e: link down {t_up0 - t_down:.2f} s; first state frame "
+          f"{after[0] - t_up:+.3f} s after link-up")
     assert len(after) and after[0] - t_up < 1.0, (after[:3], t_up)
     # and it goes on at the state rate: 5 s after recovery, >= 90 % of 50 Hz
     n5 = int(np.sum((t > t_up + 1.0) & (t < t_up + 6.0)))
@@ -119,11 +122,11 @@ def test_paper_link_down_and_up(paper):
 
 def test_paper_position_vs_truth(paper, offline):
     sim, cap, res, _ = paper
-    ev = {a: t for t, a in res["events"]}
+    ev = {e[1]: e for e in res["events"]}
     t, err = C.position_errors(cap, sim.truth)
     t_first = t[0]
-    ok = (t > t_first + 2.0) & ~((t > ev["link_down"] - cap.offset)
-                                  & (t < ev["link_up"] - cap.offset + 3.0))
+    ok = (t > t_first + 2.0) & ~((t > ev["link_down"][0] - cap.offset)
+                                  & (t < ev["link_up"][2] - cap.offset + 3.0))
     mean = float(np.mean(err[ok]))
     ref = offline["paper"].mean_err_m
     print(f"paper e2e: position error mean {mean:.2f} m (off-line {ref:.2f} m), "

@@ -17,7 +17,7 @@ Run inside UML by ``tests/e2e/common.py`` as ``python drive.py SPEC.json``. The 
 
 Writes ``candump.log`` (every frame on vcan0, ``-L``), ``navd-stdout.txt``/``navd-stderr.txt``,
 and ``result.json`` (navd's exit status, its CPU seconds, the wall times of the start and of
-every event, in UTC epoch s: the clock candump stamps with).
+every event as ``[before, action, after]``, in UTC epoch s: the clock candump stamps with).
 """
 
 from __future__ import annotations
@@ -64,15 +64,49 @@ def cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+class Recorder:
+    """candump -L of vcan0 into one file, for the whole drive. candump exits at its first read
+    error, and taking vcan0 down makes exactly one (ENETDOWN), so it is started again at once
+    (the new socket blocks until the link is back: nothing is lost that the bus carried)."""
+
+    def __init__(self, path: Path, iface: str = "vcan0"):
+        self.path, self.iface = path, iface
+        self.f = open(path, "a")
+        self.proc: subprocess.Popen | None = None
+        self.stopping = False
+        self.restarts = 0
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def start(self) -> None:
+        base = rcvlist_count(self.iface)
+        self.thread.start()
+        wait_for(lambda: rcvlist_count(self.iface) > base, 10, "candump's socket on vcan0")
+
+    def _run(self) -> None:
+        while not self.stopping:
+            # 8 MiB receive buffer: candump must not lose frames while UML deschedules it
+            self.proc = subprocess.Popen(["candump", "-L", "-r", str(8 << 20), self.iface],
+                                         stdout=self.f, stderr=subprocess.DEVNULL)
+            self.proc.wait()
+            if self.stopping:
+                break
+            self.restarts += 1
+            time.sleep(0.02)
+
+    def stop(self) -> None:
+        self.stopping = True
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+        self.thread.join(timeout=10)
+        self.f.close()
+
+
 def main() -> int:
     spec = json.loads(Path(sys.argv[1]).read_text())
     out = Path(spec["outdir"])
     res: dict = {"events": []}
-    base = rcvlist_count()
-    dump_f = open(out / "candump.log", "w")
-    # 8 MiB receive buffer: candump must not lose frames while UML deschedules it
-    dump = subprocess.Popen(["candump", "-L", "-r", str(8 << 20), "vcan0"], stdout=dump_f)
-    wait_for(lambda: rcvlist_count() > base, 10, "candump's socket on vcan0")
+    dump = Recorder(out / "candump.log")
+    dump.start()
 
     gpsfake = None
 
@@ -95,8 +129,8 @@ def main() -> int:
     if navd.poll() is not None:
         res["navd_rc"] = navd.returncode
         res["error"] = "navd exited before listening"
+        dump.stop()
         (out / "result.json").write_text(json.dumps(res, indent=1))
-        dump.send_signal(signal.SIGINT)
         return 1
     res["t_navd_start"] = t_navd
 
@@ -146,7 +180,9 @@ def main() -> int:
                 gpsfake = None
             elif action == "gpsd_start":
                 gpsfake = start_gpsfake()
-            res["events"].append([t, action])
+            # [before, action, after]: the link state changed somewhere in between (an `ip`
+            # command inside UML takes tens of ms)
+            res["events"].append([t, action, time.time()])
             continue
         if player.poll() is not None and pending and pending[0][0] > time.time() - res["t_start"] + 30:
             break
@@ -166,9 +202,8 @@ def main() -> int:
     if gpsfake is not None:
         os.killpg(gpsfake.pid, signal.SIGKILL)
     time.sleep(0.3)  # candump reads what is still queued
-    dump.send_signal(signal.SIGINT)
-    dump.wait(timeout=10)
-    dump_f.close()
+    dump.stop()
+    res["candump_restarts"] = dump.restarts
     (out / "result.json").write_text(json.dumps(res, indent=1))
     return 0
 
