@@ -45,7 +45,7 @@ from .config import Config, load_config
 from .errors import ConfigError, LogError, NavdError
 from .gnss.nmea import NmeaParser
 from .inputs import GnssFix
-from .pipeline import Pipeline
+from .pipeline import NO_OUTPUTS, Outputs, Pipeline
 
 #: roles of ``Config.sources`` and the attachment directory each is stored under
 ROLES = ("config", "car", "car_dbc", "output_dbc")
@@ -441,24 +441,50 @@ def run_events(config: Config, frames: list[can.Message] | list[CanRow], fixes: 
     changes = res.alert_changes
     on_frame, on_raw, on_fix = pipe.on_frame, pipe.on_raw, pipe.on_fix
     rows = bool(frames) and isinstance(frames[0], tuple)
+
+    def outputs(o: Outputs) -> None:
+        nonlocal states, raised, dist, last_t, last_v
+        st = o.state
+        if st is None:
+            return
+        states += 1
+        t, v = st["t"], st["speed"]
+        if last_t is not None and math.isfinite(v):
+            dist += 0.5 * (v + last_v) * (t - last_t)
+        last_t, last_v = t, (v if math.isfinite(v) else 0.0)
+        for name, active, _ in o.alert_changes:
+            changes.append((t, name, active))
+            raised += bool(active)
+        if on_state is not None:
+            on_state(st)
+
+    # ``merge`` inlined: a generator's yield per frame was 6 % of the loop. Before a frame
+    # go the fixes arriving strictly before it (on a tie the frame goes first), which is
+    # merge's order for any frame order.
+    inf = math.inf
+    fi, nfix = 0, len(fixes)
+    t_fix = fixes[0][0] if fixes else inf
     try:
-        for is_frame, ev in merge(frames, fixes):
-            if is_frame:
-                o = on_raw(*ev) if rows else on_frame(ev)
-            else:
-                o = on_fix(ev[1], ev[2], ev[0])
-            st = o.state
-            if st is not None:
-                states += 1
-                t, v = st["t"], st["speed"]
-                if last_t is not None and math.isfinite(v):
-                    dist += 0.5 * (v + last_v) * (t - last_t)
-                last_t, last_v = t, (v if math.isfinite(v) else 0.0)
-                for name, active, _ in o.alert_changes:
-                    changes.append((t, name, active))
-                    raised += bool(active)
-                if on_state is not None:
-                    on_state(st)
+        for ev in frames:
+            t = ev[0] if rows else ev.timestamp
+            while t_fix < t:
+                fx = fixes[fi]
+                outputs(on_fix(fx[1], fx[2], fx[0]))
+                fi += 1
+                t_fix = fixes[fi][0] if fi < nfix else inf
+                done += 1
+                if progress is not None and done % step == 0:
+                    progress(done, total)
+            o = on_raw(*ev) if rows else on_frame(ev)
+            if o is not NO_OUTPUTS:
+                outputs(o)
+            done += 1
+            if progress is not None and done % step == 0:
+                progress(done, total)
+        while fi < nfix:
+            fx = fixes[fi]
+            outputs(on_fix(fx[1], fx[2], fx[0]))
+            fi += 1
             done += 1
             if progress is not None and done % step == 0:
                 progress(done, total)

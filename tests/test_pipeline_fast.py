@@ -116,3 +116,30 @@ def test_rows_replay_is_the_message_replay_byte_for_byte(drive, tmp_path):
     assert a.read_bytes() == b.read_bytes()
     assert (ra.frames, ra.states, ra.alerts_raised, ra.t_first, ra.t_last, ra.distance_m) == \
         (rb.frames, rb.states, rb.alerts_raised, rb.t_first, rb.t_last, rb.distance_m)
+
+
+def test_run_events_order_is_merges_even_for_ties_and_unsorted_frames(drive, monkeypatch):
+    """run_events inlines merge(): the real Pipeline, recording the order of its calls, sees
+    merge()'s order, with a fix tied to a frame's time and frames out of order."""
+    cfg, paths, _, fixes = drive
+    rows = R.read_can_rows(paths["can"])[:20000]
+    rows[100], rows[101] = rows[101], rows[100]  # out of order, as a multi-bus capture can be
+    rows[5000], rows[5100] = rows[5100], rows[5000]
+    fixes = [f for f in fixes if f[0] < rows[-1][0]]
+    tied = [(rows[3000][0], fixes[10][1], fixes[10][2]), (rows[5100][0], fixes[12][1], fixes[12][2])]
+    fixes = sorted(fixes[:10] + tied + fixes[11:], key=lambda e: e[0])
+    seen: list = []
+
+    class Recording(Pipeline):
+        def on_raw(self, t, can_id, extended, data_hex, channel=None):
+            seen.append(("frame", t, can_id))
+            return super().on_raw(t, can_id, extended, data_hex, channel)
+
+        def on_fix(self, fix, raw=None, t_now=None):
+            seen.append(("fix", t_now, None))
+            return super().on_fix(fix, raw, t_now)
+
+    monkeypatch.setattr(R, "Pipeline", Recording)
+    R.run_events(cfg, rows, fixes, None)
+    want = [("frame", ev[0], ev[1]) if is_frame else ("fix", ev[0], None) for is_frame, ev in R.merge(rows, fixes)]
+    assert len(want) == len(rows) + len(fixes) and seen == want
