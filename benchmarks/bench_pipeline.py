@@ -2,8 +2,8 @@
 
     python benchmarks/bench_pipeline.py [DATA_DIR] [--runs 3] [--no-mcap]
 
-The drive's 135,468 frames and 579 fixes go through ``Pipeline`` in arrival order, each call
-timed with ``time.perf_counter_ns`` (~0.1 us of the figures is the timer itself). Calls are
+The drive's 135,468 frames and 579 fixes go through ``Pipeline`` in arrival order (as fast as
+it goes: a replay, not the bus's pace), each call timed with ``time.perf_counter_ns`` (~0.1 us of the figures is the timer itself). Calls are
 classed by what they did:
 
     ignored   a frame of an id navd does not read (93 % of the bus)
@@ -14,12 +14,15 @@ for ``on_frame`` (a ``can.Message``, the daemon's path) and ``on_raw`` (a candum
 replay's path), with the MCAP log on (default) and off. A second pass wraps the parts
 (decoder, estimator core, encoder, log) and times each call; the wrapper's own cost (a timed
 empty call) is subtracted. Every figure is the median over ``--runs`` passes of the per-pass
-median, in us. Process CPU per pass is printed too (the machine may be shared).
+median, in us; the calls also get their 99th percentile (a state call's p99 is the compute part
+of the input-frame-to-state-frame latency, whose goal is 2 ms). Process CPU per pass is printed
+too (the machine may be shared).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import sys
 import tempfile
@@ -167,14 +170,17 @@ def main(argv: list[str] | None = None) -> int:
         counts: dict[str, int] = {}
         for label, raw in (("on_frame", False), ("on_raw", True)):
             per_run = defaultdict(list)
+            p99_run = defaultdict(list)
             for _ in range(args.runs):
                 res, c = calls(cfg, events, raw, out)
                 cpu[label].append(c)
                 for k, v in res.items():
                     per_run[k].append(statistics.median(v) / 1e3)
+                    p99_run[k].append(statistics.quantiles(v, n=100)[98] / 1e3 if len(v) > 100 else math.nan)
                     counts[k] = len(v)
             for k, v in per_run.items():
                 table[k][label] = statistics.median(v)
+                table[k][label + " p99"] = statistics.median(p99_run[k])
         part_runs = defaultdict(list)
         for _ in range(args.runs):
             res = parts(cfg, events, out)
@@ -186,11 +192,11 @@ def main(argv: list[str] | None = None) -> int:
     drive = rows[-1][0] - rows[0][0]
     print(f"RAV4 drive: {len(rows)} frames, {len(fixes)} fixes, {drive:.1f} s; MCAP log {'off' if args.no_mcap else 'on'}; "
           f"median of {args.runs} passes, us per call")
-    print(f"{'call':36s} {'count':>7s} {'on_frame':>9s} {'on_raw':>9s}")
+    cols = ("on_frame", "on_frame p99", "on_raw", "on_raw p99")
+    print(f"{'call':36s} {'count':>7s} " + " ".join(f"{c:>12s}" for c in cols))
     for k in ("ignored", "wanted", "fix", "state"):
         if k in table:
-            print(f"{'Pipeline ' + k:36s} {counts[k]:7d} {table[k].get('on_frame', float('nan')):9.2f} "
-                  f"{table[k].get('on_raw', float('nan')):9.2f}")
+            print(f"{'Pipeline ' + k:36s} {counts[k]:7d} " + " ".join(f"{table[k].get(c, math.nan):12.2f}" for c in cols))
     print(f"{'part':36s} {'count':>7s} {'median':>9s}")
     for k, v in part_runs.items():
         print(f"{k:36s} {counts[k]:7d} {statistics.median(v):9.2f}")
