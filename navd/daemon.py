@@ -73,6 +73,8 @@ CAN_ERR_CRTL_PASSIVE = 0x10 | 0x20  # RX_PASSIVE | TX_PASSIVE
 CAN_ERR_CRTL_WARNING = 0x04 | 0x08
 CAN_ERR_CRTL_ACTIVE = 0x40
 IFF_UP = 0x1
+RCVBUF_BYTES = 4 << 20  # the CAN socket's receive queue: seconds of input, not ~1 s (the default)
+SO_RCVBUFFORCE = 33  # asm-generic/socket.h: beyond rmem_max, for root (Python has no name)
 
 GNSS_NAMES = {GNSS_NONE: "none", GNSS_LOST: "lost", GNSS_OK: "ok", GNSS_DEAD_RECKONING: "dead reckoning"}
 
@@ -302,6 +304,7 @@ class Daemon:
                 log.warning("%s %s: cannot open (%s); retrying in %.1f s (attempt %d)",
                             self.config.can.interface, self.config.can.channel, _describe(exc), delay, self._attempt)
             return False
+        self._grow_receive_queue(bus)
         self.bus = bus
         self._attempt = 0
         self._wait_link = False
@@ -311,6 +314,22 @@ class Daemon:
         log.info("bus %s %s open, receive filters %s", self.config.can.interface, self.config.can.channel,
                  ", ".join(f"0x{f['can_id']:X}" for f in self.pipeline.decoder.can_filters))
         return True
+
+    def _grow_receive_queue(self, bus: can.BusABC) -> None:
+        """A stall of this loop (a log flush, a starved VM) must delay inputs, not lose them:
+        the default queue (rmem_default, ~200 KiB) holds ~1.4 s of navd's two 100 Hz inputs
+        (measured in UML: 68 frames lost under host load). Root may go beyond rmem_max."""
+        sock = getattr(bus, "socket", None)
+        if sock is None or not hasattr(sock, "setsockopt"):
+            return
+        import socket as _s
+
+        for opt in (SO_RCVBUFFORCE, _s.SO_RCVBUF):
+            try:
+                sock.setsockopt(_s.SOL_SOCKET, opt, RCVBUF_BYTES)
+                return
+            except OSError:
+                continue
 
     def _bus_failed(self, reason: str) -> None:
         """Close the bus and schedule a re-open (the estimator is kept)."""

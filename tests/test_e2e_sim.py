@@ -5,8 +5,9 @@ vcan0 is taken down for 1.5 s at 6 s (straight, accelerating) and raised again. 
 into a FIFO navd reads as its GNSS source, at the receiver's own emission times. Asserted from
 candump's capture of vcan0, decoded with dbc/navd.dbc: CRC of every navd frame, counters
 continuous except across the outage, no frame on an id that is neither played nor navd's, the
-position error against truth (mean < 2x what the same filter reaches off-line on the same drive,
-``navd.evaluate.gnss_experiment``), state frames again within 1 s of link-up, SKID raised within
+position error against truth at each state's time of validity (navd's MCAP log: mean < 2x
+what the same filter reaches off-line on the same drive, ``navd.evaluate.gnss_experiment``),
+the same states on the bus (median error < 2x, median latency < 10 ms), state frames again within 1 s of link-up, SKID raised within
 0.3 s of the front lock-up and not before, a final status frame after SIGTERM and exit 0.
 
 slalom (cut to 10..45 s: the slalom and the double lane change): no SKID/SLIP/TRACTION alert,
@@ -44,22 +45,24 @@ def _drive(uml, tmp: Path, scenario: str, t_from: float, t_to: float, events=(),
         tmp / "navd.yaml", C.REFERENCE_CAR,
         can={"channel": "vcan0"},
         gnss={"sources": [{"type": "nmea", "path": "/tmp/nmea.fifo"}], "origin": C.origin_of(sim)},
-        log={"dir": "/tmp/navd-log"}, state_dir="/tmp/navd-state")
+        log={"dir": str(tmp / "log")}, state_dir="/tmp/navd-state")
     spec = {
-        "navd": C.navd_argv(cfg_path, ("--no-log", "--state-dir", "/tmp/navd-state")),
+        # with its MCAP log, as deployed: the log gives each state's time of validity
+        "navd": C.navd_argv(cfg_path, ("--state-dir", "/tmp/navd-state")),
         "can_log": str(tmp / "play.log"),
         "map": "vcan1=vcan0" if gateway else "vcan0=vcan0",
         "gateway": gateway,
         "nmea_fifo": "/tmp/nmea.fifo",
         "nmea_lines": C.nmea_schedule(sim, lo, hi),
         "t_log0": played[0].timestamp,
+        "first_frame": [played[0].arbitration_id, bytes(played[0].data).hex()],
         "events": [list(e) for e in events],
         "tail_s": 1.0,
     }
     uml_res, res = C.run_drive(uml, tmp, spec, timeout=240)
     cfg = load_config(cfg_path)
     cap = C.capture(tmp / "candump.log", played, cfg.output)
-    return sim, cap, res, uml_res
+    return sim, cap, res, C.logged_states(tmp / "log")
 
 
 def _counter_breaks(cap: C.Capture, max_gap: float = 0.5) -> int:
@@ -120,18 +123,36 @@ def test_paper_link_down_and_up(paper):
     assert n5 >= 0.9 * 250, n5
 
 
-def test_paper_position_vs_truth(paper, offline):
-    sim, cap, res, _ = paper
-    ev = {e[1]: e for e in res["events"]}
-    t, err = C.position_errors(cap, sim.truth)
-    t_first = t[0]
-    ok = (t > t_first + 2.0) & ~((t > ev["link_down"][0] - cap.offset)
-                                  & (t < ev["link_up"][2] - cap.offset + 3.0))
+def _accuracy(name: str, sim, cap, logged, ref: float, exclude=None) -> None:
+    """The estimate against the truth at its time of validity (navd's log) and as seen on the
+    bus at the frames' arrival (candump: includes navd's latency), and that latency."""
+    t, err = C.logged_errors(logged, cap.offset, sim.truth)
+    ok = t > t[0] + 3.0
+    if exclude is not None:
+        ok &= ~((t > exclude[0]) & (t < exclude[1]))
     mean = float(np.mean(err[ok]))
-    ref = offline["paper"].mean_err_m
-    print(f"paper e2e: position error mean {mean:.2f} m (off-line {ref:.2f} m), "
-          f"p95 {np.percentile(err[ok], 95):.2f} m, {ok.sum()} frames")
+    tb, errb = C.position_errors(cap, sim.truth)
+    okb = tb > tb[0] + 3.0
+    if exclude is not None:
+        okb &= ~((tb > exclude[0]) & (tb < exclude[1]))
+    lat = C.state_latency(cap, logged) * 1e3
+    print(f"{name} e2e: position error mean {mean:.2f} m at validity (off-line {ref:.2f} m), "
+          f"p95 {np.percentile(err[ok], 95):.2f} m; on the bus median {np.median(errb[okb]):.2f} m; "
+          f"latency validity->bus p50 {np.percentile(lat, 50):.1f} ms p99 {np.percentile(lat, 99):.1f} ms "
+          f"max {lat.max():.0f} ms ({len(lat)} frames)")
     assert mean < 2.0 * ref, (mean, ref)
+    # every logged state that went out is on the bus with the same numbers
+    assert len(lat) == len(cap.decoded["NAVD_POS_LOCAL"])
+    # median: a loaded host can starve UML for a while (navd then runs behind and catches up)
+    assert np.median(errb[okb]) < 2.0 * ref
+    assert np.median(lat) < 10.0, np.median(lat)
+
+
+def test_paper_position_vs_truth(paper, offline):
+    sim, cap, res, logged = paper
+    ev = {e[1]: e for e in res["events"]}
+    _accuracy("paper", sim, cap, logged, offline["paper"].mean_err_m,
+              exclude=(ev["link_down"][0] - cap.offset, ev["link_up"][2] - cap.offset + 3.0))
 
 
 def test_paper_skid_timing(paper):
@@ -161,14 +182,10 @@ def slalom(uml, tmp_path_factory):
 
 
 def test_slalom_no_slide_alerts(slalom, offline):
-    sim, cap, res, _ = slalom
+    sim, cap, res, logged = slalom
     assert res["navd_rc"] == 0
     assert cap.crc_errors == 0 and _counter_breaks(cap) == 0
     assert cap.foreign == {}
     for name in NO_SLIDE_ALERTS:
         assert not any(a for _, a in C.alert_edges(cap, name)), (name, C.alert_edges(cap, name))
-    t, err = C.position_errors(cap, sim.truth)
-    ok = t > t[0] + 3.0
-    mean = float(np.mean(err[ok]))
-    print(f"slalom e2e: position error mean {mean:.2f} m (off-line {offline['slalom'].mean_err_m:.2f} m)")
-    assert mean < 2.0 * offline["slalom"].mean_err_m
+    _accuracy("slalom", sim, cap, logged, offline["slalom"].mean_err_m)

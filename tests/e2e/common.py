@@ -185,3 +185,55 @@ def origin_of(sim) -> dict:
 
 def fmt(x: float) -> str:
     return "nan" if x is None or not math.isfinite(x) else f"{x:.3f}"
+
+
+@dataclass
+class LoggedStates:
+    """navd's own record of its estimate (/nav/state of its MCAP log): ``t`` the state's time
+    of validity on navd's clock (the receive stamp of the input it was computed from)."""
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+
+
+def logged_states(log_dir: Path) -> LoggedStates:
+    """/nav/state of every MCAP file in ``log_dir`` (file order)."""
+    from navd.mcaplog.reader import read_log
+
+    t, x, y = [], [], []
+    files = sorted(Path(log_dir).glob("*.mcap"))
+    if not files:
+        raise AssertionError(f"{log_dir}: navd wrote no MCAP log")
+    for p in files:
+        for _, _, m in read_log(p, topics=("/nav/state",)):
+            t.append(m["t"])
+            x.append(m["x"])
+            y.append(m["y"])
+    return LoggedStates(np.array(t), np.array(x), np.array(y))
+
+
+def state_latency(cap: Capture, logged: LoggedStates) -> np.ndarray:
+    """s from each state's time of validity (navd's log) to its NAVD_POS_LOCAL frame on the
+    bus (candump). Frames are paired in order by their X/Y (0.01 m resolution); a logged
+    state with no frame (not sent: link down) is skipped."""
+    rows = cap.decoded.get("NAVD_POS_LOCAL", [])
+    out = []
+    j = 0
+    for t_rx, v in rows:
+        while j < len(logged.t) and (abs(logged.x[j] - v["X"]) > 0.006 or abs(logged.y[j] - v["Y"]) > 0.006):
+            j += 1
+        if j >= len(logged.t):
+            break
+        out.append(t_rx + cap.offset - logged.t[j])  # both on the bus clock
+        j += 1
+    return np.array(out)
+
+
+def logged_errors(logged: LoggedStates, offset: float, truth: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(log time, |estimate - truth| m) of navd's logged states at their time of validity;
+    ``offset``: ``Capture.offset`` (bus clock - log clock)."""
+    t = logged.t - offset
+    sel = (t >= truth["t"][0]) & (t <= truth["t"][-1])
+    t, x, y = t[sel], logged.x[sel], logged.y[sel]
+    return t, np.hypot(x - np.interp(t, truth["t"], truth["x"]), y - np.interp(t, truth["t"], truth["y"]))

@@ -11,6 +11,7 @@ Run inside UML by ``tests/e2e/common.py`` as ``python drive.py SPEC.json``. The 
     nmea_lines    [[t_emit_log_s, line], ...] written to the FIFO at their log time
     gpsfake       null or {"log": FILE, "port": N, "cycle": s, "start_s": s}
     t_log0        log time (s) that maps to the start of canplayer (its first frame)
+    first_frame   [id, data hex] of that first frame: NMEA is paced from its arrival
     events        [[at_s, action], ...]: link_down, link_up, gpsd_kill, gpsd_start; at_s after
                   the start of canplayer (wall clock)
     tail_s        s to keep navd running after canplayer ends, then SIGTERM
@@ -25,11 +26,16 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
+import struct
 import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
+
+
+SO_TIMESTAMP = getattr(socket, "SO_TIMESTAMP", 29)  # asm-generic/socket.h (Python has no name)
 
 
 def rcvlist_count(iface: str = "vcan0") -> int:
@@ -101,6 +107,42 @@ class Recorder:
         self.f.close()
 
 
+class FirstFrame:
+    """The kernel receive time of the first frame canplayer puts on ``iface``. canplayer keeps
+    its log's spacing from its own first frame, but starts tens of ms (varying) after it is
+    spawned inside UML: NMEA paced from the spawn time would run that much ahead of the CAN
+    stream, a constant GNSS-vs-CAN time error (0.75 m at 15 m/s per 50 ms)."""
+
+    def __init__(self, iface: str, can_id: int, data: bytes):
+        self.can_id, self.data = can_id, data
+        self.sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+        self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMP, 1)
+        self.sock.bind((iface,))  # before canplayer starts: its first frame is not missed
+        self.sock.settimeout(60)
+        self.t: float | None = None
+        self.done = threading.Event()
+        threading.Thread(target=self._run, daemon=True).start()
+
+    def _run(self) -> None:
+        try:
+            while True:  # navd's own frames are on the bus too: wait for the played one
+                raw, anc, _, _ = self.sock.recvmsg(16, socket.CMSG_SPACE(16))
+                can_id, dlc = struct.unpack("=IB3x", raw[:8])
+                if can_id & 0x1FFFFFFF == self.can_id and raw[8:8 + dlc] == self.data:
+                    break
+            for level, kind, data in anc:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMP:
+                    sec, usec = struct.unpack("qq", data[:16])
+                    self.t = sec + usec * 1e-6
+            if self.t is None:
+                self.t = time.time()
+        except OSError:
+            pass
+        finally:
+            self.sock.close()
+            self.done.set()
+
+
 def main() -> int:
     spec = json.loads(Path(sys.argv[1]).read_text())
     out = Path(spec["outdir"])
@@ -138,11 +180,25 @@ def main() -> int:
     t_start = time.time() + 0.2
     t_log0 = float(spec["t_log0"])
 
+    first = FirstFrame(spec["map"].split("=")[0], int(spec["first_frame"][0]),
+                       bytes.fromhex(spec["first_frame"][1]))
+
     def feed_fifo():
         # opening blocks until navd's source opened its end
         with open(spec["nmea_fifo"], "w") as f:
-            for t_emit, line in spec["nmea_lines"]:
-                delay = t_start + (t_emit - t_log0) - time.time()
+            lines = spec["nmea_lines"]
+            # what the receiver sent before the first frame goes out at once; from the first
+            # frame on, the CAN stream's own time is the clock
+            i = 0
+            while i < len(lines) and lines[i][0] < t_log0:
+                f.write(lines[i][1] + "\r\n")
+                i += 1
+            f.flush()
+            first.done.wait(60)
+            t0 = first.t if first.t is not None else t_start
+            res["t_first_frame"] = first.t
+            for t_emit, line in lines[i:]:
+                delay = t0 + (t_emit - t_log0) - time.time()
                 if delay > 0:
                     time.sleep(delay)
                 f.write(line + "\r\n")
