@@ -59,16 +59,16 @@ def P0():
 
 def bench_navd(k: kernels.Kernels, us, zs) -> list[float]:
     f = ExtendedKalmanFilter(x0(), P0(), kernels=k)
-    xo = np.empty(8)
     F = np.empty((8, 8))
+    qdiag = np.diag(Q) / DT
     hx = np.empty(3)
     H = np.empty((3, 8))
     out = []
     clock = time.perf_counter_ns
     for u, z in zip(us, zs):
         t0 = clock()
-        k.f_and_jac(f.x, u, DT, PA, xo, F)
-        f.predict(xo, F, Q)
+        # the core's path: model, Jacobian and covariance prediction in one fused kernel
+        f.predict_with(k.predict_step, u, DT, PA, qdiag, F)
         k.h_pose(f.x, u, PA, hx, H)
         f.update("pose", 0.0, z, hx, H, RM, angles=(2,), gate_prob=1.0)
         out.append(clock() - t0)

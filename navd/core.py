@@ -271,11 +271,12 @@ class Estimator:
         self._seq = 0
         self._resets_seen = 0
         # scratch buffers: fixed shapes, allocated once
-        self._x = np.empty(L.N_STATE)
         self._F = np.empty((L.N_STATE, L.N_STATE))
         self._u = np.zeros(L.N_CONTROL)
+        # process noise spectral densities (per second): Q = diag(qdiag) * dt
         self._qdiag = np.array([cfg.q_pos, cfg.q_pos, cfg.q_nu, cfg.q_r, cfg.q_force, cfg.q_force, cfg.q_c, cfg.q_c]) ** 2
-        self._Q = np.zeros((L.N_STATE, L.N_STATE))
+        self._qdiag_lock = self._qdiag.copy()
+        self._qdiag_lock[L.R] = cfg.q_r_lock**2
         self._z = {m: np.empty(m) for m in (1, 2, 3)}
         self._H = {m: np.empty((m, L.N_STATE)) for m in (1, 2, 3)}
         self.diagnostics: list[UpdateResult] = []  # updates since the caller last drained them
@@ -380,22 +381,17 @@ class Estimator:
             return
         n = max(1, math.ceil(dt_total / self.cfg.max_step_s - 1e-9))
         dt = dt_total / n
-        q = self._Q
-        for i in range(L.N_STATE):
-            q[i, i] = self._qdiag[i] * dt
         blind = self.ctl.locked and not self._rear_rolling()
-        if blind:
-            # no wheel tells the speed: let R carry what the position fixes say
-            q[L.R, L.R] = self.cfg.q_r_lock**2 * dt
+        # no wheel tells the speed in a blind lock-up: let R carry what the fixes say
+        qdiag = self._qdiag_lock if blind else self._qdiag
+        step = self.k.predict_step
+        ekf = self.ekf
         for _ in range(n):
             if blind:
                 c = self.ctl
                 # the reference speed of a slide decays at most at lock_max_decel
                 c.ref_speed = max(c.ref_speed - self.cfg.lock_max_decel * dt, 0.0)
-            u = self._controls()
-            self.k.f_and_jac(self.ekf.x, u, dt, self._p, self._x, self._F)
-            self._x[L.NU] = wrap_angle(self._x[L.NU])
-            self.ekf.predict(self._x, self._F, q)
+            ekf.predict_with(step, self._controls(), dt, self._p, qdiag, self._F)
         self.t = t
 
     # ------------------------------------------------------------------ controls
@@ -597,28 +593,10 @@ class Estimator:
         self.ctl.nu_init = True
 
     def _clamp(self) -> None:
-        """Hold the parameters in their physical domain (the model divides by C)."""
-        x = self.ekf.x
+        """Hold the parameters in their physical domain (``navd.model.clamp_state``)."""
         cfg = self.cfg
-        for i in (L.CAF, L.CAR):
-            if x[i] < cfg.c_min:
-                x[i] = cfg.c_min
-            elif x[i] > cfg.c_max:
-                x[i] = cfg.c_max
-        # a slip angle beyond the tyre's physical range means the update went astray (e.g.
-        # a stiffness pushed to its floor): hold the force where the model still makes sense
-        for fi, ci in ((L.FYF, L.CAF), (L.FYR, L.CAR)):
-            lim = x[ci] * cfg.max_slip
-            if x[fi] > lim:
-                x[fi] = lim
-            elif x[fi] < -lim:
-                x[fi] = -lim
-        rn = self.car.nominal_radius
-        if x[L.R] < cfg.r_rel_min * rn:
-            x[L.R] = cfg.r_rel_min * rn
-        elif x[L.R] > cfg.r_rel_max * rn:
-            x[L.R] = cfg.r_rel_max * rn
-        x[L.NU] = wrap_angle(x[L.NU])
+        self.k.clamp_state(self.ekf.x, self.car.nominal_radius, cfg.c_min, cfg.c_max, cfg.max_slip,
+                           cfg.r_rel_min, cfg.r_rel_max)
 
     # ------------------------------------------------------------------ outputs
     def estimate(self) -> dict:

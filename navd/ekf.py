@@ -178,6 +178,17 @@ class ExtendedKalmanFilter:
         self.reset()
         return False
 
+    def predict_with(self, step, *args) -> bool:
+        """Predict through a fused kernel ``step(x, P, *args, x_out, P_out) -> ok`` that
+        computes f(x) and F P F^T + Q in one call (``navd.kernels.Kernels.predict_step``): the
+        filter still knows nothing of the model, it only owns the buffers and the commit."""
+        if step(self.x, self.P, *args, self._x_tmp, self._P_tmp):
+            self.x, self._x_tmp = self._x_tmp, self.x
+            self.P, self._P_tmp = self._P_tmp, self.P
+            return True
+        self.reset()
+        return False
+
     # ---- update
     def update(
         self,

@@ -14,6 +14,10 @@ Each backend is a ``Kernels`` namespace with:
 
     f_and_jac(x, u, dt, p, x_out, F_out)
     h_pose / h_gnss_position / h_gnss_velocity / h_course / h_speed / h_heading  (see navd.model)
+    clamp_state(x, nominal_radius, c_min, c_max, max_slip, r_rel_min, r_rel_max)   (navd.model)
+    predict_step(x, P, u, dt, p, qdiag, F, x_out, P_out) -> ok
+                                                    f_and_jac + nu wrapped + predict_cov with
+                                                    Q = diag(qdiag) * dt, in one call
     predict_cov(x, P, F, Q, P_out) -> ok            P_out = F P F^T + Q, symmetrised; ok: x finite
                                                     and P_out positive definite
     update(x, P, y, H, Rm, x_out, P_out, s_diag) -> nis
@@ -35,9 +39,10 @@ from typing import Callable
 import numpy as np
 
 from . import model
+from .layout import NU
 
-_MODEL_FUNCS = ("arc_sc", "_slip_partials", "_beta_grad", "_yaw_grad", "f_and_jac", "h_pose", "h_gnss_position", "h_gnss_velocity",
-                "h_course", "h_speed", "h_heading")
+_MODEL_FUNCS = ("arc_sc", "_slip_partials", "_beta_grad", "_yaw_grad", "f_and_jac", "h_pose", "h_gnss_position",
+                "h_gnss_velocity", "h_course", "h_speed", "h_heading", "clamp_state")
 
 
 @dataclass(frozen=True)
@@ -50,7 +55,9 @@ class Kernels:
     h_course: Callable
     h_speed: Callable
     h_heading: Callable
+    clamp_state: Callable
     predict_cov: Callable
+    predict_step: Callable
     update: Callable
     chol_ok: Callable
 
@@ -108,6 +115,12 @@ def _np_chol_ok(P: np.ndarray) -> bool:
     return True
 
 
+def _np_predict_step(x, P, u, dt, p, qdiag, F, x_out, P_out) -> bool:
+    model.f_and_jac(x, u, dt, p, x_out, F)
+    x_out[NU] = (x_out[NU] + math.pi) % (2.0 * math.pi) - math.pi
+    return _np_predict_cov(x_out, P, F, np.diag(qdiag * dt), P_out)
+
+
 NUMPY = Kernels(
     name="numpy",
     f_and_jac=model.f_and_jac,
@@ -117,7 +130,9 @@ NUMPY = Kernels(
     h_course=model.h_course,
     h_speed=model.h_speed,
     h_heading=model.h_heading,
+    clamp_state=model.clamp_state,
     predict_cov=_np_predict_cov,
+    predict_step=_np_predict_step,
     update=_np_update,
     chol_ok=_np_chol_ok,
 )
@@ -145,6 +160,17 @@ def _loop_predict_cov(x, P, F, Q, P_out):
             P_out[i, j] = acc
             P_out[j, i] = acc
     return _loop_finite_pd(x, P_out)
+
+
+def _loop_predict_step(x, P, u, dt, p, qdiag, F, x_out, P_out):
+    """The model step and the covariance prediction in one compiled call (one dispatch)."""
+    f_and_jac(x, u, dt, p, x_out, F)
+    x_out[NU] = (x_out[NU] + math.pi) % (2.0 * math.pi) - math.pi
+    n = P.shape[0]
+    Q = np.zeros((n, n))
+    for i in range(n):
+        Q[i, i] = qdiag[i] * dt
+    return _loop_predict_cov(x_out, P, F, Q, P_out)
 
 
 def _loop_cholesky(A, Lc):
@@ -324,15 +350,15 @@ def _compile_with(numba) -> Kernels:
         clone.__module__ = model.__name__
         compiled[name] = njit(clone)
         ns[name] = compiled[name]
-    lns: dict = {"math": math, "np": np}
+    # the covariance algebra, in the same namespace (the fused step calls the model)
     loops = {}
     for name, fn in (("_loop_cholesky", _loop_cholesky), ("_loop_finite_pd", _loop_finite_pd),
-                     ("_loop_predict_cov", _loop_predict_cov),
-                     ("_loop_update", _loop_update), ("_loop_chol_ok", _loop_chol_ok)):
-        clone = types.FunctionType(fn.__code__, lns, name, fn.__defaults__, fn.__closure__)
+                     ("_loop_predict_cov", _loop_predict_cov), ("_loop_update", _loop_update),
+                     ("_loop_chol_ok", _loop_chol_ok), ("_loop_predict_step", _loop_predict_step)):
+        clone = types.FunctionType(fn.__code__, ns, name, fn.__defaults__, fn.__closure__)
         clone.__module__ = __name__
         loops[name] = njit(clone)
-        lns[name] = loops[name]
+        ns[name] = loops[name]
     return Kernels(
         name="numba",
         f_and_jac=compiled["f_and_jac"],
@@ -342,7 +368,9 @@ def _compile_with(numba) -> Kernels:
         h_course=compiled["h_course"],
         h_speed=compiled["h_speed"],
         h_heading=compiled["h_heading"],
+        clamp_state=compiled["clamp_state"],
         predict_cov=loops["_loop_predict_cov"],
+        predict_step=loops["_loop_predict_step"],
         update=loops["_loop_update"],
         chol_ok=loops["_loop_chol_ok"],
     )

@@ -430,6 +430,35 @@ def h_heading(x: np.ndarray, u: np.ndarray, p: np.ndarray, z_out: np.ndarray, H_
     H_out[0, NU] += 1.0
 
 
+def clamp_state(x: np.ndarray, nominal_radius: float, c_min: float, c_max: float, max_slip: float,
+                r_rel_min: float, r_rel_max: float) -> None:
+    """Hold the parameters in their physical domain, in place: stiffnesses in [c_min, c_max]
+    (the model divides by them), |F_y| <= C * max_slip (a slip angle beyond the tyre's range
+    means an update went astray), R within [r_rel_min, r_rel_max] x nominal, nu wrapped."""
+    for i in (CAF, CAR):
+        if x[i] < c_min:
+            x[i] = c_min
+        elif x[i] > c_max:
+            x[i] = c_max
+    lim = x[CAF] * max_slip
+    if x[FYF] > lim:
+        x[FYF] = lim
+    elif x[FYF] < -lim:
+        x[FYF] = -lim
+    lim = x[CAR] * max_slip
+    if x[FYR] > lim:
+        x[FYR] = lim
+    elif x[FYR] < -lim:
+        x[FYR] = -lim
+    lo = r_rel_min * nominal_radius
+    hi = r_rel_max * nominal_radius
+    if x[R] < lo:
+        x[R] = lo
+    elif x[R] > hi:
+        x[R] = hi
+    x[NU] = (x[NU] + math.pi) % (2.0 * math.pi) - math.pi
+
+
 def textbook_turn_radius(params: VehicleParams, c_af: float, c_ar: float, speed: float, delta: float) -> float:
     """Steady-state turn radius (m) of the linear bicycle model (the textbook form with the
     understeer gradient K = m*(b/C_af - a/C_ar)/L): R = (L + K*V^2) / delta."""
