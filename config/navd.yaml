@@ -23,7 +23,8 @@ gnss:
       # device: /dev/ttyACM0   # nmea: serial device; default null
       # baudrate: 9600         # nmea: bit/s; default 9600
       # path: null             # nmea: read this file instead of a device; default null
-  latency_s: 0.1               # s, receiver latency taken off fix times; default 0.1
+  latency_s: 0.1               # s, delay from a fix's time of validity to its arrival; default 0.1
+                               # (how late the receiver stamps: car.gnss_antenna.stamp_latency_s)
   uere_m: 3.0                  # m, position std = uere_m x HDOP when no accuracy is given; default 3.0
   default_std_m: 2.5           # m, std when neither accuracy nor HDOP is given; default 2.5
   origin: null                 # {lat: deg, lon: deg, alt: m} of the local plane; null = first fix (default)

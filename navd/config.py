@@ -164,6 +164,13 @@ class AntennaConfig:
 
     forward: float = 0.0
     left: float = 0.0
+    #: s, how much later than its true time of validity this receiver stamps its fixes (the
+    #: RAV4's u-blox: 0.1); taken off the fix times once, where they are parsed
+    stamp_latency_s: float = 0.0
+
+    def validate(self) -> None:
+        if not 0.0 <= self.stamp_latency_s < 2.0:
+            raise ConfigError(f"must be in [0, 2) s, got {self.stamp_latency_s}", key="stamp_latency_s")
 
 
 @dataclass(frozen=True)
@@ -356,7 +363,7 @@ class OriginConfig:
 @dataclass(frozen=True)
 class GnssConfig:
     sources: tuple[GnssSourceConfig, ...] = (GnssSourceConfig(type="gpsd"),)
-    latency_s: float = 0.1  # s, receiver latency subtracted from fix times when not stamped
+    latency_s: float = 0.1  # s, expected delay from a fix's time of validity to its arrival at navd
     uere_m: float = 3.0  # m, user equivalent range error: std = uere * HDOP
     default_std_m: float = 2.5  # m, std when the receiver gives neither accuracy nor HDOP
     origin: Optional[OriginConfig] = None

@@ -252,7 +252,8 @@ class Daemon:
             # "stale" is arrival minus time of validity on navd's clock: scaled as well
             self.pipeline.sanity.max_age_s *= self.time_scale
         self.learned_loaded = learned
-        self.sources = make_sources(cfg.gnss, self.gnss_queue, clock=self.clock)
+        self.sources = make_sources(cfg.gnss, self.gnss_queue, clock=self.clock,
+                                    stamp_latency_s=cfg.car.gnss_antenna.stamp_latency_s)
         for s in self.sources:
             s.start()
         if not self.sources and not any(s.type == "can" for s in cfg.gnss.sources):

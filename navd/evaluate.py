@@ -223,7 +223,8 @@ def gnss_experiment(scenario: str = "paper", seed: int = 0, sim=None, config: Co
     tr = sim.truth
     cfg = config or reference_config()
     pipe = Pipeline(cfg, frame=_frame(sim), gnss_expected=True)
-    parser = NmeaParser(uere_m=cfg.gnss.uere_m, default_std_m=cfg.gnss.default_std_m, source="nmea")
+    parser = NmeaParser(uere_m=cfg.gnss.uere_m, default_std_m=cfg.gnss.default_std_m,
+                        stamp_latency_s=cfg.car.gnss_antenna.stamp_latency_s, source="nmea")
     extra = [(float(t), line) for t, line in sim.nmea]
     raw = []
 

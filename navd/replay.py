@@ -9,12 +9,13 @@ Three inputs, one loop (``run_events``):
 * a directory of either (``replay_dir``), in parallel processes.
 
 Times. A CAN frame arrives at its receive stamp. An NMEA file has no arrival times: each fix
-is stamped with its time of validity ``t = UTC of the sentence - gnss.latency_s`` (the latency
-is applied once, by the NMEA parser, as ``make_sources`` does for a live source), and its
-arrival on navd's clock is taken as ``t + gnss.latency_s``, i.e. the sentence's UTC: the
-moment the receiver says it produced the fix. It is kept in ``fix.extra["t_arrival"]`` so that
-a replay of the output MCAP sees the same arrival time. A fix read back from an MCAP log
-arrives at its logged ``extra.t_arrival`` (the daemon's clock when it came in), else at ``t``.
+is stamped with its time of validity ``t = UTC of the sentence - stamp latency`` (the car
+profile's ``gnss_antenna.stamp_latency_s``: how late the receiver stamps its fixes; applied once,
+by the NMEA parser, as ``make_sources`` does for a live source), and its arrival on navd's clock
+is taken as the sentence's UTC plus ``gnss.latency_s`` (the delay from the receiver to navd).
+It is kept in ``fix.extra["t_arrival"]`` so that a replay of the output MCAP sees the same
+arrival time. A fix read back from an MCAP log arrives at its logged ``extra.t_arrival`` (the
+daemon's clock when it came in), else at ``t``.
 Events are merged in arrival order; on a tie the CAN frame goes first. Fixes that came over
 CAN (``source`` "can:...") are not re-fed from ``/gnss/input``: they come again from their
 frames.
@@ -292,11 +293,13 @@ def read_can_rows(path: str | os.PathLike) -> list[CanRow] | None:
 
 def read_nmea(path: str | os.PathLike, config: Config) -> list[tuple[float, GnssFix, str]]:
     """The fixes of an NMEA file as ``(arrival time, fix, raw sentences)``; ``fix.t`` is the
-    time of validity (sentence UTC - ``gnss.latency_s``), arrival = ``fix.t + latency`` (see
-    the module docstring), also stored in ``fix.extra["t_arrival"]``."""
-    lat = float(config.gnss.latency_s)
+    time of validity (sentence UTC - the car profile's ``gnss_antenna.stamp_latency_s``),
+    arrival = sentence UTC + ``gnss.latency_s`` (see the module docstring), also stored in
+    ``fix.extra["t_arrival"]``."""
+    stamp = float(config.car.gnss_antenna.stamp_latency_s)
+    lat = stamp + float(config.gnss.latency_s)
     parser = NmeaParser(uere_m=config.gnss.uere_m, default_std_m=config.gnss.default_std_m,
-                        stamp_latency_s=lat, source="nmea")
+                        stamp_latency_s=stamp, source="nmea")
     try:
         with open(path, "rb") as fh:
             fixes = parser.feed_lines(fh, math.nan)

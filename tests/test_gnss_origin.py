@@ -43,9 +43,11 @@ def test_make_sources_from_config(tmp_path):
                        {"type": "nmea", "device": str(tmp_path / "tty"), "baudrate": 38400},
                        {"type": "can"}],
            "latency_s": 0.1, "uere_m": 4.0}
-    srcs = make_sources(cfg, queue.Queue())
+    srcs = make_sources(cfg, queue.Queue(), stamp_latency_s=0.1)
     assert [type(s).__name__ for s in srcs] == ["GpsdSource", "NmeaStreamSource"]
     assert srcs[0].stamp_latency_s == 0.1 and srcs[1].parser.stamp_latency_s == 0.1
+    # the transport latency (gnss.latency_s) is not a stamping latency: not applied to the fix
+    assert make_sources(cfg, queue.Queue())[0].stamp_latency_s == 0.0
     assert srcs[1].baudrate == 38400 and srcs[1].parser.uere_m == 4.0
     with pytest.raises(ConfigError, match=r"gnss.sources\[0\].type"):
         make_sources({"sources": [{"type": "ublox"}]}, queue.Queue())

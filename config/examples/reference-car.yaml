@@ -31,5 +31,5 @@ car:
     b: 1.45                        # m, G to rear axle
     mass: 1500.0                   # kg
     track: 1.55                    # m
-  gnss_antenna: {forward: 0.8, left: 0.0}   # m from G, body frame
+  gnss_antenna: {forward: 0.8, left: 0.0, stamp_latency_s: 0.0}   # m from G, body frame; fixes stamped at their validity
   gnss_can: null

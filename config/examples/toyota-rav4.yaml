@@ -32,5 +32,7 @@ car:
     b: 1.48                          # m, G to rear axle
     mass: 1720.0                     # kg, kerb mass plus driver
     track: 1.60                      # m
-  gnss_antenna: {forward: 0.5, left: 0.0}   # m, u-blox of the comma device near the windscreen
+  # m, the u-blox of the comma device near the windscreen; its fixes are stamped 0.1 s after
+  # their time of validity (the data README: shifted by 0.1 s they are 0.54 m from the reference)
+  gnss_antenna: {forward: 0.5, left: 0.0, stamp_latency_s: 0.1}
   gnss_can: null

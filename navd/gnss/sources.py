@@ -143,22 +143,21 @@ def _get(cfg: Any, key: str, default: Any = None) -> Any:
     return getattr(cfg, key, default)
 
 
-def make_sources(gnss_cfg: Any, out: queue.Queue, *, clock: Callable[[], float] = time.time) -> list[ThreadSource]:
+def make_sources(gnss_cfg: Any, out: queue.Queue, *, stamp_latency_s: float = 0.0,
+                 clock: Callable[[], float] = time.time) -> list[ThreadSource]:
     """Build the threaded sources of navd's ``gnss`` config section (a mapping or object with
     ``sources: [{type: gpsd|nmea, host, port, device, baudrate, path, pace}]`` and the keys
-    ``uere_m``, ``default_std_m``, ``stamp_latency_s``, ``lost_after_s``). ``type: can`` is
-    skipped here: CAN fixes come through the CAN decoder (``navd.gnss.can.CanFixDecoder``)."""
+    ``uere_m``, ``default_std_m``, ``lost_after_s``). ``stamp_latency_s``: how much later than
+    its time of validity the receiver stamps a fix (the car profile's
+    ``gnss_antenna.stamp_latency_s``), taken off once, here, never again downstream. ``type:
+    can`` is skipped here: CAN fixes come through the CAN decoder."""
     from .gpsd import GpsdSource
     from .stream import NmeaStreamSource
 
     common = {
         "uere_m": float(_get(gnss_cfg, "uere_m", 3.0)),
         "default_std_m": float(_get(gnss_cfg, "default_std_m", 2.5)),
-        # ``stamp_latency_s`` (the brief's name) or ``latency_s`` (the config file's): how late
-        # the receiver stamps its fixes; applied once, here, never again downstream
-        "stamp_latency_s": float(_get(gnss_cfg, "stamp_latency_s", None)
-                                 if _get(gnss_cfg, "stamp_latency_s", None) is not None
-                                 else _get(gnss_cfg, "latency_s", 0.0) or 0.0),
+        "stamp_latency_s": float(stamp_latency_s),
         "lost_after_s": float(_get(gnss_cfg, "lost_after_s", 2.0)),
         "clock": clock,
     }
