@@ -237,3 +237,46 @@ def logged_errors(logged: LoggedStates, offset: float, truth: dict) -> tuple[np.
     sel = (t >= truth["t"][0]) & (t <= truth["t"][-1])
     t, x, y = t[sel], logged.x[sel], logged.y[sel]
     return t, np.hypot(x - np.interp(t, truth["t"], truth["x"]), y - np.interp(t, truth["t"], truth["y"]))
+
+
+def read_topic(log_dir: Path, topic: str) -> list[dict]:
+    """Every message of ``topic`` in the MCAP files of ``log_dir`` (file order); /can/rx and
+    /can/tx batches are expanded to one dict per frame."""
+    from navd.mcaplog.reader import expand_can, read_log
+
+    files = sorted(Path(log_dir).glob("*.mcap"))
+    if not files:
+        raise AssertionError(f"{log_dir}: navd wrote no MCAP log")
+    out: list[dict] = []
+    for p in files:
+        for _, _, m in read_log(p, topics=(topic,)):
+            out.extend(expand_can(m) if topic.startswith("/can/") else [m])
+    return out
+
+
+def nmea_file_schedule(path: Path, latency_s: float) -> list[list]:
+    """[[t_emit, sentence]] of a recorded NMEA file: each sentence goes out ``latency_s`` after
+    its own UTC time (the epoch time of hhmmss.ss on the date of the file's first RMC; a file
+    of one drive that does not cross midnight). Sentences without a time are dropped."""
+    import datetime as dt
+
+    lines = [ln.strip() for ln in Path(path).read_text().splitlines() if ln.strip().startswith("$")]
+    date = None
+    for ln in lines:
+        f = ln.split(",")
+        if f[0].endswith("RMC") and len(f) > 9 and len(f[9]) == 6:
+            d = f[9]
+            date = dt.datetime(2000 + int(d[4:6]), int(d[2:4]), int(d[0:2]), tzinfo=dt.timezone.utc)
+            break
+    if date is None:
+        raise AssertionError(f"{path}: no RMC sentence with a date")
+    out = []
+    for ln in lines:
+        f = ln.split(",")
+        hms = f[1] if len(f) > 1 else ""
+        if len(hms) < 6:
+            continue
+        t = date.timestamp() + int(hms[0:2]) * 3600 + int(hms[2:4]) * 60 + float(hms[4:])
+        out.append([t + float(latency_s), ln])
+    out.sort(key=lambda r: r[0])  # stable: GGA before RMC of the same fix
+    return out
