@@ -156,7 +156,11 @@ class Daemon:
         self.sources: list = []
         self.gnss_queue: queue.Queue = queue.Queue(maxsize=1000)
         self.time_scale = float(time_scale)
-        self.gnss_clock = GnssClock(config.gnss.latency_s, max_sync_error_s=1.0 * max(1.0, self.time_scale))
+        # a fix's time is its validity (the receiver's stamp less stamp_latency_s); it arrives
+        # stamp_latency_s + gnss.latency_s after it (as navd.replay.read_nmea has it): an
+        # unsynced clock's offset taken with gnss.latency_s alone put every RAV4 fix 0.1 s late
+        self.gnss_clock = GnssClock(config.gnss.latency_s + config.car.gnss_antenna.stamp_latency_s,
+                                    max_sync_error_s=1.0 * max(1.0, self.time_scale))
         self.idle_gap_s = IDLE_GAP_S * max(1.0, self.time_scale)
         self._pending_fixes: deque = deque()
         self.own_ids = set(config.output.frame_ids.values())

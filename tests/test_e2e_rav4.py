@@ -12,7 +12,9 @@ in ``/nav/alerts`` nor on the bus (NAVD_ALERTS); state frames (NAVD_POS_LOCAL) a
 50 Hz from the first one to the end of the drive, every navd frame's CRC good; the antenna
 position (``antenna_lat/lon`` of ``/nav/state`` at its time of validity) against comma's
 reference pose (``ground_truth.csv``, the camera: the profile's lever arm puts the antenna
-there): mean < 2 m after the first 5 s (off-line, ``benchmarks/eval_rav4.py``: 0.55 m).
+there): mean < 2x the off-line figure (``benchmarks/eval_rav4.py``: 0.55 m) after the first
+5 s; this caught navd's GNSS clock taking the fixes' arrival delay without the receiver's
+stamping latency (every fix 0.1 s late: mean 1.38 m).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ pytestmark = [pytest.mark.uml, pytest.mark.slow]
 
 NO_SLIDE_ALERTS = ("SKID", "SLIP_FRONT", "SLIP_REAR", "TRACTION_RISK_FRONT", "TRACTION_RISK_REAR")
 SETTLE_S = 5.0  # s after the first state before position errors count (as eval_rav4.py)
+OFFLINE_MEAN_M = 0.55  # benchmarks/eval_rav4.py, navd.replay of the same drive
 STATE_HZ = 50.0
 
 
@@ -129,5 +132,5 @@ def test_rav4_antenna_vs_reference(rav4):
           f"{np.median(err):.2f}, p95 {np.percentile(err, 95):.2f}, max {err.max():.2f} "
           f"({len(err)} states; off-line eval_rav4: mean 0.55 m)")
     assert len(err) > 0.85 * STATE_HZ * 50.0, len(err)
-    assert err.mean() < 2.0, err.mean()
-    assert np.percentile(err, 95) < 4.0
+    assert err.mean() < 2.0 * OFFLINE_MEAN_M, err.mean()
+    assert np.percentile(err, 95) < 4.0 * OFFLINE_MEAN_M
