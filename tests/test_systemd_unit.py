@@ -203,3 +203,19 @@ def test_numba_under_real_mdwe_falls_back_to_numpy():
     assert done.stdout.strip() == "numpy"
     assert "numba unusable (PermissionError" in done.stderr
     assert "the estimator runs on numpy" in done.stderr
+
+
+def test_checkout_under_tmp_is_bound_into_the_private_tmp(tmp_path, analyze):
+    """PrivateTmp=yes gives navd an empty /tmp: a venv or checkout that lives there (a CI clone)
+    is bound in read-only, and the private /tmp and the exposure stay as shipped."""
+    text = (inst.SYSTEMD_DIR / inst.UNIT_NAME).read_text()
+    unit = inst.render_unit(text, exec_argv=["/tmp/ci/.venv/bin/navd"], channel="vcan0",
+                            tmp_binds=[Path("/tmp/ci")])
+    lines = unit.splitlines()
+    i = lines.index("PrivateTmp=yes")
+    assert "BindReadOnlyPaths=/tmp/ci" in lines[i + 1:i + 3]
+    path = tmp_path / "navd.service"
+    path.write_text(unit)
+    out = subprocess.run([analyze, "security", "--offline=true", str(path)], capture_output=True, text=True)
+    m = re.search(r"Overall exposure level for \S+: (\d+\.\d+)", out.stdout + out.stderr)
+    assert m and float(m.group(1)) <= 1.5, out.stdout[-500:]

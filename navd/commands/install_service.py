@@ -46,6 +46,8 @@ SHIPPED_CHANNEL = "can0"
 SHIPPED_EXEC = "/usr/local/bin/navd"
 #: folders ProtectHome=yes makes inaccessible
 HOME_DIRS = (Path("/root"), Path("/home"), Path("/run/user"))
+#: folders PrivateTmp=yes replaces with empty ones
+TMP_DIRS = (Path("/tmp"), Path("/var/tmp"))
 
 _IFACE = re.compile(r"^[A-Za-z0-9_.-]{1,15}$")  # IFNAMSIZ - 1, no '/' or spaces
 _SAFE_PATH = re.compile(r"^/[A-Za-z0-9_./+@:-]*$")  # nothing systemd would expand or split
@@ -75,29 +77,38 @@ def exec_command(python: str | None = None) -> list[str]:
     return [str(py), "-m", "navd"]
 
 
-def home_paths(python: str | None = None) -> list[Path]:
-    """The folders under a home directory that this navd's Python needs at run time (the venv,
-    the base interpreter, an editable source tree), outermost first, no duplicates."""
+def _hidden_paths(roots: tuple[Path, ...], python: str | None) -> list[Path]:
     py = Path(python or sys.executable)
     candidates = [Path(sys.prefix), Path(sys.base_prefix), Path(os.path.realpath(py)).parent.parent,
                   SOURCE_ROOT]
     found: list[Path] = []
     for c in candidates:
         c = Path(os.path.realpath(c)) if c.exists() else c
-        if any(c == h or h in c.parents for h in HOME_DIRS) and c not in HOME_DIRS:
+        if any(c == h or h in c.parents for h in roots) and c not in roots:
             if not any(f == c or f in c.parents for f in found):
                 found = [f for f in found if c not in f.parents] + [c]
     return found
 
 
+def home_paths(python: str | None = None) -> list[Path]:
+    """The folders under a home directory that this navd's Python needs at run time (the venv,
+    the base interpreter, an editable source tree), outermost first, no duplicates."""
+    return _hidden_paths(HOME_DIRS, python)
+
+
+def tmp_paths(python: str | None = None) -> list[Path]:
+    """The same under /tmp or /var/tmp, which PrivateTmp=yes hides (a checkout in /tmp)."""
+    return _hidden_paths(TMP_DIRS, python)
+
+
 def render_unit(text: str, *, exec_argv: list[str], channel: str,
-                home_binds: list[Path] = ()) -> str:
+                home_binds: list[Path] = (), tmp_binds: list[Path] = ()) -> str:
     """The shipped unit ``text`` with ``exec_argv`` in place of the shipped navd path and
     ``channel`` in place of can0 (device unit and ``--channel``). Raises NavdError for an
     interface name or path that systemd would split or expand."""
     if not _IFACE.match(channel):
         raise NavdError(f"CAN interface name {channel!r} is not a valid interface name")
-    for p in [*exec_argv[:1], *map(str, home_binds)]:
+    for p in [*exec_argv[:1], *map(str, home_binds), *map(str, tmp_binds)]:
         if not _SAFE_PATH.match(p):
             raise NavdError(f"path {p!r} has characters a unit file cannot carry unquoted")
     lines = []
@@ -117,6 +128,11 @@ def render_unit(text: str, *, exec_argv: list[str], channel: str,
             lines.append("# navd's Python lives under a home directory (navd install-service)")
             lines.append("ProtectHome=tmpfs")
             line = "BindReadOnlyPaths=" + " ".join(str(p) for p in home_binds)
+        elif line == "PrivateTmp=yes" and tmp_binds:
+            # the interpreter lives under /tmp: keep the private /tmp, bind just those folders in
+            lines.append(line)
+            lines.append("# navd's Python lives under /tmp or /var/tmp (navd install-service)")
+            line = "BindReadOnlyPaths=" + " ".join(str(p) for p in tmp_binds)
         lines.append(line)
     if not seen_exec:
         raise NavdError(f"{UNIT_NAME}: no ExecStart= line")
@@ -186,7 +202,7 @@ def install(root: Path = Path("/"), *, channel: str = SHIPPED_CHANNEL, bitrate: 
     argv = exec_command(python)
     homes = home_paths(python)
     unit = render_unit(_shipped(SYSTEMD_DIR / UNIT_NAME), exec_argv=argv, channel=channel,
-                       home_binds=homes)
+                       home_binds=homes, tmp_binds=tmp_paths(python))
     result.exec_start = next(l for l in unit.splitlines() if l.startswith("ExecStart="))
     _write(root / "etc/systemd/system" / UNIT_NAME, unit, result, keep=False)
     if network:
