@@ -40,7 +40,7 @@ from .alerts import AlertConfig, AlertEngine
 from .ekf import ExtendedKalmanFilter, UpdateResult, wrap_angle
 from .errors import EstimatorError
 from .inputs import GnssFix, PoseObservation, SteerAngle, WheelSpeeds
-from .model import VehicleParams, aux
+from .model import DERIVED, VehicleParams
 
 
 @dataclass(frozen=True)
@@ -273,6 +273,7 @@ class Estimator:
         # scratch buffers: fixed shapes, allocated once
         self._F = np.empty((L.N_STATE, L.N_STATE))
         self._u = np.zeros(L.N_CONTROL)
+        self._derived = np.empty(len(DERIVED))
         # process noise spectral densities (per second): Q = diag(qdiag) * dt
         self._qdiag = np.array([cfg.q_pos, cfg.q_pos, cfg.q_nu, cfg.q_r, cfg.q_force, cfg.q_force, cfg.q_c, cfg.q_c]) ** 2
         self._qdiag_lock = self._qdiag.copy()
@@ -604,44 +605,38 @@ class Estimator:
         x = self.ekf.x
         P = self.ekf.P
         u = self._controls()
-        af, ar, beta, rho, v, yaw = aux(x, u, self._p)
-        H1 = np.empty((1, L.N_STATE))
-        z1 = np.empty(1)
-        self.k.h_heading(x, u, self._p, z1, H1)
-        var_psi = float(H1[0] @ P @ H1[0])
-        psi = float(z1[0])
-        self.k.h_speed(x, u, self._p, z1, H1)
-        var_v = float(H1[0] @ P @ H1[0])
-        z2 = np.empty(2)
-        H2 = np.empty((2, L.N_STATE))
-        self.k.h_gnss_position(x, u, self._p, self._lever, z2, H2)
+        d = self._derived
+        self.k.derived(x, u, self._p, self._lever, P, d)
+        af, ar, beta, rho, v, yaw, psi, var_psi, var_v, ant_x, ant_y = d.tolist()
+        xs = x.tolist()
+        rn = self.car.nominal_radius
         out = {
             "t": self.t if self.t is not None else math.nan,
-            "x": float(x[L.X]),
-            "y": float(x[L.Y]),
+            "x": xs[L.X],
+            "y": xs[L.Y],
             "lat": math.nan,
             "lon": math.nan,
-            "heading": wrap_angle(psi),
-            "course": float(x[L.NU]),
-            "speed": float(v),
-            "yaw_rate": float(yaw),
-            "curvature": float(rho),
-            "beta": float(beta),
-            "R": float(x[L.R]),
-            "R_rel": float(x[L.R] / self.car.nominal_radius),
-            "C_af": float(x[L.CAF]),
-            "C_ar": float(x[L.CAR]),
-            "F_yf": float(x[L.FYF]),
-            "F_yr": float(x[L.FYR]),
-            "alpha_f": float(af),
-            "alpha_r": float(ar),
-            "std_x": math.sqrt(max(P[L.X, L.X], 0.0)),
-            "std_y": math.sqrt(max(P[L.Y, L.Y], 0.0)),
+            "heading": psi,
+            "course": xs[L.NU],
+            "speed": v,
+            "yaw_rate": yaw,
+            "curvature": rho,
+            "beta": beta,
+            "R": xs[L.R],
+            "R_rel": xs[L.R] / rn,
+            "C_af": xs[L.CAF],
+            "C_ar": xs[L.CAR],
+            "F_yf": xs[L.FYF],
+            "F_yr": xs[L.FYR],
+            "alpha_f": af,
+            "alpha_r": ar,
+            "std_x": math.sqrt(max(float(P[L.X, L.X]), 0.0)),
+            "std_y": math.sqrt(max(float(P[L.Y, L.Y]), 0.0)),
             "std_heading": math.sqrt(max(var_psi, 0.0)),
             "std_speed": math.sqrt(max(var_v, 0.0)),
-            "std_R": math.sqrt(max(P[L.R, L.R], 0.0)),
-            "antenna_x": float(z2[0]),
-            "antenna_y": float(z2[1]),
+            "std_R": math.sqrt(max(float(P[L.R, L.R]), 0.0)),
+            "antenna_x": ant_x,
+            "antenna_y": ant_y,
             "antenna_lat": math.nan,
             "antenna_lon": math.nan,
             "delta": float(u[L.DELTA]),

@@ -15,6 +15,7 @@ Each backend is a ``Kernels`` namespace with:
     f_and_jac(x, u, dt, p, x_out, F_out)
     h_pose / h_gnss_position / h_gnss_velocity / h_course / h_speed / h_heading  (see navd.model)
     clamp_state(x, nominal_radius, c_min, c_max, max_slip, r_rel_min, r_rel_max)   (navd.model)
+    derived(x, u, p, lever, P, out)                 the output step's derived quantities
     predict_step(x, P, u, dt, p, qdiag, F, x_out, P_out) -> ok
                                                     f_and_jac + nu wrapped + predict_cov with
                                                     Q = diag(qdiag) * dt, in one call
@@ -42,7 +43,7 @@ from . import model
 from .layout import NU
 
 _MODEL_FUNCS = ("arc_sc", "_slip_partials", "_beta_grad", "_yaw_grad", "f_and_jac", "h_pose", "h_gnss_position",
-                "h_gnss_velocity", "h_course", "h_speed", "h_heading", "clamp_state")
+                "h_gnss_velocity", "h_course", "h_speed", "h_heading", "clamp_state", "aux", "derived")
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,7 @@ class Kernels:
     h_speed: Callable
     h_heading: Callable
     clamp_state: Callable
+    derived: Callable
     predict_cov: Callable
     predict_step: Callable
     update: Callable
@@ -131,6 +133,7 @@ NUMPY = Kernels(
     h_speed=model.h_speed,
     h_heading=model.h_heading,
     clamp_state=model.clamp_state,
+    derived=model.derived,
     predict_cov=_np_predict_cov,
     predict_step=_np_predict_step,
     update=_np_update,
@@ -369,6 +372,7 @@ def _compile_with(numba) -> Kernels:
         h_speed=compiled["h_speed"],
         h_heading=compiled["h_heading"],
         clamp_state=compiled["clamp_state"],
+        derived=compiled["derived"],
         predict_cov=loops["_loop_predict_cov"],
         predict_step=loops["_loop_predict_step"],
         update=loops["_loop_update"],

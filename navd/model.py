@@ -430,6 +430,44 @@ def h_heading(x: np.ndarray, u: np.ndarray, p: np.ndarray, z_out: np.ndarray, H_
     H_out[0, NU] += 1.0
 
 
+#: the layout of ``derived``'s output
+DERIVED = ("alpha_f", "alpha_r", "beta", "curvature", "speed", "yaw_rate", "heading", "var_heading", "var_speed",
+           "antenna_x", "antenna_y")
+
+
+def derived(x: np.ndarray, u: np.ndarray, p: np.ndarray, lever: np.ndarray, P: np.ndarray, out: np.ndarray) -> None:
+    """Everything an output step reports beyond the state itself, in one call: the auxiliary
+    quantities of ``aux``, the heading psi = nu - beta (wrapped) with its variance, the variance
+    of the speed (both first order through their Jacobians, as the filter sees them), and the
+    antenna position. Layout: ``DERIVED``."""
+    af, ar, beta, rho, v, yaw = aux(x, u, p)
+    g = np.empty((2, N_STATE))
+    _beta_grad(x, u, p, g)
+    var_psi = 0.0
+    var_v = 0.0
+    for i in range(N_STATE):
+        hi = -g[0, i] + (1.0 if i == NU else 0.0)
+        vi = g[1, i]
+        for j in range(N_STATE):
+            hj = -g[0, j] + (1.0 if j == NU else 0.0)
+            var_psi += hi * P[i, j] * hj
+            var_v += vi * P[i, j] * g[1, j]
+    psi = x[NU] - beta
+    c = math.cos(psi)
+    sn = math.sin(psi)
+    out[0] = af
+    out[1] = ar
+    out[2] = beta
+    out[3] = rho
+    out[4] = v
+    out[5] = yaw
+    out[6] = (psi + math.pi) % (2.0 * math.pi) - math.pi
+    out[7] = var_psi
+    out[8] = var_v
+    out[9] = x[X] + lever[0] * c - lever[1] * sn
+    out[10] = x[Y] + lever[0] * sn + lever[1] * c
+
+
 def clamp_state(x: np.ndarray, nominal_radius: float, c_min: float, c_max: float, max_slip: float,
                 r_rel_min: float, r_rel_max: float) -> None:
     """Hold the parameters in their physical domain, in place: stiffnesses in [c_min, c_max]

@@ -224,3 +224,26 @@ def test_antenna_velocity_jacobian_and_lever_arm_effect():
     vn = yaw * 0.8 * math.cos(psi)
     assert zz[0] == pytest.approx(math.atan2(vn, ve), abs=1e-12)
     assert math.degrees(zz[0]) > 3.0  # the effect h_course alone would miss
+
+
+def test_derived_matches_the_observation_models():
+    """``derived`` (one call per output step) gives what the observation models and their
+    Jacobians give: heading and its variance H P H^T, speed variance, antenna position."""
+    rng = np.random.default_rng(23)
+    lever = np.array([0.8, -0.2])
+    for x, u, _ in random_cases(200, seed=29):
+        A = rng.normal(size=(8, 8))
+        P = A @ A.T * 0.01
+        d = np.empty(len(model.DERIVED))
+        model.derived(x, u, PA, lever, P, d)
+        z = np.empty(1)
+        H = np.empty((1, L.N_STATE))
+        model.h_heading(x, u, PA, z, H)
+        assert d[6] == pytest.approx(math.remainder(z[0], 2 * math.pi), abs=1e-12)
+        assert d[7] == pytest.approx(float(H[0] @ P @ H[0]), rel=1e-10, abs=1e-15)
+        model.h_speed(x, u, PA, z, H)
+        assert d[4] == pytest.approx(z[0], rel=1e-12, abs=1e-12)
+        assert d[8] == pytest.approx(float(H[0] @ P @ H[0]), rel=1e-10, abs=1e-15)
+        z2 = np.empty(2)
+        model.h_gnss_position(x, u, PA, lever, z2, np.empty((2, L.N_STATE)))
+        np.testing.assert_allclose(d[9:11], z2, rtol=1e-13, atol=1e-9)
