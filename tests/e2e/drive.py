@@ -1,6 +1,6 @@
 """One end-to-end drive inside User-Mode Linux: ``navd run`` on vcan0 while canplayer plays a
-log, candump records the bus, NMEA is paced into a FIFO (or gpsfake feeds a private gpsd), and
-scheduled faults happen (link down/up, gpsd killed and restarted).
+log, candump records the bus, NMEA is paced into a FIFO or over UDP into a private gpsd (or
+gpsfake feeds one), and scheduled faults happen (link down/up, gpsd killed and restarted).
 
 Run inside UML by ``tests/e2e/common.py`` as ``python drive.py SPEC.json``. The spec (JSON)::
 
@@ -10,6 +10,10 @@ Run inside UML by ``tests/e2e/common.py`` as ``python drive.py SPEC.json``. The 
     nmea_fifo     FIFO path navd reads (config gnss.sources: [{type: nmea, path: ...}]) or null
     nmea_lines    [[t_emit_log_s, line], ...] written to the FIFO at their log time
     gpsfake       null or {"log": FILE, "port": N, "cycle": s, "start_s": s}
+    gpsd          null or {"port": N, "udp_port": M, "lines": [[t_emit_log_s, sentence], ...]}:
+                  a private gpsd fed NMEA over UDP, paced like the FIFO (``UdpGpsd``); the
+                  events gpsd_kill/gpsd_start act on it; a gpsd client of this script records
+                  every TPV (``gpsd_tpvs`` in result.json: [arrival, fix time, mode])
     t_log0        log time (s) that maps to the start of canplayer (its first frame)
     first_frame   [id, data hex] of that first frame: NMEA is paced from its arrival
     events        [[at_s, action], ...]: link_down, link_up, gpsd_kill, gpsd_start; at_s after
@@ -143,6 +147,137 @@ class FirstFrame:
             self.done.set()
 
 
+def parse_gpsd_time(text: str) -> float:
+    """gpsd's ``2026-06-01T12:00:00.100Z`` as UTC epoch s."""
+    import calendar
+
+    date, clock = text.rstrip("Z").split("T")
+    y, mo, d = (int(v) for v in date.split("-"))
+    hh, mm, ss = clock.split(":")
+    return calendar.timegm((y, mo, d, int(hh), int(mm), 0)) + float(ss)
+
+
+class GpsdWatch:
+    """A gpsd client of its own on ``port`` (reconnecting while gpsd is away): every TPV with a
+    time as ``[arrival (wall, epoch s), fix time (UTC epoch s), mode]``. It measures gpsfake's
+    real pace: gpsfake sleeps ``-c`` after every sentence and its own loop adds to that."""
+
+    def __init__(self, port: int):
+        self.port = port
+        self.rows: list[list[float]] = []
+        self.stopping = False
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self.stopping:
+            try:
+                sock = socket.create_connection(("127.0.0.1", self.port), timeout=0.5)
+            except OSError:
+                time.sleep(0.05)
+                continue
+            try:
+                sock.sendall(b'?WATCH={"enable":true,"json":true}\n')
+                sock.settimeout(0.5)
+                buf = b""
+                while not self.stopping:
+                    try:
+                        chunk = sock.recv(65536)
+                    except socket.timeout:
+                        continue
+                    if not chunk:
+                        break
+                    t = time.time()
+                    buf += chunk
+                    *lines, buf = buf.split(b"\n")
+                    for line in lines:
+                        try:
+                            r = json.loads(line)
+                        except ValueError:
+                            continue
+                        if r.get("class") == "TPV" and r.get("time"):
+                            self.rows.append([t, parse_gpsd_time(r["time"]), int(r.get("mode", 0))])
+            except OSError:
+                pass
+            finally:
+                sock.close()
+
+    def stop(self) -> None:
+        self.stopping = True
+        self.thread.join(timeout=5)
+
+
+class UdpGpsd:
+    """A private gpsd (``gpsd -N -n -b -S PORT udp://127.0.0.1:UDP_PORT``) fed NMEA datagrams
+    by this script at the receiver's own emission times, paced from canplayer's first frame
+    like the FIFO: the real gpsd with a receiver on the wire, GNSS and CAN on one clock.
+
+    gpsfake cannot be paced from a clock (it sleeps ``-c`` after each sentence; measured inside
+    UML: its loop adds 0.9-1.5 ms per sentence as the load changes, and its start-up, spawn to
+    first TPV, took 3.3-4.7 s): over a drive its fixes ran 0.9 s early to 0.3 s late against
+    the CAN stream. While gpsd is killed the datagrams find no socket and are lost, as a serial
+    line's bytes with no reader."""
+
+    def __init__(self, g: dict, out: Path):
+        self.port, self.udp_port = int(g["port"]), int(g["udp_port"])
+        self.lines = g["lines"]
+        self.out = out
+        self.proc: subprocess.Popen | None = None
+        self.sent = self.dropped = 0
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    def start(self, timeout: float = 30.0) -> float:
+        """Start gpsd and wait until it listens; the s that took."""
+        t0 = time.monotonic()
+        self.proc = subprocess.Popen(["gpsd", "-N", "-n", "-b", "-S", str(self.port),
+                                      f"udp://127.0.0.1:{self.udp_port}"],
+                                     stdout=open(self.out / "gpsd.log", "a"), stderr=subprocess.STDOUT,
+                                     start_new_session=True)
+
+        def listening() -> bool:
+            try:
+                socket.create_connection(("127.0.0.1", self.port), timeout=0.5).close()
+                return True
+            except OSError:
+                return self.proc.poll() is not None
+
+        wait_for(listening, timeout, f"gpsd on port {self.port}")
+        if self.proc.poll() is not None:
+            raise SystemExit(f"drive.py: gpsd exited with {self.proc.returncode} (see gpsd.log)")
+        return time.monotonic() - t0
+
+    def kill(self) -> None:
+        """SIGKILL: a crash, not a shutdown."""
+        if self.proc is not None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            self.proc.wait()
+            self.proc = None
+
+    def send(self, line: str) -> None:
+        try:
+            self.sock.sendto((line + "\r\n").encode(), ("127.0.0.1", self.udp_port))
+            self.sent += 1
+        except OSError:  # ECONNREFUSED from an earlier datagram while gpsd was away
+            self.dropped += 1
+
+    def feed(self, first: "FirstFrame", t_log0: float, t_default: float, res: dict) -> None:
+        i = 0
+        while i < len(self.lines) and self.lines[i][0] < t_log0:
+            self.send(self.lines[i][1])
+            i += 1
+        first.done.wait(60)
+        t0 = first.t if first.t is not None else t_default
+        for t_emit, line in self.lines[i:]:
+            delay = t0 + (t_emit - t_log0) - time.time()
+            if delay > 0:
+                time.sleep(delay)
+            self.send(line)
+        res["gpsd_feed_done"] = time.time()
+
+
 def main() -> int:
     spec = json.loads(Path(sys.argv[1]).read_text())
     out = Path(spec["outdir"])
@@ -178,6 +313,12 @@ def main() -> int:
 
     fifo_thread = None
     t_start = time.time() + 0.2
+    udp_gpsd = UdpGpsd(spec["gpsd"], out) if spec.get("gpsd") else None
+    watch = None
+    if udp_gpsd is not None:
+        res["gpsd_startup_s"] = [udp_gpsd.start()]
+        watch = GpsdWatch(udp_gpsd.port)
+        t_start = time.time() + 0.2
     t_log0 = float(spec["t_log0"])
 
     first = FirstFrame(spec["map"].split("=")[0], int(spec["first_frame"][0]),
@@ -207,6 +348,8 @@ def main() -> int:
     if spec.get("nmea_fifo"):
         fifo_thread = threading.Thread(target=feed_fifo, daemon=True)
         fifo_thread.start()
+    if udp_gpsd is not None:
+        threading.Thread(target=udp_gpsd.feed, args=(first, t_log0, t_start, res), daemon=True).start()
     if spec.get("gpsfake") and spec["gpsfake"].get("start_s", 0) <= 0:
         gpsfake = start_gpsfake()
     if spec.get("gateway"):
@@ -230,6 +373,10 @@ def main() -> int:
                 subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
             elif action == "link_up":
                 subprocess.run(["ip", "link", "set", "vcan0", "up"], check=True)
+            elif action == "gpsd_kill" and udp_gpsd is not None:
+                udp_gpsd.kill()
+            elif action == "gpsd_start" and udp_gpsd is not None:
+                res["gpsd_startup_s"].append(udp_gpsd.start())
             elif action == "gpsd_kill" and gpsfake is not None:
                 os.killpg(gpsfake.pid, signal.SIGKILL)  # gpsfake and its gpsd: a crash
                 gpsfake.wait()
@@ -257,6 +404,12 @@ def main() -> int:
     res["t_navd_exit"] = time.time()
     if gpsfake is not None:
         os.killpg(gpsfake.pid, signal.SIGKILL)
+    if udp_gpsd is not None:
+        udp_gpsd.kill()
+        watch.stop()
+        res["gpsd_sent"], res["gpsd_dropped"] = udp_gpsd.sent, udp_gpsd.dropped
+        res["gpsd_tpvs"] = watch.rows  # [arrival, fix time, mode] as a gpsd client saw them
+        res["t_first_frame"] = first.t
     time.sleep(0.3)  # candump reads what is still queued
     dump.stop()
     res["candump_restarts"] = dump.restarts
