@@ -7,16 +7,20 @@ process (``/proc/PID/stat``) over the run, as a share of one core; "lost" compar
 the sender sent with the frames navd counted in its final status (``frames_in`` of the
 pipeline as printed in the status line is not used: the MCAP log's received-frame count is).
 
-* ``vcan``: inside User-Mode Linux, ``navd run`` on vcan0, the sender in this script. UML's
-  syscalls cap what one sender can push (about 4,000 frames/s): the rate actually sustained is
-  printed and the CPU is measured at that rate;
+* ``vcan``: inside User-Mode Linux, ``navd run`` on vcan0 with its MCAP log (as deployed, on
+  UML's tmpfs), the traffic played by canplayer from a candump file written beforehand (a
+  Python sender inside UML sustains only about 3,400 frames/s: UML's system calls; canplayer,
+  in C, keeps the 8,700). Lost = input frames played - input frames in navd's ``/can/rx``;
 * ``virtual``: the same workload on python-can's virtual bus on the host, ``navd.daemon.Daemon``
   in a thread of this process (its CPU is this process's minus the sender's, measured alone).
+  The virtual bus has no kernel filter: navd's python-can filters all 8,700 frames/s in
+  Python, where on SocketCAN the kernel hands it only its ~200 input frames/s.
+  ``--profile`` runs the daemon's thread (virtual) or ``navd run`` (vcan, in UML) under
+  cProfile and prints where its time goes (the CPU figures then include cProfile's cost).
 
-Last line: ``cpu_percent_full_load: N.N`` (the virtual-bus figure scaled to 8,700 frames/s when
-UML cannot sustain it is *not* done: the line reports the vcan run at its sustained rate).
+Last line: ``cpu_percent_full_load: N.N`` (the vcan run when it ran, at its sustained rate).
 
-    python benchmarks/bench_busload.py [--seconds S] [--rate N] [--only virtual|vcan]
+    python benchmarks/bench_busload.py [--seconds S] [--rate N] [--only virtual|vcan] [--profile]
 """
 
 from __future__ import annotations
@@ -99,39 +103,82 @@ def config_file(tmp: Path, interface: str, channel: str) -> Path:
     return p
 
 
-def inside_uml(seconds: float, rate: float, out: Path) -> None:
+def write_candump(path: Path, second: list[can.Message], seconds: float) -> tuple[int, int]:
+    """``second`` repeated for ``seconds`` at its even spacing, as a candump -L file for
+    canplayer; (frames, input frames)."""
+    n = int(round(seconds * len(second)))
+    inputs = 0
+    with open(path, "w") as f:
+        for i in range(n):
+            m = second[i % len(second)]
+            inputs += m.arbitration_id in INPUT_IDS
+            f.write(f"({1000.0 + i / len(second):.6f}) vcan0 {m.arbitration_id:03X}#{bytes(m.data).hex().upper()}\n")
+    return n, inputs
+
+
+def rcvlist_count(iface: str = "vcan0") -> int:
+    """Receive filters on ``iface`` (/proc/net/can): navd listens when its own appear."""
+    n = 0
+    for name in ("rcvlist_all", "rcvlist_fil", "rcvlist_sff", "rcvlist_eff"):
+        try:
+            n += sum(1 for ln in Path("/proc/net/can", name).read_text().splitlines() if ln.strip().startswith(iface))
+        except OSError:
+            pass
+    return n
+
+
+def inside_uml(play: Path, out: Path, profile: bool = False) -> None:
+    from navd.mcaplog.reader import iter_can_frames
+
     cfg_path = config_file(Path("/tmp"), "socketcan", "vcan0")
-    navd = subprocess.Popen([sys.executable, "-m", "navd", "run", "--config", str(cfg_path), "--no-log",
+    base = rcvlist_count()
+    prof = ["-m", "cProfile", "-o", str(out / "navd.prof")] if profile else []
+    navd = subprocess.Popen([sys.executable, *prof, "-m", "navd", "run", "--config", str(cfg_path),
                              "--status-every", "1"], stdout=open(out / "navd-stdout.txt", "w"),
                             stderr=subprocess.STDOUT)
-    bus = can.Bus(interface="socketcan", channel="vcan0")
-    time.sleep(15.0)  # navd starts (python + numba cache under UML's slow syscalls)
-    second, _ = traffic(rate)
-    c0 = cpu_of(navd.pid)
-    sent, inputs, wall = send(bus, second, seconds, rate)
+    # python + numba's cache under UML's slow syscalls (much slower under cProfile)
+    deadline = time.monotonic() + (400 if profile else 120)
+    while rcvlist_count() <= base and navd.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    if rcvlist_count() <= base:
+        raise SystemExit(f"bench_busload: navd did not open vcan0 (exit {navd.poll()}), see navd-stdout.txt")
+    time.sleep(1.0)
+    c0, t0 = cpu_of(navd.pid), time.monotonic()
+    player = subprocess.run(["canplayer", "-I", str(play), "vcan0=vcan0"], capture_output=True, text=True)
+    wall = time.monotonic() - t0
     time.sleep(0.5)
     c1 = cpu_of(navd.pid)
     navd.terminate()
-    rc = navd.wait(timeout=30)
-    (out / "busload.json").write_text(json.dumps({"sent": sent, "inputs": inputs, "wall_s": wall,
-                                                  "cpu_s": c1 - c0, "rc": rc}))
+    rc = navd.wait(timeout=120 if profile else 30)
+    got = sum(1 for p in sorted(Path("/tmp/log").glob("*.mcap")) for fr in iter_can_frames(p)
+              if fr["id"] in INPUT_IDS)
+    (out / "busload.json").write_text(json.dumps({"wall_s": wall, "cpu_s": c1 - c0, "rc": rc,
+                                                  "inputs_in_log": got, "canplayer_rc": player.returncode,
+                                                  "canplayer_stderr": player.stderr[-500:]}))
 
 
-def bench_vcan(seconds: float, rate: float) -> dict:
+def bench_vcan(seconds: float, rate: float, profile: bool = False) -> dict:
     sys.path.insert(0, str(REPO / "tests"))
     from harness.uml import run_in_uml
 
     with tempfile.TemporaryDirectory(prefix="navd-bench-") as d:
         out = Path(d)
+        second, _ = traffic(rate)
+        sent, inputs = write_candump(out / "load.log", second, seconds)
         script = (f"exec {shlex.quote(sys.executable)} {shlex.quote(str(Path(__file__).resolve()))} "
-                  f"--in-uml {shlex.quote(str(out))} --seconds {seconds} --rate {rate}\n")
-        run_in_uml(script, outdir=out, timeout=180 + 2 * seconds).check()
+                  f"--in-uml {shlex.quote(str(out))}{' --profile' if profile else ''}\n")
+        run_in_uml(script, outdir=out, timeout=(700 if profile else 240) + 3 * seconds).check()
+        if profile:
+            import pstats
+
+            pstats.Stats(str(out / "navd.prof")).sort_stats("tottime").print_stats(22)
         res = json.loads((out / "busload.json").read_text())
+        res.update(sent=sent, inputs=inputs)
         res["navd_stdout_tail"] = (out / "navd-stdout.txt").read_text().splitlines()[-3:]
         return res
 
 
-def bench_virtual(seconds: float, rate: float) -> dict:
+def bench_virtual(seconds: float, rate: float, profile: bool = False) -> dict:
     from navd.config import load_config
     from navd.daemon import Daemon
 
@@ -146,7 +193,14 @@ def bench_virtual(seconds: float, rate: float) -> dict:
         sender_per_s = ((r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)) / min(10.0, seconds)
         cfg = load_config(config_file(Path(d), "virtual", "navd-bench-load"))
         daemon = Daemon(cfg, logging_enabled=False, quiet=True)
-        th = threading.Thread(target=daemon.run, daemon=True)
+        prof = None
+        if profile:
+            import cProfile
+
+            prof = cProfile.Profile()
+            th = threading.Thread(target=prof.runcall, args=(daemon.run,), daemon=True)
+        else:
+            th = threading.Thread(target=daemon.run, daemon=True)
         th.start()
         time.sleep(2.0)
         tx = can.Bus(interface="virtual", channel="navd-bench-load")
@@ -158,6 +212,10 @@ def bench_virtual(seconds: float, rate: float) -> dict:
         daemon.request_stop("bench done")
         th.join(timeout=10)
         tx.shutdown()
+    if prof is not None:
+        import pstats
+
+        pstats.Stats(prof).sort_stats("tottime").print_stats(18)
     total = (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)
     return {"sent": sent, "inputs": inputs, "wall_s": wall, "cpu_s": total - sender_per_s * wall,
             "frames_in": frames_in}
@@ -168,25 +226,28 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--rate", type=float, default=8700.0, help="frames/s in total (default 8700)")
     ap.add_argument("--only", choices=("virtual", "vcan"))
+    ap.add_argument("--profile", action="store_true", help="cProfile navd's thread (virtual bus)")
     ap.add_argument("--in-uml", metavar="OUTDIR", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.in_uml:
-        inside_uml(a.seconds, a.rate, Path(a.in_uml))
+        inside_uml(Path(a.in_uml) / "load.log", Path(a.in_uml), a.profile)
         return 0
     headline = None
     if a.only in (None, "virtual"):
-        r = bench_virtual(a.seconds, a.rate)
+        r = bench_virtual(a.seconds, a.rate, a.profile)
         pct = 100 * r["cpu_s"] / r["wall_s"]
         print(f"virtual bus (host, in-process): sent {r['sent']} frames in {r['wall_s']:.1f} s "
               f"({r['sent'] / r['wall_s']:.0f}/s, {r['inputs']} inputs); navd counted {r['frames_in']} "
               f"(inputs lost {r['inputs'] - (r['frames_in'] or 0)}: navd's bus filter passes only its input ids); navd CPU {pct:.1f} % of one core")
         headline = pct
     if a.only in (None, "vcan"):
-        r = bench_vcan(a.seconds, a.rate)
+        r = bench_vcan(a.seconds, a.rate, a.profile)
         pct = 100 * r["cpu_s"] / r["wall_s"]
-        print(f"vcan0 in UML: sustained {r['sent'] / r['wall_s']:.0f} frames/s of {a.rate:.0f} asked "
-              f"({r['sent']} in {r['wall_s']:.1f} s, {r['inputs']} inputs); navd CPU {pct:.1f} % of one "
-              f"core; navd exit {r['rc']}; last status: {r['navd_stdout_tail']}")
+        print(f"vcan0 in UML (canplayer, navd with its log): sustained {r['sent'] / r['wall_s']:.0f} frames/s "
+              f"of {a.rate:.0f} asked ({r['sent']} in {r['wall_s']:.1f} s, {r['inputs']} inputs); navd received "
+              f"{r['inputs_in_log']} (lost {r['inputs'] - r['inputs_in_log']}); navd CPU {pct:.1f} % of one "
+              f"core; navd exit {r['rc']}, canplayer exit {r['canplayer_rc']} {r['canplayer_stderr']!r}; "
+              f"last status: {r['navd_stdout_tail'][-1:]}")
         headline = pct
     print(f"cpu_percent_full_load: {headline:.1f}")
     return 0

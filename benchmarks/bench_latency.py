@@ -16,7 +16,10 @@ Two buses:
 Prints p50/p99 (ms) of both; the headline (last line) is the vcan figure, the real kernel path:
 ``latency_p99_ms: N``. ``--only virtual`` skips UML.
 
-    python benchmarks/bench_latency.py [--seconds S] [--only virtual|vcan]
+``--profile`` runs ``navd run`` inside UML under cProfile (its figures then include cProfile's
+own cost) and prints the functions where navd's time goes, by own time.
+
+    python benchmarks/bench_latency.py [--seconds S] [--only virtual|vcan] [--profile]
 """
 
 from __future__ import annotations
@@ -115,13 +118,14 @@ def bench_virtual(seconds: float) -> np.ndarray:
     return lat
 
 
-def inside_uml(seconds: float, out: Path) -> None:
+def inside_uml(seconds: float, out: Path, profile: bool = False) -> None:
     """Runs inside UML: navd run as a process on vcan0, this process sends and receives."""
     from navd.config import load_config
 
     cfg_path = config_file(Path("/tmp"), "socketcan", "vcan0")
     cfg = load_config(cfg_path)
-    navd = subprocess.Popen([sys.executable, "-m", "navd", "run", "--config", str(cfg_path), "--no-log", "--quiet"])
+    prof = ["-m", "cProfile", "-o", str(out / "navd.prof")] if profile else []
+    navd = subprocess.Popen([sys.executable, *prof, "-m", "navd", "run", "--config", str(cfg_path), "--no-log", "--quiet"])
     tx = can.Bus(interface="socketcan", channel="vcan0")
     rx = can.Bus(interface="socketcan", channel="vcan0")
     # navd is listening when a NAVD_STATUS shows up (it sends one a second even without inputs)
@@ -137,16 +141,20 @@ def inside_uml(seconds: float, out: Path) -> None:
     (out / "latency.json").write_text(json.dumps({"lat": lat.tolist(), "rc": navd.returncode}))
 
 
-def bench_vcan(seconds: float) -> np.ndarray:
+def bench_vcan(seconds: float, profile: bool = False) -> np.ndarray:
     sys.path.insert(0, str(REPO / "tests"))
     from harness.uml import run_in_uml
 
     with tempfile.TemporaryDirectory(prefix="navd-bench-") as d:
         out = Path(d)
         script = (f"exec {shlex.quote(sys.executable)} {shlex.quote(str(Path(__file__).resolve()))} "
-                  f"--in-uml {shlex.quote(str(out))} --seconds {seconds}\n")
+                  f"--in-uml {shlex.quote(str(out))} --seconds {seconds}{' --profile' if profile else ''}\n")
         r = run_in_uml(script, outdir=out, timeout=120 + 2 * seconds)
         r.check()
+        if profile:
+            import pstats
+
+            pstats.Stats(str(out / "navd.prof")).sort_stats("tottime").print_stats(20)
         return np.array(json.loads((out / "latency.json").read_text())["lat"])
 
 
@@ -160,10 +168,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="s of the drive to send (default 20)")
     ap.add_argument("--only", choices=("virtual", "vcan"))
+    ap.add_argument("--profile", action="store_true", help="cProfile navd run inside UML")
     ap.add_argument("--in-uml", metavar="OUTDIR", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.in_uml:
-        inside_uml(a.seconds, Path(a.in_uml))
+        inside_uml(a.seconds, Path(a.in_uml), a.profile)
         return 0
     headline = None
     if a.only in (None, "virtual"):
@@ -171,7 +180,7 @@ def main() -> int:
         report("python-can virtual bus, in-process", lat)
         headline = lat
     if a.only in (None, "vcan"):
-        lat = bench_vcan(a.seconds)
+        lat = bench_vcan(a.seconds, a.profile)
         report("vcan0 in User-Mode Linux, navd run as a process", lat)
         headline = lat
     print(f"latency_p99_ms: {np.percentile(headline * 1e3, 99):.3f}")
