@@ -15,8 +15,9 @@ pipeline as printed in the status line is not used: the MCAP log's received-fram
   in a thread of this process (its CPU is this process's minus the sender's, measured alone).
   The virtual bus has no kernel filter: navd's python-can filters all 8,700 frames/s in
   Python, where on SocketCAN the kernel hands it only its ~200 input frames/s.
-  ``--profile`` runs the daemon's thread (virtual) or ``navd run`` (vcan, in UML) under
-  cProfile and prints where its time goes (the CPU figures then include cProfile's cost).
+  ``--profile``: the daemon's thread under cProfile (virtual), ``strace -c -f`` attached to
+  ``navd run`` during the play (vcan: inside UML the system calls are the cost; cProfile's
+  start-up of navd did not finish in 6 min there); the CPU figures then include their cost.
 
 Last line: ``cpu_percent_full_load: N.N`` (the vcan run when it ran, at its sustained rate).
 
@@ -132,24 +133,29 @@ def inside_uml(play: Path, out: Path, profile: bool = False) -> None:
 
     cfg_path = config_file(Path("/tmp"), "socketcan", "vcan0")
     base = rcvlist_count()
-    prof = ["-m", "cProfile", "-o", str(out / "navd.prof")] if profile else []
-    navd = subprocess.Popen([sys.executable, *prof, "-m", "navd", "run", "--config", str(cfg_path),
+    navd = subprocess.Popen([sys.executable, "-m", "navd", "run", "--config", str(cfg_path),
                              "--status-every", "1"], stdout=open(out / "navd-stdout.txt", "w"),
                             stderr=subprocess.STDOUT)
-    # python + numba's cache under UML's slow syscalls (much slower under cProfile)
-    deadline = time.monotonic() + (400 if profile else 120)
+    deadline = time.monotonic() + 120  # python + numba's cache under UML's slow syscalls
     while rcvlist_count() <= base and navd.poll() is None and time.monotonic() < deadline:
         time.sleep(0.1)
     if rcvlist_count() <= base:
         raise SystemExit(f"bench_busload: navd did not open vcan0 (exit {navd.poll()}), see navd-stdout.txt")
     time.sleep(1.0)
+    tracer = None
+    if profile:
+        tracer = subprocess.Popen(["strace", "-c", "-f", "-o", str(out / "strace.txt"), "-p", str(navd.pid)])
+        time.sleep(1.0)
     c0, t0 = cpu_of(navd.pid), time.monotonic()
     player = subprocess.run(["canplayer", "-I", str(play), "vcan0=vcan0"], capture_output=True, text=True)
     wall = time.monotonic() - t0
+    if tracer is not None:
+        tracer.send_signal(2)  # SIGINT: strace detaches and writes its summary
+        tracer.wait(timeout=60)
     time.sleep(0.5)
     c1 = cpu_of(navd.pid)
     navd.terminate()
-    rc = navd.wait(timeout=120 if profile else 30)
+    rc = navd.wait(timeout=30)
     got = sum(1 for p in sorted(Path("/tmp/log").glob("*.mcap")) for fr in iter_can_frames(p)
               if fr["id"] in INPUT_IDS)
     (out / "busload.json").write_text(json.dumps({"wall_s": wall, "cpu_s": c1 - c0, "rc": rc,
@@ -167,11 +173,9 @@ def bench_vcan(seconds: float, rate: float, profile: bool = False) -> dict:
         sent, inputs = write_candump(out / "load.log", second, seconds)
         script = (f"exec {shlex.quote(sys.executable)} {shlex.quote(str(Path(__file__).resolve()))} "
                   f"--in-uml {shlex.quote(str(out))}{' --profile' if profile else ''}\n")
-        run_in_uml(script, outdir=out, timeout=(700 if profile else 240) + 3 * seconds).check()
+        run_in_uml(script, outdir=out, timeout=240 + 3 * seconds).check()
         if profile:
-            import pstats
-
-            pstats.Stats(str(out / "navd.prof")).sort_stats("tottime").print_stats(22)
+            print((out / "strace.txt").read_text())
         res = json.loads((out / "busload.json").read_text())
         res.update(sent=sent, inputs=inputs)
         res["navd_stdout_tail"] = (out / "navd-stdout.txt").read_text().splitlines()[-3:]

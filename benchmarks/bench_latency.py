@@ -16,8 +16,9 @@ Two buses:
 Prints p50/p99 (ms) of both; the headline (last line) is the vcan figure, the real kernel path:
 ``latency_p99_ms: N``. ``--only virtual`` skips UML.
 
-``--profile`` runs ``navd run`` inside UML under cProfile (its figures then include cProfile's
-own cost) and prints the functions where navd's time goes, by own time.
+``--profile`` attaches ``strace -c -f`` to ``navd run`` inside UML while the frames are sent
+and prints its system calls (count, time): inside UML they are where the time goes (cProfile's
+start-up of navd there did not finish in 6 min). The latencies then include strace's cost.
 
     python benchmarks/bench_latency.py [--seconds S] [--only virtual|vcan] [--profile]
 """
@@ -124,8 +125,7 @@ def inside_uml(seconds: float, out: Path, profile: bool = False) -> None:
 
     cfg_path = config_file(Path("/tmp"), "socketcan", "vcan0")
     cfg = load_config(cfg_path)
-    prof = ["-m", "cProfile", "-o", str(out / "navd.prof")] if profile else []
-    navd = subprocess.Popen([sys.executable, *prof, "-m", "navd", "run", "--config", str(cfg_path), "--no-log", "--quiet"])
+    navd = subprocess.Popen([sys.executable, "-m", "navd", "run", "--config", str(cfg_path), "--no-log", "--quiet"])
     tx = can.Bus(interface="socketcan", channel="vcan0")
     rx = can.Bus(interface="socketcan", channel="vcan0")
     # navd is listening when a NAVD_STATUS shows up (it sends one a second even without inputs)
@@ -135,7 +135,14 @@ def inside_uml(seconds: float, out: Path, profile: bool = False) -> None:
         m = rx.recv(timeout=0.5)
         if m is not None and m.arbitration_id == status_id:
             break
+    tracer = None
+    if profile:
+        tracer = subprocess.Popen(["strace", "-c", "-f", "-o", str(out / "strace.txt"), "-p", str(navd.pid)])
+        time.sleep(1.0)
     lat = measure(tx, rx, input_frames(seconds), cfg.output.frame_ids["NAVD_MOTION"])
+    if tracer is not None:
+        tracer.send_signal(2)  # SIGINT: strace detaches and writes its summary
+        tracer.wait(timeout=60)
     navd.terminate()
     navd.wait(timeout=30)
     (out / "latency.json").write_text(json.dumps({"lat": lat.tolist(), "rc": navd.returncode}))
@@ -152,9 +159,7 @@ def bench_vcan(seconds: float, profile: bool = False) -> np.ndarray:
         r = run_in_uml(script, outdir=out, timeout=120 + 2 * seconds)
         r.check()
         if profile:
-            import pstats
-
-            pstats.Stats(str(out / "navd.prof")).sort_stats("tottime").print_stats(20)
+            print((out / "strace.txt").read_text())
         return np.array(json.loads((out / "latency.json").read_text())["lat"])
 
 
