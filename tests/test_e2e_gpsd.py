@@ -19,8 +19,11 @@ clock (both median < 20 ms); GNSS_LOST raised 1.5-2.5 s into the outage and clea
 1 s after it; the error grows by < 1 m over each jump (off-line,
 ``navd.evaluate.gnss_experiment``: < 0.4 m); < 3 m through the outage; the gpsd source lost
 after the kill and back after the restart (``/nav/status`` ``gnss_source``), fixes resume,
-state frames never stop (largest gap). The jumps after the outage and the outage error are
-strict xfails: navd's gpsd source has two defects this test found (``GPSD_DEFECT``).
+state frames never stop (largest gap). This test found two defects of navd's gpsd source,
+since fixed in ``navd/gnss/gpsd.py``: gpsd's DOP-based eph used instead of the receiver's GST
+(7 m instead of 1.39 m per axis, so 12-15 m jumps passed the gate: +5.6 m and +11.8 m at 62 and
+78 s, 3.8 m in the outage), and the GGA-only first TPV of an epoch kept after a gap (its speed
+differenced from positions) with the complete one rejected as time-backwards.
 """
 
 from __future__ import annotations
@@ -148,30 +151,17 @@ def _jump_growth(s, err, a: float, b: float) -> float:
     return growth
 
 
-# Found by this test (navd/gnss/gpsd.py, reported to the lead): (1) gpsd 3.22 reports the
-# receiver's GST as its own GST report, not as epx/epy in the TPV, so navd takes the TPV's eph
-# (17.1 m at HDOP 0.9: 7 m per axis) where the NMEA path has GST's 1.39 m, and a 12-15 m jump
-# passes the gate; (2) after a period without fix gpsd sends two TPVs per epoch, the first at
-# GGA (no track, speed differenced from positions: 9 to 20 m/s at 15 m/s), and navd keeps that
-# one and rejects the complete one as time-backwards. Measured: +5.6 m at 62 s, +11.8 m at
-# 78 s, 3.8 m in the outage (off-line, NMEA: < 0.4 m, max 1.5 m).
-GPSD_DEFECT = pytest.mark.xfail(strict=True, reason="navd's gpsd source: eph instead of GST, "
-                                "GGA-only TPVs kept after a no-fix period (see the comment)")
-
-
 def test_gpsd_jump_before_outage(trouble):
     s, err = _errors(trouble)
     assert _jump_growth(s, err, *JUMPS[0]) < 1.0
 
 
-@GPSD_DEFECT
 @pytest.mark.parametrize("jump", JUMPS[1:], ids=("62s", "78s"))
 def test_gpsd_jumps_after_outage(trouble, jump):
     s, err = _errors(trouble)
     assert _jump_growth(s, err, *jump) < 1.0
 
 
-@GPSD_DEFECT
 def test_gpsd_outage_error(trouble):
     s, err = _errors(trouble)
     out = err[(s > OUTAGE[0]) & (s < OUTAGE[1] + 1.0)]

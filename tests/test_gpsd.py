@@ -142,3 +142,42 @@ def test_tpv_fields_absent_mean_unknown():
     assert h.mode == 1 and math.isnan(h.lat)
     assert tpv_to_fix({"class": "TPV", "mode": 1}, t_arrival=1.0) is None
     assert parse_iso_time("2000-01-01T00:00:00.5Z") == 946684800.5
+
+
+def test_gst_accuracy_and_one_fix_per_epoch():
+    """gpsd's report stream as gpsd 3.22 sends it after a gap (seen inside UML): a GST with the
+    receiver's 1-sigma errors, then for one epoch a GGA-only TPV (no track, a speed differenced
+    from positions) followed by the complete TPV. navd takes the GST accuracy (not gpsd's DOP-based
+    eph) and emits one fix for the epoch, the complete one."""
+    import queue as _q
+
+    from navd.gnss.gpsd import GpsdSource
+
+    q: _q.Queue = _q.Queue()
+    src = GpsdSource("127.0.0.1", 1, q)
+    lines = [
+        b'{"class":"GST","time":"2026-06-01T12:00:05.000Z","rms":1.9,"lat":1.39,"lon":1.21,"alt":2.0}',
+        b'{"class":"TPV","mode":3,"time":"2026-06-01T12:00:05.100Z","lat":51.75,"lon":-1.25,"eph":14.1,"speed":19.4}',
+        b'{"class":"TPV","mode":3,"time":"2026-06-01T12:00:05.100Z","lat":51.75,"lon":-1.25,"eph":14.1,'
+        b'"speed":15.02,"track":90.0}',
+    ]
+    for ln in lines:
+        src._handle(ln, 1780315205.2)
+    src._flush_held(1780315205.2)
+    fixes = []
+    while not q.empty():
+        fixes.append(q.get())
+    assert len(fixes) == 1
+    f = fixes[0]
+    assert f.speed == pytest.approx(15.02) and f.course == pytest.approx(0.0, abs=1e-12)  # 90 deg = east
+    assert (f.std_east, f.std_north) == (pytest.approx(1.21), pytest.approx(1.39))
+    assert f.extra["std_from"] == "gst"
+    assert src.counters["tpv_merged"] == 1
+    # an epoch that is never completed goes out after HOLD_S, without gpsd's differenced speed
+    src._handle(b'{"class":"TPV","mode":3,"time":"2026-06-01T12:00:05.200Z","lat":51.75,"lon":-1.25,"speed":18.0}',
+                1780315205.3)
+    src._flush_held(1780315205.3 + 0.05)
+    assert q.empty()
+    src._flush_held(1780315205.3 + 0.25)
+    g = q.get_nowait()
+    assert math.isnan(g.speed) and g.t == pytest.approx(f.t + 0.1)

@@ -5,10 +5,18 @@ and turns TPV reports into ``GnssFix``. gpsd omits a field it does not know rath
 sending null, so an absent field means unknown (nan). Reconnects with exponential back-off
 when gpsd goes away (restart, crash), without spinning.
 
-Accuracy: gpsd's ``epx``/``epy`` (m) are 95 % confidence figures on each axis, so 1 sigma is
-``ep / 1.96``; ``eph`` is a 95 % horizontal (2-D) radius: ``eph / 2.448`` per axis. Preferred in
-that order; otherwise the configured default. ``eps`` (m/s) and ``epd`` (deg) likewise give
-std_speed and std_course.
+Accuracy: the receiver's own error statistics come in separate GST reports (``lat``/``lon``:
+1-sigma in m, from NMEA GST); the latest GST within 1.5 s of a fix is preferred. Otherwise
+gpsd's ``epx``/``epy`` (m), 95 % confidence figures on each axis (1 sigma = ``ep / 1.96``), or
+``eph``, a 95 % horizontal (2-D) radius (``eph / 2.448`` per axis): gpsd derives those from DOPs
+and a generic range error, several times the receiver's own figure (7 m against GST's 1.39 m on
+the simulated receiver), which would let 10 m multipath jumps through the gate. Otherwise the
+configured default. ``eps`` (m/s) and ``epd`` (deg) likewise give std_speed and std_course.
+
+One fix per epoch: after a gap gpsd can send two TPVs for the same time, the first built from
+GGA alone (no track, and a speed gpsd differenced from positions), the second complete. A TPV
+without a track is therefore held up to ``HOLD_S`` for its completion; the later report of the
+same time replaces it. A held report that is not completed goes out without its derived speed.
 
 Time: TPV ``time`` is the fix's UTC (ISO 8601); ``t = time - stamp_latency_s``. The arrival
 time on navd's clock is in ``fix.extra["t_arrival"]``.
@@ -17,6 +25,7 @@ time on navd's clock is in ``fix.extra["t_arrival"]``.
 from __future__ import annotations
 
 import calendar
+import dataclasses
 import json
 import math
 import re
@@ -57,6 +66,12 @@ def _num(report: dict, key: str) -> float:
     return v if math.isfinite(v) else math.nan
 
 
+#: s, how long a TPV without a track waits for the complete report of its epoch
+HOLD_S = 0.2
+#: s, how far from a fix's time a GST report may be and still give its accuracy
+GST_MAX_AGE_S = 1.5
+
+
 def tpv_to_fix(
     tpv: dict,
     *,
@@ -64,8 +79,10 @@ def tpv_to_fix(
     default_std_m: float = 2.5,
     stamp_latency_s: float = 0.0,
     source: str = "gpsd",
+    gst: tuple[float, float, float] | None = None,
 ) -> GnssFix | None:
-    """One TPV report to a ``GnssFix`` (None without a usable ``time``)."""
+    """One TPV report to a ``GnssFix`` (None without a usable ``time``). ``gst``: the latest
+    GST report as (utc, lat std m, lon std m), used when within GST_MAX_AGE_S of the fix."""
     t_str = tpv.get("time")
     if not isinstance(t_str, str):
         return None
@@ -83,7 +100,9 @@ def tpv_to_fix(
     if not math.isfinite(alt):
         alt = _num(tpv, "alt")
     epx, epy, eph = _num(tpv, "epx"), _num(tpv, "epy"), _num(tpv, "eph")
-    if math.isfinite(epx) and math.isfinite(epy) and epx > 0 and epy > 0:
+    if gst is not None and abs(gst[0] - utc) <= GST_MAX_AGE_S and gst[1] > 0 and gst[2] > 0:
+        se, sn, std_from = gst[2], gst[1], "gst"  # east = longitude, north = latitude
+    elif math.isfinite(epx) and math.isfinite(epy) and epx > 0 and epy > 0:
         se, sn, std_from = epx * SIGMA_PER_95_1D, epy * SIGMA_PER_95_1D, "epx/epy"
     elif math.isfinite(eph) and eph > 0:
         se = sn = eph * SIGMA_PER_95_2D
@@ -153,6 +172,8 @@ class GpsdSource(ThreadSource):
         self.push_no_fix = push_no_fix
         self.connect_timeout_s = connect_timeout_s
         self.gpsd_version: str | None = None
+        self._gst: tuple[float, float, float] | None = None
+        self._held: tuple[GnssFix, float] | None = None  # a TPV waiting for its epoch's rest
         self._sock: socket.socket | None = None
         self._sock_lock = threading.Lock()
 
@@ -224,10 +245,12 @@ class GpsdSource(ThreadSource):
             except (OSError, ValueError):  # closed by stop() from another thread
                 return got
             if not r:
+                self._flush_held(self.clock())
                 continue
             chunk = sock.recv(65536)
             if not chunk:
                 self.last_error = f"{self.host}:{self.port}: gpsd closed the connection"
+                self._flush_held(math.inf)
                 return got
             buf += chunk
             *lines, buf = buf.split(b"\n")
@@ -239,7 +262,17 @@ class GpsdSource(ThreadSource):
                 if line.strip():
                     got = True
                     self._handle(line, t_arrival)
+            self._flush_held(t_arrival)
+        self._flush_held(math.inf)
         return got
+
+    def _flush_held(self, now: float) -> None:
+        """Send a held TPV whose epoch was not completed in time, without gpsd's speed."""
+        held = self._held
+        if held is not None and now >= held[1]:
+            self._held = None
+            fix = held[0]
+            self._push(dataclasses.replace(fix, speed=math.nan, std_speed=math.nan))
 
     def _handle(self, line: bytes, t_arrival: float) -> None:
         self.counters["reports"] += 1
@@ -259,6 +292,15 @@ class GpsdSource(ThreadSource):
         if cls == "ERROR":
             self.last_error = f"gpsd: {report.get('message')}"
             return
+        if cls == "GST":
+            try:
+                utc = parse_iso_time(report.get("time", ""))
+            except (ValueError, TypeError):
+                return
+            lat_sd, lon_sd = _num(report, "lat"), _num(report, "lon")
+            if math.isfinite(lat_sd) and math.isfinite(lon_sd):
+                self._gst = (utc, lat_sd, lon_sd)
+            return
         if cls != "TPV":
             return
         self.counters["tpv"] += 1
@@ -268,6 +310,7 @@ class GpsdSource(ThreadSource):
             default_std_m=self.default_std_m,
             stamp_latency_s=self.stamp_latency_s,
             source=f"gpsd:{report.get('device', '')}",
+            gst=self._gst,
         )
         if fix is None:
             self.counters["no_time"] += 1
@@ -275,6 +318,18 @@ class GpsdSource(ThreadSource):
                 self._set_state("no-fix")
             return
         self._set_state("fix" if fix.mode >= 2 else "no-fix")
-        if fix.mode >= 2 or self.push_no_fix:
-            fix.extra["raw"] = line.decode("utf-8", "replace")
-            self._push(fix)
+        if not (fix.mode >= 2 or self.push_no_fix):
+            return
+        fix.extra["raw"] = line.decode("utf-8", "replace")
+        held = self._held
+        if held is not None:
+            self._held = None
+            if held[0].t == fix.t:
+                self.counters["tpv_merged"] += 1  # the complete report of the held epoch
+            else:  # another epoch: the held one was never completed
+                self._push(dataclasses.replace(held[0], speed=math.nan, std_speed=math.nan))
+        if fix.mode >= 2 and not math.isfinite(fix.course) and math.isfinite(fix.speed) and fix.speed > 0.5:
+            # moving, but no track: probably the GGA-only first half of an epoch
+            self._held = (fix, t_arrival + HOLD_S)
+            return
+        self._push(fix)
