@@ -163,7 +163,10 @@ def test_paper_skid_timing(paper):
     on = [t for t, a in edges if a]
     assert on, edges
     print(f"paper e2e: SKID raised {on[0] - lock:+.3f} s after the lock-up onset")
-    assert lock <= on[0] <= lock + 0.3, (on[0] - lock, edges)
+    # "not before it" to within one truth sample: the onset comes from the 100 Hz truth, the
+    # wheel frames sample the wheel at their own phase, and the bus-to-log clock offset is
+    # estimated from the frames' delays (measured: -2 ms once, +14 to +19 ms otherwise)
+    assert lock - 0.01 <= on[0] <= lock + 0.3, (on[0] - lock, edges)
 
 
 def test_paper_shutdown(paper):
