@@ -22,6 +22,7 @@ def test_synced_clock_keeps_fix_times():
 
 
 def test_replay_offset_is_the_minimum_delay_minus_latency():
+    # (tolerances 1e-3: the least delay may rise by drift_rate, 100 ppm, per second since it was seen)
     # canplayer re-stamps CAN at "now" (1000 s later) while gpsfake keeps the recorded times;
     # transport adds 0..40 ms to the 0.1 s latency
     c = GnssClock(latency_s=0.1, window=20)
@@ -34,20 +35,29 @@ def test_replay_offset_is_the_minimum_delay_minus_latency():
     assert not c.synced
     assert c.resyncs == 1  # the first out-of-sync fix established the mapping
     # after the 0-jitter fix the offset is exact: shift
-    assert c.offset == pytest.approx(shift, abs=1e-6)
-    assert mapped[-1] == pytest.approx(T + 0.5 + shift, abs=1e-6)
+    assert c.offset == pytest.approx(shift, abs=1e-3)
+    assert mapped[-1] == pytest.approx(T + 0.5 + shift, abs=1e-4)
     # before it, the offset was the least jitter seen so far (0.04, then 0.01)
-    assert mapped[0] == pytest.approx(T + shift + 0.04, abs=1e-6)
-    assert mapped[1] == pytest.approx(T + 0.1 + shift + 0.01, abs=1e-6)
+    assert mapped[0] == pytest.approx(T + shift + 0.04, abs=1e-3)
+    assert mapped[1] == pytest.approx(T + 0.1 + shift + 0.01, abs=1e-3)
 
 
-def test_window_forgets_old_minimum():
-    c = GnssClock(latency_s=0.0, window=3)
+def test_least_delay_rises_only_at_the_drift_rate():
+    """Seconds of fixes all delayed (a starved reader) must not drag the mapping late; a
+    drifting computer clock (here 50 ppm slow against GNSS) is followed."""
+    c = GnssClock(latency_s=0.0, drift_rate=1e-4)
     shift = 50.0
     c.map_time(T, T + shift)  # delay exactly shift
-    for i in range(1, 4):  # three fixes 0.2 s slower push it out of the window
-        c.map_time(T + i, T + i + shift + 0.2)
-    assert c.offset == pytest.approx(shift + 0.2, abs=1e-6)
+    for i in range(1, 200):  # 20 s of fixes all 0.2 s late
+        c.map_time(T + 0.1 * i, T + 0.1 * i + shift + 0.2)
+    # the least delay may have risen by at most 100 ppm of the 20 s
+    assert c.offset == pytest.approx(shift, abs=20.1 * 1e-4 + 1e-9)
+    # a clock drifting 50 ppm is followed within its drift over the window
+    d = GnssClock(latency_s=0.0, drift_rate=1e-4)
+    for i in range(0, 6000):  # 600 s
+        t = T + 0.1 * i
+        d.map_time(t, t + shift + 50e-6 * (0.1 * i))
+    assert d.offset == pytest.approx(shift + 50e-6 * 599.9, abs=1e-6)
 
 
 def test_one_late_fix_keeps_the_mapping_a_run_of_them_resyncs():
@@ -55,14 +65,14 @@ def test_one_late_fix_keeps_the_mapping_a_run_of_them_resyncs():
     c.map_time(T, T + 500.1)
     assert c.offset == pytest.approx(500.0) and c.resyncs == 1
     # one fix 3 s late (a descheduled reader): still mapped with the old offset
-    assert c.map_time(T + 1, T + 1 + 503.1) == pytest.approx(T + 1 + 500.0, abs=1e-6)
+    assert c.map_time(T + 1, T + 1 + 503.1) == pytest.approx(T + 1 + 500.0, abs=1e-3)
     assert c.late == 1 and c.resyncs == 1
-    assert c.map_time(T + 2, T + 2 + 500.12) == pytest.approx(T + 2 + 500.0, abs=1e-6)
+    assert c.map_time(T + 2, T + 2 + 500.12) == pytest.approx(T + 2 + 500.0, abs=1e-3)
     # the replay restarts 300 s later: after 5 late fixes in a row the mapping is rebuilt
     for i in range(3, 8):
         t = c.map_time(T + i, T + i + 800.1)
     assert c.resyncs == 2
-    assert t == pytest.approx(T + 7 + 800.0, abs=1e-6)
+    assert t == pytest.approx(T + 7 + 800.0, abs=1e-3)
 
 
 def test_early_fix_resyncs_at_once_and_ntp_sync_returns_to_fix_times():

@@ -11,10 +11,13 @@ transport). They do not when
   replay while gpsfake replays the NMEA sentences with their recorded UTC times.
 
 ``GnssClock`` decides per fix. While |arrival - fix_time - latency| < ``max_sync_error_s`` the
-fix time is used as is (``synced``). Otherwise it estimates the clock offset as the minimum of
-``(arrival - fix_time)`` over the last ``window`` fixes, minus ``latency_s`` (the minimum,
-because transport delays only ever add: the least-delayed fix is the best sample of the
-offset), and maps ``t = fix_time + offset``. The offset is re-estimated from scratch (a
+fix time is used as is (``synced``). Otherwise it estimates the clock offset as the least
+``(arrival - fix_time)`` seen, minus ``latency_s`` (the least, because transport delays only
+ever add: the least-delayed fix is the best sample of the offset), and maps
+``t = fix_time + offset``. That least delay may rise only at ``drift_rate`` (s per s: a
+computer clock's drift, 100 ppm by default), never by a window forgetting it: under load, when
+every fix of a few seconds comes late, a windowed minimum crept up with the delays and mapped
+every later fix late (measured: the RAV4 drive in UML starved by other jobs, 0.6 -> 1.2 m). The offset is re-estimated from scratch (a
 re-sync, counted in ``resyncs``; the first mapping counts as one) when a fix arrives earlier
 than the current mapping allows by ``max_sync_error_s`` (the clock jumped, the replay
 restarted), or when ``late_resync`` fixes in a row arrive later than it by as much (one late
@@ -27,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections import deque
 
 from ..inputs import GnssFix
 
@@ -37,12 +39,14 @@ class GnssClock:
 
     latency_s: the expected delay from a fix's time of validity to its arrival (s, >= 0);
     max_sync_error_s: the largest |arrival - fix_time - latency| still taken as "in sync";
-    window: the number of recent fixes whose minimum delay gives the offset;
+    window: kept for compatibility (the least delay is no longer windowed, see drift_rate);
+    drift_rate: how fast (s/s) the least delay may rise, for a drifting computer clock;
     late_resync: this many fixes in a row later than the mapping by ``max_sync_error_s`` make
     a re-sync (fewer are taken as transport delays and counted in ``late``).
     """
 
-    def __init__(self, latency_s: float, max_sync_error_s: float = 1.0, window: int = 100, late_resync: int = 5):
+    def __init__(self, latency_s: float, max_sync_error_s: float = 1.0, window: int = 100, late_resync: int = 5,
+                 drift_rate: float = 1e-4):
         if not (math.isfinite(latency_s) and latency_s >= 0):
             raise ValueError(f"latency_s must be finite and >= 0, got {latency_s!r}")
         if not (math.isfinite(max_sync_error_s) and max_sync_error_s > 0):
@@ -51,7 +55,9 @@ class GnssClock:
             raise ValueError(f"window must be >= 1, got {window!r}")
         self.latency_s = float(latency_s)
         self.max_sync_error_s = float(max_sync_error_s)
-        self._delays: deque[float] = deque(maxlen=int(window))
+        self.drift_rate = float(drift_rate)
+        self._min_delay = math.inf
+        self._min_at = math.nan  # arrival time at which _min_delay was last advanced
         #: offset added to fix times (s); 0.0 while synced
         self.offset: float = 0.0
         #: True while the system clock agrees with GNSS time (fix times used as they are)
@@ -75,7 +81,7 @@ class GnssClock:
         if abs(delay - self.latency_s) < self.max_sync_error_s:
             if not self.synced:
                 self.resyncs += 1
-                self._delays.clear()
+                self._min_delay = math.inf
             self.synced = True
             self.offset = 0.0
             self._have_mapping = True
@@ -97,12 +103,18 @@ class GnssClock:
                 self._late_run = 0
         if resync:
             self.resyncs += 1
-            self._delays.clear()
+            self._min_delay = math.inf
             self._late_run = 0
             self.synced = False
             self._have_mapping = True
-        self._delays.append(delay)
-        self.offset = min(self._delays) - self.latency_s
+        if math.isfinite(self._min_delay):
+            # the least delay may rise only as fast as a computer clock drifts
+            allowed = self._min_delay + self.drift_rate * max(0.0, arrival - self._min_at)
+            self._min_delay = min(delay, allowed)
+        else:
+            self._min_delay = delay
+        self._min_at = arrival
+        self.offset = self._min_delay - self.latency_s
         return fix_time + self.offset
 
     def map_fix(self, fix: GnssFix, arrival: float | None = None) -> GnssFix:
