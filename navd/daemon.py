@@ -41,7 +41,6 @@ import os
 import queue
 import signal
 import sys
-import threading
 import time
 from collections import Counter, deque
 from dataclasses import replace

@@ -145,15 +145,20 @@ NUMPY = Kernels(
 # loop versions of the covariance algebra (for numba; correct but slow under CPython)
 
 
+def _loop_matmul(A, B, out):
+    """out = A @ B, for the small matrices here."""
+    for i in range(A.shape[0]):
+        for j in range(B.shape[1]):
+            acc = 0.0
+            for k in range(A.shape[1]):
+                acc += A[i, k] * B[k, j]
+            out[i, j] = acc
+
+
 def _loop_predict_cov(x, P, F, Q, P_out):
     n = P.shape[0]
     FP = np.empty((n, n))
-    for i in range(n):
-        for j in range(n):
-            acc = 0.0
-            for k in range(n):
-                acc += F[i, k] * P[k, j]
-            FP[i, j] = acc
+    _loop_matmul(F, P, FP)
     for i in range(n):
         for j in range(i, n):
             acc = 0.0
@@ -166,8 +171,9 @@ def _loop_predict_cov(x, P, F, Q, P_out):
 
 
 def _loop_predict_step(x, P, u, dt, p, qdiag, F, x_out, P_out):
-    """The model step and the covariance prediction in one compiled call (one dispatch)."""
-    f_and_jac(x, u, dt, p, x_out, F)
+    """The model step and the covariance prediction in one compiled call (one dispatch).
+    ``f_and_jac`` is the compiled model's, bound in by ``_compile_numba``."""
+    f_and_jac(x, u, dt, p, x_out, F)  # noqa: F821
     x_out[NU] = (x_out[NU] + math.pi) % (2.0 * math.pi) - math.pi
     n = P.shape[0]
     Q = np.zeros((n, n))
@@ -262,19 +268,9 @@ def _loop_update(x, P, y, H, Rm, x_out, P_out, s_diag):
                 acc -= K[i, k] * H[k, j]
             IKH[i, j] = acc
     T1 = np.empty((n, n))
-    for i in range(n):
-        for j in range(n):
-            acc = 0.0
-            for k in range(n):
-                acc += IKH[i, k] * P[k, j]
-            T1[i, j] = acc
+    _loop_matmul(IKH, P, T1)
     KR = np.empty((n, m))
-    for i in range(n):
-        for j in range(m):
-            acc = 0.0
-            for k in range(m):
-                acc += K[i, k] * Rm[k, j]
-            KR[i, j] = acc
+    _loop_matmul(K, Rm, KR)
     for i in range(n):
         for j in range(i, n):
             acc = 0.0
@@ -355,7 +351,8 @@ def _compile_with(numba) -> Kernels:
         ns[name] = compiled[name]
     # the covariance algebra, in the same namespace (the fused step calls the model)
     loops = {}
-    for name, fn in (("_loop_cholesky", _loop_cholesky), ("_loop_finite_pd", _loop_finite_pd),
+    for name, fn in (("_loop_matmul", _loop_matmul), ("_loop_cholesky", _loop_cholesky),
+                     ("_loop_finite_pd", _loop_finite_pd),
                      ("_loop_predict_cov", _loop_predict_cov), ("_loop_update", _loop_update),
                      ("_loop_chol_ok", _loop_chol_ok), ("_loop_predict_step", _loop_predict_step)):
         clone = types.FunctionType(fn.__code__, ns, name, fn.__defaults__, fn.__closure__)
