@@ -120,10 +120,12 @@ def test_watchdog_kills_and_restarts_the_silent_service(systemd_run):
     assert "notify-demo.service: Watchdog timeout (limit 2s)!" in journal
     assert "Killing process" in journal and "SIGABRT" in journal
     # the restart comes WatchdogSec (2 s) after the last ping, plus the kill, RestartSec and
-    # Python's start-up
+    # Python's start-up inside UML. The lower bound is the property (not before the limit);
+    # the upper one only says "soon": 6.3 s was measured in a full CI run (UML start-up of the
+    # second Python varies with the machine's load), so it is 10 s, not the 6 s first chosen.
     last_ping = float((result.outdir / "notify-run1-last-ping").read_text())
     gap = runs[1]["t_start"] - last_ping
-    assert 2.0 <= gap < 6.0, gap
+    assert 2.0 <= gap < 10.0, gap
 
 
 def test_vcan0_is_up_for_units(systemd_run):
