@@ -19,6 +19,7 @@ their periodic slot is due.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -114,19 +115,20 @@ class Pipeline:
             return NO_OUTPUTS
         return self._outputs(t)
 
-    def on_raw(self, t: float, can_id: int, extended: bool, data_hex: str,
-               channel: str | int | None = None) -> Outputs:
-        """``on_frame`` for a classic data frame given by its fields (receive time s, id, 29-bit
-        flag, payload as lowercase hex, bus): the replay's path from a candump file, where
-        building a ``can.Message`` for each of the 93 % of frames navd ignores cost more than
-        the rest of their handling. Same outputs, same log as ``on_frame``."""
+    def on_raw(self, t: float, can_id: int, extended: bool, dlc: int, data_hex: str,
+               channel: str | int | None = None, error: bool = False, remote: bool = False) -> Outputs:
+        """``on_frame`` for a frame given by its fields, a ``navd.replay.CanRow`` (receive time
+        s, id, 29-bit flag, dlc, payload as lowercase hex, bus, error and remote flags): the
+        replay's path from a candump file, where building a ``can.Message`` for each of the 93 %
+        of frames navd ignores cost more than the rest of their handling. Same outputs, same log
+        as ``on_frame``."""
         self.frames_in += 1
         log = self.log
         if log is not None:
-            log.can_rx_row(t, can_id, extended, len(data_hex) >> 1, data_hex, channel)
-        if can_id in self._wanted:
+            log.can_rx_row(t, can_id, extended, dlc, data_hex, channel, error, remote)
+        if can_id in self._wanted and not (error or remote):
             data = bytes.fromhex(data_hex)
-            msg = can.Message(timestamp=t, arbitration_id=can_id, is_extended_id=extended, dlc=len(data),
+            msg = can.Message(timestamp=t, arbitration_id=can_id, is_extended_id=extended, dlc=dlc,
                               data=data, channel=channel, check=False)
             if self._feed(msg):
                 return self._outputs(t)
@@ -136,6 +138,23 @@ class Pipeline:
             self.t_last = t
             return NO_OUTPUTS
         return self._outputs(t)
+
+    def skip_rows(self, rows: list, times: list[float], i: int, j: int) -> int:
+        """Frames ``rows[i:j]`` (``CanRow``), all of ids navd does not read and with ``times``
+        (their receive times) not decreasing: log and count, in bulk, those that arrive before
+        the next output deadline, and return the index of the first that does not (``j`` if
+        none): the caller gives that one to ``on_raw``. Exactly what ``on_raw`` would do with
+        each (an ignored frame before the deadline only moves ``t_last``), at a fraction of the
+        cost: the replay's 126,000 ignored RAV4 frames cost 0.3 s one call each."""
+        k = bisect.bisect_left(times, self._deadline, i, j)
+        if k > i:
+            n = k - i
+            self.frames_in += n
+            self.decoder.ignored += n
+            if self.log is not None:
+                self.log.can_rx_rows(rows, times, i, k)
+            self.t_last = times[k - 1]
+        return k
 
     def _feed(self, msg: can.Message) -> bool:
         """Decode a frame of a wanted id and hand its input to the estimator; True when that

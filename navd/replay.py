@@ -28,6 +28,7 @@ does a replay of that file.
 
 from __future__ import annotations
 
+import bisect
 import math
 import os
 import sys
@@ -245,17 +246,17 @@ def _read_candump(path: str | os.PathLike) -> list[can.Message] | None:
     return out
 
 
-#: one received frame as the replay carries it: (receive time s, id, 29-bit, payload as
-#: lowercase hex, bus: str, or int when all digits as python-can gives it)
-CanRow = tuple[float, int, bool, str, "str | int"]
-
+#: one received frame as the replay carries it, exactly the row the log's /can/rx batch holds
+#: (``navd.mcaplog.writer.CAN_KEYS``): (receive time s, id, 29-bit, dlc, payload as lowercase
+#: hex, bus: str, or int when all digits as python-can gives it, error frame, remote frame)
+CanRow = tuple[float, int, bool, int, str, "str | int", bool, bool]
 
 def read_can_rows(path: str | os.PathLike) -> list[CanRow] | None:
     """The frames of a candump ``-L`` file as ``CanRow`` tuples, in file order; None when the
     file holds anything but classic data frames (then ``read_can_log`` is the reader). The
     same frames as python-can's reader gives, without a ``can.Message`` for each: 0.25 s
-    instead of 0.5 s for the RAV4 log (``Pipeline.on_raw`` takes the rows). Raises LogError
-    naming the file when it cannot be read."""
+    instead of 0.5 s for the RAV4 log (``Pipeline`` takes the rows). Raises LogError naming
+    the file when it cannot be read."""
     try:
         with open(path, "rb") as fh:
             raw = fh.read()
@@ -282,9 +283,9 @@ def read_can_rows(path: str | os.PathLike) -> list[CanRow] | None:
             if len(cid) > 3:
                 if can_id & 0x20000000:  # CAN_ERR_FLAG: python-can's own handling
                     return None
-                append((float(ts[1:-1]), can_id, True, data.lower(), ch))
+                append((float(ts[1:-1]), can_id, True, len(data) >> 1, data.lower(), ch, False, False))
             else:
-                append((float(ts[1:-1]), can_id, False, data.lower(), ch))
+                append((float(ts[1:-1]), can_id, False, len(data) >> 1, data.lower(), ch, False, False))
     except (ValueError, UnicodeDecodeError):
         return None
     return out
@@ -466,23 +467,70 @@ def run_events(config: Config, frames: list[can.Message] | list[CanRow], fixes: 
     inf = math.inf
     fi, nfix = 0, len(fixes)
     t_fix = fixes[0][0] if fixes else inf
+    times = [r[0] for r in frames] if rows else []
+    # rows in time order (a candump file almost always is) take the bulk path: the frames of
+    # ids navd does not read go to Pipeline.skip_rows by runs, not one call each
+    bulk = rows and all(a <= b for a, b in zip(times, times[1:]))
     try:
-        for ev in frames:
-            t = ev[0] if rows else ev.timestamp
-            while t_fix < t:
-                fx = fixes[fi]
-                outputs(on_fix(fx[1], fx[2], fx[0]))
-                fi += 1
-                t_fix = fixes[fi][0] if fi < nfix else inf
+        if bulk:
+            wanted = pipe.decoder.wanted_ids
+            n = len(frames)
+            marks = [k for k, r in enumerate(frames) if r[1] in wanted or r[6] or r[7]]
+            marks.append(n)
+            skip_rows = pipe.skip_rows
+            bisect_right = bisect.bisect_right
+            i = 0
+            for w in marks:
+                while i < w:  # the ignored frames before the next wanted one
+                    while t_fix < times[i]:
+                        fx = fixes[fi]
+                        outputs(on_fix(fx[1], fx[2], fx[0]))
+                        fi += 1
+                        t_fix = fixes[fi][0] if fi < nfix else inf
+                    # up to the next fix's arrival (a frame at its time goes first)
+                    j = w if t_fix >= times[w - 1] else bisect_right(times, t_fix, i, w)
+                    k = skip_rows(frames, times, i, j)
+                    if k < j:  # the first frame at or past an output deadline
+                        o = on_raw(*frames[k])
+                        if o is not NO_OUTPUTS:
+                            outputs(o)
+                        k += 1
+                    if progress is not None and (done + k - i) // step != done // step:
+                        progress(done + k - i, total)
+                    done += k - i
+                    i = k
+                if w < n:
+                    t = times[w]
+                    while t_fix < t:
+                        fx = fixes[fi]
+                        outputs(on_fix(fx[1], fx[2], fx[0]))
+                        fi += 1
+                        t_fix = fixes[fi][0] if fi < nfix else inf
+                    o = on_raw(*frames[w])
+                    if o is not NO_OUTPUTS:
+                        outputs(o)
+                    i = w + 1
+                    done += 1
+                    if progress is not None and done % step == 0:
+                        progress(done, total)
+            done += fi
+        else:
+            for ev in frames:
+                t = ev[0] if rows else ev.timestamp
+                while t_fix < t:
+                    fx = fixes[fi]
+                    outputs(on_fix(fx[1], fx[2], fx[0]))
+                    fi += 1
+                    t_fix = fixes[fi][0] if fi < nfix else inf
+                    done += 1
+                    if progress is not None and done % step == 0:
+                        progress(done, total)
+                o = on_raw(*ev) if rows else on_frame(ev)
+                if o is not NO_OUTPUTS:
+                    outputs(o)
                 done += 1
                 if progress is not None and done % step == 0:
                     progress(done, total)
-            o = on_raw(*ev) if rows else on_frame(ev)
-            if o is not NO_OUTPUTS:
-                outputs(o)
-            done += 1
-            if progress is not None and done % step == 0:
-                progress(done, total)
         while fi < nfix:
             fx = fixes[fi]
             outputs(on_fix(fx[1], fx[2], fx[0]))

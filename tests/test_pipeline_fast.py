@@ -96,10 +96,12 @@ def test_candump_rows_are_python_cans_frames(drive, tmp_path):
     rows = R.read_can_rows(paths["can"])
     theirs = list(can.LogReader(paths["can"]))
     assert rows is not None and len(rows) == len(theirs)
-    assert rows == [(m.timestamp, m.arbitration_id, m.is_extended_id, m.data.hex(), m.channel) for m in theirs]
+    assert rows == [(m.timestamp, m.arbitration_id, m.is_extended_id, m.dlc, m.data.hex(), m.channel, False, False)
+                    for m in theirs]
     mixed = tmp_path / "mixed.log"
     mixed.write_text("(1.000000) can0 1A2#DEADbeef\n\n(1.500000) 3 12345678#\n")
-    assert R.read_can_rows(mixed) == [(1.0, 0x1A2, False, "deadbeef", "can0"), (1.5, 0x12345678, True, "", 3)]
+    assert R.read_can_rows(mixed) == [(1.0, 0x1A2, False, 4, "deadbeef", "can0", False, False),
+                                     (1.5, 0x12345678, True, 0, "", 3, False, False)]
     for line in ("(1.0) vcan0 123#R", "(1.0) vcan0 123##10102", "(1.0) vcan0 20000080#0000000000000000",
                  "(1.0) vcan0 123#0", "(1.0) vcan0 123#0102 R", "1.0 vcan0 123#01"):
         odd = tmp_path / "odd.log"
@@ -131,9 +133,9 @@ def test_run_events_order_is_merges_even_for_ties_and_unsorted_frames(drive, mon
     seen: list = []
 
     class Recording(Pipeline):
-        def on_raw(self, t, can_id, extended, data_hex, channel=None):
+        def on_raw(self, t, can_id, *rest):
             seen.append(("frame", t, can_id))
-            return super().on_raw(t, can_id, extended, data_hex, channel)
+            return super().on_raw(t, can_id, *rest)
 
         def on_fix(self, fix, raw=None, t_now=None):
             seen.append(("fix", t_now, None))
@@ -143,3 +145,30 @@ def test_run_events_order_is_merges_even_for_ties_and_unsorted_frames(drive, mon
     R.run_events(cfg, rows, fixes, None)
     want = [("frame", ev[0], ev[1]) if is_frame else ("fix", ev[0], None) for is_frame, ev in R.merge(rows, fixes)]
     assert len(want) == len(rows) + len(fixes) and seen == want
+
+
+def test_bulk_rows_path_is_the_message_path_with_ties_and_progress(drive, tmp_path):
+    """Time-ordered rows take the bulk path (runs of ignored frames to ``skip_rows``): with fixes
+    tied to frame times, to a wanted frame's and an ignored one's, the log is byte for byte the
+    message path's (one call per frame), and so is every state; progress reaches the total."""
+    cfg, paths, frames, fixes = drive
+    rows = R.read_can_rows(paths["can"])
+    msgs = frames
+    wanted = Pipeline(cfg).decoder.wanted_ids
+    iw = next(k for k in range(4000, len(rows)) if rows[k][1] in wanted)
+    ii = next(k for k in range(6000, len(rows)) if rows[k][1] not in wanted)
+    fixes = [f for f in fixes if f[0] < rows[-1][0]]
+    tied = [(rows[iw][0], fixes[10][1], fixes[10][2]), (rows[ii][0], fixes[12][1], fixes[12][2])]
+    fixes = sorted(fixes[:10] + tied + fixes[11:], key=lambda e: e[0])
+    a, b = tmp_path / "msgs.mcap", tmp_path / "rows.mcap"
+    sa: list = []
+    sb: list = []
+    seen: list = []
+    R.run_events(cfg, msgs, fixes, a, on_state=lambda st: sa.append(sorted(st.items())))
+    rb = R.run_events(cfg, rows, fixes, b, on_state=lambda st: sb.append(sorted(st.items())),
+                      progress=lambda d, n: seen.append((d, n)))
+    assert a.read_bytes() == b.read_bytes()
+    assert len(sa) > 300 and _same(sa, sb)
+    total = len(rows) + len(fixes)
+    assert rb.frames == len(rows) > 10000 and seen[-1] == (total, total)
+    assert len(seen) > 3 and all(x[0] <= y[0] for x, y in zip(seen, seen[1:]))

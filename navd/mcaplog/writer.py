@@ -53,6 +53,7 @@ caller: the navigation loop must go on.
 
 from __future__ import annotations
 
+import bisect
 import errno
 import hashlib
 import json
@@ -372,6 +373,30 @@ class NavLog:
         if not b.rows:
             b.t0 = t
         b.rows.append((t, can_id, extended, dlc, data_hex, channel, error, remote))
+
+    def can_rx_rows(self, rows: list, times: list[float], i: int, j: int) -> None:
+        """Frames ``rows[i:j]`` (rows in ``CAN_KEYS`` order, as ``navd.replay.read_can_rows``
+        gives them; ``times`` their receive times, not decreasing), logged exactly as
+        ``can_rx_row`` logs each: the same batches, found by bisection instead of a check per
+        frame."""
+        if self._per_frame:
+            for k in range(i, j):
+                self.can_rx_row(*rows[k])
+            return
+        b = self._rx
+        bs, bmax = self._batch_s, self._batch_max
+        while i < j:
+            t = times[i]
+            if b.rows and (t - b.t0 >= bs or len(b.rows) >= bmax):
+                self._flush_batch(b)
+            if not b.rows:
+                b.t0 = t
+            t0 = b.t0
+            # rows i+1.. join while t - t0 < bs and the batch has room (t - t0 rises with t)
+            lim = min(j, i + bmax - len(b.rows))
+            e = bisect.bisect_left(times, True, i + 1, lim, key=lambda tt: tt - t0 >= bs) if lim > i + 1 else lim
+            b.rows.extend(rows[i:e])
+            i = e
 
     def can_tx(self, msg: Any) -> None:
         """One CAN frame navd sent (``can.Message``, timestamp = time sent, UTC epoch s)."""
