@@ -82,6 +82,7 @@ alerts:                        # alert thresholds (navd.alerts.AlertConfig); tim
   slip_hysteresis_deg: 0.5     # deg, cleared below slip_deg minus this; default 0.5
   slip_min_on_s: 0.2           # s; default 0.2
   slip_min_off_s: 0.5          # s; default 0.5
+  slip_gnss_max_age_s: 0.3     # s, SLIP_* judge a dual-antenna fix's measured slip angle while this fresh, else the estimate's; default 0.3
   traction_ratio: 0.5          # TRACTION_RISK when a stiffness is below this fraction of its learned value ...; default 0.5
   traction_min_lat_acc: 2.0    # m/s^2, ... judged only above this lateral acceleration; default 2.0
   traction_min_on_s: 0.5       # s; default 0.5

@@ -14,7 +14,10 @@ SKID
     above nominal (``skid_r_rel``) or rising fast (``skid_r_rate``, 1/s of R/nominal).
 SLIP_FRONT / SLIP_REAR
     |slip angle| beyond the linear tyre region (``slip_deg``, default 4 degrees), above
-    ``min_speed``.
+    ``min_speed``. The slip angle is the one a dual-antenna GNSS fix (heading and course)
+    measured, while that is fresh (``slip_gnss_max_age_s``), else the estimate's: in a rear
+    slide the body turns against the steer, which the model's linear tyres and its relaxation
+    towards the steer's equilibrium cannot follow.
 TRACTION_RISK_FRONT / TRACTION_RISK_REAR
     A cornering-stiffness estimate below ``traction_ratio`` x its learned value, judged only
     while the lateral acceleration exceeds ``traction_min_lat_acc``: on a straight road the
@@ -62,6 +65,9 @@ class AlertConfig:
     slip_hysteresis_deg: float = 0.5
     slip_min_on_s: float = 0.2
     slip_min_off_s: float = 0.5
+    #: ... of the slip angle a dual-antenna fix measured while it is at most this old (s), else
+    #: of the estimate's
+    slip_gnss_max_age_s: float = 0.3
     #: TRACTION_RISK_*: stiffness below this fraction of its learned value ...
     traction_ratio: float = 0.5
     #: ... while the lateral acceleration (m/s^2) is above this
@@ -89,7 +95,8 @@ class AlertConfig:
             out.append(("slip_hysteresis_deg", "must be >= 0 and below slip_deg"))
         if not self.skid_r_rel > 1:
             out.append(("skid_r_rel", "must be > 1 (R relative to nominal)"))
-        for key in ("skid_min_on_s", "skid_min_off_s", "slip_min_on_s", "slip_min_off_s", "traction_min_on_s",
+        for key in ("skid_min_on_s", "skid_min_off_s", "slip_min_on_s", "slip_min_off_s", "slip_gnss_max_age_s",
+                    "traction_min_on_s",
                     "traction_min_off_s", "degraded_reset_hold_s"):
             if getattr(self, key) < 0:
                 out.append((key, "must be >= 0"))
@@ -176,8 +183,13 @@ class AlertEngine:
         self.levels["SKID"] = (3 if locked else _level((r_rel - 1.0) / (c.skid_r_rel - 1.0) - 1.0)) if skid else 0
 
         # -- SLIP
+        # the slip angle a dual-antenna fix measured, while it is fresh (the estimate has it
+        # then, else NaN); else the estimate's. A measurement over a model: the model's
+        # linear tyres cannot follow a rear slide (``Estimator._measured_slip``)
         for name, key in (("SLIP_FRONT", "alpha_f"), ("SLIP_REAR", "alpha_r")):
-            mag = abs(math.degrees(est[key]))
+            mag = abs(math.degrees(est.get(key + "_gnss", math.nan)))
+            if mag != mag:
+                mag = abs(math.degrees(est[key]))
             latch = self.latches[name]
             thr = c.slip_deg if not latch.active else c.slip_deg - c.slip_hysteresis_deg
             on = latch.update(t, moving and mag > thr)

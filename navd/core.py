@@ -161,7 +161,7 @@ STATE_FIELDS = (
     "R", "R_rel", "C_af", "C_ar", "F_yf", "F_yr", "alpha_f", "alpha_r",
     "std_x", "std_y", "std_heading", "std_speed", "std_R",
     "antenna_x", "antenna_y", "antenna_lat", "antenna_lon",
-    "delta", "omega", "wheel_locked", "wheel_spin", "gnss_mode",
+    "delta", "omega", "wheel_locked", "wheel_spin", "gnss_mode", "alpha_f_gnss", "alpha_r_gnss",
 )
 
 
@@ -204,6 +204,12 @@ class _Ctl:
     gnss_gated_since: float = math.nan
     pos_init: bool = False
     nu_init: bool = False
+    # the slip angles a dual-antenna receiver measures (``Estimator._measured_slip``)
+    hdg_prev: float = math.nan
+    hdg_prev_t: float = -math.inf
+    alpha_f_gnss: float = math.nan
+    alpha_r_gnss: float = math.nan
+    slip_gnss_t: float = -math.inf
 
     def copy(self) -> "_Ctl":
         c = _Ctl.__new__(_Ctl)
@@ -555,12 +561,40 @@ class Estimator:
             self._update("speed", fix.t, np.array([fix.speed]), hv[1:], Hv[1:].copy(), np.array([[std**2]]),
                          gate=cfg.gate_speed)
         if math.isfinite(fix.heading):
+            self._measured_slip(fix)
             std = fix.std_heading if math.isfinite(fix.std_heading) and fix.std_heading > 0 else 0.01
             hx1 = np.empty(1)
             H1 = self._H[1]
             self.k.h_heading(self.ekf.x, u, self._p, hx1, H1)
             self._update("heading", fix.t, np.array([fix.heading]), hx1, H1, np.array([[std**2]]), angles=(0,),
                          gate=cfg.gate_heading)
+
+    def _measured_slip(self, fix: GnssFix) -> None:
+        """The slip angles of both axles straight from a dual-antenna fix, with no tyre model:
+        the antenna's velocity (speed, course) is carried to each axle by the yaw rate (the
+        heading's change since the previous fix) and compared with the body's heading (and
+        the steer, at the front). The filter's own slip angles come from its linear tyres and
+        the relaxation towards the steer's equilibrium; in a rear slide the body turns against
+        the steer and the model cannot follow (its heading update is gated), but this can. The
+        alerts take the larger of the two (``AlertEngine.update``). Signs as ``model.aux``:
+        alpha_r > 0 when the rear slides out of a left turn."""
+        c = self.ctl
+        psi, t = fix.heading, fix.t
+        dt = t - c.hdg_prev_t
+        prev = c.hdg_prev
+        c.hdg_prev, c.hdg_prev_t = psi, t
+        if not (0.0 < dt <= 0.5 and math.isfinite(prev) and math.isfinite(fix.course) and math.isfinite(fix.speed)
+                and fix.speed > self.cfg.min_speed_for_course):
+            return
+        r = wrap_angle(psi - prev) / dt
+        car = self.car
+        lf, ll = car.antenna_forward, car.antenna_left
+        rel = fix.course - psi
+        vx = fix.speed * math.cos(rel) + r * ll
+        vy = fix.speed * math.sin(rel)
+        c.alpha_r_gnss = -math.atan2(vy - r * (car.b + lf), vx)
+        c.alpha_f_gnss = wrap_angle(c.delta - math.atan2(vy + r * (car.a - lf), vx))
+        c.slip_gnss_t = t
 
     def _update(self, kind, t, z, hx, H, Rm, *, angles=(), gate=0.999) -> UpdateResult:
         res = self.ekf.update(kind, t, z, hx, H, Rm, angles=angles, gate_prob=gate)
@@ -644,7 +678,12 @@ class Estimator:
             "wheel_locked": bool(self.ctl.locked),
             "wheel_spin": bool(self.ctl.spinning),
             "gnss_mode": 0,
+            "alpha_f_gnss": math.nan,
+            "alpha_r_gnss": math.nan,
         }
+        c = self.ctl
+        if out["t"] - c.slip_gnss_t <= self.alerts.config.slip_gnss_max_age_s:
+            out["alpha_f_gnss"], out["alpha_r_gnss"] = c.alpha_f_gnss, c.alpha_r_gnss
         if self.frame is not None:
             lat, lon, _ = self.frame.to_wgs84(out["x"], out["y"], 0.0)
             out["lat"], out["lon"] = float(lat), float(lon)

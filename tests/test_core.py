@@ -255,3 +255,54 @@ def test_lock_with_no_rolling_wheel_lets_the_fixes_carry_the_speed():
     assert e["wheel_locked"]
     assert abs(e["x"] - x) < 1.5, (e["x"], x)
     assert e["speed"] == pytest.approx(v, abs=1.5)
+
+
+@pytest.mark.parametrize("u,v,r,delta", [(15.0, -1.2, 0.35, -0.06), (15.0, 0.4, 0.2, 0.08), (8.0, 0.0, 0.0, 0.0),
+                                         (12.0, -0.3, -0.4, 0.05)])
+def test_measured_slip_is_the_rigid_bodys(u, v, r, delta):
+    """Dual-antenna fixes of a rigid body (G moving at body velocity (u, v), yaw rate r, the
+    antenna 1 m ahead and 0.3 m left of G) give the axles' slip angles exactly: alpha_r =
+    atan2(r b - v, u), alpha_f = delta - atan2(v + r a, u); the estimate carries them while
+    fresh and NaN after ``slip_gnss_max_age_s``; a rear slide raises SLIP_REAR from them."""
+    car = CarModel(a=1.2, b=1.4, mass=1500.0, nominal_radius=0.31, antenna_forward=1.0, antenna_left=0.3)
+    frame = LocalFrame(48.0, 11.0)
+    est = Estimator(car, frame=frame)
+    psi0, dt = 0.7, 0.1
+    for k in range(8):
+        t = T0 + k * dt
+        psi = psi0 + r * k * dt
+        # the antenna's velocity: G's plus r x lever, in the world
+        vx_b, vy_b = u - r * car.antenna_left, v + r * car.antenna_forward
+        ve = vx_b * math.cos(psi) - vy_b * math.sin(psi)
+        vn = vx_b * math.sin(psi) + vy_b * math.cos(psi)
+        est.process(SteerAngle(t, delta))
+        est.process(WheelSpeeds(t, *(4 * [u / 0.31 * car.nominal_radius])))
+        lat, lon, _ = frame.to_wgs84(u * k * dt * math.cos(psi0), u * k * dt * math.sin(psi0))
+        est.process(GnssFix(t, lat, lon, std_east=1.0, std_north=1.0, speed=math.hypot(ve, vn),
+                            course=math.atan2(vn, ve), heading=psi, std_heading=0.01))
+    e = est.estimate()
+    # to 1e-6 rad: the fix times are epoch seconds, their 0.1 s steps exact to 2.4e-7 s only
+    assert e["alpha_r_gnss"] == pytest.approx(math.atan2(r * car.b - v, u), abs=1e-6)
+    assert e["alpha_f_gnss"] == pytest.approx(delta - math.atan2(v + r * car.a, u), abs=1e-6)
+    est.process(SteerAngle(T0 + 7 * dt + 0.31, delta))  # no fix for longer than slip_gnss_max_age_s
+    e = est.estimate()
+    assert math.isnan(e["alpha_r_gnss"]) and math.isnan(e["alpha_f_gnss"])
+
+
+def test_slip_alerts_take_the_measured_slip_over_the_estimate():
+    eng = AlertEngine(AlertConfig(), 90000.0, 100000.0)
+    base = {"speed": 15.0, "R_rel": 1.0, "yaw_rate": 0.0, "C_af": 90000.0, "C_ar": 100000.0,
+            "std_x": 0.5, "std_y": 0.5, "alpha_f": math.radians(9.0), "alpha_r": 0.0}
+    on = {}
+    for k in range(40):
+        t = 0.02 * k
+        # the estimate says a front slide; the dual-antenna fixes, for the first 0.4 s, a rear one
+        meas = ({"alpha_f_gnss": math.radians(1.0), "alpha_r_gnss": math.radians(6.0)} if k < 20 else
+                {"alpha_f_gnss": math.nan, "alpha_r_gnss": math.nan})
+        for name, active, _ in eng.update(t, {**base, **meas}):
+            on.setdefault(name, []).append((t, active))
+    # raised after slip_min_on_s, held through min_off_s; then SLIP_FRONT, the estimate's, 0.2 s
+    # after the measurement went stale (within one 20 ms step: the latch compares float times)
+    assert [n for n in on if n.startswith("SLIP")] == ["SLIP_REAR", "SLIP_FRONT"]
+    assert len(on["SLIP_REAR"]) == 1 and on["SLIP_REAR"][0][1] and on["SLIP_REAR"][0][0] == pytest.approx(0.2, abs=0.021)
+    assert len(on["SLIP_FRONT"]) == 1 and on["SLIP_FRONT"][0][0] == pytest.approx(0.6, abs=0.021)

@@ -109,24 +109,47 @@ def test_no_false_slide_alerts(scenario, seed):
     assert g.heading_rms_deg < 1.5  # GNSS course only (no dual antenna) in these scenarios
 
 
-def test_wet_slide_raises_the_front_slide_alerts():
+def _windows(t, on):
+    """(start, end) times of the runs where ``on`` holds."""
+    d = np.diff(np.r_[0, on.astype(int), 0])
+    return [(t[i], t[j - 1]) for i, j in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1))]
+
+
+def test_wet_slide_raises_the_front_then_the_rear_slide_alerts():
     sim = simulate("wet-slide", seed=0)
     g = gnss_experiment("wet-slide", 0, sim=sim)
     tr = sim.truth
-    af = np.degrees(np.abs(tr["alpha_f"]))
-    slide_t = tr["t"][af > 4.0]
-    assert len(slide_t) > 0
-    t_on, t_off = slide_t[0], slide_t[-1]
-    by = {}
+    # the slides: slip beyond 4 deg for longer than the alerts' slip_min_on_s (0.2 s); the front
+    # also passes 4 deg for 0.15 s as the counter-steer catches the rear slide, too short to alert
+    front = [w for w in _windows(tr["t"], np.degrees(np.abs(tr["alpha_f"])) > 4.0) if w[1] - w[0] > 0.2]
+    rear = [w for w in _windows(tr["t"], np.degrees(np.abs(tr["alpha_r"])) > 4.0) if w[1] - w[0] > 0.2]
+    # one front slide (the over-steered turn, ~19-22 s), then one rear slide (the handbrake, ~29 s)
+    assert len(front) == 1 and len(rear) == 1 and front[0][1] < rear[0][0], (front, rear)
+    (f_on, f_off), (r_on, r_off) = front[0], rear[0]
+    by: dict = {}
     for name, a, b in g.alerts:
         by.setdefault(name, []).append((a, b))
-    # SLIP_FRONT while the front slip angle is beyond 4 degrees (raised within 0.6 s of it)
-    assert any(t_on <= a <= t_on + 0.6 for a, _ in by.get("SLIP_FRONT", [])), (t_on, by)
-    # the stiffness collapse under lateral excitation: TRACTION_RISK_FRONT in the slide
-    assert any(t_on - 0.5 <= a <= t_off for a, _ in by.get("TRACTION_RISK_FRONT", [])), (t_on, t_off, by)
+    # SLIP_FRONT while the front slip angle is beyond 4 degrees (raised within 0.6 s of it), and
+    # SLIP_REAR while the rear one is: each raised only in its own slide
+    assert [a for a, _ in by.get("SLIP_FRONT", [])] and all(f_on <= a <= f_on + 0.6 for a, _ in by["SLIP_FRONT"]), \
+        (f_on, by)
+    assert [a for a, _ in by.get("SLIP_REAR", [])] and all(r_on <= a <= r_on + 0.6 for a, _ in by["SLIP_REAR"]), \
+        (r_on, by)
+    # and cleared within 1 s of the slide's end (slip_min_off_s 0.5 s, the 4 -> 3.5 deg hysteresis)
+    assert all(b <= f_off + 1.0 for _, b in by["SLIP_FRONT"]) and all(b <= r_off + 1.0 for _, b in by["SLIP_REAR"])
+    # the stiffness collapse under lateral excitation: TRACTION_RISK_FRONT in the front slide
+    assert any(f_on - 0.5 <= a <= f_off for a, _ in by.get("TRACTION_RISK_FRONT", [])), (f_on, f_off, by)
     # no lock-up in this scenario: no SKID; and the estimate survives the slides
     assert "SKID" not in by
     assert g.max_err_m < 5.0
+    # the dual-antenna slip angles against the truth (their yaw rate is over the last 0.1 s)
+    t = np.array([s["t"] for s in g.states])
+    for key, rms_max in (("alpha_f", 0.8), ("alpha_r", 1.2)):
+        m = np.array([s[key + "_gnss"] for s in g.states])
+        ok = np.isfinite(m)
+        assert ok.sum() > 1500
+        err = np.degrees(m[ok] - np.interp(t[ok] - 0.05, tr["t"], tr[key]))
+        assert np.sqrt(np.mean(err**2)) < rms_max, key
 
 
 @pytest.fixture(scope="module")
