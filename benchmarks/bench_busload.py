@@ -8,9 +8,13 @@ the sender sent with the frames navd counted in its final status (``frames_in`` 
 pipeline as printed in the status line is not used: the MCAP log's received-frame count is).
 
 * ``vcan``: inside User-Mode Linux, ``navd run`` on vcan0 with its MCAP log (as deployed, on
-  UML's tmpfs), the traffic played by canplayer from a candump file written beforehand (a
-  Python sender inside UML sustains only about 3,400 frames/s: UML's system calls; canplayer,
-  in C, keeps the 8,700). Lost = input frames played - input frames in navd's ``/can/rx``;
+  UML's tmpfs). The traffic: canplayer plays a candump file written beforehand onto vcan1, and
+  the kernel's CAN gateway (can-gw, two ``cangw`` rules) forwards every frame to vcan0 and the
+  other-id frames a second time (ids OR 0x40). A sender inside UML pays a trap to the host per
+  frame: Python sustains about 3,400 frames/s, canplayer 6,600-7,300, short of a full bus;
+  through the gateway canplayer plays 4,446/s and vcan0 carries the 8,700 (the rate printed is
+  the gateway's own count of frames it forwarded). navd's kernel filter passes it only its
+  inputs. Lost = input frames played - input frames in navd's ``/can/rx``;
 * ``virtual``: the same workload on python-can's virtual bus on the host, ``navd.daemon.Daemon``
   in a thread of this process (its CPU is this process's minus the sender's, measured alone).
   The virtual bus has no kernel filter: navd's python-can filters all 8,700 frames/s in
@@ -29,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import resource
 import shlex
 import subprocess
@@ -113,7 +118,7 @@ def write_candump(path: Path, second: list[can.Message], seconds: float) -> tupl
         for i in range(n):
             m = second[i % len(second)]
             inputs += m.arbitration_id in INPUT_IDS
-            f.write(f"({1000.0 + i / len(second):.6f}) vcan0 {m.arbitration_id:03X}#{bytes(m.data).hex().upper()}\n")
+            f.write(f"({1000.0 + i / len(second):.6f}) vcan1 {m.arbitration_id:03X}#{bytes(m.data).hex().upper()}\n")
     return n, inputs
 
 
@@ -146,9 +151,16 @@ def inside_uml(play: Path, out: Path, profile: bool = False) -> None:
     if profile:
         tracer = subprocess.Popen(["strace", "-c", "-f", "-o", str(out / "strace.txt"), "-p", str(navd.pid)])
         time.sleep(1.0)
+    # canplayer plays onto vcan1; the kernel's CAN gateway forwards every frame to vcan0 and the
+    # other-id traffic (0x300-0x33F) a second time as 0x340-0x37F (see bench_vcan)
+    for rule in (["-A", "-s", "vcan1", "-d", "vcan0", "-e"],
+                 ["-A", "-s", "vcan1", "-d", "vcan0", "-e", "-f", "300:C00007C0", "-m", "OR:I:40.0.0000000000000000"]):
+        subprocess.run(["cangw", *rule], check=True)
     c0, t0 = cpu_of(navd.pid), time.monotonic()
-    player = subprocess.run(["canplayer", "-I", str(play), "vcan0=vcan0"], capture_output=True, text=True)
+    player = subprocess.run(["canplayer", "-I", str(play), "vcan1=vcan1"], capture_output=True, text=True)
     wall = time.monotonic() - t0
+    rules = subprocess.run(["cangw", "-L"], capture_output=True, text=True).stdout
+    handled = sum(int(m) for m in re.findall(r"# (\d+) handled", rules))
     if tracer is not None:
         tracer.send_signal(2)  # SIGINT: strace detaches and writes its summary
         tracer.wait(timeout=60)
@@ -158,7 +170,8 @@ def inside_uml(play: Path, out: Path, profile: bool = False) -> None:
     rc = navd.wait(timeout=30)
     got = sum(1 for p in sorted(Path("/tmp/log").glob("*.mcap")) for fr in iter_can_frames(p)
               if fr["id"] in INPUT_IDS)
-    (out / "busload.json").write_text(json.dumps({"wall_s": wall, "cpu_s": c1 - c0, "rc": rc,
+    (out / "busload.json").write_text(json.dumps({"wall_s": wall, "cpu_s": c1 - c0, "rc": rc, "vcan0_frames": handled,
+                                                  "cangw": rules[-500:],
                                                   "inputs_in_log": got, "canplayer_rc": player.returncode,
                                                   "canplayer_stderr": player.stderr[-500:]}))
 
@@ -169,11 +182,17 @@ def bench_vcan(seconds: float, rate: float, profile: bool = False) -> dict:
 
     with tempfile.TemporaryDirectory(prefix="navd-bench-") as d:
         out = Path(d)
-        second, _ = traffic(rate)
+        # canplayer in UML, one write (a trap to the host) per frame, sustains 6,600-7,300
+        # frames/s, short of a full bus; the kernel's CAN gateway (can-gw) doubles the other-id
+        # traffic on its way to vcan0, so vcan0 carries the inputs once and the rest twice:
+        # 192 + 2 x (play - 192) = rate
+        n_in = 192
+        second, _ = traffic(n_in + (rate - n_in) / 2)
         sent, inputs = write_candump(out / "load.log", second, seconds)
         script = (f"exec {shlex.quote(sys.executable)} {shlex.quote(str(Path(__file__).resolve()))} "
                   f"--in-uml {shlex.quote(str(out))}{' --profile' if profile else ''}\n")
-        run_in_uml(script, outdir=out, timeout=240 + 3 * seconds).check()
+        run_in_uml(script, outdir=out, timeout=240 + 3 * seconds, vcan=("vcan0", "vcan1"),
+                   extra_modules=("net/can/can-gw.ko",)).check()
         if profile:
             print((out / "strace.txt").read_text())
         res = json.loads((out / "busload.json").read_text())
@@ -247,8 +266,10 @@ def main() -> int:
     if a.only in (None, "vcan"):
         r = bench_vcan(a.seconds, a.rate, a.profile)
         pct = 100 * r["cpu_s"] / r["wall_s"]
-        print(f"vcan0 in UML (canplayer, navd with its log): sustained {r['sent'] / r['wall_s']:.0f} frames/s "
-              f"of {a.rate:.0f} asked ({r['sent']} in {r['wall_s']:.1f} s, {r['inputs']} inputs); navd received "
+        print(f"vcan0 in UML (canplayer on vcan1 -> can-gw -> vcan0, navd with its log): vcan0 carried "
+              f"{r['vcan0_frames'] / r['wall_s']:.0f} frames/s of {a.rate:.0f} asked ({r['vcan0_frames']} in "
+              f"{r['wall_s']:.1f} s by the gateway's count; canplayer {r['sent'] / r['wall_s']:.0f}/s), "
+              f"{r['inputs']} inputs; navd received "
               f"{r['inputs_in_log']} (lost {r['inputs'] - r['inputs_in_log']}); navd CPU {pct:.1f} % of one "
               f"core; navd exit {r['rc']}, canplayer exit {r['canplayer_rc']} {r['canplayer_stderr']!r}; "
               f"last status: {r['navd_stdout_tail'][-1:]}")

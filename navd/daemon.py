@@ -49,6 +49,7 @@ from typing import Any, Callable, TextIO
 
 import can
 
+from .canio.rawio import RawSocketIO
 from .config import Config
 from .errors import BusError, LogError
 from .gnss.clock import GnssClock
@@ -150,6 +151,7 @@ class Daemon:
         self.test_hooks = (os.environ.get("NAVD_TEST_HOOKS") == "1") if test_hooks is None else test_hooks
 
         self.bus: can.BusABC | None = None
+        self._raw: RawSocketIO | None = None
         self.pipeline: Pipeline | None = None
         self.navlog: Any = None
         self.sources: list = []
@@ -310,13 +312,16 @@ class Daemon:
             return False
         self._grow_receive_queue(bus)
         self.bus = bus
+        # SocketCAN: one system call per frame received or sent (navd.canio.rawio)
+        self._raw = RawSocketIO(bus, LOOP_S) if RawSocketIO.usable(bus) else None
         self._attempt = 0
         self._wait_link = False
         self.counters["bus_opens"] += 1
         self._next_link_check = now_m + LINK_CHECK_S
         self._set_bus_state("ok")
-        log.info("bus %s %s open, receive filters %s", self.config.can.interface, self.config.can.channel,
-                 ", ".join(f"0x{f['can_id']:X}" for f in self.pipeline.decoder.can_filters))
+        log.info("bus %s %s open, receive filters %s, %s", self.config.can.interface, self.config.can.channel,
+                 ", ".join(f"0x{f['can_id']:X}" for f in self.pipeline.decoder.can_filters),
+                 "raw socket I/O" if self._raw is not None else "python-can I/O")
         return True
 
     def _grow_receive_queue(self, bus: can.BusABC) -> None:
@@ -355,6 +360,7 @@ class Daemon:
             except Exception as exc:  # a failing bus may fail to close too
                 log.debug("bus shutdown: %s", exc)
             self.bus = None
+            self._raw = None
 
     def _set_bus_state(self, st: str) -> None:
         if st != self.bus_state:
@@ -392,7 +398,10 @@ class Daemon:
                 self.counters["tx_dropped"] += 1
                 continue
             try:
-                self.bus.send(f, timeout=0.01)
+                if self._raw is not None:
+                    self._raw.send(f)
+                else:
+                    self.bus.send(f, timeout=0.01)
                 self.counters["tx"] += 1
             except (can.CanError, OSError) as exc:
                 if _errno_of(exc) in _TRANSIENT_SEND or isinstance(exc, can.CanOperationError) and "timed out" in str(exc).lower():
@@ -457,7 +466,7 @@ class Daemon:
                                             self._next_open - now_m)))
             else:
                 try:
-                    msg = self.bus.recv(LOOP_S)
+                    msg = self._raw.recv() if self._raw is not None else self.bus.recv(LOOP_S)
                 except (can.CanError, OSError, ValueError) as exc:
                     self._bus_failed(_describe(exc))
                     msg = None
@@ -478,8 +487,10 @@ class Daemon:
                         self._bus_failed(down)
             # 2. GNSS
             self._drain_gnss(idle)
-            # 3. timers
-            now_m = time.monotonic()
+            # 3. timers (after a frame the clock read at the top is current: the receive did
+            # not wait; only a receive that timed out waited, up to LOOP_S)
+            if idle:
+                now_m = time.monotonic()
             if idle or now_m >= next_tick_m + 1.0:
                 # status goes out even without inputs. While frames flow (the last one less
                 # than idle_gap_s ago) their stamps are the time, so that the schedule never

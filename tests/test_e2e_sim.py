@@ -62,6 +62,8 @@ def _drive(uml, tmp: Path, scenario: str, t_from: float, t_to: float, events=(),
     uml_res, res = C.run_drive(uml, tmp, spec, timeout=240)
     cfg = load_config(cfg_path)
     cap = C.capture(tmp / "candump.log", played, cfg.output)
+    err = tmp / "navd-stderr.txt"
+    res["navd_stderr"] = err.read_text(errors="replace") if err.exists() else ""
     return sim, cap, res, C.logged_states(tmp / "log")
 
 
@@ -93,6 +95,9 @@ def offline():
 def test_paper_frames_crc_counters_ids(paper):
     sim, cap, res, _ = paper
     assert res["navd_rc"] == 0, res
+    # on SocketCAN navd reads and writes the socket itself, one system call a frame
+    # (navd.canio.rawio), and says so at every bus open (twice: the link goes down and up)
+    assert res["navd_stderr"].count("raw socket I/O") >= 2, res["navd_stderr"][-2000:]
     assert cap.crc_errors == 0
     assert cap.foreign == {}, {hex(k): v for k, v in cap.foreign.items()}
     assert _counter_breaks(cap) == 0
