@@ -540,9 +540,13 @@ class Daemon:
         ``idle``: the bus had nothing; then navd's clock stands in for the CAN stream's."""
         pipe = self.pipeline
         pending = self._pending_fixes
-        while True:
+        q = self.gnss_queue
+        # ``q.queue`` is the Queue's deque, its length read without the Queue's lock: taking
+        # that lock reads the clock (strace in UML: one clock_gettime per get_nowait), and this
+        # runs once per received frame while a fix comes 10 times a second
+        while q.queue:
             try:
-                fix = self.gnss_queue.get_nowait()
+                fix = q.get_nowait()
             except queue.Empty:
                 break
             arrival = fix.extra.get("t_arrival", math.nan) if fix.extra else math.nan
