@@ -328,8 +328,17 @@ class Estimator:
         self.ctl = first.ctl.copy()
         self.t = first.t_before
         self._record_and_apply(inp)
+        # the later inputs again, each entry re-recorded in place (its arrays overwritten, not
+        # reallocated: a fix rewinds ~30 of them, 10 times a second)
+        history = self.history
+        ekf = self.ekf
         for e in later:
-            self._record_and_apply(e.inp)
+            np.copyto(e.x, ekf.x)
+            np.copyto(e.P, ekf.P)
+            e.t_before = self.t if self.t is not None else e.t
+            e.ctl.__dict__.update(self.ctl.__dict__)
+            history.append(e)
+            self._apply(e.inp)
 
     def _trim_history(self) -> None:
         horizon = self.t - self.cfg.history_s
