@@ -23,9 +23,10 @@ pipeline as printed in the status line is not used: the MCAP log's received-fram
   ``navd run`` during the play (vcan: inside UML the system calls are the cost; cProfile's
   start-up of navd did not finish in 6 min there); the CPU figures then include their cost.
 
-Last line: ``cpu_percent_full_load: N.N`` (the vcan run when it ran, at its sustained rate).
+Last line: ``cpu_percent_full_load: N.N`` (the median of the ``--runs`` vcan runs when they
+ran, else the virtual bus's).
 
-    python benchmarks/bench_busload.py [--seconds S] [--rate N] [--only virtual|vcan] [--profile]
+    python benchmarks/bench_busload.py [--seconds S] [--rate N] [--only virtual|vcan] [--runs N] [--profile]
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ import os
 import re
 import resource
 import shlex
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -250,6 +252,7 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=8700.0, help="frames/s in total (default 8700)")
     ap.add_argument("--only", choices=("virtual", "vcan"))
     ap.add_argument("--profile", action="store_true", help="cProfile navd's thread (virtual bus)")
+    ap.add_argument("--runs", type=int, default=1, help="vcan runs; the headline is their median (default 1)")
     ap.add_argument("--in-uml", metavar="OUTDIR", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.in_uml:
@@ -264,8 +267,11 @@ def main() -> int:
               f"(inputs lost {r['inputs'] - (r['frames_in'] or 0)}: navd's bus filter passes only its input ids); navd CPU {pct:.1f} % of one core")
         headline = pct
     if a.only in (None, "vcan"):
-        r = bench_vcan(a.seconds, a.rate, a.profile)
-        pct = 100 * r["cpu_s"] / r["wall_s"]
+        pcts = []
+        for _ in range(a.runs):
+            r = bench_vcan(a.seconds, a.rate, a.profile)
+            pct = 100 * r["cpu_s"] / r["wall_s"]
+            pcts.append(pct)
         print(f"vcan0 in UML (canplayer on vcan1 -> can-gw -> vcan0, navd with its log): vcan0 carried "
               f"{r['vcan0_frames'] / r['wall_s']:.0f} frames/s of {a.rate:.0f} asked ({r['vcan0_frames']} in "
               f"{r['wall_s']:.1f} s by the gateway's count; canplayer {r['sent'] / r['wall_s']:.0f}/s), "
@@ -273,7 +279,11 @@ def main() -> int:
               f"{r['inputs_in_log']} (lost {r['inputs'] - r['inputs_in_log']}); navd CPU {pct:.1f} % of one "
               f"core; navd exit {r['rc']}, canplayer exit {r['canplayer_rc']} {r['canplayer_stderr']!r}; "
               f"last status: {r['navd_stdout_tail'][-1:]}")
-        headline = pct
+        # UML's CPU accounting is by 10 ms ticks and the host is shared: 2 s samples of one run
+        # ranged 6-14 %, whole 60 s runs 8.1-9.2 %
+        headline = statistics.median(pcts)
+        if a.runs > 1:
+            print(f"vcan0 runs: {', '.join(f'{p:.1f}' for p in pcts)} % -> median {headline:.1f} %")
     print(f"cpu_percent_full_load: {headline:.1f}")
     return 0
 
