@@ -467,6 +467,20 @@ def run_events(config: Config, frames: list[can.Message] | list[CanRow], fixes: 
     inf = math.inf
     fi, nfix = 0, len(fixes)
     t_fix = fixes[0][0] if fixes else inf
+
+    def fixes_before(t: float | None) -> None:
+        """Feed the fixes arriving strictly before ``t`` (called only when one does: t_fix <
+        t); ``t`` None: all that are left, whatever their arrival (a NaN one included)."""
+        nonlocal fi, t_fix, done
+        while fi < nfix and (t is None or t_fix < t):
+            fx = fixes[fi]
+            outputs(on_fix(fx[1], fx[2], fx[0]))
+            fi += 1
+            t_fix = fixes[fi][0] if fi < nfix else inf
+            done += 1
+            if progress is not None and done % step == 0:
+                progress(done, total)
+
     times = [r[0] for r in frames] if rows else []
     # rows in time order (a candump file almost always is) take the bulk path: the frames of
     # ids navd does not read go to Pipeline.skip_rows by runs, not one call each
@@ -482,11 +496,8 @@ def run_events(config: Config, frames: list[can.Message] | list[CanRow], fixes: 
             i = 0
             for w in marks:
                 while i < w:  # the ignored frames before the next wanted one
-                    while t_fix < times[i]:
-                        fx = fixes[fi]
-                        outputs(on_fix(fx[1], fx[2], fx[0]))
-                        fi += 1
-                        t_fix = fixes[fi][0] if fi < nfix else inf
+                    if t_fix < times[i]:
+                        fixes_before(times[i])
                     # up to the next fix's arrival (a frame at its time goes first)
                     j = w if t_fix >= times[w - 1] else bisect_right(times, t_fix, i, w)
                     k = skip_rows(frames, times, i, j)
@@ -500,12 +511,8 @@ def run_events(config: Config, frames: list[can.Message] | list[CanRow], fixes: 
                     done += k - i
                     i = k
                 if w < n:
-                    t = times[w]
-                    while t_fix < t:
-                        fx = fixes[fi]
-                        outputs(on_fix(fx[1], fx[2], fx[0]))
-                        fi += 1
-                        t_fix = fixes[fi][0] if fi < nfix else inf
+                    if t_fix < times[w]:
+                        fixes_before(times[w])
                     o = on_raw(*frames[w])
                     if o is not NO_OUTPUTS:
                         outputs(o)
@@ -513,31 +520,18 @@ def run_events(config: Config, frames: list[can.Message] | list[CanRow], fixes: 
                     done += 1
                     if progress is not None and done % step == 0:
                         progress(done, total)
-            done += fi
         else:
             for ev in frames:
                 t = ev[0] if rows else ev.timestamp
-                while t_fix < t:
-                    fx = fixes[fi]
-                    outputs(on_fix(fx[1], fx[2], fx[0]))
-                    fi += 1
-                    t_fix = fixes[fi][0] if fi < nfix else inf
-                    done += 1
-                    if progress is not None and done % step == 0:
-                        progress(done, total)
+                if t_fix < t:
+                    fixes_before(t)
                 o = on_raw(*ev) if rows else on_frame(ev)
                 if o is not NO_OUTPUTS:
                     outputs(o)
                 done += 1
                 if progress is not None and done % step == 0:
                     progress(done, total)
-        while fi < nfix:
-            fx = fixes[fi]
-            outputs(on_fix(fx[1], fx[2], fx[0]))
-            fi += 1
-            done += 1
-            if progress is not None and done % step == 0:
-                progress(done, total)
+        fixes_before(None)
     finally:
         if log is not None:
             log.close()
