@@ -103,6 +103,13 @@ class PaperReport:
         ]
 
 
+def truth_spans(t: np.ndarray, on: np.ndarray) -> list[tuple[float, float]]:
+    """(first, last) times of each run of samples where ``on`` holds: the truth's slides and
+    lock-ups, to set beside the alerts' spans."""
+    d = np.diff(np.r_[0, np.asarray(on).astype(int), 0])
+    return [(float(t[i]), float(t[j - 1])) for i, j in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1))]
+
+
 def _feed_can_and(sim, pipe: Pipeline, extra: list, on_extra, sample_state) -> list[tuple[float, str, bool]]:
     """Merge the sim's CAN frames with extra (t, payload) events in time order, feed them, and
     collect the alert changes."""

@@ -13,7 +13,7 @@ import pytest
 
 import dataclasses
 
-from navd.evaluate import gnss_experiment, paper_experiment, reference_config
+from navd.evaluate import gnss_experiment, paper_experiment, reference_config, truth_spans
 from navd.sim import simulate
 
 pytestmark = pytest.mark.slow
@@ -109,20 +109,14 @@ def test_no_false_slide_alerts(scenario, seed):
     assert g.heading_rms_deg < 1.5  # GNSS course only (no dual antenna) in these scenarios
 
 
-def _windows(t, on):
-    """(start, end) times of the runs where ``on`` holds."""
-    d = np.diff(np.r_[0, on.astype(int), 0])
-    return [(t[i], t[j - 1]) for i, j in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1))]
-
-
 def test_wet_slide_raises_the_front_then_the_rear_slide_alerts():
     sim = simulate("wet-slide", seed=0)
     g = gnss_experiment("wet-slide", 0, sim=sim)
     tr = sim.truth
     # the slides: slip beyond 4 deg for longer than the alerts' slip_min_on_s (0.2 s); the front
     # also passes 4 deg for 0.15 s as the counter-steer catches the rear slide, too short to alert
-    front = [w for w in _windows(tr["t"], np.degrees(np.abs(tr["alpha_f"])) > 4.0) if w[1] - w[0] > 0.2]
-    rear = [w for w in _windows(tr["t"], np.degrees(np.abs(tr["alpha_r"])) > 4.0) if w[1] - w[0] > 0.2]
+    front = [w for w in truth_spans(tr["t"], np.degrees(np.abs(tr["alpha_f"])) > 4.0) if w[1] - w[0] > 0.2]
+    rear = [w for w in truth_spans(tr["t"], np.degrees(np.abs(tr["alpha_r"])) > 4.0) if w[1] - w[0] > 0.2]
     # one front slide (the over-steered turn, ~19-22 s), then one rear slide (the handbrake, ~29 s)
     assert len(front) == 1 and len(rear) == 1 and front[0][1] < rear[0][0], (front, rear)
     (f_on, f_off), (r_on, r_off) = front[0], rear[0]

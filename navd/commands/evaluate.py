@@ -55,15 +55,15 @@ def _truth_events(tr, t0: float) -> str:
     """The simulator's slides and lock-ups, as the alerts' spans are printed."""
     import numpy as np
 
-    t = tr["t"]
+    from ..evaluate import truth_spans
+
     rows = []
     for name, on in (("front slip > 4 deg", np.degrees(np.abs(tr["alpha_f"])) > 4.0),
                      ("rear slip > 4 deg", np.degrees(np.abs(tr["alpha_r"])) > 4.0),
                      ("wheel locked", np.asarray(tr["wheel_locked"]) > 0)):
-        d = np.diff(np.r_[0, on.astype(int), 0])
-        for i, j in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)):
-            if name == "wheel locked" or t[j - 1] - t[i] > 0.2:
-                rows.append(f"  {name:20s} {t[i] - t0:7.2f} s .. {t[j - 1] - t0:7.2f} s")
+        for a, b in truth_spans(tr["t"], on):
+            if name == "wheel locked" or b - a > 0.2:
+                rows.append(f"  {name:20s} {a - t0:7.2f} s .. {b - t0:7.2f} s")
     return "\n".join(rows) if rows else "  (none)"
 
 
