@@ -186,8 +186,8 @@ class AlertEngine:
         # the slip angle a dual-antenna fix measured, while it is fresh (the estimate has it
         # then, else NaN); else the estimate's. A measurement over a model: the model's
         # linear tyres cannot follow a rear slide (``Estimator._measured_slip``)
-        for name, key in (("SLIP_FRONT", "alpha_f"), ("SLIP_REAR", "alpha_r")):
-            mag = abs(math.degrees(est.get(key + "_gnss", math.nan)))
+        for name, key, measured in (("SLIP_FRONT", "alpha_f", "alpha_f_gnss"), ("SLIP_REAR", "alpha_r", "alpha_r_gnss")):
+            mag = abs(math.degrees(est.get(measured, math.nan)))
             if mag != mag:
                 mag = abs(math.degrees(est[key]))
             latch = self.latches[name]

@@ -335,7 +335,7 @@ class Estimator:
         for e in later:
             np.copyto(e.x, ekf.x)
             np.copyto(e.P, ekf.P)
-            e.t_before = self.t if self.t is not None else e.t
+            e.t_before = self.t
             e.ctl.__dict__.update(self.ctl.__dict__)
             history.append(e)
             self._apply(e.inp)
@@ -585,7 +585,8 @@ class Estimator:
         the steer, at the front). The filter's own slip angles come from its linear tyres and
         the relaxation towards the steer's equilibrium; in a rear slide the body turns against
         the steer and the model cannot follow (its heading update is gated), but this can. The
-        alerts take the larger of the two (``AlertEngine.update``). Signs as ``model.aux``:
+        SLIP alerts take this one while it is fresh, else the filter's (``AlertEngine.update``).
+        Signs as ``model.aux``:
         alpha_r > 0 when the rear slides out of a left turn."""
         c = self.ctl
         psi, t = fix.heading, fix.t
