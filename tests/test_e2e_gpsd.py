@@ -65,9 +65,7 @@ def trouble(uml, gpsfake, tmp_path_factory):
     run = tmp / "run"
     run.mkdir()
     t0 = sim.truth["t"][0]
-    lo, hi = t0 + T_FROM, t0 + T_TO
-    played = [m for m in sim.can_frames if lo <= m.timestamp < hi]
-    (run / "play.log").write_text(C.slice_log(played, lo, hi))
+    played, lo, hi = C.write_played(sim, run, T_FROM, T_TO)
     cfg_path = C.write_config(
         run / "navd.yaml", C.REFERENCE_CAR,
         can={"channel": "vcan0"},

@@ -37,10 +37,7 @@ def _drive(uml, tmp: Path, scenario: str, t_from: float, t_to: float, events=(),
     # canplayer read goes there
     tmp = tmp / "run"
     tmp.mkdir()
-    t0 = sim.truth["t"][0]
-    lo, hi = t0 + t_from, t0 + t_to
-    played = [m for m in sim.can_frames if lo <= m.timestamp < hi]
-    (tmp / "play.log").write_text(C.slice_log(played, lo, hi))
+    played, lo, hi = C.write_played(sim, tmp, t_from, t_to)
     cfg_path = C.write_config(
         tmp / "navd.yaml", C.REFERENCE_CAR,
         can={"channel": "vcan0"},

@@ -56,6 +56,16 @@ def slice_log(frames: list[can.Message], t0: float, t1: float, channel: str = "v
     return "\n".join(lines) + "\n"
 
 
+def write_played(sim, run: Path, t_from: float, t_to: float) -> tuple[list[can.Message], float, float]:
+    """The simulated frames from ``t_from`` to ``t_to`` s into the drive, written as
+    ``run/play.log`` for canplayer; returns (those frames, lo, hi) with lo, hi on the log clock."""
+    t0 = sim.truth["t"][0]
+    lo, hi = t0 + t_from, t0 + t_to
+    played = [m for m in sim.can_frames if lo <= m.timestamp < hi]
+    (run / "play.log").write_text(slice_log(played, lo, hi))
+    return played, lo, hi
+
+
 def run_drive(uml, outdir: Path, spec: dict, timeout: float = 300):
     """Write ``spec.json`` and run drive.py inside one UML boot; returns (UmlResult, result
     dict). The boot and the script must succeed. With ``spec["gateway"]`` the run has vcan1 and
