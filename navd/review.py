@@ -37,9 +37,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
 from . import __version__
-from .alerts import ALERT_NAMES
+from .alerts import ALERT_NAMES, AlertConfig
 from .errors import LogError
 from .mcaplog.reader import RecordScan, scan_records
 
@@ -47,8 +48,9 @@ from .mcaplog.reader import RecordScan, scan_records
 OUTAGE_GAP_S = 1.0
 #: points per plotted series at most
 MAX_POINTS = 4000
-#: the slip-angle alert threshold drawn on the slip plot (deg; navd.alerts default)
-SLIP_LINE_DEG = 4.0
+#: the slip-angle alert threshold drawn on the slip plot when the log's configuration does
+#: not say (deg; navd.alerts' default)
+SLIP_LINE_DEG = AlertConfig.slip_deg
 
 _STATE_KEYS = ("t", "x", "y", "lat", "lon", "speed", "heading", "course", "R", "R_rel", "C_af", "C_ar",
                "alpha_f", "alpha_r", "std_x", "std_y", "std_speed", "wheel_locked")
@@ -313,6 +315,29 @@ def _config_hash(data: LogData) -> str:
         if name in data.attachments:
             return hashlib.sha256(data.attachments[name]).hexdigest()
     return md.get("attachments_sha256", "")
+
+
+def slip_threshold_deg(data: LogData) -> float:
+    """The SLIP_* threshold (deg) the log was written with: ``alerts.slip_deg`` of its attached
+    configuration, else navd's default. The plot's lines must be the alerts' own threshold,
+    or a drive configured at 6 deg shows slips beyond a 4 deg line that raised nothing."""
+    # the writer names its config in the metadata (the daemon's "config.yaml", replay's
+    # "config/<file>"); a log without that name: a "config/" attachment, else the first YAML
+    name = data.metadata.get("config_name")
+    if name not in data.attachments:
+        name = next((n for n in data.attachments if n.partition("/")[0] == "config"), None)
+    if name is None:
+        name = next((n for n in data.attachments if n.endswith((".yaml", ".yml"))), None)
+    if name is not None:
+        try:
+            raw = yaml.safe_load(data.attachments[name])
+        except yaml.YAMLError:
+            raw = None
+        alerts = raw.get("alerts") if isinstance(raw, dict) else None
+        v = alerts.get("slip_deg") if isinstance(alerts, dict) else None
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0:
+            return float(v)
+    return SLIP_LINE_DEG
 
 
 def _duration(data: LogData) -> float:
@@ -631,10 +656,11 @@ class _Plots:
         fig, (ax,) = self._fig()
         ax.plot(self.ts, np.degrees(self.s("alpha_f")), lw=1.0, label="alpha_f (front)")
         ax.plot(self.ts, np.degrees(self.s("alpha_r")), lw=1.0, label="alpha_r (rear)")
-        for y in (SLIP_LINE_DEG, -SLIP_LINE_DEG):
-            ax.axhline(y, color="r", ls="--", lw=0.8, label=f"+-{SLIP_LINE_DEG:g} deg" if y > 0 else None)
+        thr = slip_threshold_deg(self.d)
+        for y in (thr, -thr):
+            ax.axhline(y, color="r", ls="--", lw=0.8, label=f"+-{thr:g} deg" if y > 0 else None)
         ax.set_ylabel("slip angle (deg)")
-        ax.set_title(f"Slip angles, with the {SLIP_LINE_DEG:g} deg alert lines")
+        ax.set_title(f"Slip angles, with the {thr:g} deg alert lines")
         return self._finish(fig, [ax])
 
     def innovations(self) -> str | None:

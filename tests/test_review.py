@@ -22,7 +22,7 @@ import pytest
 
 from navd.inputs import GnssFix
 from navd.mcaplog import NavLog
-from navd.review import SECTIONS, load, render_html, summarize_drive, summary_text, write_report
+from navd.review import SECTIONS, load, render_html, slip_threshold_deg, summarize_drive, summary_text, write_report
 
 T0 = 1_780_315_200.0
 CHROMIUM = "/usr/bin/chromium"
@@ -151,6 +151,24 @@ def test_report_sections_and_images(synthetic):
     assert doc.count("<img ") == N_PLOTS == 9
     assert doc.count("src='data:image/png;base64,") == N_PLOTS
     assert "/tmp" not in doc.split("<h1>")[1].split("</h1>")[0]  # the title is the file name
+
+
+@pytest.mark.parametrize("files, want", [
+    ({"config/navd.yaml": b"alerts:\n  slip_deg: 6.5\n", "car/car.yaml": b"alerts:\n  slip_deg: 1.0\n"}, 6.5),
+    ({"navd.yaml": b"alerts: {slip_deg: 3}\n", "car.dbc": b"VERSION \"\"\n"}, 3.0),
+    # the daemon's bare names: the metadata's config_name says which YAML is the config
+    ({"car.yaml": b"alerts: {slip_deg: 1.0}\n", "config.yaml": b"alerts: {slip_deg: 5.5}\n"}, 5.5),
+    ({"config/navd.yaml": b"alerts: {min_speed: 2.0}\n"}, 4.0),  # not configured: the default
+    ({"config/navd.yaml": b"alerts: [\n"}, 4.0),  # unreadable: the default, not a crash
+    ({}, 4.0),
+])
+def test_slip_lines_are_the_logs_configured_threshold(tmp_path, files, want):
+    path = tmp_path / "cfg.mcap"
+    name = "config.yaml" if "config.yaml" in files else None
+    log = NavLog(path, config_files=files or None, metadata={"car": "synthetic"}, config_name=name)
+    log.state({"t": T0, "x": 0.0, "y": 0.0, "alpha_f": 0.0, "alpha_r": 0.0})
+    log.close()
+    assert slip_threshold_deg(load(path)) == want
 
 
 def test_log_cut_short_by_a_kill(synthetic, tmp_path):
