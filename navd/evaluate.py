@@ -9,8 +9,8 @@ noise, sensor offset and the car's own (wrong by ~1 %) nominal wheel radius.
   observation noise, the filter's own standard deviation as a fraction, and the NEES of
   (x, y, heading) against its 95 % chi-square band; the SKID alert against the simulated
   lock-up.
-* ``gnss_experiment``: the same drive with the simulated receiver (NMEA at 10 Hz, ~1.5 m noise,
-  a slowly varying bias, 100 ms latency) fed through the NMEA parser as it arrives.
+* ``gnss_experiment``: the same drive with the simulated receiver (NMEA at 10 Hz, 0.7 m white noise
+  and a 1.2 m slowly varying bias per axis, 100 ms latency) fed through the NMEA parser as it arrives.
 * ``alert_intervals``: which alerts a scenario raises, and when.
 
 ``navd evaluate`` prints these and writes the plots (the paper's Figures 4 and 5).
@@ -29,6 +29,7 @@ from .config import Config, load_config
 from .ekf import chi2_ppf, wrap_angle
 from .inputs import PoseObservation
 from .pipeline import Pipeline
+from .sim import gnss as sim_gnss
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE_CAR = REPO / "config" / "examples" / "reference-car.yaml"
@@ -211,7 +212,8 @@ class GnssReport:
 
     def lines(self) -> list[str]:
         return [
-            f"{self.scenario}: GNSS at 10 Hz through NMEA (1.5 m noise, bias, 100 ms latency)",
+            f"{self.scenario}: GNSS at 10 Hz through NMEA ({sim_gnss.SIGMA_WHITE:g} m white noise and a "
+            f"{sim_gnss.SIGMA_BIAS:g} m Gauss-Markov bias per axis, {sim_gnss.LATENCY * 1e3:.0f} ms latency)",
             f"raw fixes vs true antenna:        mean {self.raw_mean_err_m:.2f} m",
             f"estimated antenna vs true antenna: mean {self.antenna_mean_err_m:.2f} m",
             f"estimate of G vs truth:           mean {self.mean_err_m:.2f} m, p95 {self.p95_err_m:.2f} m, "
@@ -267,6 +269,8 @@ def gnss_experiment(scenario: str = "paper", seed: int = 0, sim=None, config: Co
     frame = _frame(sim)
     rerr = []
     for fx in raw:
+        if not (math.isfinite(fx.lat) and math.isfinite(fx.lon)):
+            continue  # a no-fix epoch (gnss-trouble's outage): nothing to compare
         e, nn, _ = frame.to_enu(fx.lat, fx.lon, 0.0)
         rerr.append(math.hypot(e - np.interp(fx.t, t_tr, tr["x_ant"]), nn - np.interp(fx.t, t_tr, tr["y_ant"])))
     return GnssReport(scenario, float(np.mean(err)), float(np.percentile(err, 95)), float(np.mean(rerr)),

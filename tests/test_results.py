@@ -188,3 +188,12 @@ def test_multipath_jumps_rejected(trouble):
         assert not any(n == "GNSS_LOST" and ev["t_start"] <= a <= ev["t_end"] for n, a, _ in g.alerts)
         # but the rejections are reported
         assert any(n == "ESTIMATE_DEGRADED" and ev["t_start"] <= a <= ev["t_end"] for n, a, _ in g.alerts)
+
+
+def test_gnss_trouble_raw_fix_error_is_over_the_fixes_only(trouble):
+    """The outage's no-fix epochs are not fixes: the raw error is the mean over the fixes (it
+    read NaN when they were counted), and with the multipath jumps in it the raw fixes are
+    worse than navd's antenna estimate, which rejects the jumps."""
+    _, g = trouble
+    assert np.isfinite(g.raw_mean_err_m)
+    assert g.antenna_mean_err_m < 0.6 * g.raw_mean_err_m, (g.antenna_mean_err_m, g.raw_mean_err_m)

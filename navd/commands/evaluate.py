@@ -74,7 +74,7 @@ def add_subparser(subparsers) -> None:
                     "the estimate with the simulator's truth. For 'paper', first the paper's own "
                     "experiment (position and heading observed every 10 ms with white noise: RMS "
                     "error and filter std as fractions of the noise, NEES, the SKID alert against "
-                    "the lock-up), then a realistic receiver (10 Hz NMEA, 1.5 m noise with a bias, "
+                    "the lock-up), then a realistic receiver (10 Hz NMEA, 0.7 m white noise and a 1.2 m bias per axis, "
                     "100 ms latency).",
         epilog="The figures are asserted in tests/test_results.py.")
     p.add_argument("scenario", choices=SCENARIO_NAMES, metavar="SCENARIO", help="one of: " + ", ".join(SCENARIO_NAMES))
