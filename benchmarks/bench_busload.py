@@ -14,7 +14,13 @@ pipeline as printed in the status line is not used: the MCAP log's received-fram
   frame: Python sustains about 3,400 frames/s, canplayer 6,600-7,300, short of a full bus;
   through the gateway canplayer plays 4,446/s and vcan0 carries the 8,700 (the rate printed is
   the gateway's own count of frames it forwarded). navd's kernel filter passes it only its
-  inputs. Lost = input frames played - input frames in navd's ``/can/rx``;
+  inputs. Lost = input frames played - input frames in navd's ``/can/rx``. Each boot first
+  runs a control: a fresh navd with only its inputs played, at the same instants (192
+  frames/s); the ratio full load / inputs only is what the bus load itself costs navd, apart
+  from what any process pays under UML: each system call traps to the host (the boot measures
+  one, ``getppid``, and prints its cost) and is accounted as the caller's utime. navd's CPU
+  is counted from ``WARMUP_S`` into each play (its first frames load the compiled kernels);
+  ``-v`` prints utime, stime, page faults and the CPU second by second;
 * ``virtual``: the same workload on python-can's virtual bus on the host, ``navd.daemon.Daemon``
   in a thread of this process (its CPU is this process's minus the sender's, measured alone).
   The virtual bus has no kernel filter: navd's python-can filters all 8,700 frames/s in
@@ -26,7 +32,7 @@ pipeline as printed in the status line is not used: the MCAP log's received-fram
 Last line: ``cpu_percent_full_load: N.N`` (the median of the ``--runs`` vcan runs when they
 ran, else the virtual bus's).
 
-    python benchmarks/bench_busload.py [--seconds S] [--rate N] [--only virtual|vcan] [--runs N] [--profile]
+    python benchmarks/bench_busload.py [--seconds S] [--rate N] [--only virtual|vcan] [--runs N] [--profile] [-v]
 """
 
 from __future__ import annotations
@@ -50,6 +56,8 @@ import can
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE_CAR = REPO / "config" / "examples" / "reference-car.yaml"
 INPUT_IDS = (0x120, 0x1A0)
+#: s into a vcan play before navd's CPU is counted (see play_under_navd)
+WARMUP_S = 5
 
 
 def traffic(rate: float) -> tuple[list[can.Message], int]:
@@ -96,18 +104,26 @@ def send(bus: can.BusABC, second: list[can.Message], seconds: float, rate: float
     return sent, inputs, time.perf_counter() - t0
 
 
-def cpu_of(pid: int) -> float:
+def proc_stat(pid: int) -> tuple[float, float, int]:
+    """(utime s, stime s, minor page faults) of ``pid`` from /proc/PID/stat."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    tck = os.sysconf("SC_CLK_TCK")
+    return int(fields[11]) / tck, int(fields[12]) / tck, int(fields[7])
 
 
-def config_file(tmp: Path, interface: str, channel: str) -> Path:
+def cpu_of(pid: int) -> float:
+    u, s, _ = proc_stat(pid)
+    return u + s
+
+
+def config_file(tmp: Path, interface: str, channel: str, name: str = "navd") -> Path:
+    """``tmp/<name>.yaml``: the reference car on ``channel``, no GNSS, its log in ``tmp/<name>-log``."""
     import yaml
 
-    p = tmp / "navd.yaml"
+    p = tmp / f"{name}.yaml"
     p.write_text(yaml.safe_dump({"car": str(REFERENCE_CAR), "can": {"interface": interface, "channel": channel},
-                                 "gnss": {"sources": []}, "log": {"dir": str(tmp / "log")},
-                                 "state_dir": str(tmp / "state")}))
+                                 "gnss": {"sources": []}, "log": {"dir": str(tmp / f"{name}-log")},
+                                 "state_dir": str(tmp / f"{name}-state")}))
     return p
 
 
@@ -135,48 +151,82 @@ def rcvlist_count(iface: str = "vcan0") -> int:
     return n
 
 
-def inside_uml(play: Path, out: Path, profile: bool = False) -> None:
+def play_under_navd(play: Path, out: Path, name: str, profile: bool = False) -> dict:
+    """Start ``navd run`` on vcan0, play ``play`` onto vcan1 with canplayer (the gateway's rules
+    already set), stop navd; its CPU over the play and the input frames its log holds."""
     from navd.mcaplog.reader import iter_can_frames
 
-    cfg_path = config_file(Path("/tmp"), "socketcan", "vcan0")
+    cfg_path = config_file(Path("/tmp"), "socketcan", "vcan0", name)
     base = rcvlist_count()
     navd = subprocess.Popen([sys.executable, "-m", "navd", "run", "--config", str(cfg_path),
-                             "--status-every", "1"], stdout=open(out / "navd-stdout.txt", "w"),
+                             "--status-every", "1"], stdout=open(out / f"{name}-stdout.txt", "w"),
                             stderr=subprocess.STDOUT)
     deadline = time.monotonic() + 120  # python + numba's cache under UML's slow syscalls
     while rcvlist_count() <= base and navd.poll() is None and time.monotonic() < deadline:
         time.sleep(0.1)
     if rcvlist_count() <= base:
-        raise SystemExit(f"bench_busload: navd did not open vcan0 (exit {navd.poll()}), see navd-stdout.txt")
+        raise SystemExit(f"bench_busload: navd did not open vcan0 (exit {navd.poll()}), see {name}-stdout.txt")
     time.sleep(1.0)
     tracer = None
     if profile:
-        tracer = subprocess.Popen(["strace", "-c", "-f", "-o", str(out / "strace.txt"), "-p", str(navd.pid)])
+        tracer = subprocess.Popen(["strace", "-c", "-f", "-o", str(out / f"{name}-strace.txt"), "-p", str(navd.pid)])
         time.sleep(1.0)
+    before = subprocess.run(["cangw", "-L"], capture_output=True, text=True).stdout
+    p0 = time.monotonic()
+    player = subprocess.Popen(["canplayer", "-I", str(play), "vcan1=vcan1"], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
+    # navd's CPU from WARMUP_S into the play: its first frames load the compiled kernels and
+    # open the log, a start-up cost and not the load's (plays shorter than that are refused)
+    samples = [(0.0, cpu_of(navd.pid))]
+    while player.poll() is None:  # 1 s samples: how steady navd's CPU is through the play
+        time.sleep(1.0)
+        samples.append((time.monotonic() - p0, cpu_of(navd.pid)))
+        if len(samples) == 1 + WARMUP_S:
+            c0, t0 = samples[-1][1], time.monotonic()
+            st0 = proc_stat(navd.pid)
+    _, perr = player.communicate()
+    t1 = time.monotonic()
+    st1 = proc_stat(navd.pid)
+    wall, play_s = t1 - t0, t1 - p0
+    c1 = cpu_of(navd.pid)
+    rules = subprocess.run(["cangw", "-L"], capture_output=True, text=True).stdout
+    handled = (sum(int(m) for m in re.findall(r"# (\d+) handled", rules))
+               - sum(int(m) for m in re.findall(r"# (\d+) handled", before)))
+    if tracer is not None:
+        tracer.send_signal(2)  # SIGINT: strace detaches and writes its summary
+        tracer.wait(timeout=60)
+    navd.terminate()
+    rc = navd.wait(timeout=30)
+    got = sum(1 for p in sorted(Path(f"/tmp/{name}-log").glob("*.mcap")) for fr in iter_can_frames(p)
+              if fr["id"] in INPUT_IDS)
+    return {"wall_s": wall, "cpu_s": c1 - c0, "play_s": play_s, "rc": rc, "vcan0_frames": handled,
+            "cangw": rules[-500:], "inputs_in_log": got, "canplayer_rc": player.returncode,
+            "canplayer_stderr": perr[-500:],
+            "utime_s": st1[0] - st0[0], "stime_s": st1[1] - st0[1], "minflt": st1[2] - st0[2],
+            "cpu_pct_per_s": [round(100 * (c - cp) / (t - tp), 1) for (tp, cp), (t, c) in zip(samples, samples[1:])]}
+
+
+def syscall_cost_us(n: int = 20000) -> float:
+    """µs of wall time per system call (getppid, which libc does not cache) in this machine:
+    under UML each one traps to the host, and it is accounted as the caller's utime."""
+    t0 = time.perf_counter()
+    for _ in range(n):
+        os.getppid()
+    return (time.perf_counter() - t0) / n * 1e6
+
+
+def inside_uml(out: Path, profile: bool = False) -> None:
     # canplayer plays onto vcan1; the kernel's CAN gateway forwards every frame to vcan0 and the
     # other-id traffic (0x300-0x33F) a second time as 0x340-0x37F (see bench_vcan)
     for rule in (["-A", "-s", "vcan1", "-d", "vcan0", "-e"],
                  ["-A", "-s", "vcan1", "-d", "vcan0", "-e", "-f", "300:C00007C0", "-m", "OR:I:40.0.0000000000000000"]):
         subprocess.run(["cangw", *rule], check=True)
-    c0, t0 = cpu_of(navd.pid), time.monotonic()
-    player = subprocess.run(["canplayer", "-I", str(play), "vcan1=vcan1"], capture_output=True, text=True)
-    wall = time.monotonic() - t0
-    rules = subprocess.run(["cangw", "-L"], capture_output=True, text=True).stdout
-    handled = sum(int(m) for m in re.findall(r"# (\d+) handled", rules))
-    if tracer is not None:
-        tracer.send_signal(2)  # SIGINT: strace detaches and writes its summary
-        tracer.wait(timeout=60)
-    time.sleep(0.5)
-    c1 = cpu_of(navd.pid)
-    navd.terminate()
-    rc = navd.wait(timeout=30)
-    got = sum(1 for p in sorted(Path("/tmp/log").glob("*.mcap")) for fr in iter_can_frames(p)
-              if fr["id"] in INPUT_IDS)
-    (out / "busload.json").write_text(json.dumps({"wall_s": wall, "cpu_s": c1 - c0, "rc": rc, "vcan0_frames": handled,
-                                                  "cangw": rules[-500:],
-                                                  "inputs_in_log": got, "canplayer_rc": player.returncode,
-                                                  "canplayer_stderr": player.stderr[-500:]}))
-
+    # the control first, then the full bus: the same navd, the same inputs at the same cadence,
+    # the one difference the other ids' traffic
+    res = {"syscall_us": syscall_cost_us(),
+           "inputs_only": play_under_navd(out / "inputs.log", out, "inputs-only"),
+           "full": play_under_navd(out / "load.log", out, "full", profile)}
+    (out / "busload.json").write_text(json.dumps(res))
 
 def bench_vcan(seconds: float, rate: float, profile: bool = False) -> dict:
     sys.path.insert(0, str(REPO / "tests"))
@@ -191,15 +241,27 @@ def bench_vcan(seconds: float, rate: float, profile: bool = False) -> dict:
         n_in = 192
         second, _ = traffic(n_in + (rate - n_in) / 2)
         sent, inputs = write_candump(out / "load.log", second, seconds)
+        # the control: the same second with only navd's inputs in it, at the same instants
+        step = len(second)
+        only = [(i, m) for i, m in enumerate(second) if m.arbitration_id in INPUT_IDS]
+        with open(out / "inputs.log", "w") as f:
+            for k in range(int(round(seconds))):
+                for i, m in only:
+                    f.write(f"({1000.0 + k + i / step:.6f}) vcan1 {m.arbitration_id:03X}#{bytes(m.data).hex().upper()}\n")
         script = (f"exec {shlex.quote(sys.executable)} {shlex.quote(str(Path(__file__).resolve()))} "
                   f"--in-uml {shlex.quote(str(out))}{' --profile' if profile else ''}\n")
-        run_in_uml(script, outdir=out, timeout=240 + 3 * seconds, vcan=("vcan0", "vcan1"),
+        run_in_uml(script, outdir=out, timeout=360 + 6 * seconds, vcan=("vcan0", "vcan1"),
                    extra_modules=("net/can/can-gw.ko",)).check()
         if profile:
-            print((out / "strace.txt").read_text())
-        res = json.loads((out / "busload.json").read_text())
+            print((out / "full-strace.txt").read_text())
+        both = json.loads((out / "busload.json").read_text())
+        res = both["full"]
         res.update(sent=sent, inputs=inputs)
-        res["navd_stdout_tail"] = (out / "navd-stdout.txt").read_text().splitlines()[-3:]
+        res["navd_stdout_tail"] = (out / "full-stdout.txt").read_text().splitlines()[-3:]
+        ctl = both["inputs_only"]
+        ctl["inputs"] = len(only) * int(round(seconds))
+        res["inputs_only"] = ctl
+        res["syscall_us"] = both["syscall_us"]
         return res
 
 
@@ -253,11 +315,14 @@ def main() -> int:
     ap.add_argument("--only", choices=("virtual", "vcan"))
     ap.add_argument("--profile", action="store_true", help="cProfile navd's thread (virtual bus)")
     ap.add_argument("--runs", type=int, default=1, help="vcan runs; the headline is their median (default 1)")
+    ap.add_argument("-v", "--verbose", action="store_true", help="print navd's CPU second by second (vcan)")
     ap.add_argument("--in-uml", metavar="OUTDIR", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.in_uml:
-        inside_uml(Path(a.in_uml) / "load.log", Path(a.in_uml), a.profile)
+        inside_uml(Path(a.in_uml), a.profile)
         return 0
+    if a.only in (None, "vcan") and a.seconds < 2 * WARMUP_S:
+        ap.error(f"--seconds must be at least {2 * WARMUP_S} on vcan (navd's CPU is counted from {WARMUP_S} s in)")
     headline = None
     if a.only in (None, "virtual"):
         r = bench_virtual(a.seconds, a.rate, a.profile)
@@ -267,23 +332,40 @@ def main() -> int:
               f"(inputs lost {r['inputs'] - (r['frames_in'] or 0)}: navd's bus filter passes only its input ids); navd CPU {pct:.1f} % of one core")
         headline = pct
     if a.only in (None, "vcan"):
-        pcts = []
+        pcts, ctls = [], []
         for _ in range(a.runs):
             r = bench_vcan(a.seconds, a.rate, a.profile)
             pct = 100 * r["cpu_s"] / r["wall_s"]
             pcts.append(pct)
+            c = r["inputs_only"]
+            ctls.append(100 * c["cpu_s"] / c["wall_s"])
+            print(f"  run {len(pcts)}: full load {pct:.1f} %, inputs only {ctls[-1]:.1f} %, "
+                  f"a system call {r['syscall_us']:.0f} us in this boot "
+                  f"(vcan0 {c['vcan0_frames'] / c['play_s']:.0f} frames/s, {c['inputs']} inputs, "
+                  f"navd received {c['inputs_in_log']}, lost {c['inputs'] - c['inputs_in_log']})", flush=True)
+            if a.verbose:
+                for lab, x in (("full", r), ("inputs only", c)):
+                    print(f"    {lab}: utime {x['utime_s']:.2f} s, stime {x['stime_s']:.2f} s, "
+                          f"{x['minflt'] / x['wall_s']:.0f} minor page faults/s over {x['wall_s']:.1f} s")
+                print(f"    per second, full: {r['cpu_pct_per_s']}\n    per second, inputs only: {c['cpu_pct_per_s']}")
         print(f"vcan0 in UML (canplayer on vcan1 -> can-gw -> vcan0, navd with its log): vcan0 carried "
-              f"{r['vcan0_frames'] / r['wall_s']:.0f} frames/s of {a.rate:.0f} asked ({r['vcan0_frames']} in "
-              f"{r['wall_s']:.1f} s by the gateway's count; canplayer {r['sent'] / r['wall_s']:.0f}/s), "
+              f"{r['vcan0_frames'] / r['play_s']:.0f} frames/s of {a.rate:.0f} asked ({r['vcan0_frames']} in "
+              f"{r['play_s']:.1f} s by the gateway's count; canplayer {r['sent'] / r['play_s']:.0f}/s), "
               f"{r['inputs']} inputs; navd received "
               f"{r['inputs_in_log']} (lost {r['inputs'] - r['inputs_in_log']}); navd CPU {pct:.1f} % of one "
               f"core; navd exit {r['rc']}, canplayer exit {r['canplayer_rc']} {r['canplayer_stderr']!r}; "
               f"last status: {r['navd_stdout_tail'][-1:]}")
-        # UML's CPU accounting is by 10 ms ticks and the host is shared: 2 s samples of one run
-        # ranged 6-14 %, whole 60 s runs 8.1-9.2 %
+        # UML's CPU accounting is by ticks and the host is shared: whole 60 s runs have ranged
+        # 8.1-19 % on different days, 1 s samples of one run 20-47 % (-v prints them)
         headline = statistics.median(pcts)
         if a.runs > 1:
             print(f"vcan0 runs: {', '.join(f'{p:.1f}' for p in pcts)} % -> median {headline:.1f} %")
+        # what the bus load itself costs navd: the same boot, the same inputs, without the other
+        # 8,500 frames/s (the kernel filter keeps them from navd's socket)
+        ratios = [p / c for p, c in zip(pcts, ctls) if c > 0]
+        print(f"inputs only (the control, same boots): {', '.join(f'{c:.1f}' for c in ctls)} % -> median "
+              f"{statistics.median(ctls):.1f} %; full load / inputs only: median "
+              f"{statistics.median(ratios) if ratios else float('nan'):.2f}")
     print(f"cpu_percent_full_load: {headline:.1f}")
     return 0
 
