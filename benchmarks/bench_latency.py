@@ -13,8 +13,10 @@ Two buses:
   re-run inside UML as the sender/receiver (python-can socketcan). UML system calls are slow
   (about 4,000 frames/s): this is an upper bound of what a real kernel gives.
 
-Prints p50/p99 (ms) of both; the headline (last line) is the vcan figure, the real kernel path:
-``latency_p99_ms: N``. ``--only virtual`` skips UML.
+Each bus runs navd twice, side by side: without its log (``--no-log``) and with its MCAP log, as
+deployed (the daemon sends an output step's frames before it logs the step). Prints p50/p99
+(ms) of each; the headline (last line) is the vcan figure with the log, the real kernel path as
+deployed: ``latency_p99_ms: N``. ``--only virtual`` skips UML.
 
 ``--profile`` attaches ``strace -c -f`` to ``navd run`` inside UML while the frames are sent
 and prints its system calls (count, time): inside UML they are where the time goes (cProfile's
@@ -97,13 +99,13 @@ def config_file(tmp: Path, interface: str, channel: str) -> Path:
     return p
 
 
-def bench_virtual(seconds: float) -> np.ndarray:
+def bench_virtual(seconds: float, with_log: bool) -> np.ndarray:
     from navd.config import load_config
     from navd.daemon import Daemon
 
     with tempfile.TemporaryDirectory() as d:
         cfg = load_config(config_file(Path(d), "virtual", "navd-bench-latency"))
-        daemon = Daemon(cfg, logging_enabled=False, quiet=True)
+        daemon = Daemon(cfg, logging_enabled=with_log, quiet=True)
         th = threading.Thread(target=daemon.run, daemon=True)
         th.start()
         tx = can.Bus(interface="virtual", channel="navd-bench-latency")
@@ -125,9 +127,20 @@ def inside_uml(seconds: float, out: Path, profile: bool = False) -> None:
 
     cfg_path = config_file(Path("/tmp"), "socketcan", "vcan0")
     cfg = load_config(cfg_path)
-    navd = subprocess.Popen([sys.executable, "-m", "navd", "run", "--config", str(cfg_path), "--no-log", "--quiet"])
     tx = can.Bus(interface="socketcan", channel="vcan0")
     rx = can.Bus(interface="socketcan", channel="vcan0")
+    res = {}
+    for mode in ("log", "no-log"):
+        res[mode] = one_navd(cfg_path, cfg, tx, rx, seconds, out, profile and mode == "log",
+                             [] if mode == "log" else ["--no-log"])
+    (out / "latency.json").write_text(json.dumps(res))
+
+
+def one_navd(cfg_path, cfg, tx, rx, seconds: float, out: Path, profile: bool, extra: list[str]) -> dict:
+    """Start ``navd run`` (with ``extra`` options), measure, stop it."""
+    while rx.recv(timeout=0.2) is not None:
+        pass  # an earlier navd's frames: its status must not pass for this one's
+    navd = subprocess.Popen([sys.executable, "-m", "navd", "run", "--config", str(cfg_path), "--quiet", *extra])
     # navd is listening when a NAVD_STATUS shows up (it sends one a second even without inputs)
     deadline = time.monotonic() + 90
     status_id = cfg.output.frame_ids["NAVD_STATUS"]
@@ -145,10 +158,10 @@ def inside_uml(seconds: float, out: Path, profile: bool = False) -> None:
         tracer.wait(timeout=60)
     navd.terminate()
     navd.wait(timeout=30)
-    (out / "latency.json").write_text(json.dumps({"lat": lat.tolist(), "rc": navd.returncode}))
+    return {"lat": lat.tolist(), "rc": navd.returncode}
 
 
-def bench_vcan(seconds: float, profile: bool = False) -> np.ndarray:
+def bench_vcan(seconds: float, profile: bool = False) -> dict[str, np.ndarray]:
     sys.path.insert(0, str(REPO / "tests"))
     from harness.uml import run_in_uml
 
@@ -156,11 +169,15 @@ def bench_vcan(seconds: float, profile: bool = False) -> np.ndarray:
         out = Path(d)
         script = (f"exec {shlex.quote(sys.executable)} {shlex.quote(str(Path(__file__).resolve()))} "
                   f"--in-uml {shlex.quote(str(out))} --seconds {seconds}{' --profile' if profile else ''}\n")
-        r = run_in_uml(script, outdir=out, timeout=120 + 2 * seconds)
+        r = run_in_uml(script, outdir=out, timeout=240 + 4 * seconds)
         r.check()
         if profile:
             print((out / "strace.txt").read_text())
-        return np.array(json.loads((out / "latency.json").read_text())["lat"])
+        res = json.loads((out / "latency.json").read_text())
+        for mode, v in res.items():
+            if v["rc"] != 0:
+                raise SystemExit(f"bench_latency: navd run ({mode}) exited {v['rc']} in UML")
+        return {mode: np.array(v["lat"]) for mode, v in res.items()}
 
 
 def report(name: str, lat: np.ndarray) -> None:
@@ -181,13 +198,15 @@ def main() -> int:
         return 0
     headline = None
     if a.only in (None, "virtual"):
-        lat = bench_virtual(a.seconds)
-        report("python-can virtual bus, in-process", lat)
+        for with_log in (False, True):
+            lat = bench_virtual(a.seconds, with_log)
+            report(f"python-can virtual bus, in-process, {'with its MCAP log' if with_log else 'no log'}", lat)
         headline = lat
     if a.only in (None, "vcan"):
-        lat = bench_vcan(a.seconds, a.profile)
-        report("vcan0 in User-Mode Linux, navd run as a process", lat)
-        headline = lat
+        res = bench_vcan(a.seconds, a.profile)
+        report("vcan0 in User-Mode Linux, navd run as a process, no log", res["no-log"])
+        report("vcan0 in User-Mode Linux, navd run as a process, with its MCAP log", res["log"])
+        headline = res["log"]
     print(f"latency_p99_ms: {np.percentile(headline * 1e3, 99):.3f}")
     return 0
 

@@ -252,7 +252,7 @@ class Daemon:
         learned = load_learned(cfg.state_dir, cfg)
         frame = resolve_origin(cfg.gnss.origin, cfg.state_dir)
         self._origin_saved = frame is not None
-        self.pipeline = Pipeline(cfg, log=self.navlog, frame=frame, learned=learned)
+        self.pipeline = Pipeline(cfg, log=self.navlog, frame=frame, learned=learned, defer_log=True)
         if self.time_scale > 1.0:
             # "stale" is arrival minus time of validity on navd's clock: scaled as well
             self.pipeline.sanity.max_age_s *= self.time_scale
@@ -351,6 +351,8 @@ class Daemon:
         self._attempt = 1
         self._wait_link = self._link_down_reason() is not None
         if self.navlog is not None:
+            if self.pipeline is not None:
+                self.pipeline.flush_log()  # the step whose send failed goes in the log first
             self.navlog.event(self.clock(), "error", f"bus down: {reason}", name="navd.bus")
 
     def _close_bus(self) -> None:
@@ -475,11 +477,7 @@ class Daemon:
                     if msg.is_error_frame:
                         self._error_frame(msg)
                     else:
-                        out = pipe.on_frame(msg)
-                        if out.frames:
-                            self._send(out.frames)
-                        if out.alert_changes:
-                            self._alerts_changed(out)
+                        self._emit(pipe.on_frame(msg))
                 if self.bus is not None and now_m >= self._next_link_check:
                     self._next_link_check = now_m + LINK_CHECK_S
                     down = self._link_down_reason()
@@ -501,9 +499,7 @@ class Daemon:
                     t_tick = max(t_clk, pipe.t_last or t_clk)
                 else:
                     t_tick = pipe.t_last
-                out = pipe.tick(t_tick)
-                if out.frames:
-                    self._send(out.frames)
+                self._emit(pipe.tick(t_tick))
             if now_m >= next_status_m:
                 next_status_m = now_m + self.status_every
                 self._print(self.status_line())
@@ -560,17 +556,23 @@ class Daemon:
             ref = pipe.t_last if pipe.t_last is not None and not idle else max(self.clock(), pipe.t_last or 0.0)
             while pending and pending[0].t <= ref:
                 fix = pending.popleft()
-                out = pipe.on_fix(fix, None, t_now=max(ref if pipe.t_last is None else pipe.t_last, fix.t))
-                if out.frames:
-                    self._send(out.frames)
-                if out.alert_changes:
-                    self._alerts_changed(out)
+                self._emit(pipe.on_fix(fix, None, t_now=max(ref if pipe.t_last is None else pipe.t_last, fix.t)))
         if self.sources:
             pipe.gnss_source_state = ",".join(f"{s.name}:{s.state}" for s in self.sources)
         elif any(s.type == "can" for s in self.config.gnss.sources):
             pipe.gnss_source_state = "can"
         else:
             pipe.gnss_source_state = "none"
+
+    def _emit(self, out) -> None:
+        """An output step: its frames on the bus first, then its log records (the pipeline
+        defers them, so the log is not between an input and its state frame), then the alert
+        lines for the terminal."""
+        if out.frames:
+            self._send(out.frames)
+        self.pipeline.flush_log()
+        if out.alert_changes:
+            self._alerts_changed(out)
 
     def _alerts_changed(self, out) -> None:
         t = out.state["t"] if out.state else self.clock()
@@ -616,6 +618,7 @@ class Daemon:
                 log.warning("stopping %s: %s", s, exc)
         pipe = self.pipeline
         if pipe is not None:
+            pipe.flush_log()
             now = max(self.clock(), pipe.t_last or 0.0)
             status = pipe.status(now)
             status["stopping"] = True

@@ -60,6 +60,11 @@ class Outputs:
     alert_changes: list[tuple[str, bool, int]] = field(default_factory=list)
 
 
+def _call(fn, *args) -> None:
+    """A log record written at once (the replay's way; see ``Pipeline.defer_log``)."""
+    fn(*args)
+
+
 #: what an input that produced nothing returns: one shared instance (a fresh one costs ~0.5 us,
 #: a tenth of the per-frame budget at 100x real time). Read it, never append to it.
 NO_OUTPUTS = Outputs(frames=[], state=None, alert_changes=[])
@@ -74,8 +79,15 @@ class Pipeline:
     """
 
     def __init__(self, config: Config, *, log: Any = None, frame: Any = None, learned: dict | None = None,
-                 gnss_expected: bool | None = None):
+                 gnss_expected: bool | None = None, defer_log: bool = False):
         self.config = config
+        # defer_log: a frame's and its output step's log records (the received frame, state,
+        # alerts, status, sent frames) wait in
+        # _pending_log until flush_log(), so that the daemon sends the state frames first and
+        # logs after (the log is not on the input-to-state-frame path). The records keep their
+        # order: every entry point flushes what is pending before it logs anything itself.
+        self.defer_log = defer_log
+        self._pending_log: list[tuple[Any, tuple]] = []
         self.decoder = CarDecoder(config.car)
         self.estimator = Estimator(car_model(config), config.filter, config.alerts, frame=frame, learned=learned)
         self.encoder = NavdEncoder(config.output)
@@ -100,10 +112,17 @@ class Pipeline:
     def on_frame(self, msg: can.Message) -> Outputs:
         """One received CAN frame (any id): log it, decode it if it is one of the car's inputs,
         feed the estimator, and return what is due."""
+        if self._pending_log:
+            self.flush_log()
         self.frames_in += 1
         log = self.log
         if log is not None:
-            log.can_rx(msg)
+            if self.defer_log:
+                # the frame's record too: a full batch of them is encoded, a full chunk
+                # compressed and fsynced, in this call
+                self._pending_log.append((log.can_rx, (msg,)))
+            else:
+                log.can_rx(msg)
         t = msg.timestamp
         if msg.arbitration_id in self._wanted:
             if self._feed(msg):
@@ -122,6 +141,8 @@ class Pipeline:
         replay's path from a candump file, where building a ``can.Message`` for each of the 93 %
         of frames navd ignores cost more than the rest of their handling. Same outputs, same log
         as ``on_frame``."""
+        if self._pending_log:
+            self.flush_log()
         self.frames_in += 1
         log = self.log
         if log is not None:
@@ -146,6 +167,8 @@ class Pipeline:
         none): the caller gives that one to ``on_raw``. Exactly what ``on_raw`` would do with
         each (an ignored frame before the deadline only moves ``t_last``), at a fraction of the
         cost: the replay's 126,000 ignored RAV4 frames cost 0.3 s one call each."""
+        if self._pending_log:
+            self.flush_log()
         k = bisect.bisect_left(times, self._deadline, i, j)
         if k > i:
             n = k - i
@@ -177,6 +200,8 @@ class Pipeline:
         return self._outputs(max(t_now, self.t_last or t_now))
 
     def _fix(self, fix: GnssFix, raw: str | None) -> None:
+        if self._pending_log:
+            self.flush_log()
         if self.log is not None:
             self.log.gnss_fix(fix, raw)
         reason = self.sanity.check(fix)
@@ -198,9 +223,10 @@ class Pipeline:
         out = Outputs()
         sched = self.schedule
         log = self.log
+        put = self._defer if self.defer_log else _call
         if log is not None and est.diagnostics:
             for d in est.diagnostics:
-                log.diagnostics(d.t, {
+                put(log.diagnostics, d.t, {
                     "kind": d.kind, "verdict": d.verdict, "nis": d.nis, "gate": d.gate,
                     "innovation": [float(v) for v in d.innovation],
                     "innovation_std": [math.sqrt(v) if v >= 0 else math.nan for v in d.S_diag],
@@ -214,9 +240,9 @@ class Pipeline:
             out.alert_changes = est.evaluate_alerts(state)
             self._alerts_dirty = True
             if log is not None:
-                log.state(state)
+                put(log.state, state)
                 for name, active, level in out.alert_changes:
-                    log.alert(now, name, active, level, _alert_text(name, active, state))
+                    put(log.alert, now, name, active, level, _alert_text(name, active, state))
             out.frames.extend(self.encoder.encode_state(state))
         if self._alerts_dirty or not now < sched.next_alerts:
             self._alerts_dirty = False
@@ -226,17 +252,34 @@ class Pipeline:
         if sched.status_due(now):
             status = self.status(now)
             if log is not None:
-                log.status(now, status)
+                put(log.status, now, status)
             out.frames.extend(self.encoder.encode_status(status, now))
-        if log is not None:
-            for f in out.frames:
-                log.can_tx(f)
+        if log is not None and out.frames:
+            put(self._log_tx, tuple(out.frames))
         self._deadline = -math.inf if self._alerts_dirty else sched.next_due()
         return out
+
+    def _defer(self, fn, *args) -> None:
+        self._pending_log.append((fn, args))
+
+    def _log_tx(self, frames: tuple) -> None:
+        can_tx = self.log.can_tx
+        for f in frames:
+            can_tx(f)
+
+    def flush_log(self) -> None:
+        """Write the log records deferred by the last outputs (``defer_log``), in their order."""
+        if not self._pending_log:
+            return
+        calls, self._pending_log = self._pending_log, []
+        for fn, args in calls:
+            fn(*args)
 
     def tick(self, now: float) -> Outputs:
         """Called by the daemon when no input arrived for a while: status and timeouts still go
         out (the state does not: without inputs there is nothing new to say)."""
+        if self._pending_log:
+            self.flush_log()
         out = Outputs()
         if self.schedule.status_due(now):
             status = self.status(now)

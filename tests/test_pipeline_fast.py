@@ -172,3 +172,44 @@ def test_bulk_rows_path_is_the_message_path_with_ties_and_progress(drive, tmp_pa
     total = len(rows) + len(fixes)
     assert rb.frames == len(rows) > 10000 and seen[-1] == (total, total)
     assert len(seen) > 3 and all(x[0] <= y[0] for x, y in zip(seen, seen[1:]))
+
+
+@pytest.mark.parametrize("kind", ["messages", "rows"])
+def test_deferred_log_is_the_immediate_log_byte_for_byte(drive, tmp_path, monkeypatch, kind):
+    """The daemon's pipeline defers an output step's log records until its frames are sent
+    (``defer_log``, then ``flush_log``): while the frames are out and the records not yet
+    written, nothing of the step is in the log; once flushed, the log is the replay's
+    (immediate) log byte for byte."""
+    cfg, paths, msgs, fixes = drive
+    rows = msgs if kind == "messages" else R.read_can_rows(paths["can"])  # on_frame / on_raw
+    checked = {"states": 0}
+
+    class AsTheDaemon(Pipeline):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, defer_log=True, **kw)
+
+        def _sent(self, out):
+            if out.state is not None and self.log is not None:
+                before = self.log.messages
+                assert self._pending_log and out.frames  # the frames first, the records waiting
+                self.flush_log()
+                assert self.log.messages > before
+                checked["states"] += 1
+            self.flush_log()
+            return out
+
+        def on_raw(self, *args):
+            return self._sent(super().on_raw(*args))
+
+        def on_frame(self, msg):
+            return self._sent(super().on_frame(msg))
+
+        def on_fix(self, fix, raw=None, t_now=None):
+            return self._sent(super().on_fix(fix, raw, t_now))
+
+    a, b = tmp_path / "immediate.mcap", tmp_path / "deferred.mcap"
+    R.run_events(cfg, rows, fixes, a)
+    monkeypatch.setattr(R, "Pipeline", AsTheDaemon)
+    R.run_events(cfg, rows, fixes, b)
+    assert checked["states"] > 1000
+    assert a.read_bytes() == b.read_bytes()
