@@ -307,13 +307,27 @@ def _innovation_stats(inn: Innovations) -> dict[str, float]:
             "nis_mean": float(np.nanmean(inn.nis)) if len(inn.nis) and np.isfinite(inn.nis).any() else math.nan}
 
 
+def _config_attachment(data: LogData) -> str | None:
+    """The name of the attachment that is the log's configuration: the one its metadata names
+    (the daemon's "config.yaml", replay's "config/<file>"); for a log without that name, one
+    called "config", a "config/" attachment, else the first YAML."""
+    atts = data.attachments
+    name = data.metadata.get("config_name")
+    if name in atts:
+        return name
+    if "config" in atts:
+        return "config"
+    return (next((n for n in atts if n.partition("/")[0] == "config"), None)
+            or next((n for n in atts if n.endswith((".yaml", ".yml"))), None))
+
+
 def _config_hash(data: LogData) -> str:
     md = data.metadata
     if md.get("config_sha256"):
         return md["config_sha256"]
-    for name in ("config",) + tuple(n for n in data.attachments if n.endswith((".yaml", ".yml"))):
-        if name in data.attachments:
-            return hashlib.sha256(data.attachments[name]).hexdigest()
+    name = _config_attachment(data)
+    if name is not None:
+        return hashlib.sha256(data.attachments[name]).hexdigest()
     return md.get("attachments_sha256", "")
 
 
@@ -321,13 +335,7 @@ def slip_threshold_deg(data: LogData) -> float:
     """The SLIP_* threshold (deg) the log was written with: ``alerts.slip_deg`` of its attached
     configuration, else navd's default. The plot's lines must be the alerts' own threshold,
     or a drive configured at 6 deg shows slips beyond a 4 deg line that raised nothing."""
-    # the writer names its config in the metadata (the daemon's "config.yaml", replay's
-    # "config/<file>"); a log without that name: a "config/" attachment, else the first YAML
-    name = data.metadata.get("config_name")
-    if name not in data.attachments:
-        name = next((n for n in data.attachments if n.partition("/")[0] == "config"), None)
-    if name is None:
-        name = next((n for n in data.attachments if n.endswith((".yaml", ".yml"))), None)
+    name = _config_attachment(data)
     if name is not None:
         try:
             raw = yaml.safe_load(data.attachments[name])
