@@ -29,7 +29,6 @@ from .config import Config, load_config
 from .ekf import chi2_ppf, wrap_angle
 from .inputs import PoseObservation
 from .pipeline import Pipeline
-from .sim import gnss as sim_gnss
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE_CAR = REPO / "config" / "examples" / "reference-car.yaml"
@@ -211,6 +210,8 @@ class GnssReport:
     truth: dict
 
     def lines(self) -> list[str]:
+        from .sim import gnss as sim_gnss  # as simulate below: the simulator only when used
+
         return [
             f"{self.scenario}: GNSS at 10 Hz through NMEA ({sim_gnss.SIGMA_WHITE:g} m white noise and a "
             f"{sim_gnss.SIGMA_BIAS:g} m Gauss-Markov bias per axis, {sim_gnss.LATENCY * 1e3:.0f} ms latency)",
