@@ -82,10 +82,10 @@ class Pipeline:
                  gnss_expected: bool | None = None, defer_log: bool = False):
         self.config = config
         # defer_log: a frame's and its output step's log records (the received frame, state,
-        # alerts, status, sent frames) wait in
-        # _pending_log until flush_log(), so that the daemon sends the state frames first and
-        # logs after (the log is not on the input-to-state-frame path). The records keep their
-        # order: every entry point flushes what is pending before it logs anything itself.
+        # alerts, status, sent frames) wait in _pending_log until flush_log(), so that the
+        # daemon sends the state frames first and logs after (the log is not on the
+        # input-to-state-frame path). The records keep their order: every entry point flushes
+        # what is pending before it logs anything itself.
         self.defer_log = defer_log
         self._pending_log: list[tuple[Any, tuple]] = []
         self.decoder = CarDecoder(config.car)
@@ -117,12 +117,9 @@ class Pipeline:
         self.frames_in += 1
         log = self.log
         if log is not None:
-            if self.defer_log:
-                # the frame's record too: a full batch of them is encoded, a full chunk
-                # compressed and fsynced, in this call
-                self._pending_log.append((log.can_rx, (msg,)))
-            else:
-                log.can_rx(msg)
+            # the frame's record too: a full batch of them is encoded, a full chunk compressed
+            # and fsynced, in this call
+            (self._defer if self.defer_log else _call)(log.can_rx, msg)
         t = msg.timestamp
         if msg.arbitration_id in self._wanted:
             if self._feed(msg):
@@ -255,14 +252,14 @@ class Pipeline:
                 put(log.status, now, status)
             out.frames.extend(self.encoder.encode_status(status, now))
         if log is not None and out.frames:
-            put(self._log_tx, tuple(out.frames))
+            put(self._log_tx, out.frames)
         self._deadline = -math.inf if self._alerts_dirty else sched.next_due()
         return out
 
     def _defer(self, fn, *args) -> None:
         self._pending_log.append((fn, args))
 
-    def _log_tx(self, frames: tuple) -> None:
+    def _log_tx(self, frames: list) -> None:
         can_tx = self.log.can_tx
         for f in frames:
             can_tx(f)
