@@ -127,17 +127,22 @@ def config_file(tmp: Path, interface: str, channel: str, name: str = "navd") -> 
     return p
 
 
-def write_candump(path: Path, second: list[can.Message], seconds: float) -> tuple[int, int]:
+def write_candump(path: Path, second: list[can.Message], seconds: float,
+                  only: tuple[int, ...] | None = None) -> tuple[int, int]:
     """``second`` repeated for ``seconds`` at its even spacing, as a candump -L file for
-    canplayer; (frames, input frames)."""
+    canplayer; with ``only``, just the frames of those ids, at the same instants; (frames,
+    input frames) written."""
     n = int(round(seconds * len(second)))
-    inputs = 0
+    written = inputs = 0
     with open(path, "w") as f:
         for i in range(n):
             m = second[i % len(second)]
+            if only is not None and m.arbitration_id not in only:
+                continue
+            written += 1
             inputs += m.arbitration_id in INPUT_IDS
             f.write(f"({1000.0 + i / len(second):.6f}) vcan1 {m.arbitration_id:03X}#{bytes(m.data).hex().upper()}\n")
-    return n, inputs
+    return written, inputs
 
 
 def rcvlist_count(iface: str = "vcan0") -> int:
@@ -182,13 +187,11 @@ def play_under_navd(play: Path, out: Path, name: str, profile: bool = False) -> 
         time.sleep(1.0)
         samples.append((time.monotonic() - p0, cpu_of(navd.pid)))
         if len(samples) == 1 + WARMUP_S:
-            c0, t0 = samples[-1][1], time.monotonic()
-            st0 = proc_stat(navd.pid)
+            st0, t0 = proc_stat(navd.pid), time.monotonic()
     _, perr = player.communicate()
     t1 = time.monotonic()
     st1 = proc_stat(navd.pid)
     wall, play_s = t1 - t0, t1 - p0
-    c1 = cpu_of(navd.pid)
     rules = subprocess.run(["cangw", "-L"], capture_output=True, text=True).stdout
     handled = (sum(int(m) for m in re.findall(r"# (\d+) handled", rules))
                - sum(int(m) for m in re.findall(r"# (\d+) handled", before)))
@@ -199,7 +202,7 @@ def play_under_navd(play: Path, out: Path, name: str, profile: bool = False) -> 
     rc = navd.wait(timeout=30)
     got = sum(1 for p in sorted(Path(f"/tmp/{name}-log").glob("*.mcap")) for fr in iter_can_frames(p)
               if fr["id"] in INPUT_IDS)
-    return {"wall_s": wall, "cpu_s": c1 - c0, "play_s": play_s, "rc": rc, "vcan0_frames": handled,
+    return {"wall_s": wall, "cpu_s": (st1[0] + st1[1]) - (st0[0] + st0[1]), "play_s": play_s, "rc": rc, "vcan0_frames": handled,
             "cangw": rules[-500:], "inputs_in_log": got, "canplayer_rc": player.returncode,
             "canplayer_stderr": perr[-500:],
             "utime_s": st1[0] - st0[0], "stime_s": st1[1] - st0[1], "minflt": st1[2] - st0[2],
@@ -228,6 +231,7 @@ def inside_uml(out: Path, profile: bool = False) -> None:
            "full": play_under_navd(out / "load.log", out, "full", profile)}
     (out / "busload.json").write_text(json.dumps(res))
 
+
 def bench_vcan(seconds: float, rate: float, profile: bool = False) -> dict:
     sys.path.insert(0, str(REPO / "tests"))
     from harness.uml import run_in_uml
@@ -241,13 +245,8 @@ def bench_vcan(seconds: float, rate: float, profile: bool = False) -> dict:
         n_in = 192
         second, _ = traffic(n_in + (rate - n_in) / 2)
         sent, inputs = write_candump(out / "load.log", second, seconds)
-        # the control: the same second with only navd's inputs in it, at the same instants
-        step = len(second)
-        only = [(i, m) for i, m in enumerate(second) if m.arbitration_id in INPUT_IDS]
-        with open(out / "inputs.log", "w") as f:
-            for k in range(int(round(seconds))):
-                for i, m in only:
-                    f.write(f"({1000.0 + k + i / step:.6f}) vcan1 {m.arbitration_id:03X}#{bytes(m.data).hex().upper()}\n")
+        # the control: only navd's inputs, at the same instants
+        _, ctl_inputs = write_candump(out / "inputs.log", second, seconds, only=INPUT_IDS)
         script = (f"exec {shlex.quote(sys.executable)} {shlex.quote(str(Path(__file__).resolve()))} "
                   f"--in-uml {shlex.quote(str(out))}{' --profile' if profile else ''}\n")
         run_in_uml(script, outdir=out, timeout=360 + 6 * seconds, vcan=("vcan0", "vcan1"),
@@ -259,7 +258,7 @@ def bench_vcan(seconds: float, rate: float, profile: bool = False) -> dict:
         res.update(sent=sent, inputs=inputs)
         res["navd_stdout_tail"] = (out / "full-stdout.txt").read_text().splitlines()[-3:]
         ctl = both["inputs_only"]
-        ctl["inputs"] = len(only) * int(round(seconds))
+        ctl["inputs"] = ctl_inputs
         res["inputs_only"] = ctl
         res["syscall_us"] = both["syscall_us"]
         return res
