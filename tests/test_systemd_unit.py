@@ -164,6 +164,29 @@ def test_bad_interface_or_config_is_an_error_naming_it(tmp_path):
         inst.install(tmp_path / "r2", config=bad)
 
 
+def test_a_folder_the_service_user_cannot_enter_is_named(tmp_path):
+    """A checkout in a 0700 folder (``mktemp -d``): under DynamicUser, systemd's exec fails
+    with "Permission denied" (seen in UML, status 203/EXEC). install-service refuses it and
+    names the folder; above a bind point (the unit's fresh /tmp or home) nothing is checked."""
+    top = tmp_path / "fresh-Ab12"
+    venv = top / ".venv"
+    (venv / "bin").mkdir(parents=True)
+    exe = venv / "bin" / "navd"
+    exe.write_text("#!/bin/sh\n")
+    exe.chmod(0o755)
+    top.chmod(0o700)
+    # the checkout bound into the private /tmp: its own mode counts, pytest's 0700 above it not
+    assert inst.unreachable_dirs([exe], [top]) == [(top, 0o700)]
+    top.chmod(0o755)
+    assert inst.unreachable_dirs([exe], [top]) == []
+    # a venv under /tmp is bound itself (tmp_paths): install-service checks from there down
+    venv.chmod(0o700)
+    with pytest.raises(inst.NavdError, match=rf"{re.escape(str(venv))} is mode 0700.*o\+x"):
+        inst.install(tmp_path / "root", channel="vcan0", python=str(venv / "bin" / "python"))
+    venv.chmod(0o755)
+    assert inst.install(tmp_path / "root", channel="vcan0", python=str(venv / "bin" / "python")).exec_start
+
+
 def test_cli_prints_the_systemctl_commands(tmp_path):
     root = tmp_path / "root"
     done = subprocess.run([sys.executable, "-m", "navd", "install-service", "--root", str(root),

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import stat
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -99,6 +100,28 @@ def home_paths(python: str | None = None) -> list[Path]:
 def tmp_paths(python: str | None = None) -> list[Path]:
     """The same under /tmp or /var/tmp, which PrivateTmp=yes hides (a checkout in /tmp)."""
     return _hidden_paths(TMP_DIRS, python)
+
+
+def unreachable_dirs(paths: list[Path], binds: list[Path]) -> list[tuple[Path, int]]:
+    """The folders on the way to ``paths`` that the unit's DynamicUser, neither their owner
+    nor in their group, cannot enter (no o+x), with their modes. A checkout or venv in a 0700
+    folder (``mktemp -d`` makes one) fails only when systemd starts navd, as "Permission
+    denied" (status 203/EXEC). Above a bind point (``binds``) the service sees the fresh
+    folders of ProtectHome=tmpfs or PrivateTmp, so the walk up stops there."""
+    bad: list[tuple[Path, int]] = []
+    for p in paths:
+        d = Path(p) if Path(p).is_dir() else Path(p).parent
+        while True:
+            try:
+                mode = d.stat().st_mode
+            except OSError:
+                break
+            if not mode & stat.S_IXOTH and all(d != b for b, _ in bad):
+                bad.append((d, stat.S_IMODE(mode)))
+            if d in binds or d == d.parent:
+                break
+            d = d.parent
+    return bad
 
 
 def render_unit(text: str, *, exec_argv: list[str], channel: str,
@@ -200,9 +223,15 @@ def install(root: Path = Path("/"), *, channel: str = SHIPPED_CHANNEL, bitrate: 
     root = Path(root)
     result = InstallResult()
     argv = exec_command(python)
-    homes = home_paths(python)
+    homes, tmps = home_paths(python), tmp_paths(python)
+    needed = [Path(argv[0]), Path(os.path.realpath(python or sys.executable)), SOURCE_ROOT / "navd"]
+    closed = unreachable_dirs(needed, homes + tmps)
+    if closed:
+        raise NavdError("the service's user cannot reach navd: " + ", ".join(
+            f"{d} is mode {m:04o}" for d, m in closed) + " (it needs o+x: chmod o+x FOLDER, or "
+            "install navd elsewhere)")
     unit = render_unit(_shipped(SYSTEMD_DIR / UNIT_NAME), exec_argv=argv, channel=channel,
-                       home_binds=homes, tmp_binds=tmp_paths(python))
+                       home_binds=homes, tmp_binds=tmps)
     result.exec_start = next(l for l in unit.splitlines() if l.startswith("ExecStart="))
     _write(root / "etc/systemd/system" / UNIT_NAME, unit, result, keep=False)
     if network:
