@@ -3,7 +3,9 @@
 The reference car's STEERING and WHEEL_SPEEDS frames of the simulated ``paper`` drive are sent
 at their own 100 Hz spacing; navd's state goes out at 50 Hz, each NAVD_MOTION computed from the
 input frame just before it (inputs are 5 ms apart, far more than the latency). Latency = receive
-time of NAVD_MOTION - send time of the last input frame sent before it.
+time of NAVD_MOTION - send time of the last input frame sent before it, taken two ways (see
+``measure``): at this script's receiving thread (the goal's figure and the headline), and by the
+frame's bus time stamp (what a bus analyser would see, without the receiver's own wake-up).
 
 Two buses:
 
@@ -54,17 +56,31 @@ def input_frames(seconds: float) -> list[can.Message]:
     return [m for m in sim.can_frames if m.arbitration_id in INPUT_IDS and m.timestamp - t0 < seconds]
 
 
-def measure(tx_bus: can.BusABC, rx_bus: can.BusABC, frames: list[can.Message], motion_id: int) -> np.ndarray:
-    """Send ``frames`` at their spacing on ``tx_bus``; latencies (s) of NAVD_MOTION on ``rx_bus``."""
+def measure(bus: can.BusABC, frames: list[can.Message], motion_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """Send ``frames`` at their spacing on ``bus`` and take navd's NAVD_MOTION frames from it.
+
+    Returns two latency arrays (s), each NAVD_MOTION against the last input sent before it:
+    ``rx``, as this script's receiving thread sees it (perf_counter at ``recv``'s return), and
+    ``bus``, the frame's own bus time stamp (virtual: ``time.time()`` in navd's ``send``;
+    socketcan: the kernel's receive stamp) against ``time.time()`` just before the input's
+    ``send``: what a bus analyser sees, without this script's own wake-up (in-process, the
+    receiving thread waits for the GIL while navd writes its log).
+
+    One bus sends and receives: a second, send-only bus would be one more listener that navd's
+    every frame is copied to (python-can's virtual bus deep-copies a frame for each; the
+    kernel queues it to each socket), a cost of the test rig's, not of navd's."""
     sent: list[float] = []
+    sent_wall: list[float] = []
     got: list[float] = []
+    got_wall: list[float] = []
     done = threading.Event()
 
     def rx():
         while not done.is_set():
-            m = rx_bus.recv(timeout=0.1)
+            m = bus.recv(timeout=0.1)
             if m is not None and m.arbitration_id == motion_id:
                 got.append(time.perf_counter())
+                got_wall.append(m.timestamp)
 
     th = threading.Thread(target=rx, daemon=True)
     th.start()
@@ -76,10 +92,16 @@ def measure(tx_bus: can.BusABC, rx_bus: can.BusABC, frames: list[can.Message], m
             time.sleep(delay)
         msg = can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False)
         sent.append(time.perf_counter())
-        tx_bus.send(msg)
+        sent_wall.append(time.time())
+        bus.send(msg)
     time.sleep(0.3)
     done.set()
     th.join()
+    return _after(sent, got), _after(sent_wall, got_wall)
+
+
+def _after(sent: list[float], got: list[float]) -> np.ndarray:
+    """Each time of ``got`` minus the last of ``sent`` before it (times on one clock)."""
     s = np.array(sent)
     lat = []
     for t in got:
@@ -99,7 +121,7 @@ def config_file(tmp: Path, interface: str, channel: str) -> Path:
     return p
 
 
-def bench_virtual(seconds: float, with_log: bool) -> np.ndarray:
+def bench_virtual(seconds: float, with_log: bool) -> tuple[np.ndarray, np.ndarray]:
     from navd.config import load_config
     from navd.daemon import Daemon
 
@@ -108,16 +130,14 @@ def bench_virtual(seconds: float, with_log: bool) -> np.ndarray:
         daemon = Daemon(cfg, logging_enabled=with_log, quiet=True)
         th = threading.Thread(target=daemon.run, daemon=True)
         th.start()
-        tx = can.Bus(interface="virtual", channel="navd-bench-latency")
-        rx = can.Bus(interface="virtual", channel="navd-bench-latency")
+        bus = can.Bus(interface="virtual", channel="navd-bench-latency")
         time.sleep(2.0)  # the daemon opens its bus (and numba's cache loads)
         try:
-            lat = measure(tx, rx, input_frames(seconds), cfg.output.frame_ids["NAVD_MOTION"])
+            lat = measure(bus, input_frames(seconds), cfg.output.frame_ids["NAVD_MOTION"])
         finally:
             daemon.request_stop("bench done")
             th.join(timeout=10)
-            tx.shutdown()
-            rx.shutdown()
+            bus.shutdown()
     return lat
 
 
@@ -127,41 +147,40 @@ def inside_uml(seconds: float, out: Path, profile: bool = False) -> None:
 
     cfg_path = config_file(Path("/tmp"), "socketcan", "vcan0")
     cfg = load_config(cfg_path)
-    tx = can.Bus(interface="socketcan", channel="vcan0")
-    rx = can.Bus(interface="socketcan", channel="vcan0")
+    bus = can.Bus(interface="socketcan", channel="vcan0")
     res = {}
     for mode in ("log", "no-log"):
-        res[mode] = one_navd(cfg_path, cfg, tx, rx, seconds, out, profile and mode == "log",
+        res[mode] = one_navd(cfg_path, cfg, bus, seconds, out, profile and mode == "log",
                              [] if mode == "log" else ["--no-log"])
     (out / "latency.json").write_text(json.dumps(res))
 
 
-def one_navd(cfg_path, cfg, tx, rx, seconds: float, out: Path, profile: bool, extra: list[str]) -> dict:
+def one_navd(cfg_path, cfg, bus, seconds: float, out: Path, profile: bool, extra: list[str]) -> dict:
     """Start ``navd run`` (with ``extra`` options), measure, stop it."""
-    while rx.recv(timeout=0.2) is not None:
+    while bus.recv(timeout=0.2) is not None:
         pass  # an earlier navd's frames: its status must not pass for this one's
     navd = subprocess.Popen([sys.executable, "-m", "navd", "run", "--config", str(cfg_path), "--quiet", *extra])
     # navd is listening when a NAVD_STATUS shows up (it sends one a second even without inputs)
     deadline = time.monotonic() + 90
     status_id = cfg.output.frame_ids["NAVD_STATUS"]
     while time.monotonic() < deadline:
-        m = rx.recv(timeout=0.5)
+        m = bus.recv(timeout=0.5)
         if m is not None and m.arbitration_id == status_id:
             break
     tracer = None
     if profile:
         tracer = subprocess.Popen(["strace", "-c", "-f", "-o", str(out / "strace.txt"), "-p", str(navd.pid)])
         time.sleep(1.0)
-    lat = measure(tx, rx, input_frames(seconds), cfg.output.frame_ids["NAVD_MOTION"])
+    lat, lat_bus = measure(bus, input_frames(seconds), cfg.output.frame_ids["NAVD_MOTION"])
     if tracer is not None:
         tracer.send_signal(2)  # SIGINT: strace detaches and writes its summary
         tracer.wait(timeout=60)
     navd.terminate()
     navd.wait(timeout=30)
-    return {"lat": lat.tolist(), "rc": navd.returncode}
+    return {"lat": lat.tolist(), "lat_bus": lat_bus.tolist(), "rc": navd.returncode}
 
 
-def bench_vcan(seconds: float, profile: bool = False) -> dict[str, np.ndarray]:
+def bench_vcan(seconds: float, profile: bool = False) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     sys.path.insert(0, str(REPO / "tests"))
     from harness.uml import run_in_uml
 
@@ -177,13 +196,14 @@ def bench_vcan(seconds: float, profile: bool = False) -> dict[str, np.ndarray]:
         for mode, v in res.items():
             if v["rc"] != 0:
                 raise SystemExit(f"bench_latency: navd run ({mode}) exited {v['rc']} in UML")
-        return {mode: np.array(v["lat"]) for mode, v in res.items()}
+        return {mode: (np.array(v["lat"]), np.array(v["lat_bus"])) for mode, v in res.items()}
 
 
-def report(name: str, lat: np.ndarray) -> None:
-    ms = lat * 1e3
-    print(f"{name}: {len(ms)} state frames, latency p50 {np.percentile(ms, 50):.3f} ms, "
-          f"p99 {np.percentile(ms, 99):.3f} ms, max {ms.max():.3f} ms")
+def report(name: str, lats: tuple[np.ndarray, np.ndarray]) -> None:
+    rx, bus = (v * 1e3 for v in lats)
+    print(f"{name}: {len(rx)} state frames, latency p50 {np.percentile(rx, 50):.3f} ms, "
+          f"p99 {np.percentile(rx, 99):.3f} ms, max {rx.max():.3f} ms at the receiver; "
+          f"bus-stamped p50 {np.percentile(bus, 50):.3f} ms, p99 {np.percentile(bus, 99):.3f} ms")
 
 
 def main() -> int:
@@ -207,7 +227,7 @@ def main() -> int:
         report("vcan0 in User-Mode Linux, navd run as a process, no log", res["no-log"])
         report("vcan0 in User-Mode Linux, navd run as a process, with its MCAP log", res["log"])
         headline = res["log"]
-    print(f"latency_p99_ms: {np.percentile(headline * 1e3, 99):.3f}")
+    print(f"latency_p99_ms: {np.percentile(headline[0] * 1e3, 99):.3f}")
     return 0
 
 
