@@ -355,7 +355,7 @@ def main() -> int:
               f"core; navd exit {r['rc']}, canplayer exit {r['canplayer_rc']} {r['canplayer_stderr']!r}; "
               f"last status: {r['navd_stdout_tail'][-1:]}")
         # UML's CPU accounting is by ticks and the host is shared: whole 60 s runs have ranged
-        # 8.1-19 % on different days, 1 s samples of one run 20-47 % (-v prints them)
+        # 8.1-19 % on different days, 1 s samples of one run 2-47 % (-v prints them)
         headline = statistics.median(pcts)
         if a.runs > 1:
             print(f"vcan0 runs: {', '.join(f'{p:.1f}' for p in pcts)} % -> median {headline:.1f} %")

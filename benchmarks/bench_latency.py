@@ -210,7 +210,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="s of the drive to send (default 20)")
     ap.add_argument("--only", choices=("virtual", "vcan"))
-    ap.add_argument("--profile", action="store_true", help="cProfile navd run inside UML")
+    ap.add_argument("--profile", action="store_true", help="strace -c navd run inside UML (with its log)")
     ap.add_argument("--in-uml", metavar="OUTDIR", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.in_uml:
