@@ -312,7 +312,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--rate", type=float, default=8700.0, help="frames/s in total (default 8700)")
     ap.add_argument("--only", choices=("virtual", "vcan"))
-    ap.add_argument("--profile", action="store_true", help="cProfile navd's thread (virtual bus)")
+    ap.add_argument("--profile", action="store_true", help="cProfile navd's thread (virtual bus); strace -c navd run at full load (vcan)")
     ap.add_argument("--runs", type=int, default=1, help="vcan runs; the headline is their median (default 1)")
     ap.add_argument("-v", "--verbose", action="store_true", help="print navd's CPU second by second (vcan)")
     ap.add_argument("--in-uml", metavar="OUTDIR", help=argparse.SUPPRESS)
