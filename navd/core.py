@@ -13,6 +13,8 @@ How an input is handled (each step numbered as in the code):
    in steps of at most ``max_step_s``.
 3. Apply the input: a steer angle or wheel speeds change the held controls; a GNSS fix or a
    pose observation updates the filter through its observation model and chi-square gate.
+   Steps 2 and 3 of a control input are one call of the control step (``navd.control``, pure
+   functions over the held-control vector ``self.held``, compiled with the model).
 
 Wheel lock. A locked front wheel stops turning while the car slides on, so omega says the car
 stopped. The paper sees this as R rising to an absurd value; a filter that keeps trusting the
@@ -24,6 +26,7 @@ pre-lock speed decaying at ``lock_max_decel`` with R free to move (``q_r_lock``)
 and speed fixes carry the speed; and (c) on release restores R and its variance to their
 pre-lock values: whatever R absorbed during the slide says nothing about the tyre. A driven
 front wheel spinning on a slippery road is handled the same way, with the rear wheels' speed.
+The lock and spin logic is ``navd.control.wheels``.
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ from .alerts import AlertConfig, AlertEngine
 from .ekf import ExtendedKalmanFilter, UpdateResult, wrap_angle
 from .errors import EstimatorError
 from .inputs import GnssFix, PoseObservation, SteerAngle, WheelSpeeds
+from .control import FLAG_LOCK, FLAG_NONFINITE, FLAG_SPIN, RESETS_SHIFT, STEER, WHEELS
 from .model import DERIVED, VehicleParams
 
 
@@ -178,25 +182,22 @@ class CoreCounters:
     gnss_gated: int = 0
 
 
+def _initial_held() -> list[float]:
+    """The held-control vector (``navd.layout.H_*``) before any input."""
+    h = [0.0] * L.N_HELD
+    h[L.H_REAR] = math.nan  # not measured
+    h[L.H_GOOD_T] = -math.inf
+    h[L.H_R_SAVED] = h[L.H_RVAR_SAVED] = math.nan
+    h[L.H_GNSS_SPEED] = math.nan
+    h[L.H_GNSS_SPEED_T] = -math.inf
+    return h
+
+
 @dataclass
 class _Ctl:
-    """Everything besides (x, P) that the rewind must restore: held controls and lock state."""
+    """The GNSS bookkeeping the rewind must restore besides (x, P) and the held controls
+    (``Estimator.held``, the vector the control step of ``navd.control`` works on)."""
 
-    delta: float = 0.0
-    wheel_speed: float = 0.0  # front mean (m/s at nominal radius)
-    rear_speed: float = math.nan
-    have_steer: bool = False
-    have_wheels: bool = False
-    locked: bool = False
-    spinning: bool = False
-    ref_speed: float = 0.0  # the reference speed while locked
-    ref_t: float = -math.inf
-    good_speed: float = 0.0  # the last speed estimate outside a lock
-    good_speed_t: float = -math.inf
-    r_saved: float = math.nan
-    r_var_saved: float = math.nan
-    gnss_speed: float = math.nan
-    gnss_speed_t: float = -math.inf
     last_gnss_t: float = -math.inf  # last accepted position
     last_fix_t: float = -math.inf  # last fix that reached the core (accepted or gated)
     gnss_seen: bool = False
@@ -222,10 +223,19 @@ class _Entry:
     t: float
     seq: int
     inp: object
+    #: STEER or WHEELS (navd.control) with the values a, b the control step takes, else OTHER
+    kind: int
+    a: float
+    b: float
     t_before: float
     x: np.ndarray
     P: np.ndarray
     ctl: _Ctl
+    held: object  # the held vector's copy: a list or an array (Kernels.vector)
+
+
+#: an _Entry's kind for inputs that are not controls (fixes, poses)
+OTHER = -1
 
 
 class Estimator:
@@ -271,6 +281,24 @@ class Estimator:
         self.alerts = AlertEngine(alerts or AlertConfig(), caf0, car0)
         self.t: float | None = None
         self.ctl = _Ctl()
+        # the held controls and wheel-slip state, and the control step's constants
+        self.held = self.k.vector(_initial_held())
+        k = [0.0] * L.N_K
+        k[L.K_MAX_STEP] = cfg.max_step_s
+        k[L.K_RADIUS] = car.nominal_radius
+        k[L.K_LOCK_RATIO] = cfg.lock_ratio
+        k[L.K_LOCK_DECEL] = cfg.lock_max_decel
+        k[L.K_LOCK_MIN_SPEED] = cfg.lock_min_speed
+        k[L.K_SPIN_RATIO] = cfg.spin_ratio
+        k[L.K_SPIN_MARGIN] = cfg.spin_margin
+        k[L.K_SLIP_HANDLING] = 1.0 if cfg.slip_handling else 0.0
+        k[L.K_C_MIN] = cfg.c_min
+        k[L.K_C_MAX] = cfg.c_max
+        k[L.K_MAX_SLIP] = cfg.max_slip
+        k[L.K_R_REL_MIN] = cfg.r_rel_min
+        k[L.K_R_REL_MAX] = cfg.r_rel_max
+        k[L.K_RESET_INFLATION] = self.ekf.reset_inflation
+        self._k = self.k.vector([float(v) for v in k])
         self.counters = CoreCounters()
         self.last_reset_t = -math.inf
         self.history: deque[_Entry] = deque()
@@ -310,9 +338,17 @@ class Estimator:
     def _record_and_apply(self, inp) -> None:
         x, P = self.ekf.snapshot()
         t_before = self.t if self.t is not None else float(inp.t)
-        self.history.append(_Entry(float(inp.t), self._seq, inp, t_before, x, P, self.ctl.copy()))
+        tp = type(inp)
+        if tp is WheelSpeeds:
+            kind, a, b = WHEELS, float(inp.front), float(inp.rear)
+        elif tp is SteerAngle:
+            kind, a, b = STEER, float(inp.delta), 0.0
+        else:
+            kind, a, b = OTHER, 0.0, 0.0
+        e = _Entry(float(inp.t), self._seq, inp, kind, a, b, t_before, x, P, self.ctl.copy(), self.held.copy())
+        self.history.append(e)
         self._seq += 1
-        self._apply(inp)
+        self._apply_entry(e)
 
     def _rewind_and_apply(self, inp) -> None:
         t = float(inp.t)
@@ -326,19 +362,22 @@ class Estimator:
             self.history.pop()
         self.ekf.restore((first.x, first.P))
         self.ctl = first.ctl.copy()
+        self.held = first.held.copy()
         self.t = first.t_before
         self._record_and_apply(inp)
         # the later inputs again, each entry re-recorded in place (its arrays overwritten, not
         # reallocated: a fix rewinds ~30 of them, 10 times a second)
         history = self.history
         ekf = self.ekf
+        apply = self._apply_entry
         for e in later:
             np.copyto(e.x, ekf.x)
             np.copyto(e.P, ekf.P)
+            e.held[:] = self.held
             e.t_before = self.t
             e.ctl.__dict__.update(self.ctl.__dict__)
             history.append(e)
-            self._apply(e.inp)
+            apply(e)
 
     def _trim_history(self) -> None:
         horizon = self.t - self.cfg.history_s
@@ -346,22 +385,43 @@ class Estimator:
         while len(h) > 1 and h[1].t_before < horizon:
             h.popleft()
 
-    def _apply(self, inp) -> None:
-        t = float(inp.t)
+    def _apply_entry(self, e: _Entry) -> None:
+        t = e.t
         if self.t is None:
             self.t = t
+        if e.kind == OTHER:
+            self._apply(e.inp)
+            return
+        # 2. and 3. for a control input, in one call of the (compiled) control step
+        ekf = self.ekf
+        code = self.k.apply_control(ekf.x, ekf.P, self.held, e.kind, self.t, t, e.a, e.b, self._p, self._qdiag,
+                                    self._qdiag_lock, self._k, self._u, self._F, ekf._x_tmp, ekf._P_tmp)
+        if t > self.t:
+            self.t = t
+        if code:
+            self._count(code, t)
+
+    def _count(self, code: int, t: float) -> None:
+        """The counts a control step's code reports (``navd.control``)."""
+        if code & FLAG_NONFINITE:
+            self.counters.nonfinite_inputs += 1
+        if code & FLAG_LOCK:
+            self.counters.lock_events += 1
+        if code & FLAG_SPIN:
+            self.counters.spin_events += 1
+        resets = code >> RESETS_SHIFT
+        if resets:
+            self.ekf.counters.resets += resets
+            self._resets_seen = self.ekf.counters.resets
+            self.last_reset_t = t
+
+    def _apply(self, inp) -> None:
+        """An input that is not a control (a fix, a pose), the filter being at self.t."""
+        t = float(inp.t)
         # 2. predict to the input's time with the held controls
         self._predict_to(t)
         # 3. apply
-        if isinstance(inp, WheelSpeeds):
-            self._wheels(inp)
-        elif isinstance(inp, SteerAngle):
-            if math.isfinite(inp.delta):
-                self.ctl.delta = float(inp.delta)
-                self.ctl.have_steer = True
-            else:
-                self.counters.nonfinite_inputs += 1
-        elif isinstance(inp, GnssFix):
+        if isinstance(inp, GnssFix):
             self._gnss(inp)
         elif isinstance(inp, PoseObservation):
             self._pose(inp)
@@ -374,107 +434,19 @@ class Estimator:
 
     # ------------------------------------------------------------------ predict
     def _controls(self) -> np.ndarray:
-        c = self.ctl
-        u = self._u
-        u[L.DELTA] = c.delta
-        if c.locked:
-            v = c.rear_speed if self._rear_rolling() else c.ref_speed
-        elif c.spinning:
-            v = c.rear_speed
-        else:
-            v = c.wheel_speed
-        u[L.OMEGA] = v / self.car.nominal_radius
-        return u
-
-    def _rear_rolling(self) -> bool:
-        """During a front lock: do the rear wheels still roll (and so measure the speed)?"""
-        c = self.ctl
-        return math.isfinite(c.rear_speed) and c.rear_speed >= self.cfg.lock_ratio * c.ref_speed
+        """The model's controls now (``navd.control.controls``), in a scratch array."""
+        self.k.controls(self.held, self._k, self._u)
+        return self._u
 
     def _predict_to(self, t: float) -> None:
-        dt_total = t - self.t
-        if dt_total <= 0.0:
-            return
-        n = max(1, math.ceil(dt_total / self.cfg.max_step_s - 1e-9))
-        dt = dt_total / n
-        blind = self.ctl.locked and not self._rear_rolling()
-        # no wheel tells the speed in a blind lock-up: let R carry what the fixes say
-        qdiag = self._qdiag_lock if blind else self._qdiag
-        step = self.k.predict_step
+        """Predict to t with the held controls (``navd.control.predict_to``)."""
         ekf = self.ekf
-        for _ in range(n):
-            if blind:
-                c = self.ctl
-                # the reference speed of a slide decays at most at lock_max_decel
-                c.ref_speed = max(c.ref_speed - self.cfg.lock_max_decel * dt, 0.0)
-            ekf.predict_with(step, self._controls(), dt, self._p, qdiag, self._F)
-        self.t = t
-
-    # ------------------------------------------------------------------ controls
-    def _wheels(self, w: WheelSpeeds) -> None:
-        c = self.ctl
-        front = w.front
-        if not math.isfinite(front):
-            self.counters.nonfinite_inputs += 1
-            return
-        rear = w.rear
-        c.wheel_speed = front
-        c.rear_speed = rear
-        c.have_wheels = True
-        t = w.t
-        cfg = self.cfg
-        # the reference speed: the best evidence of how fast the car really moves
-        refs = []
-        if math.isfinite(rear):
-            refs.append(rear)
-        if t - c.gnss_speed_t < 0.5 and math.isfinite(c.gnss_speed):
-            refs.append(c.gnss_speed)
-        if not c.locked:
-            refs.append(c.good_speed - cfg.lock_max_decel * max(0.0, t - c.good_speed_t))
-        else:
-            refs.append(c.ref_speed)
-        ref = max(refs)
-        locked_now = cfg.slip_handling and ref > cfg.lock_min_speed and front < cfg.lock_ratio * ref
-        # a driven front wheel spinning on a slippery road says the car is faster than it is;
-        # the free-rolling rear wheels say how fast it really goes
-        spinning_now = (cfg.slip_handling and not locked_now and math.isfinite(rear) and rear >= 0.0
-                        and front > cfg.spin_ratio * rear + cfg.spin_margin)
-        if spinning_now:
-            # front faster than rear: the driven front spins, or the undriven rear is braked
-            # to a slide (a handbrake turn). A recent GNSS speed says which; without one, a
-            # rear wheel collapsing below lock_ratio of the front is a locked rear.
-            if t - c.gnss_speed_t < 0.5 and math.isfinite(c.gnss_speed):
-                spinning_now = abs(front - c.gnss_speed) > abs(rear - c.gnss_speed)
-            else:
-                spinning_now = rear >= cfg.lock_ratio * front
-        was_slipping = c.locked or c.spinning
-        if locked_now and not c.locked:
-            c.ref_speed = ref
-            self.counters.lock_events += 1
-        elif c.locked and locked_now:
-            if math.isfinite(rear) and rear >= cfg.lock_ratio * c.ref_speed:
-                c.ref_speed = rear  # the rear wheels still roll: they are the reference
-            elif t - c.gnss_speed_t < 0.5 and math.isfinite(c.gnss_speed):
-                c.ref_speed = c.gnss_speed  # no wheel rolls: the receiver's speed is the best
-            # else: ref_speed decays at lock_max_decel in the prediction
-        if spinning_now and not c.spinning:
-            self.counters.spin_events += 1
-        c.locked = locked_now
-        c.spinning = spinning_now
-        slipping = locked_now or spinning_now
-        if slipping and not was_slipping:
-            c.r_saved = self.ekf.x[L.R]
-            c.r_var_saved = self.ekf.P[L.R, L.R]
-        elif was_slipping and not slipping:
-            # the radius learned before the slip is the tyre's; what R took in since is not
-            self.ekf.x[L.R] = c.r_saved
-            self.ekf.P[L.R, :] = 0.0
-            self.ekf.P[:, L.R] = 0.0
-            self.ekf.P[L.R, L.R] = c.r_var_saved
-        if not (c.locked or c.spinning):
-            # the speed the model predicts from the wheels, kept as evidence for a later lock
-            c.good_speed = front * self.ekf.x[L.R] / self.car.nominal_radius
-            c.good_speed_t = t
+        resets = self.k.predict_to(ekf.x, ekf.P, self.held, self.t, t, self._p, self._qdiag, self._qdiag_lock,
+                                   self._k, self._u, self._F, ekf._x_tmp, ekf._P_tmp)
+        if resets:
+            self._count(resets << RESETS_SHIFT, t)
+        if t > self.t:
+            self.t = t
 
     # ------------------------------------------------------------------ observations
     def _pose(self, obs: PoseObservation) -> None:
@@ -511,8 +483,8 @@ class Estimator:
         std_n = fix.std_north if math.isfinite(fix.std_north) and fix.std_north > 0 else std_e
         cfg = self.cfg
         if math.isfinite(fix.speed):
-            c.gnss_speed = fix.speed
-            c.gnss_speed_t = fix.t
+            self.held[L.H_GNSS_SPEED] = fix.speed
+            self.held[L.H_GNSS_SPEED_T] = fix.t
         c.gnss_seen = True
         c.last_fix_t = fix.t
         if not c.pos_init:
@@ -603,7 +575,7 @@ class Estimator:
         vx = fix.speed * math.cos(rel) + r * ll
         vy = fix.speed * math.sin(rel)
         c.alpha_r_gnss = -math.atan2(vy - r * (car.b + lf), vx)
-        c.alpha_f_gnss = wrap_angle(c.delta - math.atan2(vy + r * (car.a - lf), vx))
+        c.alpha_f_gnss = wrap_angle(float(self.held[L.H_DELTA]) - math.atan2(vy + r * (car.a - lf), vx))
         c.slip_gnss_t = t
 
     def _update(self, kind, t, z, hx, H, Rm, *, angles=(), gate=0.999) -> UpdateResult:
@@ -685,8 +657,8 @@ class Estimator:
             "antenna_lon": math.nan,
             "delta": float(u[L.DELTA]),
             "omega": float(u[L.OMEGA]),
-            "wheel_locked": bool(self.ctl.locked),
-            "wheel_spin": bool(self.ctl.spinning),
+            "wheel_locked": bool(self.held[L.H_LOCKED]),
+            "wheel_spin": bool(self.held[L.H_SPINNING]),
             "gnss_mode": 0,
             "alpha_f_gnss": math.nan,
             "alpha_r_gnss": math.nan,

@@ -27,6 +27,12 @@ Each backend is a ``Kernels`` namespace with:
                                                     positive definite, -2 y or Rm not finite,
                                                     -3 the result not finite / not definite
     chol_ok(P) -> bool                              P symmetric positive definite (Cholesky)
+    controls / predict_to / apply_control           the control step (see navd.control)
+    vector(values)                                  the held vector and the step's constants in
+                                                    the type the control step runs fastest on:
+                                                    a list of Python floats under CPython (5x
+                                                    faster to index than numpy scalars), a
+                                                    float64 array for numba
 """
 
 from __future__ import annotations
@@ -39,7 +45,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import model
+from . import control, model
 from .layout import NU
 
 _MODEL_FUNCS = ("arc_sc", "_slip_partials", "_beta_grad", "_yaw_grad", "f_and_jac", "h_pose", "h_gnss_position",
@@ -62,6 +68,29 @@ class Kernels:
     predict_step: Callable
     update: Callable
     chol_ok: Callable
+    controls: Callable
+    predict_to: Callable
+    apply_control: Callable
+    vector: Callable
+
+
+_CONTROL_FUNCS = ("rear_rolling", "controls", "predict_to", "_fresh_gnss_speed", "wheels", "apply_control")
+
+
+def _bind_control(ns: dict, wrap: Callable) -> dict[str, Callable]:
+    """navd.control's functions re-bound to ``ns`` (which holds the backend's predict_step and
+    clamp_state), each passed through ``wrap`` (numba's njit, or nothing)."""
+    for name in dir(control):
+        if name.isupper():
+            ns.setdefault(name, getattr(control, name))
+    ns.setdefault("math", math)
+    out = {}
+    for name in _CONTROL_FUNCS:
+        fn = getattr(control, name)
+        clone = types.FunctionType(fn.__code__, ns, name, fn.__defaults__, fn.__closure__)
+        clone.__module__ = control.__name__
+        out[name] = ns[name] = wrap(clone)
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -123,6 +152,8 @@ def _np_predict_step(x, P, u, dt, p, qdiag, F, x_out, P_out) -> bool:
     return _np_predict_cov(x_out, P, F, np.diag(qdiag * dt), P_out)
 
 
+_NP_CONTROL = _bind_control({"predict_step": _np_predict_step, "clamp_state": model.clamp_state}, lambda f: f)
+
 NUMPY = Kernels(
     name="numpy",
     f_and_jac=model.f_and_jac,
@@ -138,6 +169,10 @@ NUMPY = Kernels(
     predict_step=_np_predict_step,
     update=_np_update,
     chol_ok=_np_chol_ok,
+    controls=_NP_CONTROL["controls"],
+    predict_to=_NP_CONTROL["predict_to"],
+    apply_control=_NP_CONTROL["apply_control"],
+    vector=list,
 )
 
 
@@ -359,6 +394,8 @@ def _compile_with(numba) -> Kernels:
         clone.__module__ = __name__
         loops[name] = njit(clone)
         ns[name] = loops[name]
+    ns["predict_step"] = loops["_loop_predict_step"]
+    ctl = _bind_control(ns, njit)
     return Kernels(
         name="numba",
         f_and_jac=compiled["f_and_jac"],
@@ -374,7 +411,15 @@ def _compile_with(numba) -> Kernels:
         predict_step=loops["_loop_predict_step"],
         update=loops["_loop_update"],
         chol_ok=loops["_loop_chol_ok"],
+        controls=ctl["controls"],
+        predict_to=ctl["predict_to"],
+        apply_control=ctl["apply_control"],
+        vector=_float_array,
     )
+
+
+def _float_array(values) -> np.ndarray:
+    return np.array(values, dtype=np.float64)
 
 
 _NUMBA: Kernels | None = None

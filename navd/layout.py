@@ -49,6 +49,41 @@ N_CONTROL: Final = 2
 
 DTYPE: Final = np.float64
 
+# The held controls and wheel-slip state (``Estimator.held``, see ``navd.control``): what a
+# steer angle or wheel speeds input changes, and what the prediction reads. One flat float
+# vector (flags as 0.0 / 1.0) so that a compiled step can take it and a rewind can copy it.
+H_DELTA: Final = 0  # rad, the last steer angle
+H_WHEEL: Final = 1  # m/s at nominal radius, the front wheels' mean speed
+H_REAR: Final = 2  # m/s, the rear wheels' mean speed (NaN: not measured)
+H_LOCKED: Final = 3  # 1.0 while the front wheels are locked
+H_SPINNING: Final = 4  # 1.0 while the driven front wheels spin
+H_REF_SPEED: Final = 5  # m/s, the reference speed while locked
+H_GOOD_SPEED: Final = 6  # m/s, the last speed estimate outside a slip
+H_GOOD_T: Final = 7  # s, its time
+H_R_SAVED: Final = 8  # m, R when the slip began (restored when it ends)
+H_RVAR_SAVED: Final = 9  # m^2, its variance
+H_GNSS_SPEED: Final = 10  # m/s, the last GNSS speed (NaN: none)
+H_GNSS_SPEED_T: Final = 11  # s, its time of validity
+N_HELD: Final = 12
+
+# The constants of the control step (``navd.control``), from the car and the filter config,
+# packed once into a float vector (``Estimator._k``): one argument for the compiled step.
+K_MAX_STEP: Final = 0  # s, longest prediction step
+K_RADIUS: Final = 1  # m, nominal wheel radius
+K_LOCK_RATIO: Final = 2
+K_LOCK_DECEL: Final = 3  # m/s^2
+K_LOCK_MIN_SPEED: Final = 4  # m/s
+K_SPIN_RATIO: Final = 5
+K_SPIN_MARGIN: Final = 6  # m/s
+K_SLIP_HANDLING: Final = 7  # 1.0: watch for lock and spin
+K_C_MIN: Final = 8  # N/rad
+K_C_MAX: Final = 9  # N/rad
+K_MAX_SLIP: Final = 10  # rad
+K_R_REL_MIN: Final = 11
+K_R_REL_MAX: Final = 12
+K_RESET_INFLATION: Final = 13
+N_K: Final = 14
+
 
 def check_state(x: np.ndarray, name: str = "x") -> np.ndarray:
     """Assert the fixed shape and dtype of a state vector at a boundary."""
