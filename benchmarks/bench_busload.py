@@ -29,10 +29,15 @@ pipeline as printed in the status line is not used: the MCAP log's received-fram
   ``navd run`` during the play (vcan: inside UML the system calls are the cost; cProfile's
   start-up of navd did not finish in 6 min there); the CPU figures then include their cost.
 
+``--backend numpy`` runs navd's estimator on numpy (``NAVD_NO_NUMBA=1``), as the systemd unit
+does (numba cannot run under its ``MemoryDenyWriteExecute=yes``); the default is numba, as
+``navd run`` from a shell with navd's ``fast`` extra installed.
+
 Last line: ``cpu_percent_full_load: N.N`` (the median of the ``--runs`` vcan runs when they
 ran, else the virtual bus's).
 
-    python benchmarks/bench_busload.py [--seconds S] [--rate N] [--only virtual|vcan] [--runs N] [--profile] [-v]
+    python benchmarks/bench_busload.py [--seconds S] [--rate N] [--only virtual|vcan] [--runs N]
+                                       [--backend numba|numpy] [--profile] [-v]
 """
 
 from __future__ import annotations
@@ -156,16 +161,17 @@ def rcvlist_count(iface: str = "vcan0") -> int:
     return n
 
 
-def play_under_navd(play: Path, out: Path, name: str, profile: bool = False) -> dict:
+def play_under_navd(play: Path, out: Path, name: str, profile: bool = False, backend: str = "numba") -> dict:
     """Start ``navd run`` on vcan0, play ``play`` onto vcan1 with canplayer (the gateway's rules
     already set), stop navd; its CPU over the play and the input frames its log holds."""
     from navd.mcaplog.reader import iter_can_frames
 
     cfg_path = config_file(Path("/tmp"), "socketcan", "vcan0", name)
     base = rcvlist_count()
+    env = {**os.environ, "NAVD_NO_NUMBA": "1" if backend == "numpy" else "0"}
     navd = subprocess.Popen([sys.executable, "-m", "navd", "run", "--config", str(cfg_path),
                              "--status-every", "1"], stdout=open(out / f"{name}-stdout.txt", "w"),
-                            stderr=subprocess.STDOUT)
+                            stderr=subprocess.STDOUT, env=env)
     deadline = time.monotonic() + 120  # python + numba's cache under UML's slow syscalls
     while rcvlist_count() <= base and navd.poll() is None and time.monotonic() < deadline:
         time.sleep(0.1)
@@ -218,7 +224,7 @@ def syscall_cost_us(n: int = 20000) -> float:
     return (time.perf_counter() - t0) / n * 1e6
 
 
-def inside_uml(out: Path, profile: bool = False) -> None:
+def inside_uml(out: Path, profile: bool = False, backend: str = "numba") -> None:
     # canplayer plays onto vcan1; the kernel's CAN gateway forwards every frame to vcan0 and the
     # other-id traffic (0x300-0x33F) a second time as 0x340-0x37F (see bench_vcan)
     for rule in (["-A", "-s", "vcan1", "-d", "vcan0", "-e"],
@@ -227,12 +233,12 @@ def inside_uml(out: Path, profile: bool = False) -> None:
     # the control first, then the full bus: the same navd, the same inputs at the same cadence,
     # the one difference the other ids' traffic
     res = {"syscall_us": syscall_cost_us(),
-           "inputs_only": play_under_navd(out / "inputs.log", out, "inputs-only"),
-           "full": play_under_navd(out / "load.log", out, "full", profile)}
+           "inputs_only": play_under_navd(out / "inputs.log", out, "inputs-only", backend=backend),
+           "full": play_under_navd(out / "load.log", out, "full", profile, backend)}
     (out / "busload.json").write_text(json.dumps(res))
 
 
-def bench_vcan(seconds: float, rate: float, profile: bool = False) -> dict:
+def bench_vcan(seconds: float, rate: float, profile: bool = False, backend: str = "numba") -> dict:
     sys.path.insert(0, str(REPO / "tests"))
     from harness.uml import run_in_uml
 
@@ -248,7 +254,7 @@ def bench_vcan(seconds: float, rate: float, profile: bool = False) -> dict:
         # the control: only navd's inputs, at the same instants
         _, ctl_inputs = write_candump(out / "inputs.log", second, seconds, only=INPUT_IDS)
         script = (f"exec {shlex.quote(sys.executable)} {shlex.quote(str(Path(__file__).resolve()))} "
-                  f"--in-uml {shlex.quote(str(out))}{' --profile' if profile else ''}\n")
+                  f"--in-uml {shlex.quote(str(out))} --backend {backend}{' --profile' if profile else ''}\n")
         run_in_uml(script, outdir=out, timeout=360 + 6 * seconds, vcan=("vcan0", "vcan1"),
                    extra_modules=("net/can/can-gw.ko",)).check()
         if profile:
@@ -314,11 +320,15 @@ def main() -> int:
     ap.add_argument("--only", choices=("virtual", "vcan"))
     ap.add_argument("--profile", action="store_true", help="cProfile navd's thread (virtual bus); strace -c navd run at full load (vcan)")
     ap.add_argument("--runs", type=int, default=1, help="vcan runs; the headline is their median (default 1)")
+    ap.add_argument("--backend", choices=("numba", "numpy"), default="numba",
+                    help="navd's estimator backend (default numba; numpy is what the systemd unit runs)")
     ap.add_argument("-v", "--verbose", action="store_true", help="print navd's CPU second by second (vcan)")
     ap.add_argument("--in-uml", metavar="OUTDIR", help=argparse.SUPPRESS)
     a = ap.parse_args()
+    # the in-process daemon (virtual) picks its kernels at first use; navd run gets it in env
+    os.environ["NAVD_NO_NUMBA"] = "1" if a.backend == "numpy" else "0"
     if a.in_uml:
-        inside_uml(Path(a.in_uml), a.profile)
+        inside_uml(Path(a.in_uml), a.profile, a.backend)
         return 0
     if a.only in (None, "vcan") and a.seconds < 2 * WARMUP_S:
         ap.error(f"--seconds must be at least {2 * WARMUP_S} on vcan (navd's CPU is counted from {WARMUP_S} s in)")
@@ -326,14 +336,14 @@ def main() -> int:
     if a.only in (None, "virtual"):
         r = bench_virtual(a.seconds, a.rate, a.profile)
         pct = 100 * r["cpu_s"] / r["wall_s"]
-        print(f"virtual bus (host, in-process): sent {r['sent']} frames in {r['wall_s']:.1f} s "
+        print(f"virtual bus (host, in-process, estimator on {a.backend}): sent {r['sent']} frames in {r['wall_s']:.1f} s "
               f"({r['sent'] / r['wall_s']:.0f}/s, {r['inputs']} inputs); navd counted {r['frames_in']} "
               f"(inputs lost {r['inputs'] - (r['frames_in'] or 0)}: navd's bus filter passes only its input ids); navd CPU {pct:.1f} % of one core")
         headline = pct
     if a.only in (None, "vcan"):
         pcts, ctls = [], []
         for _ in range(a.runs):
-            r = bench_vcan(a.seconds, a.rate, a.profile)
+            r = bench_vcan(a.seconds, a.rate, a.profile, a.backend)
             pct = 100 * r["cpu_s"] / r["wall_s"]
             pcts.append(pct)
             c = r["inputs_only"]
@@ -347,7 +357,7 @@ def main() -> int:
                     print(f"    {lab}: utime {x['utime_s']:.2f} s, stime {x['stime_s']:.2f} s, "
                           f"{x['minflt'] / x['wall_s']:.0f} minor page faults/s over {x['wall_s']:.1f} s")
                 print(f"    per second, full: {r['cpu_pct_per_s']}\n    per second, inputs only: {c['cpu_pct_per_s']}")
-        print(f"vcan0 in UML (canplayer on vcan1 -> can-gw -> vcan0, navd with its log): vcan0 carried "
+        print(f"vcan0 in UML (canplayer on vcan1 -> can-gw -> vcan0, navd with its log, estimator on {a.backend}): vcan0 carried "
               f"{r['vcan0_frames'] / r['play_s']:.0f} frames/s of {a.rate:.0f} asked ({r['vcan0_frames']} in "
               f"{r['play_s']:.1f} s by the gateway's count; canplayer {r['sent'] / r['play_s']:.0f}/s), "
               f"{r['inputs']} inputs; navd received "
