@@ -59,6 +59,8 @@ from .pipeline import GNSS_DEAD_RECKONING, GNSS_LOST, GNSS_NONE, GNSS_OK, Pipeli
 log = logging.getLogger("navd.daemon")
 
 LOOP_S = 0.04  # s: the longest the loop blocks (timers, GNSS queue and signals at >= 25 Hz)
+#: s the log records of an output step wait for a quiet bus (see Daemon._emit)
+LOG_IDLE_S = 0.001
 SAVE_EVERY_S = 60.0  # s between two saves of the learned parameters
 LINK_CHECK_S = 1.0  # s between two reads of the interface's IFF_UP flag (socketcan)
 LINK_POLL_S = 0.05  # s between two reads of IFF_UP while waiting for a downed link to come back
@@ -152,6 +154,8 @@ class Daemon:
 
         self.bus: can.BusABC | None = None
         self._raw: RawSocketIO | None = None
+        # the last output step sent frames: its log records wait for a quiet bus (_recv)
+        self._log_after_quiet = False
         self.pipeline: Pipeline | None = None
         self.navlog: Any = None
         self.sources: list = []
@@ -468,7 +472,7 @@ class Daemon:
                                             self._next_open - now_m)))
             else:
                 try:
-                    msg = self._raw.recv() if self._raw is not None else self.bus.recv(LOOP_S)
+                    msg = self._recv(pipe)
                 except (can.CanError, OSError, ValueError) as exc:
                     self._bus_failed(_describe(exc))
                     msg = None
@@ -526,6 +530,8 @@ class Daemon:
             self.notifier.ready()
             self.notifier.status(self.notify_text())
         if self.navlog is not None:
+            if self.pipeline is not None:
+                self.pipeline.flush_log()  # the records before the outage go first
             self.navlog.event(self.clock(), "info", f"bus {self.config.can.channel} open", name="navd.bus")
 
     def _drain_gnss(self, idle: bool) -> None:
@@ -564,13 +570,37 @@ class Daemon:
         else:
             pipe.gnss_source_state = "none"
 
+    def _recv(self, pipe: Pipeline) -> can.Message | None:
+        """The next frame, or None after LOOP_S without one. The log records of an output step
+        that sent frames wait here for LOG_IDLE_S of quiet on the bus before they are written
+        (a frame arriving first writes them, before its own: ``Pipeline.on_frame``): the
+        receive blocks first, so that whatever shares navd's CPU or interpreter (a receiver of
+        its frames on one core, its GNSS threads, an in-process bus peer) runs before the
+        log's ~0.2 ms of Python."""
+        raw = self._raw
+        if self._log_after_quiet:
+            self._log_after_quiet = False
+            if pipe.log_pending:
+                if raw is not None:
+                    if not raw.readable(LOG_IDLE_S):
+                        pipe.flush_log()
+                else:
+                    msg = self.bus.recv(LOG_IDLE_S)
+                    if msg is not None:
+                        return msg
+                    pipe.flush_log()
+        return raw.recv() if raw is not None else self.bus.recv(LOOP_S)
+
     def _emit(self, out) -> None:
-        """An output step: its frames on the bus first, then its log records (the pipeline
-        defers them, so the log is not between an input and its state frame), then the alert
-        lines for the terminal."""
+        """An output step: its frames on the bus first, then the alert lines for the terminal.
+        Its log records (the pipeline defers them, so the log is not between an input and its
+        state frame) are written when the bus is next quiet (``_recv``), or before whatever is
+        logged next, whichever comes first: the records keep their order."""
         if out.frames:
             self._send(out.frames)
-        self.pipeline.flush_log()
+            self._log_after_quiet = True
+        else:
+            self.pipeline.flush_log()
         if out.alert_changes:
             self._alerts_changed(out)
 

@@ -264,6 +264,11 @@ class Pipeline:
         for f in frames:
             can_tx(f)
 
+    @property
+    def log_pending(self) -> bool:
+        """Log records deferred by the last outputs wait for ``flush_log()``."""
+        return bool(self._pending_log)
+
     def flush_log(self) -> None:
         """Write the log records deferred by the last outputs (``defer_log``), in their order."""
         if not self._pending_log:

@@ -30,10 +30,13 @@ def drive(tmp_path_factory):
     stop = threading.Event()
 
     def listen():
-        while not stop.is_set():
+        # after the stop, take what is still queued: on a busy machine this thread runs behind
+        while True:
             m = rx.recv(0.05)
             if m is not None:
                 got.append(m)
+            elif stop.is_set():
+                break
 
     th = threading.Thread(target=listen, daemon=True)
     th.start()
@@ -41,7 +44,8 @@ def drive(tmp_path_factory):
     res = run_demo(sim=sim, speed=SPEED, out=out, quiet=False, status_every=0.5, stream=io.StringIO(),
                    channel=channel)
     stop.set()
-    th.join(2)
+    th.join(30)
+    assert not th.is_alive()
     rx.shutdown()
     res["received"] = got
     res["reference"] = gnss_experiment(sim=sim)  # the same pipeline without sockets
@@ -126,3 +130,22 @@ def test_ordered_shutdown_left_a_finalised_log(drive):
     last = [m for _, _, m in read_log(files[0], topics=("/nav/status",))][-1]
     assert last["stopping"] is True
     assert not math.isnan(drive["mean_err_m"])
+
+
+def test_the_log_holds_every_frame_sent_in_order(drive):
+    """The daemon writes an output step's log records once its frames are out and the bus is
+    next quiet (or before the next frame's): none is lost or reordered. The log's /can/tx is
+    exactly what the listener took off the bus from navd, in order, and /nav/state has one
+    record per NAVD_MOTION frame."""
+    from navd.mcaplog import read_log
+    from navd.mcaplog.reader import iter_can_frames
+
+    (path,) = drive["log_files"]
+    sent = _navd_frames(drive)
+    logged = list(iter_can_frames(path, "/can/tx"))
+    assert len(sent) > 1000
+    assert [(f["id"], f["data"]) for f in logged] == [(m.arbitration_id, bytes(m.data).hex()) for m in sent]
+    motion = OutputConfig().frame_ids["NAVD_MOTION"]
+    states = list(read_log(path, topics=("/nav/state",)))
+    assert len(states) == sum(m.arbitration_id == motion for m in sent)
+

@@ -20,6 +20,7 @@ waiting would hold up the inputs behind it.
 from __future__ import annotations
 
 import errno
+import select
 import socket
 import struct
 
@@ -70,6 +71,10 @@ class RawSocketIO:
         if msg is not None and not msg.channel:
             msg.channel = self.channel
         return msg
+
+    def readable(self, timeout_s: float) -> bool:
+        """Whether a frame (or an error) is waiting, after at most ``timeout_s`` (one ``select``)."""
+        return bool(select.select((self.sock,), (), (), timeout_s)[0])
 
     def send(self, msg: can.Message) -> None:
         self.sock.send(build_can_frame(msg), socket.MSG_DONTWAIT)
