@@ -37,14 +37,20 @@ class ScaledClock:
     """``t0 + speed * (monotonic() - m0)``: UTC epoch seconds that run ``speed`` times fast."""
 
     def __init__(self, speed: float = 1.0, start_in: float = 0.0):
-        # t0: the wall clock ``start_in`` s from now, when the drive starts; before that the
-        # clock reads less than t0 (navd builds its pipeline and opens its sources meanwhile)
+        # the clock reads the wall clock ``start_in`` s from now at that instant, less before
+        # (navd builds its pipeline and opens its sources meanwhile)
         self.speed = float(speed)
-        self.t0 = time.time() + start_in
+        self._base = time.time() + start_in
         self.m0 = time.monotonic() + start_in
+        #: the clock's reading when the drive starts (``start_drive`` sets it once navd is up)
+        self.t0 = self._base
 
     def __call__(self) -> float:
-        return self.t0 + self.speed * (time.monotonic() - self.m0)
+        return self._base + self.speed * (time.monotonic() - self.m0)
+
+    def start_drive(self, in_s: float) -> None:
+        """The drive starts ``in_s`` real seconds from now; the clock itself runs on."""
+        self.t0 = self() + self.speed * in_s
 
     def wait_until(self, t: float, stop: threading.Event) -> bool:
         """Sleep until the clock reads ``t``; False if ``stop`` was set meanwhile."""
@@ -205,14 +211,33 @@ def run_demo(*, scenario: str = "paper", rav4: bool = False, speed: float = 1.0,
           f"channel {channel}; navd's config: {cfg_path.relative_to(REPO)}", file=stream, flush=True)
     if threading.current_thread() is threading.main_thread():
         daemon.install_signal_handlers()
-    # the daemon builds its sources first; the players start once it is running
+    # the daemon builds its pipeline and sources and opens its bus first; the players start
+    # once the bus is open (a frame sent on a virtual channel before then reaches nobody: at
+    # 20x real time a slow start-up lost the drive's first seconds)
+    quit_start = threading.Event()
+
+    def start_players():
+        deadline = time.monotonic() + 60.0
+        while not daemon.ready_sent and daemon.stop_reason is None and time.monotonic() < deadline:
+            if quit_start.wait(0.01):
+                return
+        if daemon.ready_sent and not quit_start.is_set():
+            # the drive starts now (a short margin for the players' threads), not at a time
+            # fixed before navd was up: frames and sentences then come at their own pace from
+            # the first, where a late start sent the first ones in a burst and the GNSS clock,
+            # which maps fix times by their least delay, took the burst's delays for its own
+            clock.start_drive(0.05)
+            can_player.start()
+            nmea_player.start()
+        else:
+            can_player.done.set()  # nothing will play: let stop_at_end finish
+
     threading.Thread(target=stop_at_end, daemon=True).start()
-    starter = threading.Timer(0.2, lambda: (can_player.start(), nmea_player.start()))
-    starter.start()
+    threading.Thread(target=start_players, name="navd-demo-start", daemon=True).start()
     try:
         daemon.run()
     finally:
-        starter.cancel()
+        quit_start.set()
         can_player.stop_event.set()
         nmea_player.stop_event.set()
         try:
