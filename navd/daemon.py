@@ -222,18 +222,19 @@ class Daemon:
                     log.warning("%s: unfinished log %s (%d messages kept)", p, rep.action, rep.messages)
                 except LogError as exc:
                     log.error("%s: cannot repair: %s", p, exc)
-            files = {}
-            for role, data in cfg.source_files.items():
-                name = {"config": "config.yaml", "car": "car.yaml", "car_dbc": "car.dbc",
-                        "output_dbc": "navd.dbc"}.get(role, role)
-                files[name] = data
+            from .replay import log_attachments
+
+            # as the replay attaches them ("<role>/<file name>"), so that ``navd replay LOG``
+            # rebuilds this configuration from the log alone
+            files = log_attachments(cfg)
+            cname = next((n for n in files if n.startswith("config/")), None)
             self.navlog = NavLog(
                 d, config_files=files, compression=cfg.log.compression,
                 metadata={"car": cfg.car.name, "config_hash": cfg.hash,
                           "config_file": str(cfg.file) if cfg.file else ""},
                 max_file_bytes=int(cfg.log.max_file_mb * 1e6), max_file_s=cfg.log.max_file_s,
                 retention_bytes=int(cfg.log.retention_mb * 1e6),
-                config_name="config.yaml" if "config.yaml" in files else None)
+                config_name=cname)
             log.info("logging to %s", d)
         except LogError as exc:
             # no log is no reason to stop navigating

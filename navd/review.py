@@ -309,7 +309,7 @@ def _innovation_stats(inn: Innovations) -> dict[str, float]:
 
 def _config_attachment(data: LogData) -> str | None:
     """The name of the attachment that is the log's configuration: the one its metadata names
-    (the daemon's "config.yaml", replay's "config/<file>"); for a log without that name, one
+    ("config/<file>", as the daemon and the replay write it); for a log without that name, one
     called "config", a "config/" attachment, else the first YAML."""
     atts = data.attachments
     name = data.metadata.get("config_name")

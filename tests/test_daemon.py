@@ -149,3 +149,35 @@ def test_the_log_holds_every_frame_sent_in_order(drive):
     states = list(read_log(path, topics=("/nav/state",)))
     assert len(states) == sum(m.arbitration_id == motion for m in sent)
 
+
+def test_the_daemons_log_replays_from_its_own_attachments(drive, tmp_path):
+    """``navd replay LOG`` without ``--config``: the configuration, the car's DBC and navd's DBC
+    attached to the daemon's log rebuild its pipeline, which runs the log's inputs to the
+    daemon's estimates (not to its exact floats: the daemon hands a fix over when the bus has
+    reached it, the replay at its arrival time, so the outputs fall at other instants)."""
+    from navd.mcaplog import read_log
+    from navd.mcaplog.reader import attachments
+    from navd.replay import replay_mcap
+
+    (path,) = drive["log_files"]
+    assert {n.partition("/")[0] for n in attachments(path)} == {"config", "car_dbc", "output_dbc"}
+    res = replay_mcap(path, tmp_path / "replayed.mcap")
+    from navd.mcaplog.reader import iter_can_frames
+
+    assert res.frames == sum(1 for _ in iter_can_frames(path)) > 8000
+    assert res.fixes == sum(1 for _ in read_log(path, topics=("/gnss/input",))) > 400
+    ours = [m for _, _, m in read_log(path, topics=("/nav/state",))]
+    theirs = [m for _, _, m in read_log(tmp_path / "replayed.mcap", topics=("/nav/state",))]
+    assert abs(len(theirs) - len(ours)) <= 5
+    t = np.array([m["t"] for m in ours])
+    tr = np.array([m["t"] for m in theirs])
+    lat0 = math.radians(ours[len(ours) // 2]["lat"])
+    d = []
+    for key, scale in (("lat", 111_320.0), ("lon", 111_320.0 * math.cos(lat0))):
+        a = np.array([np.nan if m[key] is None else m[key] for m in ours])
+        b = np.interp(t, tr, np.array([np.nan if m[key] is None else m[key] for m in theirs]))
+        d.append((a - b) * scale)
+    dist = np.hypot(*d)
+    dist = dist[np.isfinite(dist)]
+    assert dist.size > 1900
+    assert np.median(dist) < 0.5 and np.percentile(dist, 95) < 2.5, (np.median(dist), np.percentile(dist, 95))
