@@ -74,6 +74,14 @@ class Kernels:
     vector: Callable
 
 
+def _rebind(fn: Callable, ns: dict) -> Callable:
+    """``fn`` with ``ns`` as its globals: the calls it makes by name go to what ``ns`` holds
+    (a backend's compiled siblings), so both backends run one source."""
+    clone = types.FunctionType(fn.__code__, ns, fn.__name__, fn.__defaults__, fn.__closure__)
+    clone.__module__ = fn.__module__
+    return clone
+
+
 _CONTROL_FUNCS = ("rear_rolling", "controls", "predict_to", "_fresh_gnss_speed", "wheels", "apply_control")
 
 
@@ -86,10 +94,7 @@ def _bind_control(ns: dict, wrap: Callable) -> dict[str, Callable]:
     ns.setdefault("math", math)
     out = {}
     for name in _CONTROL_FUNCS:
-        fn = getattr(control, name)
-        clone = types.FunctionType(fn.__code__, ns, name, fn.__defaults__, fn.__closure__)
-        clone.__module__ = control.__name__
-        out[name] = ns[name] = wrap(clone)
+        out[name] = ns[name] = wrap(_rebind(getattr(control, name), ns))
     return out
 
 
@@ -379,21 +384,14 @@ def _compile_with(numba) -> Kernels:
     ns["_SLIP_COLS"] = model._SLIP_COLS
     compiled = {}
     for name in _MODEL_FUNCS:
-        fn = getattr(model, name)
-        clone = types.FunctionType(fn.__code__, ns, name, fn.__defaults__, fn.__closure__)
-        clone.__module__ = model.__name__
-        compiled[name] = njit(clone)
-        ns[name] = compiled[name]
+        compiled[name] = ns[name] = njit(_rebind(getattr(model, name), ns))
     # the covariance algebra, in the same namespace (the fused step calls the model)
     loops = {}
     for name, fn in (("_loop_matmul", _loop_matmul), ("_loop_cholesky", _loop_cholesky),
                      ("_loop_finite_pd", _loop_finite_pd),
                      ("_loop_predict_cov", _loop_predict_cov), ("_loop_update", _loop_update),
                      ("_loop_chol_ok", _loop_chol_ok), ("_loop_predict_step", _loop_predict_step)):
-        clone = types.FunctionType(fn.__code__, ns, name, fn.__defaults__, fn.__closure__)
-        clone.__module__ = __name__
-        loops[name] = njit(clone)
-        ns[name] = loops[name]
+        loops[name] = ns[name] = njit(_rebind(fn, ns))
     ns["predict_step"] = loops["_loop_predict_step"]
     ctl = _bind_control(ns, njit)
     return Kernels(
