@@ -222,12 +222,12 @@ class Daemon:
                     log.warning("%s: unfinished log %s (%d messages kept)", p, rep.action, rep.messages)
                 except LogError as exc:
                     log.error("%s: cannot repair: %s", p, exc)
-            from .replay import log_attachments
+            from .replay import config_attachment_name, log_attachments
 
             # as the replay attaches them ("<role>/<file name>"), so that ``navd replay LOG``
             # rebuilds this configuration from the log alone
             files = log_attachments(cfg)
-            cname = next((n for n in files if n.startswith("config/")), None)
+            cname = config_attachment_name(files)
             self.navlog = NavLog(
                 d, config_files=files, compression=cfg.log.compression,
                 metadata={"car": cfg.car.name, "config_hash": cfg.hash,

@@ -93,6 +93,11 @@ def log_attachments(config: Config) -> dict[str, bytes]:
     return out
 
 
+def config_attachment_name(atts: Mapping[str, bytes]) -> str | None:
+    """The name of the ``config/`` attachment of ``log_attachments``'s kind, or None."""
+    return next((n for n in atts if _role_of(n)[0] == "config"), None)
+
+
 def _car_file_name(config: Config) -> str:
     raw = yaml.safe_load(config.sources.get("config", b"")) or {}
     car = raw.get("car") if isinstance(raw, dict) else None
@@ -428,7 +433,7 @@ def run_events(config: Config, frames: list[can.Message] | list[CanRow], fixes: 
     if out is not None:
         md = {"car": config.car.name, **(metadata or {})}
         atts = dict(attachments) if attachments is not None else log_attachments(config)
-        cname = next((n for n in atts if _role_of(n)[0] == "config"), None)
+        cname = config_attachment_name(atts)
         log = NavLog(out, config_files=atts, metadata=md, compression=config.log.compression,
                      config_name=cname, chunk_s=REPLAY_CHUNK_S, chunk_bytes=REPLAY_CHUNK_BYTES,
                      can_batch_s=REPLAY_CAN_BATCH_S, can_batch_max=REPLAY_CAN_BATCH_MAX)
