@@ -15,6 +15,11 @@ tells the lock and spin handling). These functions are that step:
                                     predict_to, then a steer angle (kind STEER: a = delta) or
                                     wheel speeds (kind WHEELS: a = front, b = rear), then
                                     clamp_state: the whole ``Estimator._apply`` of one input
+    apply_entries(x, P, h, t0, kinds, ts, avals, bvals, lo, hi, X, PP, HH, TB, acc, p, qdiag,
+                  qdiag_lock, k, u, F, x_tmp, P_tmp) -> (stop, t, counted)
+                                    the control inputs of rows lo.. of the core's history
+                                    (``navd.core._History``), each recorded (the state before
+                                    it) and applied, up to the first that is not a control
 
 ``h`` is the held vector (``navd.layout.H_*``), ``k`` the step's constants (``K_*``). The
 returned ``code`` packs what the caller counts: ``FLAG_*`` bits, and the number of recovery
@@ -24,7 +29,9 @@ good state with ``P *= k[K_RESET_INFLATION]`` as ``ExtendedKalmanFilter.reset`` 
 As with ``navd.model``, there is one source for both backends: ``navd.kernels`` binds
 ``predict_step`` and ``clamp_state`` to its own (numpy or compiled) and compiles these with
 numba when it can. An input applied here costs ~5 us compiled against ~45 us as Python
-methods, and a late GNSS fix re-applies ~30 of them (the rewind of ``navd.core``).
+methods, and a late GNSS fix re-applies ~30 of them (the rewind of ``navd.core``): one call of
+``apply_entries`` does them all, where a call per input cost ~18 us each in dispatch and
+bookkeeping.
 """
 
 from __future__ import annotations
@@ -44,6 +51,13 @@ FLAG_NONFINITE = 1  # the input's value was not finite (not applied)
 FLAG_LOCK = 2  # a front-wheel lock began
 FLAG_SPIN = 4  # a front-wheel spin began
 RESETS_SHIFT = 3
+#: the counts apply_entries adds to its ``acc`` vector
+ACC_NONFINITE = 0  # inputs whose value was not finite
+ACC_LOCK = 1  # front-wheel locks begun
+ACC_SPIN = 2  # front-wheel spins begun
+ACC_RESETS = 3  # recovery resets of the prediction
+ACC_RESET_T = 4  # the time of the last input whose prediction was reset
+N_ACC = 5
 
 #: a GNSS speed younger than this (s) is evidence of the car's speed for the slip logic
 GNSS_SPEED_FRESH_S = 0.5
@@ -186,3 +200,43 @@ def apply_control(x, P, h, kind, t0, t, a, b, p, qdiag, qdiag_lock, k, u, F, x_t
     clamp_state(x, k[K_RADIUS], k[K_C_MIN], k[K_C_MAX], k[K_MAX_SLIP], k[K_R_REL_MIN],  # noqa: F821
                 k[K_R_REL_MAX])
     return flags | (resets << RESETS_SHIFT)
+
+
+def apply_entries(x, P, h, t0, kinds, ts, avals, bvals, lo, hi, X, PP, HH, TB, acc, p, qdiag, qdiag_lock, k, u,
+                  F, x_tmp, P_tmp):
+    """Rows lo..hi-1 of the core's history (``kinds``, ``ts``, ``avals``, ``bvals``: each input's
+    kind, time of validity and values), the filter being at t0: for each control input, write
+    the state before it into its row (``X``, ``PP``, ``HH``, ``TB``: x, P, h, the filter's time),
+    then apply it as apply_control does. Stops before the first row that is not a control
+    (kind < 0). Adds what the inputs' codes report to ``acc`` (``ACC_*``). Returns (the row it
+    stopped at, the filter's time then, whether anything was added to acc)."""
+    t_cur = t0
+    counted = False
+    i = lo
+    while i < hi:
+        kind = kinds[i]
+        if kind < 0:
+            break
+        X[i, :] = x
+        PP[i, :, :] = P
+        HH[i][:] = h
+        TB[i] = t_cur
+        t = ts[i]
+        code = apply_control(x, P, h, kind, t_cur, t, avals[i], bvals[i], p, qdiag, qdiag_lock, k, u, F, x_tmp,
+                             P_tmp)
+        if t > t_cur:
+            t_cur = t
+        if code != 0:
+            counted = True
+            if code & FLAG_NONFINITE:
+                acc[ACC_NONFINITE] += 1.0
+            if code & FLAG_LOCK:
+                acc[ACC_LOCK] += 1.0
+            if code & FLAG_SPIN:
+                acc[ACC_SPIN] += 1.0
+            resets = code >> RESETS_SHIFT
+            if resets > 0:
+                acc[ACC_RESETS] += resets
+                acc[ACC_RESET_T] = t
+        i += 1
+    return i, t_cur, counted

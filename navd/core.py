@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import bisect
 import math
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,7 +42,8 @@ from .alerts import AlertConfig, AlertEngine
 from .ekf import ExtendedKalmanFilter, UpdateResult, wrap_angle
 from .errors import EstimatorError
 from .inputs import GnssFix, PoseObservation, SteerAngle, WheelSpeeds
-from .control import FLAG_LOCK, FLAG_NONFINITE, FLAG_SPIN, RESETS_SHIFT, STEER, WHEELS
+from .control import (ACC_LOCK, ACC_NONFINITE, ACC_RESET_T, ACC_RESETS, ACC_SPIN, FLAG_LOCK, FLAG_NONFINITE,
+                      FLAG_SPIN, N_ACC, RESETS_SHIFT, STEER, WHEELS)
 from .model import DERIVED, VehicleParams
 
 
@@ -218,24 +218,119 @@ class _Ctl:
         return c
 
 
-@dataclass
-class _Entry:
-    t: float
-    seq: int
-    inp: object
-    #: STEER or WHEELS (navd.control) with the values a, b the control step takes, else OTHER
-    kind: int
-    a: float
-    b: float
-    t_before: float
-    x: np.ndarray
-    P: np.ndarray
-    ctl: _Ctl
-    held: object  # the held vector's copy: a list or an array (Kernels.vector)
-
-
-#: an _Entry's kind for inputs that are not controls (fixes, poses)
+#: a history row's kind for inputs that are not controls (fixes, poses); controls are
+#: navd.control's STEER and WHEELS
 OTHER = -1
+
+
+def _row_of(inp) -> tuple[int, float, float]:
+    """(kind, a, b) of an input's history row: the values navd.control's step takes."""
+    tp = type(inp)
+    if tp is WheelSpeeds:
+        return WHEELS, float(inp.front), float(inp.rear)
+    if tp is SteerAngle:
+        return STEER, float(inp.delta), 0.0
+    return OTHER, 0.0, 0.0
+
+
+class _History:
+    """The inputs of the last ``history_s`` seconds, oldest first, each with the filter's state
+    before it: what a late input rewinds to (step 1 of the module docstring).
+
+    One row per input, rows ``lo``..``hi``-1 live, in fixed-shape arrays allocated once (and
+    doubled in the rare case that they fill with live rows), so that the compiled control step
+    (``navd.control.apply_entries``) records and applies a run of control inputs in one call:
+    ``kind`` (STEER, WHEELS or OTHER), ``t`` (time of validity), ``a``, ``b`` (the control's
+    values), ``t_before`` (the filter's time before the input), ``x``, ``P``, ``held`` (its state
+    and held controls then). Besides them, per row, ``inp`` (the input, for OTHER rows) and
+    ``ctl`` (a ``_Ctl`` snapshot, shared by the rows recorded while it did not change: never
+    modified, only copied from). The 1-D columns and ``held`` are in the type the backend's
+    control step runs fastest on (``Kernels.vector``): lists under CPython, arrays for numba.
+    """
+
+    def __init__(self, vector, capacity: int = 512):
+        self.vector = vector
+        self.lists = not isinstance(vector([0.0]), np.ndarray)
+        self.lo = self.hi = 0
+        self._alloc(capacity)
+
+    def _alloc(self, cap: int) -> None:
+        self.cap = cap
+        v = self.vector
+        self.kind, self.t, self.a, self.b, self.t_before = (v([0.0] * cap) for _ in range(5))
+        self.x = np.zeros((cap, L.N_STATE))
+        self.P = np.zeros((cap, L.N_STATE, L.N_STATE))
+        self.held = [[0.0] * L.N_HELD for _ in range(cap)] if self.lists else np.zeros((cap, L.N_HELD))
+        self.inp: list = [None] * cap
+        self.ctl: list = [None] * cap
+
+    def __len__(self) -> int:
+        return self.hi - self.lo
+
+    def _columns(self) -> tuple:
+        return (self.kind, self.t, self.a, self.b, self.t_before, self.x, self.P, self.held, self.inp, self.ctl)
+
+    def _room(self) -> int:
+        """Make row ``hi`` free: move the live rows to the front, or grow. Returns how many rows
+        up the live rows moved."""
+        if self.hi < self.cap:
+            return 0
+        lo, hi = self.lo, self.hi
+        if lo == 0:  # full of live rows: double
+            old, old_held = self._columns(), self.held
+            self._alloc(2 * self.cap)
+            for src, dst in zip(old, self._columns()):
+                if src is old_held and self.lists:  # rows stay distinct lists
+                    for r in range(hi):
+                        dst[r][:] = src[r]
+                else:
+                    dst[:hi] = src[:hi]
+            return 0
+        for col in self._columns():
+            if isinstance(col, list):
+                col[:] = col[lo:] + col[:lo]  # row objects rotate: the rows of held stay distinct
+            else:
+                col[:hi - lo] = col[lo:hi]
+        self.lo, self.hi = 0, hi - lo
+        return lo
+
+    def push(self, inp, kind: int, a: float, b: float, t: float) -> int:
+        """A new last row for ``inp``; returns its index (its state is recorded when applied)."""
+        self._room()
+        i = self.hi
+        self.hi += 1
+        self.kind[i], self.t[i], self.a[i], self.b[i], self.inp[i] = kind, t, a, b, inp
+        return i
+
+    def insert(self, i: int, inp, kind: int, a: float, b: float, t: float) -> int:
+        """A row for ``inp`` before row ``i``, the rows from ``i`` on moving one down; returns
+        its index (``i``, unless the live rows moved to make room)."""
+        i -= self._room()
+        hi = self.hi
+        for col in self._columns():
+            if isinstance(col, list):
+                col.insert(i, col.pop(hi))  # the free row's object moves to i
+            else:
+                col[i + 1:hi + 1] = col[i:hi]
+        self.hi += 1
+        self.kind[i], self.t[i], self.a[i], self.b[i], self.inp[i] = kind, t, a, b, inp
+        return i
+
+    def record(self, i: int, x: np.ndarray, P: np.ndarray, held, t_before: float, ctl: "_Ctl") -> None:
+        """The state before row ``i``'s input (what apply_entries writes for a control)."""
+        self.x[i] = x
+        self.P[i] = P
+        self.held[i][:] = held
+        self.t_before[i] = t_before
+        self.ctl[i] = ctl
+
+    def trim(self, horizon: float) -> None:
+        """Forget the rows no late input can rewind to: all but the last one before ``horizon``."""
+        lo, hi, tb, inp, ctl = self.lo, self.hi, self.t_before, self.inp, self.ctl
+        while hi - lo > 1 and tb[lo + 1] < horizon:
+            inp[lo] = ctl[lo] = None
+            lo += 1
+        self.lo = lo
 
 
 class Estimator:
@@ -301,8 +396,11 @@ class Estimator:
         self._k = self.k.vector([float(v) for v in k])
         self.counters = CoreCounters()
         self.last_reset_t = -math.inf
-        self.history: deque[_Entry] = deque()
-        self._seq = 0
+        self.history = _History(self.k.vector)
+        # the counts of a run of control inputs (navd.control.ACC_*), and the _Ctl snapshot the
+        # history's rows share while ctl does not change (None: take a new one)
+        self._acc = self.k.vector([0.0] * N_ACC)
+        self._ctl_snap: _Ctl | None = None
         self._resets_seen = 0
         # scratch buffers: fixed shapes, allocated once
         self._F = np.empty((L.N_STATE, L.N_STATE))
@@ -329,77 +427,79 @@ class Estimator:
             self._trim_history()
             return
         # 1. a late input
-        if t < self.t - self.cfg.history_s or not self.history or t < self.history[0].t_before:
+        h = self.history
+        if t < self.t - self.cfg.history_s or h.hi == h.lo or t < h.t_before[h.lo]:
             self.counters.late_dropped += 1
             return
         self.counters.late_applied += 1
         self._rewind_and_apply(inp)
 
     def _record_and_apply(self, inp) -> None:
-        x, P = self.ekf.snapshot()
-        t_before = self.t if self.t is not None else float(inp.t)
-        tp = type(inp)
-        if tp is WheelSpeeds:
-            kind, a, b = WHEELS, float(inp.front), float(inp.rear)
-        elif tp is SteerAngle:
-            kind, a, b = STEER, float(inp.delta), 0.0
-        else:
-            kind, a, b = OTHER, 0.0, 0.0
-        e = _Entry(float(inp.t), self._seq, inp, kind, a, b, t_before, x, P, self.ctl.copy(), self.held.copy())
-        self.history.append(e)
-        self._seq += 1
-        self._apply_entry(e)
+        t = float(inp.t)
+        if self.t is None:
+            self.t = t
+        self._apply_rows(self.history.push(inp, *_row_of(inp), t))
 
     def _rewind_and_apply(self, inp) -> None:
         t = float(inp.t)
-        times = [e.t for e in self.history]
-        # the first entry strictly later than t: the late input goes before it (inputs with
-        # equal stamps keep their arrival order)
-        i = bisect.bisect_right(times, t)
-        later = list(self.history)[i:]
-        first = later[0]
-        for _ in range(len(later)):
-            self.history.pop()
-        self.ekf.restore((first.x, first.P))
-        self.ctl = first.ctl.copy()
-        self.held = first.held.copy()
-        self.t = first.t_before
-        self._record_and_apply(inp)
-        # the later inputs again, each entry re-recorded in place (its arrays overwritten, not
-        # reallocated: a fix rewinds ~30 of them, 10 times a second)
-        history = self.history
+        h = self.history
+        # the first row strictly later than t: the late input goes before it (inputs with
+        # equal stamps keep their arrival order); there is one, the filter being past t
+        i = bisect.bisect_right(h.t, t, h.lo, h.hi)
         ekf = self.ekf
-        apply = self._apply_entry
-        for e in later:
-            np.copyto(e.x, ekf.x)
-            np.copyto(e.P, ekf.P)
-            e.held[:] = self.held
-            e.t_before = self.t
-            e.ctl.__dict__.update(self.ctl.__dict__)
-            history.append(e)
-            apply(e)
+        ekf.x[:] = h.x[i]
+        ekf.P[:] = h.P[i]
+        self.held[:] = h.held[i]
+        self.ctl = h.ctl[i].copy()
+        self._ctl_snap = None
+        self.t = h.t_before[i]
+        # the late input, then the later ones again, each row re-recorded in place
+        self._apply_rows(h.insert(i, inp, *_row_of(inp), t))
+
+    def _apply_rows(self, i: int) -> None:
+        """Apply the history's rows i.. (recording the state before each): runs of controls in
+        one call of the control step, other inputs one by one."""
+        h = self.history
+        hi = h.hi
+        kinds = h.kind
+        ekf = self.ekf
+        while i < hi:
+            if self._ctl_snap is None:
+                self._ctl_snap = self.ctl.copy()
+            snap = self._ctl_snap
+            if kinds[i] == OTHER:
+                h.record(i, ekf.x, ekf.P, self.held, self.t, snap)
+                self._apply(h.inp[i])
+                i += 1
+                continue
+            # 2. and 3. for control inputs, in one call of the (compiled) control step
+            j, self.t, counted = self.k.apply_entries(
+                ekf.x, ekf.P, self.held, self.t, kinds, h.t, h.a, h.b, i, hi, h.x, h.P, h.held, h.t_before,
+                self._acc, self._p, self._qdiag, self._qdiag_lock, self._k, self._u, self._F, ekf._x_tmp, ekf._P_tmp)
+            ctl = h.ctl
+            for r in range(i, j):
+                ctl[r] = snap
+            if counted:
+                self._take_counts()
+            i = j
 
     def _trim_history(self) -> None:
-        horizon = self.t - self.cfg.history_s
-        h = self.history
-        while len(h) > 1 and h[1].t_before < horizon:
-            h.popleft()
+        self.history.trim(self.t - self.cfg.history_s)
 
-    def _apply_entry(self, e: _Entry) -> None:
-        t = e.t
-        if self.t is None:
-            self.t = t
-        if e.kind == OTHER:
-            self._apply(e.inp)
-            return
-        # 2. and 3. for a control input, in one call of the (compiled) control step
-        ekf = self.ekf
-        code = self.k.apply_control(ekf.x, ekf.P, self.held, e.kind, self.t, t, e.a, e.b, self._p, self._qdiag,
-                                    self._qdiag_lock, self._k, self._u, self._F, ekf._x_tmp, ekf._P_tmp)
-        if t > self.t:
-            self.t = t
-        if code:
-            self._count(code, t)
+    def _take_counts(self) -> None:
+        """The counts apply_entries added to ``_acc`` (``navd.control.ACC_*``), then zeroed."""
+        acc = self._acc
+        c = self.counters
+        c.nonfinite_inputs += int(acc[ACC_NONFINITE])
+        c.lock_events += int(acc[ACC_LOCK])
+        c.spin_events += int(acc[ACC_SPIN])
+        resets = int(acc[ACC_RESETS])
+        if resets:
+            self.ekf.counters.resets += resets
+            self._resets_seen = self.ekf.counters.resets
+            self.last_reset_t = float(acc[ACC_RESET_T])
+        for n in range(N_ACC):
+            acc[n] = 0.0
 
     def _count(self, code: int, t: float) -> None:
         """The counts a control step's code reports (``navd.control``)."""
@@ -417,6 +517,7 @@ class Estimator:
 
     def _apply(self, inp) -> None:
         """An input that is not a control (a fix, a pose), the filter being at self.t."""
+        self._ctl_snap = None  # ctl may change: the next row recorded takes a new snapshot
         t = float(inp.t)
         # 2. predict to the input's time with the held controls
         self._predict_to(t)

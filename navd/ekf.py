@@ -150,14 +150,6 @@ class ExtendedKalmanFilter:
         self.counters = FilterCounters()
         self._gates: dict[tuple[float, int], float] = {}
 
-    # ---- state snapshots (for the core's rewind of late measurements)
-    def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.x.copy(), self.P.copy()
-
-    def restore(self, snap: tuple[np.ndarray, np.ndarray]) -> None:
-        self.x[:] = snap[0]
-        self.P[:] = snap[1]
-
     def gate_threshold(self, prob: float, dof: int) -> float:
         key = (prob, dof)
         g = self._gates.get(key)

@@ -27,7 +27,8 @@ Each backend is a ``Kernels`` namespace with:
                                                     positive definite, -2 y or Rm not finite,
                                                     -3 the result not finite / not definite
     chol_ok(P) -> bool                              P symmetric positive definite (Cholesky)
-    controls / predict_to / apply_control           the control step (see navd.control)
+    controls / predict_to / apply_control / apply_entries
+                                                    the control step (see navd.control)
     vector(values)                                  the held vector and the step's constants in
                                                     the type the control step runs fastest on:
                                                     a list of Python floats under CPython (5x
@@ -71,6 +72,7 @@ class Kernels:
     controls: Callable
     predict_to: Callable
     apply_control: Callable
+    apply_entries: Callable
     vector: Callable
 
 
@@ -82,7 +84,8 @@ def _rebind(fn: Callable, ns: dict) -> Callable:
     return clone
 
 
-_CONTROL_FUNCS = ("rear_rolling", "controls", "predict_to", "_fresh_gnss_speed", "wheels", "apply_control")
+_CONTROL_FUNCS = ("rear_rolling", "controls", "predict_to", "_fresh_gnss_speed", "wheels", "apply_control",
+                  "apply_entries")
 
 
 def _bind_control(ns: dict, wrap: Callable) -> dict[str, Callable]:
@@ -177,6 +180,7 @@ NUMPY = Kernels(
     controls=_NP_CONTROL["controls"],
     predict_to=_NP_CONTROL["predict_to"],
     apply_control=_NP_CONTROL["apply_control"],
+    apply_entries=_NP_CONTROL["apply_entries"],
     vector=list,
 )
 
@@ -412,6 +416,7 @@ def _compile_with(numba) -> Kernels:
         controls=ctl["controls"],
         predict_to=ctl["predict_to"],
         apply_control=ctl["apply_control"],
+        apply_entries=ctl["apply_entries"],
         vector=_float_array,
     )
 

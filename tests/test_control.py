@@ -167,3 +167,44 @@ def test_initial_held_is_a_standing_car_with_nothing_measured():
     assert h[L.H_LOCKED] == h[L.H_SPINNING] == 0.0
     assert math.isnan(h[L.H_REAR]) and math.isnan(h[L.H_GNSS_SPEED])
     assert h[L.H_GOOD_T] == -math.inf == h[L.H_GNSS_SPEED_T]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_apply_entries_records_applies_counts_and_stops_at_other_inputs(backend):
+    """A run of rows through apply_entries: each row holds the state before its input, the
+    filter ends where a call of apply_control per input takes it, the codes are counted into
+    acc (a lock, a NaN wheel), and the run stops before the first row that is not a control."""
+    from navd.core import OTHER, _History
+
+    a_est, b_est = started(backend), started(backend)
+    rows = [(control.WHEELS, 20.0, 20.0), (control.STEER, 0.05, 0.0), (control.WHEELS, 2.0, 19.5),  # lock
+            (control.WHEELS, math.nan, 19.0), (control.STEER, 0.02, 0.0), (OTHER, 0.0, 0.0),
+            (control.WHEELS, 19.0, 19.0)]
+    h = _History(b_est.k.vector, capacity=16)
+    for n, (kind, a, b) in enumerate(rows):
+        h.push(None, kind, a, b, T0 + 0.5 + 0.01 * (n + 1))
+    # the reference: one apply_control per input, the state before each kept
+    before, codes = [], []
+    for n, (kind, a, b) in enumerate(rows[:5]):
+        e = a_est
+        before.append((e.ekf.x.copy(), e.ekf.P.copy(), np.array(e.held, dtype=float), e.t))
+        t = T0 + 0.5 + 0.01 * (n + 1)
+        codes.append(e.k.apply_control(e.ekf.x, e.ekf.P, e.held, kind, e.t, t, a, b, *step_args(e)))
+        e.t = t
+    assert codes[2] & control.FLAG_LOCK and codes[3] == control.FLAG_NONFINITE
+    acc = b_est.k.vector([0.0] * control.N_ACC)
+    e = b_est
+    stop, t_end, counted = e.k.apply_entries(e.ekf.x, e.ekf.P, e.held, e.t, h.kind, h.t, h.a, h.b, 0, h.hi, h.x,
+                                             h.P, h.held, h.t_before, acc, *step_args(e))
+    assert (stop, t_end, counted) == (5, a_est.t, True)
+    np.testing.assert_array_equal(e.ekf.x, a_est.ekf.x)
+    np.testing.assert_array_equal(e.ekf.P, a_est.ekf.P)
+    for n, (x, P, held, t_before) in enumerate(before):
+        np.testing.assert_array_equal(h.x[n], x)
+        np.testing.assert_array_equal(h.P[n], P)
+        np.testing.assert_array_equal(np.array(h.held[n], dtype=float), held)
+        assert h.t_before[n] == t_before
+    assert list(acc) == [1.0, 1.0, 0.0, 0.0, 0.0]  # NONFINITE, LOCK, SPIN, RESETS, RESET_T
+    # from the OTHER row on, nothing is done
+    assert e.k.apply_entries(e.ekf.x, e.ekf.P, e.held, e.t, h.kind, h.t, h.a, h.b, 5, h.hi, h.x, h.P, h.held,
+                             h.t_before, acc, *step_args(e)) == (5, e.t, False)

@@ -10,7 +10,8 @@ import pytest
 
 from navd import layout as L
 from navd.alerts import AlertConfig, AlertEngine
-from navd.core import CarModel, Estimator, FilterConfig
+from navd import kernels
+from navd.core import CarModel, Estimator, FilterConfig, _History
 from navd.geo import LocalFrame
 from navd.inputs import GnssFix, PoseObservation, SteerAngle, WheelSpeeds
 from navd.model import VehicleParams, aux, f
@@ -81,6 +82,56 @@ def test_late_measurements_are_applied_at_their_own_time():
     assert late.counters.late_dropped == 0
     np.testing.assert_allclose(late.ekf.x, on_time.ekf.x, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(late.ekf.P, on_time.ekf.P, rtol=1e-7, atol=1e-12)
+
+
+def _late(inputs, every, delay):
+    """``inputs`` with every ``every``-th one (of any kind) delivered ``delay`` s late."""
+    out, pending = [], []
+    for n, inp in enumerate(inputs):
+        if n % every == 3:
+            pending.append(inp)
+            continue
+        out.append(inp)
+        while pending and inp.t - pending[0].t >= delay - 1e-9:
+            out.append(pending.pop(0))
+    return out + pending
+
+
+BACKENDS = ["numpy"] + (["numba"] if kernels.numba_kernels() is not None else [])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_late_controls_and_poses_rewind_through_a_small_history(backend):
+    """Late steer, wheel and pose inputs alike are put back at their own time, and the rows
+    kept for the rewind (``_History``) give the same numbers, to the bit, whether they start
+    with room for 4 inputs (so that they are moved up and grown again and again) or 512."""
+    inputs, _ = drive(n=900)
+    late_inputs = _late(inputs, 7, 0.15)
+    # on time, in the order the rewind puts them: a late input after those of equal stamp
+    # that came before it (a late steer after the pose of its instant: that pose then sees
+    # the older steer, whichever way it is delivered)
+    on_time = run(sorted(late_inputs, key=lambda i: i.t), backend=backend)
+    ests = []
+    for cap in (4, 512):
+        est = Estimator(CAR, FilterConfig(backend=backend))
+        est.history = _History(est.k.vector, capacity=cap)
+        moved = 0
+        for inp in late_inputs:
+            lo = est.history.lo
+            est.process(inp)
+            moved += est.history.lo < lo
+        ests.append((est, moved))
+    (small, moved_small), (big, _) = ests
+    assert small.history.cap > 4 and moved_small > 10
+    assert small.counters.late_applied == sum(n % 7 == 3 for n in range(len(inputs)))
+    assert small.counters.late_dropped == 0
+    assert small.counters == big.counters
+    np.testing.assert_array_equal(small.ekf.x, big.ekf.x)
+    np.testing.assert_array_equal(small.ekf.P, big.ekf.P)
+    np.testing.assert_array_equal(np.array(small.held), np.array(big.held))
+    # and the rewinds give what on-time delivery gives
+    np.testing.assert_allclose(small.ekf.x, on_time.ekf.x, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(small.ekf.P, on_time.ekf.P, rtol=1e-7, atol=1e-12)
 
 
 def test_too_late_is_dropped_and_counted_never_applied_as_current():
