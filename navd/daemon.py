@@ -317,7 +317,7 @@ class Daemon:
             return False
         self._grow_receive_queue(bus)
         self.bus = bus
-        # SocketCAN: one system call per frame received or sent (navd.canio.rawio)
+        # SocketCAN: one system call per frame sent, two per frame received (navd.canio.rawio)
         self._raw = RawSocketIO(bus, LOOP_S) if RawSocketIO.usable(bus) else None
         self._attempt = 0
         self._wait_link = False

@@ -1,4 +1,4 @@
-"""One system call per CAN frame on SocketCAN: the daemon's hot path past python-can's
+"""Fewer system calls per CAN frame on SocketCAN: the daemon's hot path past python-can's
 ``recv``/``send``.
 
 python-can opens the bus (the socket, the kernel receive filters, the error-frame mask); this
@@ -15,6 +15,12 @@ kernel keeps the time), parsed by python-can's ``capture_message`` (timestamps, 
 frames exactly as its ``recv`` gives them); a send is one ``send`` with ``MSG_DONTWAIT``: a full
 transmit queue gives EAGAIN/ENOBUFS at once, which the daemon counts as a dropped frame, where
 waiting would hold up the inputs behind it.
+
+A receive still costs two calls: CPython's ``socket.recvmsg`` turns the AF_CAN source address
+into a Python tuple, and for that asks the kernel the interface's name (``ioctl(SIOCGIFNAME)``)
+on every frame (seen with ``strace -e trace=ioctl,recvmsg`` on ``navd run`` in UML). The
+standard library has no ``recvmsg`` without the address, and the kernel's receive timestamp
+comes only with ``recvmsg`` (ancillary data) or another call (``SIOCGSTAMP``), so it stays.
 """
 
 from __future__ import annotations
@@ -37,7 +43,8 @@ _TIMED_OUT = {errno.EAGAIN, errno.EWOULDBLOCK}
 
 
 class RawSocketIO:
-    """Receive and send on a python-can ``SocketcanBus``'s socket, one system call each.
+    """Receive and send on a python-can ``SocketcanBus``'s socket: a send in one system call, a
+    receive in two (see the module docstring).
 
     ``recv()`` returns a ``can.Message`` or None when ``timeout_s`` passed with no frame; it
     raises ``can.CanOperationError`` (with ``error_code``, the errno) as ``bus.recv`` does when
