@@ -42,8 +42,7 @@ from .alerts import AlertConfig, AlertEngine
 from .ekf import ExtendedKalmanFilter, UpdateResult, wrap_angle
 from .errors import EstimatorError
 from .inputs import GnssFix, PoseObservation, SteerAngle, WheelSpeeds
-from .control import (ACC_LOCK, ACC_NONFINITE, ACC_RESET_T, ACC_RESETS, ACC_SPIN, FLAG_LOCK, FLAG_NONFINITE,
-                      FLAG_SPIN, N_ACC, RESETS_SHIFT, STEER, WHEELS)
+from .control import ACC_LOCK, ACC_NONFINITE, ACC_RESET_T, ACC_RESETS, ACC_SPIN, N_ACC, STEER, WHEELS
 from .model import DERIVED, VehicleParams
 
 
@@ -428,7 +427,7 @@ class Estimator:
             return
         # 1. a late input
         h = self.history
-        if t < self.t - self.cfg.history_s or h.hi == h.lo or t < h.t_before[h.lo]:
+        if t < self.t - self.cfg.history_s or not len(h) or t < h.t_before[h.lo]:
             self.counters.late_dropped += 1
             return
         self.counters.late_applied += 1
@@ -495,25 +494,15 @@ class Estimator:
         c.spin_events += int(acc[ACC_SPIN])
         resets = int(acc[ACC_RESETS])
         if resets:
-            self.ekf.counters.resets += resets
-            self._resets_seen = self.ekf.counters.resets
-            self.last_reset_t = float(acc[ACC_RESET_T])
+            self._count_resets(resets, float(acc[ACC_RESET_T]))
         for n in range(N_ACC):
             acc[n] = 0.0
 
-    def _count(self, code: int, t: float) -> None:
-        """The counts a control step's code reports (``navd.control``)."""
-        if code & FLAG_NONFINITE:
-            self.counters.nonfinite_inputs += 1
-        if code & FLAG_LOCK:
-            self.counters.lock_events += 1
-        if code & FLAG_SPIN:
-            self.counters.spin_events += 1
-        resets = code >> RESETS_SHIFT
-        if resets:
-            self.ekf.counters.resets += resets
-            self._resets_seen = self.ekf.counters.resets
-            self.last_reset_t = t
+    def _count_resets(self, resets: int, t: float) -> None:
+        """``resets`` recovery resets of the prediction, the last at time t."""
+        self.ekf.counters.resets += resets
+        self._resets_seen = self.ekf.counters.resets
+        self.last_reset_t = t
 
     def _apply(self, inp) -> None:
         """An input that is not a control (a fix, a pose), the filter being at self.t."""
@@ -545,7 +534,7 @@ class Estimator:
         resets = self.k.predict_to(ekf.x, ekf.P, self.held, self.t, t, self._p, self._qdiag, self._qdiag_lock,
                                    self._k, self._u, self._F, ekf._x_tmp, ekf._P_tmp)
         if resets:
-            self._count(resets << RESETS_SHIFT, t)
+            self._count_resets(resets, t)
         if t > self.t:
             self.t = t
 
