@@ -240,10 +240,14 @@ def inside_uml(out: Path, profile: bool = False, backend: str = "numba") -> None
 
 def bench_vcan(seconds: float, rate: float, profile: bool = False, backend: str = "numba") -> dict:
     sys.path.insert(0, str(REPO / "tests"))
-    from harness.uml import run_in_uml
+    from harness.uml import run_in_uml, user_numba_cache, warm_numba_cache, with_numba_cache
 
     with tempfile.TemporaryDirectory(prefix="navd-bench-") as d:
         out = Path(d)
+        # navd's kernels compiled for UML once, kept across runs (see warm_numba_cache)
+        cache = user_numba_cache()
+        if backend == "numba":
+            warm_numba_cache(cache, outdir=out / "warm", config=REPO / "config" / "navd.yaml")
         # canplayer in UML, one write (a trap to the host) per frame, sustains 6,600-7,300
         # frames/s, short of a full bus; the kernel's CAN gateway (can-gw) doubles the other-id
         # traffic on its way to vcan0, so vcan0 carries the inputs once and the rest twice:
@@ -256,7 +260,7 @@ def bench_vcan(seconds: float, rate: float, profile: bool = False, backend: str 
         script = (f"exec {shlex.quote(sys.executable)} {shlex.quote(str(Path(__file__).resolve()))} "
                   f"--in-uml {shlex.quote(str(out))} --backend {backend}{' --profile' if profile else ''}\n")
         run_in_uml(script, outdir=out, timeout=360 + 6 * seconds, vcan=("vcan0", "vcan1"),
-                   extra_modules=("net/can/can-gw.ko",)).check()
+                   extra_modules=("net/can/can-gw.ko",), **with_numba_cache(cache)).check()
         if profile:
             print((out / "full-strace.txt").read_text())
         both = json.loads((out / "busload.json").read_text())

@@ -182,13 +182,16 @@ def one_navd(cfg_path, cfg, bus, seconds: float, out: Path, profile: bool, extra
 
 def bench_vcan(seconds: float, profile: bool = False) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     sys.path.insert(0, str(REPO / "tests"))
-    from harness.uml import run_in_uml
+    from harness.uml import run_in_uml, user_numba_cache, warm_numba_cache, with_numba_cache
 
     with tempfile.TemporaryDirectory(prefix="navd-bench-") as d:
         out = Path(d)
+        # navd's kernels compiled for UML once, kept across runs (see warm_numba_cache)
+        cache = user_numba_cache()
+        warm_numba_cache(cache, outdir=out / "warm", config=REPO / "config" / "navd.yaml")
         script = (f"exec {shlex.quote(sys.executable)} {shlex.quote(str(Path(__file__).resolve()))} "
                   f"--in-uml {shlex.quote(str(out))} --seconds {seconds}{' --profile' if profile else ''}\n")
-        r = run_in_uml(script, outdir=out, timeout=240 + 4 * seconds)
+        r = run_in_uml(script, outdir=out, timeout=240 + 4 * seconds, **with_numba_cache(cache))
         r.check()
         if profile:
             print((out / "strace.txt").read_text())

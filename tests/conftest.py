@@ -98,6 +98,23 @@ def uml():
 
 
 @pytest.fixture(scope="session")
+def uml_navd(uml, tmp_path_factory):
+    """:func:`harness.uml.run_in_uml` for boots that start ``navd run``: every boot shares one
+    numba cache (a host folder mounted writable, ``NUMBA_CACHE_DIR``), filled once per session
+    by :func:`harness.uml.warm_numba_cache`, so navd loads its kernels in seconds instead of
+    compiling them in every boot."""
+    cache = tmp_path_factory.mktemp("uml-numba-cache")
+    _uml.warm_numba_cache(cache, outdir=tmp_path_factory.mktemp("uml-numba-warm"),
+                          config=REPO / "config" / "navd.yaml")
+
+    def run(script: str, *, env: dict[str, str] | None = None,
+            writable: tuple[Path, ...] = (), **kw):
+        return uml(script, **_uml.with_numba_cache(cache, env, writable), **kw)
+
+    return run
+
+
+@pytest.fixture(scope="session")
 def gpsfake():
     """:class:`harness.gpsd.GpsFake`, after checking gpsd and gpsfake are here (skip outside
     CI, fail in CI)."""

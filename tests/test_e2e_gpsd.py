@@ -57,7 +57,7 @@ def last_emit_by_fix(sim) -> dict[float, float]:
 
 
 @pytest.fixture(scope="module")
-def trouble(uml, gpsfake, tmp_path_factory):
+def trouble(uml_navd, gpsfake, tmp_path_factory):
     from navd.config import load_config
 
     tmp = tmp_path_factory.mktemp("e2e-gpsd")
@@ -82,7 +82,7 @@ def trouble(uml, gpsfake, tmp_path_factory):
         "events": [[KILL_AT, "gpsd_kill"], [KILL_AT + RESTART_AFTER, "gpsd_start"]],
         "tail_s": 1.0,
     }
-    _, res = C.run_drive(uml, run, spec, timeout=300)
+    _, res = C.run_drive(uml_navd, run, spec, timeout=300)
     cfg = load_config(cfg_path)
     cap = C.capture(run / "candump.log", played, cfg.output)
     return {"sim": sim, "cap": cap, "res": res, "log": run / "log", "cfg": cfg, "t0": t0}

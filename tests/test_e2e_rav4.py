@@ -35,7 +35,7 @@ STATE_HZ = 50.0
 
 
 @pytest.fixture(scope="module")
-def rav4(uml, shared_data, tmp_path_factory):
+def rav4(uml_navd, shared_data, tmp_path_factory):
     from navd.config import load_config
 
     tmp = tmp_path_factory.mktemp("e2e-rav4")
@@ -60,7 +60,7 @@ def rav4(uml, shared_data, tmp_path_factory):
         "events": [],
         "tail_s": 1.0,
     }
-    _, res = C.run_drive(uml, tmp, spec, timeout=300)
+    _, res = C.run_drive(uml_navd, tmp, spec, timeout=300)
     cap = C.capture(tmp / "candump.log", played, cfg.output)
     truth = np.genfromtxt(shared_data / "ground_truth.csv", delimiter=",", names=True)
     return {"cap": cap, "res": res, "log": tmp / "log", "played": played, "truth": truth, "cfg": cfg}

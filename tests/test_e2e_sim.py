@@ -76,10 +76,10 @@ def _counter_breaks(cap: C.Capture, max_gap: float = 0.5) -> int:
 
 
 @pytest.fixture(scope="module")
-def paper(uml, tmp_path_factory):
+def paper(uml_navd, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("e2e-paper")
     events = [(LINK_DOWN_AT, "link_down"), (LINK_DOWN_AT + LINK_DOWN_FOR, "link_up")]
-    return _drive(uml, tmp, "paper", 0.0, 42.0, events=events, gateway=True)
+    return _drive(uml_navd, tmp, "paper", 0.0, 42.0, events=events, gateway=True)
 
 
 @pytest.fixture(scope="module")
@@ -182,8 +182,8 @@ def test_paper_shutdown(paper):
 
 
 @pytest.fixture(scope="module")
-def slalom(uml, tmp_path_factory):
-    return _drive(uml, tmp_path_factory.mktemp("e2e-slalom"), "slalom", 10.0, 45.0)
+def slalom(uml_navd, tmp_path_factory):
+    return _drive(uml_navd, tmp_path_factory.mktemp("e2e-slalom"), "slalom", 10.0, 45.0)
 
 
 def test_slalom_no_slide_alerts(slalom, offline):

@@ -264,3 +264,25 @@ def test_timeout_kills_uml_and_shows_console(tmp_path, uml):
     assert "Run " in str(info.value)  # the kernel's "Run /path/uml-init.sh as init process"
     assert "started" in str(info.value)  # the script's stdout tail
     assert not (tmp_path / "uml-status").exists()
+
+
+def test_writable_folder_outlives_the_boot_and_hostfs_mtimes_are_whole_seconds(tmp_path, uml):
+    """A ``writable`` folder keeps what one boot wrote for the next (the numba cache of the e2e
+    boots lives in one); and hostfs shows a host file's modification time truncated to whole
+    seconds, which is why the host's numba cache, keyed on the source's mtime, never matches
+    inside UML."""
+    import os
+
+    shared = tmp_path / "shared"
+    probe = tmp_path / "probe.txt"
+    probe.write_text("x")
+    os.utime(probe, ns=(1_700_000_000_250_000_000, 1_700_000_000_750_000_000))  # .75 s
+    first = uml(f'echo boot-1 > "{shared}/kept"; stat -c %.9Y "{probe}"',
+                outdir=tmp_path / "one", timeout=120, mem="256M", vcan=(),
+                writable=(shared,)).check()
+    second = uml(f'cat "{shared}/kept"', outdir=tmp_path / "two", timeout=120, mem="256M",
+                 vcan=(), writable=(shared,)).check()
+    assert second.stdout == "boot-1\n"
+    assert (shared / "kept").read_text() == "boot-1\n"
+    assert first.stdout.strip() == "1700000000.000000000"
+    assert os.stat(probe).st_mtime_ns == 1_700_000_000_750_000_000

@@ -22,6 +22,7 @@ file) and its own memory file, which UML maps from ``$TMPDIR`` (picked by
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shlex
@@ -257,7 +258,8 @@ def _read_float(path: Path) -> float | None:
 
 def run_in_uml(script: str, *, outdir: Path, timeout: float = 300, mem: str = "1G",
                vcan: tuple[str, ...] = ("vcan0",), env: dict[str, str] | None = None,
-               cwd: Path | None = None, extra_modules: tuple[str, ...] = ()) -> UmlResult:
+               cwd: Path | None = None, extra_modules: tuple[str, ...] = (),
+               writable: tuple[Path, ...] = ()) -> UmlResult:
     """Run ``script`` (POSIX sh) as root inside a fresh UML kernel with real SocketCAN.
 
     ``outdir`` (host folder, created) is the only writable host path inside, at the same path;
@@ -266,7 +268,9 @@ def run_in_uml(script: str, *, outdir: Path, timeout: float = 300, mem: str = "1
     HOME=/tmp/home (tmpfs), TMPDIR=/tmp, PATH starts with the running Python's bin folder and the
     repo's ``.venv/bin``, and NAVD_IN_UML=1. ``cwd`` defaults to ``outdir``. ``extra_modules``
     are more ``.ko`` paths relative to the modules' ``kernel/`` folder (e.g.
-    ``"net/can/can-gw.ko"``). ``timeout`` is in seconds, host wall clock, boot included.
+    ``"net/can/can-gw.ko"``). ``writable`` are more host folders (created) mounted writable at
+    their own paths, e.g. a cache that outlives the boot. ``timeout`` is in seconds, host wall
+    clock, boot included.
 
     Returns the script's status and output; does not raise on a non-zero status (call
     ``.check()``). Raises UmlTimeout / UmlBootError with the console tail.
@@ -279,9 +283,15 @@ def run_in_uml(script: str, *, outdir: Path, timeout: float = 300, mem: str = "1
     for name in vcan:
         if not name.isidentifier() and not name.replace("-", "_").isidentifier():
             raise ValueError(f"bad interface name {name!r}")
+    shared = []
+    for d in writable:
+        d = Path(d).resolve()
+        d.mkdir(parents=True, exist_ok=True)  # the root is read-only inside: it must exist here
+        shared.append(str(d))
     q = shlex.quote
     init_text = render_template("init_plain.sh.in", {
         "OUTDIR": q(str(outdir)),
+        "WRITABLE": " ".join(q(d) for d in shared),
         "VCAN": " ".join(q(n) for n in vcan),
         "EXTRA_MODULES": " ".join(q(m) for m in extra_modules),
         "PATH": q(default_path()),
@@ -307,3 +317,71 @@ def run_in_uml(script: str, *, outdir: Path, timeout: float = 300, mem: str = "1
         script_s=(t_end - t_script) if (t_script and t_end) else float("nan"),
         elapsed_s=elapsed,
     )
+
+
+#: what the warm-up boot runs, twice, in fresh processes: the daemon's own warm-up (every kernel
+#: ``navd run`` calls before its first frame), timed; argv: the config, the JSON file to append to
+_WARM_SCRIPT = """\
+import json, sys, time
+t0 = time.monotonic()
+from navd.config import load_config
+from navd.daemon import warm_up_estimator
+from navd.kernels import numba_kernels
+t1 = time.monotonic()
+backend = numba_kernels()
+warm_up_estimator(load_config(sys.argv[1]))
+t2 = time.monotonic()
+with open(sys.argv[2], "a") as f:
+    f.write(json.dumps({"backend": backend.name if backend else "numpy",
+                        "import_s": t1 - t0, "kernels_s": t2 - t1}) + "\\n")
+"""
+
+
+def warm_numba_cache(cache: Path, *, outdir: Path, config: Path, timeout: float = 600) -> list[dict]:
+    """Fill ``cache`` (a host folder, used as ``NUMBA_CACHE_DIR``) with navd's compiled kernels
+    as seen from inside UML, so that a later boot's ``navd run`` loads them instead of compiling.
+
+    Why a cache of its own: inside UML the host's files are seen through hostfs, which gives
+    modification times in whole seconds, and numba's cache index is keyed on the source file's
+    modification time, so the host's ``__pycache__`` never matches inside; and the root is
+    read-only, so what navd compiled inside was lost at halt. Every boot's navd compiled all its
+    kernels before it opened its socket: 74 and 86 s measured on this project's host, past the
+    e2e driver's 90 s on CI's.
+
+    One boot runs the daemon's warm-up twice, each in a fresh Python: the first compiles (or
+    finds the cache already filled), the second must load from the cache. Returns the two runs'
+    timings; raises AssertionError when the boot fails or the second run did not hit the cache
+    (it took over half the first's time, and over 20 s)."""
+    outdir = Path(outdir).resolve()
+    outdir.mkdir(parents=True, exist_ok=True)
+    (outdir / "warm.py").write_text(_WARM_SCRIPT)
+    times = outdir / "warm.jsonl"
+    times.unlink(missing_ok=True)
+    py, cfg = shlex.quote(sys.executable), shlex.quote(str(Path(config).resolve()))
+    line = f"{py} {shlex.quote(str(outdir / 'warm.py'))} {cfg} {shlex.quote(str(times))}\n"
+    r = run_in_uml("set -e\n" + line + line, outdir=outdir, timeout=timeout, vcan=(),
+                   **with_numba_cache(cache))
+    r.check()
+    runs = [json.loads(s) for s in times.read_text().splitlines()]
+    first, second = runs[0]["kernels_s"], runs[1]["kernels_s"]
+    if second > 20.0 and second > 0.5 * first:
+        raise AssertionError(
+            f"navd's numba cache in {cache} was not used inside UML: the warm-up took "
+            f"{first:.1f} s, then {second:.1f} s again (timings in {times})")
+    return runs
+
+
+def with_numba_cache(cache: Path, env: dict[str, str] | None = None,
+                     writable: tuple[Path, ...] = ()) -> dict:
+    """:func:`run_in_uml` keyword arguments that make ``cache`` (a host folder) numba's cache
+    inside the boot (``NUMBA_CACHE_DIR``, mounted writable), besides ``env`` and ``writable``."""
+    cache = Path(cache).resolve()
+    return {"env": {"NUMBA_CACHE_DIR": str(cache), **(env or {})}, "writable": (cache, *writable)}
+
+
+def user_numba_cache() -> Path:
+    """A numba cache for UML boots kept across runs (the benchmarks'):
+    ``$XDG_CACHE_HOME/navd/uml-numba``, ``~/.cache`` when unset. numba checks each entry
+    against its source, so a stale one is recompiled, never used."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "navd" / "uml-numba"
