@@ -138,9 +138,9 @@ def _slip_partials(x: np.ndarray, u: np.ndarray, d_out: np.ndarray) -> tuple[flo
     tr = math.tan(fyr / car)
     sec2f = 1.0 + tf * tf
     sec2r = 1.0 + tr * tr
-    for i in range(3):
-        for j in range(N_STATE):
-            d_out[i, j] = 0.0
+    # a slice, not a loop of element writes: on the numpy backend each element write is a
+    # numpy call (24 of them cost ~5 us); numba compiles either to the same loop
+    d_out[:, :] = 0.0
     d_out[0, R] = omega * cd
     d_out[1, FYF] = -sec2f / caf
     d_out[1, CAF] = sec2f * fyf / (caf * caf)
@@ -216,9 +216,8 @@ def f_and_jac(x: np.ndarray, u: np.ndarray, dt: float, p: np.ndarray, x_out: np.
     x_out[CAR] = car
 
     # ---- Jacobian. Start from identity; fill the columns of nu, R, F_yf, F_yr, C_af, C_ar.
+    F_out[:, :] = 0.0  # a slice: see _slip_partials
     for i in range(N_STATE):
-        for j in range(N_STATE):
-            F_out[i, j] = 0.0
         F_out[i, i] = 1.0
 
     # column nu: only the arc depends on it
