@@ -47,7 +47,7 @@ from typing import Callable
 import numpy as np
 
 from . import control, model
-from .layout import NU
+from .layout import N_STATE, NU
 
 _MODEL_FUNCS = ("arc_sc", "_slip_partials", "_beta_grad", "_yaw_grad", "f_and_jac", "h_pose", "h_gnss_position",
                 "h_gnss_velocity", "h_course", "h_speed", "h_heading", "clamp_state", "aux", "derived")
@@ -109,17 +109,23 @@ def _np_predict_cov(x: np.ndarray, P: np.ndarray, F: np.ndarray, Q: np.ndarray, 
     FP = F @ P
     np.matmul(FP, F.T, out=P_out)
     P_out += Q
+    return _np_symmetrise_ok(x, P_out)
+
+
+def _np_symmetrise_ok(x: np.ndarray, P_out: np.ndarray) -> bool:
+    """Symmetrise P_out in place; True when x is finite and P_out positive definite."""
     # symmetrise: rounding in F P F^T drifts P off symmetry over thousands of steps
     P_out += P_out.T
     P_out *= 0.5
-    return bool(np.all(np.isfinite(x))) and _np_chol_ok(P_out)
+    return bool(np.isfinite(x).all()) and _np_chol_ok(P_out)
 
 
 def _np_update(
     x: np.ndarray, P: np.ndarray, y: np.ndarray, H: np.ndarray, Rm: np.ndarray, x_out: np.ndarray, P_out: np.ndarray,
     s_diag: np.ndarray,
 ) -> float:
-    if not (np.all(np.isfinite(y)) and np.all(np.isfinite(Rm))):
+    # .all() the method: np.all() the function adds a Python-level wrapper per call
+    if not (np.isfinite(y).all() and np.isfinite(Rm).all()):
         return -2.0
     PHt = P @ H.T
     S = H @ PHt + Rm
@@ -139,13 +145,13 @@ def _np_update(
     IKH = np.eye(P.shape[0]) - K @ H
     Pj = IKH @ P @ IKH.T + K @ Rm @ K.T
     P_out[:] = 0.5 * (Pj + Pj.T)
-    if not (np.all(np.isfinite(x_out)) and _np_chol_ok(P_out)):
+    if not (np.isfinite(x_out).all() and _np_chol_ok(P_out)):
         return -3.0
     return nis
 
 
 def _np_chol_ok(P: np.ndarray) -> bool:
-    if not np.all(np.isfinite(P)):
+    if not np.isfinite(P).all():
         return False
     try:
         np.linalg.cholesky(P)
@@ -154,10 +160,16 @@ def _np_chol_ok(P: np.ndarray) -> bool:
     return True
 
 
+_DIAG = (np.arange(N_STATE), np.arange(N_STATE))
+
+
 def _np_predict_step(x, P, u, dt, p, qdiag, F, x_out, P_out) -> bool:
     model.f_and_jac(x, u, dt, p, x_out, F)
     x_out[NU] = (x_out[NU] + math.pi) % (2.0 * math.pi) - math.pi
-    return _np_predict_cov(x_out, P, F, np.diag(qdiag * dt), P_out)
+    np.matmul(F @ P, F.T, out=P_out)
+    # Q is diagonal: added to the diagonal alone, no 8x8 np.diag(qdiag * dt) built per step
+    P_out[_DIAG] += qdiag * dt
+    return _np_symmetrise_ok(x_out, P_out)
 
 
 _NP_CONTROL = _bind_control({"predict_step": _np_predict_step, "clamp_state": model.clamp_state}, lambda f: f)
