@@ -733,9 +733,10 @@ def warm_up_estimator(config: Config, seconds: float = 3.0) -> None:
     with speed, course and heading at 10 Hz, ``seconds`` long, 10 m/s east with a gentle
     weave) so that the filter's compiled kernels are loaded before the first real frame.
 
-    Why: numba loads each kernel from its on-disk cache at its first call. That is ~0.1 s on
-    a PC but ~15 s inside User-Mode Linux (measured: the first frame 3.2 s, the first fix
-    6.0 s), and a daemon that stalls that long on its first inputs overflows its socket's
+    Why: numba loads each kernel from its on-disk cache at its first call (and compiles it
+    when the cache does not match). That is ~0.6 s on a PC, ~5 s inside User-Mode Linux from
+    a matching cache and ~70 s there without one (measured by the test harness's
+    ``warm_numba_cache``), and a daemon that stalls on its first inputs overflows its socket's
     receive queue and then runs seconds behind the bus. Nothing of the throwaway pipeline is
     kept: the real estimator starts fresh."""
     from .geo import LocalFrame
