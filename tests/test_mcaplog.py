@@ -7,13 +7,12 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import shutil
-import subprocess
 from pathlib import Path
 
 import can
 import jsonschema
 import pytest
+from harness.mcapjs import node_read
 from mcap.reader import make_reader
 
 from navd import __version__
@@ -22,24 +21,12 @@ from navd.mcaplog import (
     TOPICS, NavLog, attachments, find_unfinished, iter_can_frames, load_schema, metadata, read_log, summarize,
 )
 
-REPO = Path(__file__).resolve().parent.parent
-JS = REPO / "tests" / "js"
 T0 = 1533199488.25  # 2018-08-02 08:44:48.25 UTC, the RAV4 drive's day
 
 CONFIG = {"navd.yaml": b"car: rav4\ngnss: {source: nmea}\n", "rav4.yaml": b"wheelbase: 2.66\n",
           "toyota.dbc": b'VERSION ""\n\nBO_ 37 STEER_ANGLE_SENSOR: 8 XXX\n'}
 
 
-def node_read(path: Path) -> dict:
-    """Summary of ``path`` by tests/js/read_mcap.mjs (@mcap/core)."""
-    node = shutil.which("node")
-    assert node, "node is needed for the independent MCAP reader"
-    if not (JS / "node_modules" / "@mcap" / "core").is_dir():
-        subprocess.run(["npm", "ci", "--no-audit", "--no-fund"], cwd=JS, check=True, capture_output=True,
-                       timeout=300)
-    out = subprocess.run([node, str(JS / "read_mcap.mjs"), str(path)], capture_output=True, text=True,
-                         timeout=60, check=True)
-    return json.loads(out.stdout)
 
 
 def state_at(t: float, i: int) -> dict:

@@ -4,9 +4,7 @@ that both read with its summary and the same counts."""
 
 from __future__ import annotations
 
-import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -14,12 +12,12 @@ import time
 from pathlib import Path
 
 import pytest
+from harness.mcapjs import node_read
 
 from navd.mcaplog import attachments, find_unfinished, is_finalised, iter_can_frames, read_log, repair, summarize
 from navd.mcaplog.reader import RecordScan
 
 REPO = Path(__file__).resolve().parent.parent
-JS = REPO / "tests" / "js"
 
 CHILD = r"""
 import sys, can
@@ -40,15 +38,6 @@ while True:
 """
 
 
-def node_read(path: Path) -> dict:
-    node = shutil.which("node")
-    assert node, "node is needed for the independent MCAP reader"
-    if not (JS / "node_modules" / "@mcap" / "core").is_dir():
-        subprocess.run(["npm", "ci", "--no-audit", "--no-fund"], cwd=JS, check=True, capture_output=True,
-                       timeout=300)
-    out = subprocess.run([node, str(JS / "read_mcap.mjs"), str(path)], capture_output=True, text=True,
-                         timeout=60, check=True)
-    return json.loads(out.stdout)
 
 
 def kill_mid_drive(path: Path, after_messages: int) -> list[int]:

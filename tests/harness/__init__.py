@@ -14,6 +14,8 @@ Modules:
   real systemd as PID 1 on a copy-on-write root inside UML.
 - :mod:`harness.gpsd`: ``GpsFake`` (a private gpsd fed by gpsfake on a free loopback port) and
   ``gpsfake_shell()`` (the same, as shell lines for a script run inside UML).
+- :mod:`harness.mcapjs`: ``node_read(path)``, an MCAP file read back by ``@mcap/core`` under
+  Node (a reader that is not navd's writer).
 """
 
 from __future__ import annotations
