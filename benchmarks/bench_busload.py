@@ -247,7 +247,7 @@ def bench_vcan(seconds: float, rate: float, profile: bool = False, backend: str 
         # navd's kernels compiled for UML once, kept across runs (see warm_numba_cache)
         cache = user_numba_cache()
         if backend == "numba":
-            warm_numba_cache(cache, outdir=out / "warm", config=REPO / "config" / "navd.yaml")
+            warm_numba_cache(cache, outdir=out / "warm")
         # canplayer in UML, one write (a trap to the host) per frame, sustains 6,600-7,300
         # frames/s, short of a full bus; the kernel's CAN gateway (can-gw) doubles the other-id
         # traffic on its way to vcan0, so vcan0 carries the inputs once and the rest twice:

@@ -188,7 +188,7 @@ def bench_vcan(seconds: float, profile: bool = False) -> dict[str, tuple[np.ndar
         out = Path(d)
         # navd's kernels compiled for UML once, kept across runs (see warm_numba_cache)
         cache = user_numba_cache()
-        warm_numba_cache(cache, outdir=out / "warm", config=REPO / "config" / "navd.yaml")
+        warm_numba_cache(cache, outdir=out / "warm")
         script = (f"exec {shlex.quote(sys.executable)} {shlex.quote(str(Path(__file__).resolve()))} "
                   f"--in-uml {shlex.quote(str(out))} --seconds {seconds}{' --profile' if profile else ''}\n")
         r = run_in_uml(script, outdir=out, timeout=240 + 4 * seconds, **with_numba_cache(cache))

@@ -104,8 +104,7 @@ def uml_navd(uml, tmp_path_factory):
     by :func:`harness.uml.warm_numba_cache`, so navd loads its kernels in seconds instead of
     compiling them in every boot."""
     cache = tmp_path_factory.mktemp("uml-numba-cache")
-    _uml.warm_numba_cache(cache, outdir=tmp_path_factory.mktemp("uml-numba-warm"),
-                          config=REPO / "config" / "navd.yaml")
+    _uml.warm_numba_cache(cache, outdir=tmp_path_factory.mktemp("uml-numba-warm"))
 
     def run(script: str, *, env: dict[str, str] | None = None,
             writable: tuple[Path, ...] = (), **kw):

@@ -262,8 +262,8 @@ def run_in_uml(script: str, *, outdir: Path, timeout: float = 300, mem: str = "1
                writable: tuple[Path, ...] = ()) -> UmlResult:
     """Run ``script`` (POSIX sh) as root inside a fresh UML kernel with real SocketCAN.
 
-    ``outdir`` (host folder, created) is the only writable host path inside, at the same path;
-    the script writes its results there. ``vcan`` names the vcan interfaces made and raised
+    ``outdir`` (host folder, created) is writable inside, at the same path (with the folders
+    of ``writable``, the only host paths that are); the script writes its results there. ``vcan`` names the vcan interfaces made and raised
     before the script starts (``("vcan0", "vcan1")`` for two). ``env`` adds exported variables;
     HOME=/tmp/home (tmpfs), TMPDIR=/tmp, PATH starts with the running Python's bin folder and the
     repo's ``.venv/bin``, and NAVD_IN_UML=1. ``cwd`` defaults to ``outdir``. ``extra_modules``
@@ -337,7 +337,8 @@ with open(sys.argv[2], "a") as f:
 """
 
 
-def warm_numba_cache(cache: Path, *, outdir: Path, config: Path, timeout: float = 600) -> list[dict]:
+def warm_numba_cache(cache: Path, *, outdir: Path, config: Path = REPO / "config" / "navd.yaml",
+                     timeout: float = 600) -> list[dict]:
     """Fill ``cache`` (a host folder, used as ``NUMBA_CACHE_DIR``) with navd's compiled kernels
     as seen from inside UML, so that a later boot's ``navd run`` loads them instead of compiling.
 
@@ -348,6 +349,7 @@ def warm_numba_cache(cache: Path, *, outdir: Path, config: Path, timeout: float 
     kernels before it opened its socket: 74 and 86 s measured on this project's host, past the
     e2e driver's 90 s on CI's.
 
+    ``config``: the navd config the warm-up loads (the kernels are the same for any car).
     One boot runs the daemon's warm-up twice, each in a fresh Python: the first compiles (or
     finds the cache already filled), the second must load from the cache. Returns the two runs'
     timings; raises AssertionError when the boot fails or the second run did not hit the cache
