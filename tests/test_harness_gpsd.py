@@ -118,9 +118,17 @@ def test_gpsfake_paces_sentences_by_cycle(tmp_path, gpsfake):
 def test_gpsfake_inside_uml(tmp_path, uml):
     """The same replay inside User-Mode Linux (own loopback), driven by gpsfake_shell()."""
     write_log(tmp_path / "fix.nmea")
+    # The client starts first and connects the moment gpsd listens: gpsfake feeds the log as
+    # soon as its device is added, and a client that starts after it (python3 takes seconds
+    # in UML on a loaded host) missed the first epoch once in CI.
     client = (
         "import json, socket, sys, time\n"
-        "s = socket.create_connection(('127.0.0.1', 2947), 5)\n"
+        "give_up = time.monotonic() + 60\n"
+        "while True:\n"
+        "    try: s = socket.create_connection(('127.0.0.1', 2947), 5); break\n"
+        "    except OSError:\n"
+        "        if time.monotonic() > give_up: raise\n"
+        "        time.sleep(0.01)\n"
         "s.sendall(b'?WATCH={\"enable\":true,\"json\":true}\\n')\n"
         "s.settimeout(0.5); buf = b''; end = time.monotonic() + 20; out = []\n"
         "while time.monotonic() < end and not any(r.get('time', '').endswith('35:23.000Z') "
@@ -132,7 +140,8 @@ def test_gpsfake_inside_uml(tmp_path, uml):
         "open('reports.json', 'w').write(json.dumps(out))\n"
     )
     (tmp_path / "client.py").write_text(client)
-    script = gpsfake_shell("fix.nmea", port=2947, cycle=0.05) + "python3 client.py\n"
+    script = ("python3 client.py &\nCLIENT=$!\n" + gpsfake_shell("fix.nmea", port=2947, cycle=0.05)
+              + "wait $CLIENT\n")
     uml(script, outdir=tmp_path, timeout=180).check()
     reports = json.loads((tmp_path / "reports.json").read_text())
     by_time = {r["time"]: r for r in _tpvs_with_fix(reports)}
