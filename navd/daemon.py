@@ -266,6 +266,7 @@ class Daemon:
                                     stamp_latency_s=cfg.car.gnss_antenna.stamp_latency_s)
         for s in self.sources:
             s.start()
+        self.pipeline.gnss_source_state = self._gnss_sources_text
         if not self.sources and not any(s.type == "can" for s in cfg.gnss.sources):
             log.warning("no GNSS source configured: dead reckoning only")
 
@@ -564,12 +565,6 @@ class Daemon:
             while pending and pending[0].t <= ref:
                 fix = pending.popleft()
                 self._emit(pipe.on_fix(fix, None, t_now=max(ref if pipe.t_last is None else pipe.t_last, fix.t)))
-        if self.sources:
-            pipe.gnss_source_state = ",".join(f"{s.name}:{s.state}" for s in self.sources)
-        elif any(s.type == "can" for s in self.config.gnss.sources):
-            pipe.gnss_source_state = "can"
-        else:
-            pipe.gnss_source_state = "none"
 
     def _recv(self, pipe: Pipeline) -> can.Message | None:
         """The next frame, or None after LOOP_S without one. The log records of an output step
@@ -676,14 +671,23 @@ class Daemon:
         self.notifier.close()
 
     # ------------------------------------------------------------------ status text
+    def _gnss_sources_text(self) -> str:
+        """The status's ``gnss_source``: each source's name and state, or "can" / "none"."""
+        if self.sources:
+            return ",".join(f"{s.name}:{s.state}" for s in self.sources)
+        if any(s.type == "can" for s in self.config.gnss.sources):
+            return "can"
+        return "none"
+
     def _gnss_text(self) -> str:
         pipe = self.pipeline
         g = GNSS_NAMES.get(pipe.gnss_state(self.clock()), "?")
+        src = self._gnss_sources_text()
         if g == "ok":
-            return f"GNSS ok ({pipe.gnss_source_state})"
-        if not self.sources and pipe.gnss_source_state == "none":
+            return f"GNSS ok ({src})"
+        if not self.sources and src == "none":
             return "GNSS none: dead reckoning"
-        return f"GNSS {g} ({pipe.gnss_source_state}): dead reckoning"
+        return f"GNSS {g} ({src}): dead reckoning"
 
     def _bus_text(self) -> str:
         return f"bus {self.config.can.channel} {self.bus_state}"

@@ -22,7 +22,7 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import can
 
@@ -98,7 +98,10 @@ class Pipeline:
         self.t_start: float | None = None
         self.t_last: float | None = None
         self.bus_state = "ok"
-        self.gnss_source_state = "none"
+        #: what the status reports as ``gnss_source``: the daemon's sources change state on
+        #: their own threads, so it gives a function, asked when a status is built (asking per
+        #: frame read the clock once a frame: a system call each under UML)
+        self.gnss_source_state: Callable[[], str] = _no_source
         self.fixes_rejected = 0
         self.frames_in = 0
         self.last_state: dict | None = None
@@ -336,10 +339,14 @@ class Pipeline:
             "late_dropped": h["late_dropped"],
             "uptime": 0.0 if self.t_start is None else now - self.t_start,
             "bus": self.bus_state,
-            "gnss_source": self.gnss_source_state,
+            "gnss_source": self.gnss_source_state(),
             "dead_reckoning": gstate != GNSS_OK,
             "alerts_active": [n for n in ALERT_NAMES if alerts[n][0]],
         }
+
+
+def _no_source() -> str:
+    return "none"
 
 
 def _alert_text(name: str, active: bool, s: dict) -> str:
