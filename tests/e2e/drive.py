@@ -20,8 +20,8 @@ Run inside UML by ``tests/e2e/common.py`` as ``python drive.py SPEC.json``. The 
                   the start of canplayer (wall clock)
     tail_s        s to keep navd running after canplayer ends, then SIGTERM
 
-Writes ``candump.log`` (every frame on vcan0, ``-L``), ``navd-stdout.txt``/``navd-stderr.txt``,
-and ``result.json`` (navd's exit status, its CPU seconds, the wall times of the start and of
+Writes ``candump.log`` (every frame on vcan0, candump's log format), ``navd-stdout.txt``/``navd-stderr.txt``,
+and ``result.json`` (navd's exit status, the wall times of the start and of
 every event as ``[before, action, after]``, in UTC epoch s: the clock candump stamps with).
 """
 
@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import socket
 import struct
@@ -65,23 +66,21 @@ def wait_for(cond, timeout: float, what: str) -> float:
     raise SystemExit(f"drive.py: timed out after {timeout} s waiting for {what}")
 
 
-def cpu_seconds(pid: int) -> float | None:
-    """utime + stime of ``pid`` in s (``/proc/PID/stat`` fields 14, 15)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return None
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 class Recorder:
-    """candump -L of vcan0 into one file, for the whole drive. candump exits at its first read
-    error, and taking vcan0 down makes exactly one (ENETDOWN), so it is started again at once
-    (the new socket blocks until the link is back: nothing is lost that the bus carried)."""
+    """candump of vcan0 into ``path`` (``-L`` format), for the whole drive.
+
+    candump runs with ``-l``, which writes its own log file through stdio's buffer; with ``-L``
+    to stdout it flushes stdout after every frame, one more system call per frame (on hostfs:
+    the host's too), and inside UML every one is CPU that navd does not get. ``-l`` names its
+    file after the second it started in the current folder, so each start gets a folder of its
+    own, and ``stop`` joins the files in order. ``-D`` keeps candump through vcan0 going down;
+    should it exit all the same, it is started again at once (the new socket blocks until the
+    link is back: nothing is lost that the bus carried)."""
 
     def __init__(self, path: Path, iface: str = "vcan0"):
         self.path, self.iface = path, iface
-        self.f = open(path, "a")
+        self.parts = path.parent / (path.name + ".d")
+        self.parts.mkdir()
         self.proc: subprocess.Popen | None = None
         self.stopping = False
         self.restarts = 0
@@ -94,9 +93,11 @@ class Recorder:
 
     def _run(self) -> None:
         while not self.stopping:
+            cwd = self.parts / str(self.restarts)
+            cwd.mkdir()
             # 8 MiB receive buffer: candump must not lose frames while UML deschedules it
-            self.proc = subprocess.Popen(["candump", "-L", "-r", str(8 << 20), self.iface],
-                                         stdout=self.f, stderr=subprocess.DEVNULL)
+            self.proc = subprocess.Popen(["candump", "-l", "-D", "-r", str(8 << 20), self.iface],
+                                         cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             self.proc.wait()
             if self.stopping:
                 break
@@ -106,9 +107,12 @@ class Recorder:
     def stop(self) -> None:
         self.stopping = True
         if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
+            self.proc.send_signal(signal.SIGINT)  # candump closes (flushes) its file on SIGINT
         self.thread.join(timeout=10)
-        self.f.close()
+        with open(self.path, "wb") as out:
+            for i in range(self.restarts + 1):
+                for part in sorted((self.parts / str(i)).glob("candump-*.log")):
+                    out.write(part.read_bytes())
 
 
 class FirstFrame:
@@ -361,10 +365,12 @@ def main() -> int:
     res["t_start"] = time.time()
     player = subprocess.Popen(["canplayer", "-I", spec["can_log"], spec["map"]],
                               stdout=open(out / "canplayer.log", "w"), stderr=subprocess.STDOUT)
-    cpu0 = cpu_seconds(navd.pid)
     pending = sorted(spec.get("events", []))
     if spec.get("gpsfake") and spec["gpsfake"].get("start_s", 0) > 0:
         pending = sorted(pending + [[spec["gpsfake"]["start_s"], "gpsd_start"]])
+    # the loop sleeps until the next event or canplayer's exit, whichever comes first: every
+    # wake-up of this script inside UML is CPU that navd does not get
+    player_exit = os.pidfd_open(player.pid)
     while player.poll() is None or pending:
         if pending and time.time() - res["t_start"] >= pending[0][0]:
             _, action = pending.pop(0)
@@ -389,11 +395,15 @@ def main() -> int:
             continue
         if player.poll() is not None and pending and pending[0][0] > time.time() - res["t_start"] + 30:
             break
-        time.sleep(0.005)
+        wait = max(0.0, pending[0][0] - (time.time() - res["t_start"])) if pending else None
+        if player.returncode is None:
+            select.select([player_exit], [], [], wait)
+        else:
+            time.sleep(wait or 0.0)
+    os.close(player_exit)
     res["t_player_end"] = time.time()
     res["canplayer_rc"] = player.returncode
     time.sleep(float(spec.get("tail_s", 1.0)))
-    res["navd_cpu_s"] = (cpu_seconds(navd.pid) or 0.0) - (cpu0 or 0.0)
     res["t_sigterm"] = time.time()
     navd.send_signal(signal.SIGTERM)
     try:
