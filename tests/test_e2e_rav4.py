@@ -79,7 +79,7 @@ def test_rav4_exit_and_rejections(rav4):
     n_played = sum(1 for m in rav4["played"] if m.arbitration_id in (0x25, 0xAA))
     print(f"rav4 e2e: navd received {n_in} frames ({n_played} of its inputs played), rejected "
           f"{last['rejected_frames']} {last['rejected_by_message']}, fixes rejected "
-          f"{last['fixes_rejected']}, navd CPU {res['navd_cpu_s']:.1f} s over the drive")
+          f"{last['fixes_rejected']}; {C.host_text(res)}")
     assert wanted == {"STEER_ANGLE_SENSOR", "WHEEL_SPEEDS"}
     assert n_in >= 0.99 * n_played, (n_in, n_played)
     assert last["rejected_frames"] < 0.001 * n_in, (last["rejected_frames"], n_in, last["rejected_by_message"])
@@ -109,7 +109,7 @@ def test_rav4_state_rate_and_frames(rav4):
           f"{t[0] - played[0].timestamp:.2f} s into the drive")
     # states start at the first fix (~0.3 s in); the segment is 60 s
     assert span > 55.0, span
-    assert rate >= 0.85 * STATE_HZ, rate
+    assert rate >= 0.85 * STATE_HZ, (rate, C.host_text(res))
 
 
 def test_rav4_antenna_vs_reference(rav4):
@@ -131,6 +131,6 @@ def test_rav4_antenna_vs_reference(rav4):
     print(f"rav4 e2e: antenna vs reference at validity: mean {err.mean():.2f} m, median "
           f"{np.median(err):.2f}, p95 {np.percentile(err, 95):.2f}, max {err.max():.2f} "
           f"({len(err)} states; off-line eval_rav4: mean 0.55 m)")
-    assert len(err) > 0.85 * STATE_HZ * 50.0, len(err)
+    assert len(err) > 0.85 * STATE_HZ * 50.0, (len(err), C.host_text(rav4["res"]))
     assert err.mean() < 2.0 * OFFLINE_MEAN_M, err.mean()
     assert np.percentile(err, 95) < 4.0 * OFFLINE_MEAN_M

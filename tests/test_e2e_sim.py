@@ -125,7 +125,7 @@ def test_paper_link_down_and_up(paper):
     assert n5 >= 0.9 * 250, n5
 
 
-def _accuracy(name: str, sim, cap, logged, ref: float, exclude=None) -> None:
+def _accuracy(name: str, sim, cap, logged, ref: float, res: dict, exclude=None) -> None:
     """The estimate against the truth at its time of validity (navd's log) and as seen on the
     bus at the frames' arrival (candump: includes navd's latency), and that latency."""
     t, err = C.logged_errors(logged, cap.offset, sim.truth)
@@ -141,19 +141,19 @@ def _accuracy(name: str, sim, cap, logged, ref: float, exclude=None) -> None:
     print(f"{name} e2e: position error mean {mean:.2f} m at validity (off-line {ref:.2f} m), "
           f"p95 {np.percentile(err[ok], 95):.2f} m; on the bus median {np.median(errb[okb]):.2f} m; "
           f"latency validity->bus p50 {np.percentile(lat, 50):.1f} ms p99 {np.percentile(lat, 99):.1f} ms "
-          f"max {lat.max():.0f} ms ({len(lat)} frames)")
+          f"max {lat.max():.0f} ms ({len(lat)} frames); {C.host_text(res)}")
     assert mean < 2.0 * ref, (mean, ref)
     # every logged state that went out is on the bus with the same numbers
     assert len(lat) == len(cap.decoded["NAVD_POS_LOCAL"])
     # median: a loaded host can starve UML for a while (navd then runs behind and catches up)
-    assert np.median(errb[okb]) < 2.0 * ref
-    assert np.median(lat) < 10.0, np.median(lat)
+    assert np.median(errb[okb]) < 2.0 * ref, (np.median(errb[okb]), ref, C.host_text(res))
+    assert np.median(lat) < 10.0, (np.median(lat), C.host_text(res))
 
 
 def test_paper_position_vs_truth(paper, offline):
     sim, cap, res, logged = paper
     ev = {e[1]: e for e in res["events"]}
-    _accuracy("paper", sim, cap, logged, offline["paper"].mean_err_m,
+    _accuracy("paper", sim, cap, logged, offline["paper"].mean_err_m, res,
               exclude=(ev["link_down"][0] - cap.offset, ev["link_up"][2] - cap.offset + 3.0))
 
 
@@ -168,7 +168,7 @@ def test_paper_skid_timing(paper):
     # "not before it" to within one truth sample: the onset comes from the 100 Hz truth, the
     # wheel frames sample the wheel at their own phase, and the bus-to-log clock offset is
     # estimated from the frames' delays (measured: -2 ms once, +14 to +19 ms otherwise)
-    assert lock - 0.01 <= on[0] <= lock + 0.3, (on[0] - lock, edges)
+    assert lock - 0.01 <= on[0] <= lock + 0.3, (on[0] - lock, edges, C.host_text(res))
 
 
 def test_paper_shutdown(paper):
@@ -177,8 +177,8 @@ def test_paper_shutdown(paper):
     status = [m for m in cap.frames if m.arbitration_id == cap.navd_ids["NAVD_STATUS"]]
     assert any(res["t_sigterm"] <= m.timestamp <= res["t_navd_exit"] + 0.3 for m in status), \
         ([m.timestamp for m in status[-3:]], res["t_sigterm"], res["t_navd_exit"])
-    print(f"paper e2e: navd CPU {res['navd_cpu_s']:.1f} s over the drive; exit "
-          f"{res['t_navd_exit'] - res['t_sigterm']:.2f} s after SIGTERM")
+    print(f"paper e2e: exit {res['t_navd_exit'] - res['t_sigterm']:.2f} s after SIGTERM; "
+          f"{C.host_text(res)}")
 
 
 @pytest.fixture(scope="module")
@@ -193,4 +193,4 @@ def test_slalom_no_slide_alerts(slalom, offline):
     assert cap.foreign == {}
     for name in NO_SLIDE_ALERTS:
         assert not any(a for _, a in C.alert_edges(cap, name)), (name, C.alert_edges(cap, name))
-    _accuracy("slalom", sim, cap, logged, offline["slalom"].mean_err_m)
+    _accuracy("slalom", sim, cap, logged, offline["slalom"].mean_err_m, res)

@@ -286,3 +286,26 @@ def test_writable_folder_outlives_the_boot_and_hostfs_mtimes_are_whole_seconds(t
     assert (shared / "kept").read_text() == "boot-1\n"
     assert first.stdout.strip() == "1700000000.000000000"
     assert os.stat(probe).st_mtime_ns == 1_700_000_000_750_000_000
+
+
+def test_host_cpu_sampler_splits_the_host_between_uml_and_others(tmp_path, uml):
+    """``uml-host-cpu.jsonl`` (harness.uml.HostCpuSampler) and ``host_cpu_share``: a busy loop
+    inside UML is the boot's one core, and a busy process of the host's own is "others"."""
+    import subprocess
+    import sys
+
+    from harness.uml import host_cpu_share
+
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        uml('date +%s.%N > t0; timeout 4 sh -c "while :; do :; done"; date +%s.%N > t1',
+            outdir=tmp_path, timeout=120, mem="256M").check()
+    finally:
+        hog.kill()
+        hog.wait()
+    t0, t1 = (float((tmp_path / n).read_text()) for n in ("t0", "t1"))
+    h = host_cpu_share(tmp_path / "uml-host-cpu.jsonl", t0 + 0.5, t1 - 0.5)
+    print(f"host cpu share over the busy loop: {h}")
+    assert 0.6 < h["uml"] <= 1.1, h  # UML has one CPU
+    assert h["others"] > 0.8, h  # the host's hog had the other core
+    assert h["free_for_uml"] == pytest.approx(h["ncores"] - h["others"] - h["steal"])

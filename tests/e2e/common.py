@@ -75,16 +75,46 @@ def run_drive(uml, outdir: Path, spec: dict, timeout: float = 300):
     return _run(uml, outdir, spec, timeout, extra)
 
 
+#: a drive runs again, once, when the host left UML less than this much CPU (cores, mean over
+#: canplayer's play; UML needs about 0.4 for a simulated drive): navd's real-time figures (its
+#: lag, its state rate, an alert's timing on the bus) would then measure the host, not navd
+STARVED_BELOW_CORES = 1.0
+
+
 def _run(uml, outdir: Path, spec: dict, timeout: float, extra: dict):
+    from harness.uml import host_cpu_share
+
     outdir = Path(outdir).resolve()
     outdir.mkdir(parents=True, exist_ok=True)
     spec = dict(spec, outdir=str(outdir))
     (outdir / "spec.json").write_text(json.dumps(spec))
     script = f"exec {shlex.quote(sys.executable)} {shlex.quote(str(E2E / 'drive.py'))} " \
              f"{shlex.quote(str(outdir / 'spec.json'))}\n"
-    r = uml(script, outdir=outdir, timeout=timeout, **extra)
-    r.check()
-    return r, json.loads((outdir / "result.json").read_text())
+    inputs = set(outdir.iterdir())
+    for attempt in (1, 2):
+        r = uml(script, outdir=outdir, timeout=timeout, **extra)
+        r.check()
+        res = json.loads((outdir / "result.json").read_text())
+        res["host"] = host_cpu_share(outdir / "uml-host-cpu.jsonl", res["t_start"], res["t_player_end"])
+        print(f"{outdir}: {host_text(res)}")
+        if res["host"]["free_for_uml"] >= STARVED_BELOW_CORES or attempt == 2:
+            res["starved_runs"] = attempt - 1
+            return r, res
+        # the starved run's files go aside (kept for a look); its inputs stay for the next
+        keep = outdir / f"starved-{attempt}"
+        keep.mkdir()
+        for p in set(outdir.iterdir()) - inputs - {keep}:
+            p.rename(keep / p.name)
+        print(f"{outdir}: the host left UML under {STARVED_BELOW_CORES} core: the drive runs "
+              f"once more (the starved run's files are in {keep})")
+
+
+def host_text(res: dict) -> str:
+    """What the host gave UML during the drive (``res["host"]``, from ``_run``), in one line."""
+    h = res["host"]
+    return (f"during the play UML used {h['uml']:.2f} core; the host's other processes "
+            f"{h['others']:.2f}, steal {h['steal']:.2f} of {h['ncores']} cores: "
+            f"{h['free_for_uml']:.2f} free for UML")
 
 
 @dataclass

@@ -31,6 +31,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import uuid
 from dataclasses import dataclass
@@ -207,7 +208,8 @@ def boot(init: Path, *, outdir: Path, timeout: float, mem: str, status_file: Pat
             proc = subprocess.Popen(cmd, stdin=devnull, stdout=console, stderr=subprocess.STDOUT,
                                     env=env, start_new_session=True)
             try:
-                proc.wait(timeout=timeout)
+                with HostCpuSampler(proc.pid, outdir / "uml-host-cpu.jsonl"):
+                    proc.wait(timeout=timeout)
             except subprocess.TimeoutExpired:
                 _kill_group(proc)
                 text = console_path.read_text(errors="replace")
@@ -238,6 +240,84 @@ def _script_tails(outdir: Path) -> str:
         if p.is_file():
             out += f"\n--- {name} tail ---\n{_tail(p.read_text(errors='replace'))}"
     return out
+
+
+class HostCpuSampler:
+    """Every ``every`` s while a UML boot runs, one line of ``path`` (JSON): the host's wall
+    time ``t``, the CPU seconds of the boot's process group ``uml`` (its live processes, and the
+    children its kernel process has reaped), and the host's CPU seconds ``busy`` (user, nice,
+    system, irq, softirq) and ``steal`` (time the hypervisor gave this machine's CPUs to
+    others), over ``ncores``.
+
+    Why: navd's real-time tests run inside UML, on shared machines. A test that finds navd
+    late must be able to tell a slow navd from a host that did not give UML the CPU: the
+    figures here say how much of the host the boot had, and how much others took."""
+
+    def __init__(self, pgid: int, path: Path, every: float = 0.5):
+        self.pgid, self.path, self.every = pgid, path, every
+        self.ncores = os.cpu_count() or 1
+        self.tick = os.sysconf("SC_CLK_TCK")
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> "HostCpuSampler":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+    def _uml_cpu(self) -> float:
+        ticks = 0
+        for d in os.listdir("/proc"):
+            if not d.isdigit():
+                continue
+            try:
+                f = Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(f[2]) == self.pgid:  # pgrp; utime stime (+ cutime cstime of the kernel)
+                ticks += int(f[11]) + int(f[12]) + (int(f[13]) + int(f[14]) if int(d) == self.pgid else 0)
+        return ticks / self.tick
+
+    def _host(self) -> tuple[float, float]:
+        v = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+        # user nice system idle iowait irq softirq steal
+        return (v[0] + v[1] + v[2] + v[5] + v[6]) / self.tick, (v[7] if len(v) > 7 else 0) / self.tick
+
+    def _run(self) -> None:
+        with open(self.path, "w") as out:
+            while True:
+                busy, steal = self._host()
+                out.write(json.dumps({"t": time.time(), "uml": self._uml_cpu(), "busy": busy,
+                                      "steal": steal, "ncores": self.ncores}) + "\n")
+                out.flush()
+                if self._stop.wait(self.every):
+                    break
+
+
+def host_cpu_share(path: Path, t0: float, t1: float) -> dict[str, float]:
+    """From a :class:`HostCpuSampler` file, the mean over host wall times ``t0``..``t1`` (s),
+    in cores: ``uml`` (the boot's use), ``others`` (every other process of the host), ``steal``
+    (the hypervisor's), and ``free_for_uml`` (``ncores`` less others and steal: what UML could
+    have had)."""
+    import numpy as np
+
+    rows = [json.loads(s) for s in Path(path).read_text().splitlines() if s.strip()]
+    if len(rows) < 2 or t1 <= t0:
+        raise ValueError(f"{path}: no samples over {t0:.1f}..{t1:.1f}")
+    t = np.array([r["t"] for r in rows])
+
+    def rate(key: str) -> float:
+        v = np.array([r[key] for r in rows])
+        return float((np.interp(t1, t, v) - np.interp(t0, t, v)) / (t1 - t0))
+
+    uml, busy, steal = rate("uml"), rate("busy"), rate("steal")
+    others = max(0.0, busy - uml)
+    ncores = rows[0]["ncores"]
+    return {"uml": uml, "others": others, "steal": steal, "ncores": ncores,
+            "free_for_uml": ncores - others - steal}
 
 
 def _kill_group(proc: subprocess.Popen, only_leftovers: bool = False) -> None:
@@ -320,9 +400,11 @@ def run_in_uml(script: str, *, outdir: Path, timeout: float = 300, mem: str = "1
 
 
 #: what the warm-up boot runs, twice, in fresh processes: the daemon's own warm-up (every kernel
-#: ``navd run`` calls before its first frame), timed; argv: the config, the JSON file to append to
+#: ``navd run`` calls before its first frame), timed, with numba's own count of the backend's
+#: kernels it loaded from the cache (hits) and compiled (misses); argv: the config, the JSON
+#: file to append to
 _WARM_SCRIPT = """\
-import json, sys, time
+import dataclasses, json, sys, time
 t0 = time.monotonic()
 from navd.config import load_config
 from navd.daemon import warm_up_estimator
@@ -331,9 +413,15 @@ t1 = time.monotonic()
 backend = numba_kernels()
 warm_up_estimator(load_config(sys.argv[1]))
 t2 = time.monotonic()
+hits = misses = 0
+for field in dataclasses.fields(backend) if backend else ():
+    stats = getattr(getattr(backend, field.name), "stats", None)
+    if stats is not None:
+        hits += sum(stats.cache_hits.values())
+        misses += sum(stats.cache_misses.values())
 with open(sys.argv[2], "a") as f:
-    f.write(json.dumps({"backend": backend.name if backend else "numpy",
-                        "import_s": t1 - t0, "kernels_s": t2 - t1}) + "\\n")
+    f.write(json.dumps({"backend": backend.name if backend else "numpy", "import_s": t1 - t0,
+                        "kernels_s": t2 - t1, "cache_hits": hits, "cache_misses": misses}) + "\\n")
 """
 
 
@@ -352,8 +440,9 @@ def warm_numba_cache(cache: Path, *, outdir: Path, config: Path = REPO / "config
     ``config``: the navd config the warm-up loads (the kernels are the same for any car).
     One boot runs the daemon's warm-up twice, each in a fresh Python: the first compiles (or
     finds the cache already filled), the second must load from the cache. Returns the two runs'
-    timings; raises AssertionError when the boot fails or the second run did not hit the cache
-    (it took over half the first's time, and over 20 s)."""
+    timings and numba's cache counts; raises AssertionError when the boot fails or the second
+    run compiled any kernel (numba's own count, not a time: a starved host makes a load from the
+    cache as slow as a compile on a quiet one)."""
     outdir = Path(outdir).resolve()
     outdir.mkdir(parents=True, exist_ok=True)
     (outdir / "warm.py").write_text(_WARM_SCRIPT)
@@ -365,11 +454,12 @@ def warm_numba_cache(cache: Path, *, outdir: Path, config: Path = REPO / "config
                    **with_numba_cache(cache))
     r.check()
     runs = [json.loads(s) for s in times.read_text().splitlines()]
-    first, second = runs[0]["kernels_s"], runs[1]["kernels_s"]
-    if second > 20.0 and second > 0.5 * first:
+    second = runs[1]
+    if second["backend"] != "numpy" and (second["cache_misses"] > 0 or second["cache_hits"] == 0):
         raise AssertionError(
-            f"navd's numba cache in {cache} was not used inside UML: the warm-up took "
-            f"{first:.1f} s, then {second:.1f} s again (timings in {times})")
+            f"navd's numba cache in {cache} was not used inside UML: the second warm-up compiled "
+            f"{second['cache_misses']} kernels and loaded {second['cache_hits']} "
+            f"({runs[0]['kernels_s']:.1f} s, then {second['kernels_s']:.1f} s; see {times})")
     return runs
 
 
