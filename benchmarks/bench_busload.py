@@ -33,8 +33,15 @@ pipeline as printed in the status line is not used: the MCAP log's received-fram
 does (numba cannot run under its ``MemoryDenyWriteExecute=yes``); the default is numba, as
 ``navd run`` from a shell with navd's ``fast`` extra installed.
 
-Last line: ``cpu_percent_full_load: N.N`` (the median of the ``--runs`` vcan runs when they
-ran, else the virtual bus's).
+The host counts too (vcan): the harness samples the CPU of the UML boot's processes from the
+host (``harness.uml.HostCpuSampler``), and the boot plays the full bus a third time with no
+navd. UML's CPU with navd minus without, over the same span of the play, is what navd costs,
+the UML kernel's work for its system calls included (a car computer's kernel does that far
+cheaper). It does not depend on UML's tick accounting, which gave 13.9-19.2 % for runs the
+host counted at 14.1-14.4 %.
+
+Last line: ``cpu_percent_full_load: N.N``: the median over the ``--runs`` vcan runs of the
+host's count when they ran, else the virtual bus's figure.
 
     python benchmarks/bench_busload.py [--seconds S] [--rate N] [--only virtual|vcan] [--runs N]
                                        [--backend numba|numpy] [--profile] [-v]
@@ -193,9 +200,9 @@ def play_under_navd(play: Path, out: Path, name: str, profile: bool = False, bac
         time.sleep(1.0)
         samples.append((time.monotonic() - p0, cpu_of(navd.pid)))
         if len(samples) == 1 + WARMUP_S:
-            st0, t0 = proc_stat(navd.pid), time.monotonic()
+            st0, t0, w0 = proc_stat(navd.pid), time.monotonic(), time.time()
     _, perr = player.communicate()
-    t1 = time.monotonic()
+    t1, w1 = time.monotonic(), time.time()
     st1 = proc_stat(navd.pid)
     wall, play_s = t1 - t0, t1 - p0
     rules = subprocess.run(["cangw", "-L"], capture_output=True, text=True).stdout
@@ -209,10 +216,23 @@ def play_under_navd(play: Path, out: Path, name: str, profile: bool = False, bac
     got = sum(1 for p in sorted(Path(f"/tmp/{name}-log").glob("*.mcap")) for fr in iter_can_frames(p)
               if fr["id"] in INPUT_IDS)
     return {"wall_s": wall, "cpu_s": (st1[0] + st1[1]) - (st0[0] + st0[1]), "play_s": play_s, "rc": rc, "vcan0_frames": handled,
+            "window": [w0, w1],
             "cangw": rules[-500:], "inputs_in_log": got, "canplayer_rc": player.returncode,
             "canplayer_stderr": perr[-500:],
             "utime_s": st1[0] - st0[0], "stime_s": st1[1] - st0[1], "minflt": st1[2] - st0[2],
             "cpu_pct_per_s": [round(100 * (c - cp) / (t - tp), 1) for (tp, cp), (t, c) in zip(samples, samples[1:])]}
+
+
+def play_alone(play: Path) -> dict:
+    """``play`` onto vcan1 with no navd running: what the bus and the gateway cost UML by
+    themselves. Returns the host wall-clock window from ``WARMUP_S`` into the play to its end,
+    as ``play_under_navd`` counts navd's CPU."""
+    player = subprocess.Popen(["canplayer", "-I", str(play), "vcan1=vcan1"], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True)
+    time.sleep(WARMUP_S)
+    w0 = time.time()
+    _, perr = player.communicate()
+    return {"window": [w0, time.time()], "canplayer_rc": player.returncode, "canplayer_stderr": perr[-500:]}
 
 
 def syscall_cost_us(n: int = 20000) -> float:
@@ -232,15 +252,18 @@ def inside_uml(out: Path, profile: bool = False, backend: str = "numba") -> None
         subprocess.run(["cangw", *rule], check=True)
     # the control first, then the full bus: the same navd, the same inputs at the same cadence,
     # the one difference the other ids' traffic
+    # and last the full bus with no navd: UML's host CPU with and without navd (the host's
+    # count, bench_vcan) is what navd costs, the system calls UML handles for it included
     res = {"syscall_us": syscall_cost_us(),
            "inputs_only": play_under_navd(out / "inputs.log", out, "inputs-only", backend=backend),
-           "full": play_under_navd(out / "load.log", out, "full", profile, backend)}
+           "full": play_under_navd(out / "load.log", out, "full", profile, backend),
+           "bus_alone": play_alone(out / "load.log")}
     (out / "busload.json").write_text(json.dumps(res))
 
 
 def bench_vcan(seconds: float, rate: float, profile: bool = False, backend: str = "numba") -> dict:
     sys.path.insert(0, str(REPO / "tests"))
-    from harness.uml import run_in_uml, user_numba_cache, warm_numba_cache, with_numba_cache
+    from harness.uml import host_cpu_share, run_in_uml, user_numba_cache, warm_numba_cache, with_numba_cache
 
     with tempfile.TemporaryDirectory(prefix="navd-bench-") as d:
         out = Path(d)
@@ -271,6 +294,10 @@ def bench_vcan(seconds: float, rate: float, profile: bool = False, backend: str 
         ctl["inputs"] = ctl_inputs
         res["inputs_only"] = ctl
         res["syscall_us"] = both["syscall_us"]
+        # the host's view (harness.uml.HostCpuSampler, every boot): UML's CPU over each play
+        host = out / "uml-host-cpu.jsonl"
+        res["host_full"] = host_cpu_share(host, *res["window"])
+        res["host_alone"] = host_cpu_share(host, *both["bus_alone"]["window"])
         return res
 
 
@@ -345,13 +372,18 @@ def main() -> int:
               f"(inputs lost {r['inputs'] - (r['frames_in'] or 0)}: navd's bus filter passes only its input ids); navd CPU {pct:.1f} % of one core")
         headline = pct
     if a.only in (None, "vcan"):
-        pcts, ctls = [], []
+        pcts, ctls, hosts = [], [], []
         for _ in range(a.runs):
             r = bench_vcan(a.seconds, a.rate, a.profile, a.backend)
             pct = 100 * r["cpu_s"] / r["wall_s"]
             pcts.append(pct)
             c = r["inputs_only"]
             ctls.append(100 * c["cpu_s"] / c["wall_s"])
+            hf, ha = r["host_full"], r["host_alone"]
+            hosts.append(100 * (hf["uml"] - ha["uml"]))
+            print(f"  run {len(pcts)}: host's count of UML's CPU: full load with navd {100 * hf['uml']:.1f} %, "
+                  f"without navd {100 * ha['uml']:.1f} % -> navd {hosts[-1]:.1f} % (free for UML "
+                  f"{hf['free_for_uml']:.2f} and {ha['free_for_uml']:.2f} cores)", flush=True)
             print(f"  run {len(pcts)}: full load {pct:.1f} %, inputs only {ctls[-1]:.1f} %, "
                   f"a system call {r['syscall_us']:.0f} us in this boot "
                   f"(vcan0 {c['vcan0_frames'] / c['play_s']:.0f} frames/s, {c['inputs']} inputs, "
@@ -369,16 +401,21 @@ def main() -> int:
               f"core; navd exit {r['rc']}, canplayer exit {r['canplayer_rc']} {r['canplayer_stderr']!r}; "
               f"last status: {r['navd_stdout_tail'][-1:]}")
         # UML's CPU accounting is by ticks and the host is shared: whole 60 s runs have ranged
-        # 8.1-19 % on different days, 1 s samples of one run 2-47 % (-v prints them)
-        headline = statistics.median(pcts)
+        # 5.8-19 % on different days, 1 s samples of one run 2-47 % (-v prints them)
         if a.runs > 1:
-            print(f"vcan0 runs: {', '.join(f'{p:.1f}' for p in pcts)} % -> median {headline:.1f} %")
+            print(f"vcan0 runs (UML's count): {', '.join(f'{p:.1f}' for p in pcts)} % -> median "
+                  f"{statistics.median(pcts):.1f} %")
         # what the bus load itself costs navd: the same boot, the same inputs, without the other
         # 8,500 frames/s (the kernel filter keeps them from navd's socket)
         ratios = [p / c for p, c in zip(pcts, ctls) if c > 0]
         print(f"inputs only (the control, same boots): {', '.join(f'{c:.1f}' for c in ctls)} % -> median "
               f"{statistics.median(ctls):.1f} %; full load / inputs only: median "
               f"{statistics.median(ratios) if ratios else float('nan'):.2f}")
+        # the host's count does not depend on UML's ticks; it includes the UML kernel's work
+        # for navd's system calls, which a car computer's kernel does far cheaper
+        headline = statistics.median(hosts)
+        print(f"navd by the host's count (UML's CPU with navd - without, full load): "
+              f"{', '.join(f'{h:.1f}' for h in hosts)} % -> median {headline:.1f} %")
     print(f"cpu_percent_full_load: {headline:.1f}")
     return 0
 
