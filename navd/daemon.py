@@ -685,7 +685,7 @@ class Daemon:
         src = self._gnss_sources_text()
         if g == "ok":
             return f"GNSS ok ({src})"
-        if not self.sources and src == "none":
+        if src == "none":  # no source at all: "none" is never a source's name and state
             return "GNSS none: dead reckoning"
         return f"GNSS {g} ({src}): dead reckoning"
 

@@ -112,9 +112,10 @@ def _run(uml, outdir: Path, spec: dict, timeout: float, extra: dict):
 def host_text(res: dict) -> str:
     """What the host gave UML during the drive (``res["host"]``, from ``_run``), in one line."""
     h = res["host"]
+    again = " (the drive's second run: the host starved the first)" if res.get("starved_runs") else ""
     return (f"during the play UML used {h['uml']:.2f} core; the host's other processes "
             f"{h['others']:.2f}, steal {h['steal']:.2f} of {h['ncores']} cores: "
-            f"{h['free_for_uml']:.2f} free for UML")
+            f"{h['free_for_uml']:.2f} free for UML{again}")
 
 
 @dataclass
