@@ -42,6 +42,7 @@ from typing import Any
 import can
 import yaml
 
+from .candump import regular_rows
 from .config import Config, load_config
 from .errors import ConfigError, LogError, NavdError
 from .gnss.nmea import NmeaParser
@@ -259,14 +260,21 @@ CanRow = tuple[float, int, bool, int, str, "str | int", bool, bool]
 def read_can_rows(path: str | os.PathLike) -> list[CanRow] | None:
     """The frames of a candump ``-L`` file as ``CanRow`` tuples, in file order; None when the
     file holds anything but classic data frames (then ``read_can_log`` is the reader). The
-    same frames as python-can's reader gives, without a ``can.Message`` for each: 0.25 s
-    instead of 0.5 s for the RAV4 log (``Pipeline`` takes the rows). Raises LogError naming
-    the file when it cannot be read."""
+    same frames as python-can's reader gives, without a ``can.Message`` for each (``Pipeline``
+    takes the rows). A file of candump's regular layout is parsed in bulk
+    (``navd.candump.regular_rows``: 0.07 s instead of 0.3 s for the RAV4 log), any other line
+    by line here. Raises LogError naming the file when it cannot be read."""
     try:
         with open(path, "rb") as fh:
             raw = fh.read()
     except OSError as exc:
         raise LogError(f"{path}: cannot read the CAN log: {exc}") from exc
+    rows = regular_rows(raw)
+    return rows if rows is not None else _line_rows(raw)
+
+
+def _line_rows(raw: bytes) -> list[CanRow] | None:
+    """``read_can_rows`` line by line, for any file ``regular_rows`` is not sure of."""
     out: list[CanRow] = []
     append = out.append
     fromhex = bytes.fromhex

@@ -1,0 +1,128 @@
+"""A candump ``-L`` file read in bulk with numpy, for the replay.
+
+``regular_rows(raw)`` parses a whole file at once when every line has the one layout candump
+writes, ``(SECONDS.FRACTION) CHANNEL ID#HEX``, with the timestamp the same width on every line.
+It gives exactly the rows of the line-by-line reader (``navd.replay.read_can_rows``), and None
+for any file it is not sure of (a blank line, CR, a tab, an FD or remote frame, an error frame,
+a timestamp of another width, an id of neither 3 nor 8 digits ...): that reader then decides.
+
+Why: at 100x real time the whole budget of the 60 s RAV4 replay is 0.6 s, and reading its
+135,468 lines one by one cost 0.3-0.5 s. Here the checks and the numbers are array operations
+over the file's bytes; only the list of row tuples is built per frame.
+
+Exactness. A timestamp is parsed as the integer N of its digits and divided by 10**d (d
+fraction digits). For N < 2**53 both N and 10**d are exact doubles, and IEEE division
+rounds the exact quotient N / 10**d to the nearest double: the value ``float(text)`` gives,
+which is correctly rounded too.
+"""
+
+from __future__ import annotations
+
+import gc
+from itertools import repeat
+
+import numpy as np
+
+_NL, _SP, _HASH, _DOT, _LPAR, _RPAR = (ord(c) for c in "\n #.()")
+
+#: the bytes a regular file may hold: printable ASCII, space and newline (no CR, tab, NUL)
+_ALLOWED = bytes(range(0x20, 0x7F)) + b"\n"
+
+#: hex digit values, -1 for any other byte
+_HEXVAL = np.full(256, -1, dtype=np.int64)
+for _i, _c in enumerate("0123456789abcdef"):
+    _HEXVAL[ord(_c)] = _i
+    _HEXVAL[ord(_c.upper())] = _i
+
+_MAX_DIGITS = 18  # N fits an int64; below 2**53 it is exact as a double (checked)
+
+
+def regular_rows(raw: bytes) -> list[tuple] | None:
+    """The rows (``navd.replay.CanRow``) of a candump -L file's bytes, or None when any line is
+    not of the regular layout (see the module docstring)."""
+    if not raw or raw[-1:] != b"\n" or not raw.isascii() or raw.translate(None, _ALLOWED):
+        return None
+    buf = np.frombuffer(raw, dtype=np.uint8)
+    ends = np.flatnonzero(buf == _NL)  # each line's newline
+    starts = np.empty_like(ends)
+    starts[0] = 0
+    starts[1:] = ends[:-1] + 1
+    if np.any(ends == starts):  # a blank line
+        return None
+    spaces = np.flatnonzero(buf == _SP)
+    hashes = np.flatnonzero(buf == _HASH)
+    k_sp = np.searchsorted(spaces, starts)
+    k_h = np.searchsorted(hashes, starts)
+    # exactly two spaces and one '#' on each line (the counts up to the next line's start)
+    if not (np.array_equal(np.searchsorted(spaces, ends) - k_sp, np.full_like(k_sp, 2))
+            and np.array_equal(np.searchsorted(hashes, ends) - k_h, np.ones_like(k_h))):
+        return None
+    s1, s2, h = spaces[k_sp], spaces[k_sp + 1], hashes[k_h]
+    if np.any(h < s2) or np.any(s2 - s1 < 2):  # the '#' in the frame field; a channel name
+        return None
+
+    # the timestamp: "(" digits "." digits ")", one width for the file
+    width = s1 - starts
+    w = int(width[0])
+    if not np.all(width == w) or w < 4:
+        return None
+    ts = buf[starts[:, None] + np.arange(w)]
+    if np.any(ts[:, 0] != _LPAR) or np.any(ts[:, -1] != _RPAR):
+        return None
+    body = ts[:, 1:-1]
+    dots = np.flatnonzero(body[0] == _DOT)
+    if len(dots) != 1 or not np.all(body[:, dots[0]] == _DOT):
+        return None
+    digits = np.delete(body, dots[0], axis=1).astype(np.int64) - ord("0")
+    n_frac = body.shape[1] - 1 - int(dots[0])
+    if digits.shape[1] > _MAX_DIGITS or n_frac == 0 or np.any((digits < 0) | (digits > 9)):
+        return None
+    n = digits @ (10 ** np.arange(digits.shape[1] - 1, -1, -1, dtype=np.int64))
+    if int(n.max()) >= 1 << 53:  # e.g. nanosecond stamps: float(text) rounds, so must we
+        return None
+    t = n.astype(np.float64) / float(10 ** n_frac)
+
+    # the id: 3 hex digits (11-bit) or 8 (29-bit), as candump writes them
+    id_len = h - s2 - 1
+    if not np.all((id_len == 3) | (id_len == 8)):
+        return None
+    pos = np.minimum(s2[:, None] + 1 + np.arange(8), len(raw) - 1)
+    nib = _HEXVAL[buf[pos]]
+    shift = (id_len[:, None] - 1 - np.arange(8)) * 4
+    used = shift >= 0
+    if np.any(nib[used] < 0):
+        return None
+    ids = np.where(used, nib << np.maximum(shift, 0), 0).sum(axis=1)
+    extended = id_len == 8
+    if np.any(extended & ((ids & 0x20000000) != 0)):  # CAN_ERR_FLAG: python-can's own handling
+        return None
+
+    # the payload: an even number of hex digits, at most 8 bytes (longer is FD: "##")
+    d0, d1 = h + 1, ends
+    n_hex = d1 - d0
+    if np.any(n_hex % 2) or np.any(n_hex > 16):
+        return None
+    pos = np.minimum(d0[:, None] + np.arange(16), len(raw) - 1)
+    if np.any(_HEXVAL[buf[pos]][np.arange(16) < n_hex[:, None]] < 0):
+        return None
+
+    text = raw.decode("ascii")
+    low = raw.lower().decode("ascii")  # the payload's hex in lowercase, as the log keeps it
+    a, b = d0.tolist(), d1.tolist()
+    data = [low[i:j] for i, j in zip(a, b)]
+    names = [text[i:j] for i, j in zip((s1 + 1).tolist(), s2.tolist())]
+    channel = {c: int(c) if c.isdigit() else c for c in set(names)}
+    chans = list(map(channel.__getitem__, names))
+    no = repeat(False)
+    # the cyclic GC would walk the growing list again and again (a third of the time, and
+    # tuples of numbers and strings cannot form a cycle): off while it is built
+    was_on = gc.isenabled()
+    gc.disable()
+    try:
+        return list(zip(t.tolist(), ids.tolist(), extended.tolist(), (n_hex // 2).tolist(), data, chans, no, no))
+    finally:
+        if was_on:
+            gc.enable()
+
+
+__all__ = ["regular_rows"]

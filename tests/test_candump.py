@@ -1,0 +1,114 @@
+"""The bulk candump reader (``navd.candump.regular_rows``) against the line-by-line one and
+python-can's: the same rows for every regular file, None (the line reader decides) for any
+other. Truth: python-can's ``CanutilsLogReader`` and ``float()`` of the timestamp text."""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+
+import can
+import pytest
+
+from navd import candump
+from navd import replay as R
+
+RAV4 = Path(__file__).resolve().parents[2] / "shared" / "data" / "comma2k19-rav4" / "can.log"
+
+
+def _python_can(path: Path) -> list[tuple]:
+    return [(m.timestamp, m.arbitration_id, m.is_extended_id, m.dlc, m.data.hex(), m.channel, False, False)
+            for m in can.LogReader(str(path))]
+
+
+def _same(a: list[tuple], b: list[tuple]) -> bool:
+    """Equal rows, each field of the same type (True == 1, but a bool is not an int here)."""
+    return a == b and all(tuple(map(type, x)) == tuple(map(type, y)) for x, y in zip(a, b))
+
+
+def test_the_rav4_log_is_read_in_bulk_to_the_same_rows():
+    if not RAV4.exists():
+        from conftest import need_or_skip
+
+        need_or_skip(f"{RAV4}: the comma2k19 RAV4 data is not there")
+    raw = RAV4.read_bytes()
+    bulk = candump.regular_rows(raw)
+    assert bulk is not None, "the RAV4 log is candump's regular layout"
+    assert len(bulk) == 135_468
+    assert _same(bulk, R._line_rows(raw))
+    assert bulk[0] == (1533226488.23093, 0x260, False, 8, "08fffb0000001884", "can0", False, False)
+    # four buses, counted as `awk '{print $2}' can.log | sort | uniq -c` counts them
+    chans = {}
+    for r in bulk:
+        chans[r[5]] = chans.get(r[5], 0) + 1
+    assert chans == {"can0": 53_800, "can1": 45_000, "can128": 12_434, "can129": 24_234}
+
+
+def test_random_regular_files_give_python_cans_rows(tmp_path):
+    rng = random.Random(7)
+    for trial in range(20):
+        t = rng.uniform(0, 2e9) if trial % 2 else rng.uniform(0, 100)
+        width = rng.choice((10, 9)) if trial % 2 else 1  # one timestamp width per file
+        lines = []
+        for _ in range(300):
+            t += rng.expovariate(1000.0)
+            sec = int(t)
+            ts = f"({sec:0{width}d}.{int((t - sec) * 1e6):06d})"
+            chan = rng.choice(("can0", "vcan0", "3", "can128", "x-bus"))
+            if rng.random() < 0.3:
+                cid = f"{rng.getrandbits(28):08X}"  # 29-bit, below the error flag
+            else:
+                cid = f"{rng.getrandbits(11):03x}"
+            data = bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 8))).hex()
+            if rng.random() < 0.5:
+                data = data.upper()
+            lines.append(f"{ts} {chan} {cid}#{data}")
+        path = tmp_path / f"r{trial}.log"
+        path.write_text("\n".join(lines) + "\n")
+        raw = path.read_bytes()
+        bulk = candump.regular_rows(raw)
+        assert bulk is not None, lines[:3]
+        assert _same(bulk, _python_can(path)), trial
+        assert _same(bulk, R._line_rows(raw)), trial
+        assert R.read_can_rows(path) == bulk
+
+
+def test_a_short_timestamp_of_one_width_is_regular_too(tmp_path):
+    path = tmp_path / "short.log"
+    path.write_text("(1.0) vcan0 123#01\n(1.5) vcan0 124#02\n")
+    assert _same(candump.regular_rows(path.read_bytes()), _python_can(path))
+
+
+@pytest.mark.parametrize("text", [
+    "(1.000000) vcan0 123#01\n(10.000000) vcan0 124#02\n",          # the width changes
+    "(1.000000) vcan0 123#01\r\n(1.000100) vcan0 124#02\r\n",       # CR LF
+    "(1.000000) vcan0 123#01\n\n(1.000100) vcan0 124#02\n",         # a blank line
+    "(1.000000)\tvcan0 123#01\n",                                   # a tab
+    "(1.000000) vcan0 123#01",                                      # no final newline
+    "(1.000000) vcan0 1#01\n",                                      # a 1-digit id
+    "(1.000000) vcan0 0x123#01\n",                                  # int(..., 16) takes it
+    "(1533226488.123456789) vcan0 123#01\n",                        # ns: N is past 2**53
+    "(1.000000) vcan0 123#0102030405060708090A\n",                  # more than 8 bytes
+])
+def test_other_layouts_go_to_the_line_reader_which_agrees_with_python_can(tmp_path, text):
+    path = tmp_path / "odd.log"
+    path.write_bytes(text.encode())
+    raw = path.read_bytes()
+    assert candump.regular_rows(raw) is None
+    rows = R.read_can_rows(path)
+    assert rows is not None and rows == R._line_rows(raw)
+    if "0x" not in text:  # python-can's reader does not take "0x"
+        assert _same(rows, _python_can(path))
+
+
+@pytest.mark.parametrize("line", [
+    "(1.000000) vcan0 123#R", "(1.000000) vcan0 123##10102", "(1.000000) vcan0 20000080#0000000000000000",
+    "(1.000000) vcan0 123#0", "(1.000000) vcan0 123#0102 R", "(1.000000) vcan0 123#0G",
+    "1.0000000 vcan0 123#01", "(1.000000) vcan0 12G#01",
+])
+def test_frames_navd_does_not_take_from_rows_give_none(tmp_path, line):
+    """Remote, FD, error frames and broken lines: not the regular layout, and the line reader
+    then says None (read_can_log with python-can's reader is the way for such a file)."""
+    raw = f"(0.500000) vcan0 100#00\n{line}\n".encode()
+    assert candump.regular_rows(raw) is None
+    assert R._line_rows(raw) is None
