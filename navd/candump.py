@@ -114,8 +114,8 @@ def regular_rows(raw: bytes) -> list[tuple] | None:
     channel = {c: int(c) if c.isdigit() else c for c in set(names)}
     chans = list(map(channel.__getitem__, names))
     no = repeat(False)
-    # the cyclic GC would walk the growing list again and again (a third of the time, and
-    # tuples of numbers and strings cannot form a cycle): off while it is built
+    # the cyclic GC would walk the growing list again and again, and tuples of numbers and
+    # strings cannot form a cycle: off while it is built (0.21 s against 0.23 s here)
     was_on = gc.isenabled()
     gc.disable()
     try:
