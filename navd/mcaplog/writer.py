@@ -39,6 +39,9 @@ plus what the caller gives). After each rotation the oldest ``navd-*.mcap`` file
 are removed until the directory holds at most ``retention_bytes``. Given a path ending in
 ``.mcap``, NavLog writes exactly that one file (no rotation, no retention).
 
+The file's records are written by ``navd.mcaplog.chunked.ChunkedWriter``: the bytes of the mcap
+library's writer, with a message path a fifth of its cost.
+
 Crash safety: chunks are bounded by ``chunk_s`` of message time and ``chunk_bytes`` of
 uncompressed data; at each chunk boundary the chunk and its message indexes are written, the
 file flushed and fsync'ed, so a kill -9 loses at most the chunk in progress
@@ -66,10 +69,11 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType
 
 from .. import __version__
 from ..errors import LogError
+from .chunked import ChunkedWriter
 
 log = logging.getLogger(__name__)
 
@@ -102,11 +106,6 @@ _MEDIA_TYPES = {".yaml": "application/yaml", ".yml": "application/yaml", ".json"
 
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE,
                 "": CompressionType.NONE}
-
-#: the writer's own chunk limit is set out of reach: NavLog decides chunk boundaries itself, so
-#: that each one is followed by an fsync
-_NEVER = 1 << 62
-
 
 @lru_cache(maxsize=None)
 def load_schema_bytes(name: str) -> bytes:
@@ -296,7 +295,7 @@ class NavLog:
         self._rx = _Batch("/can/rx")
         self._tx = _Batch("/can/tx")
         self._f: Any = None
-        self._w: Writer | None = None
+        self._w: ChunkedWriter | None = None
         self._path: Path | None = None
         self._channels: dict[str, list[int]] = {}  # topic -> [channel id, next sequence]
         self._file_t0 = 0
@@ -658,7 +657,8 @@ class NavLog:
         self._f, self._path = f, path
         self.files.append(path)
         try:
-            w = Writer(f, chunk_size=_NEVER, compression=self._compression)
+            # NavLog ends the chunks itself (each is fsync'ed), so the writer has no chunk size
+            w = ChunkedWriter(f, compression=self._compression)
             w.start(profile="", library=f"navd {__version__}")
             schema_ids: dict[str, int] = {}
             self._channels = {}
