@@ -1,7 +1,8 @@
 """A candump ``-L`` file read in bulk with numpy, for the replay.
 
 ``regular_rows(raw)`` parses a whole file at once when every line has the one layout candump
-writes, ``(SECONDS.FRACTION) CHANNEL ID#HEX``, with the timestamp the same width on every line.
+writes, ``(SECONDS.FRACTION) CHANNEL ID#HEX``, with the timestamp the same width on every line
+of a block (the file is taken ``BLOCK_BYTES`` at a time, so that its arrays stay small).
 It gives exactly the rows of the line-by-line reader (``navd.replay.read_can_rows``), and None
 for any file it is not sure of (a blank line, CR, a tab, an FD or remote frame, an error frame,
 a timestamp of another width, an id of neither 3 nor 8 digits ...): that reader then decides.
@@ -38,11 +39,41 @@ for _i, _c in enumerate("0123456789abcdef"):
 _MAX_DIGITS = 18  # N fits an int64; below 2**53 it is exact as a double (checked)
 
 
+#: the file is parsed this many bytes at a time (cut at a line's end): a block's arrays take
+#: about 20 times its size. RAV4 log (6.2 MB, rows 31 MB): peak 50 MB at 1 MiB, as the line
+#: reader's 44 MB, against 144 MB for the whole file at once; 0.19 s either way
+BLOCK_BYTES = 1 << 20
+
+
 def regular_rows(raw: bytes) -> list[tuple] | None:
     """The rows (``navd.replay.CanRow``) of a candump -L file's bytes, or None when any line is
     not of the regular layout (see the module docstring)."""
     if not raw or raw[-1:] != b"\n" or not raw.isascii() or raw.translate(None, _ALLOWED):
         return None
+    out: list[tuple] = []
+    # the cyclic GC would walk the growing list again and again, and tuples of numbers and
+    # strings cannot form a cycle: off while it is built (0.21 s against 0.23 s here)
+    was_on = gc.isenabled()
+    gc.disable()
+    try:
+        start, n = 0, len(raw)
+        while start < n:
+            end = n if n - start <= BLOCK_BYTES else raw.rfind(b"\n", start, start + BLOCK_BYTES) + 1
+            if end <= start:  # a line longer than a block
+                return None
+            rows = _block_rows(raw[start:end])
+            if rows is None:
+                return None
+            out.extend(rows)
+            start = end
+    finally:
+        if was_on:
+            gc.enable()
+    return out
+
+
+def _block_rows(raw: bytes) -> list[tuple] | None:
+    """``regular_rows`` of whole lines (ASCII, printable, ending in a newline: checked)."""
     buf = np.frombuffer(raw, dtype=np.uint8)
     ends = np.flatnonzero(buf == _NL)  # each line's newline
     starts = np.empty_like(ends)
@@ -62,7 +93,7 @@ def regular_rows(raw: bytes) -> list[tuple] | None:
     if np.any(h < s2) or np.any(s2 - s1 < 2):  # the '#' in the frame field; a channel name
         return None
 
-    # the timestamp: "(" digits "." digits ")", one width for the file
+    # the timestamp: "(" digits "." digits ")", one width for the block
     width = s1 - starts
     w = int(width[0])
     if not np.all(width == w) or w < 4:
@@ -115,15 +146,7 @@ def regular_rows(raw: bytes) -> list[tuple] | None:
     channel = {c: int(c) if c.isdigit() else c for c in set(names)}
     chans = list(map(channel.__getitem__, names))
     no = repeat(False)
-    # the cyclic GC would walk the growing list again and again, and tuples of numbers and
-    # strings cannot form a cycle: off while it is built (0.21 s against 0.23 s here)
-    was_on = gc.isenabled()
-    gc.disable()
-    try:
-        return list(zip(t.tolist(), ids.tolist(), extended.tolist(), (n_hex // 2).tolist(), data, chans, no, no))
-    finally:
-        if was_on:
-            gc.enable()
+    return list(zip(t.tolist(), ids.tolist(), extended.tolist(), (n_hex // 2).tolist(), data, chans, no, no))
 
 
 __all__ = ["regular_rows"]

@@ -112,3 +112,21 @@ def test_frames_navd_does_not_take_from_rows_give_none(tmp_path, line):
     raw = f"(0.500000) vcan0 100#00\n{line}\n".encode()
     assert candump.regular_rows(raw) is None
     assert R._line_rows(raw) is None
+
+
+def test_blocks_cut_at_line_ends_give_the_same_rows(tmp_path, monkeypatch):
+    """The file is parsed BLOCK_BYTES at a time: any block size gives the rows of the whole."""
+    rng = random.Random(11)
+    lines = [f"({1_700_000_000 + k * 0.000731:.6f}) can{k % 3} {rng.getrandbits(11):03X}#"
+             f"{rng.getrandbits(32):08X}" for k in range(2000)]
+    raw = ("\n".join(lines) + "\n").encode()
+    whole = candump.regular_rows(raw)
+    assert whole is not None and len(whole) == 2000
+    for size in (len(lines[0]) + 1, 97, 1000, 4096, len(raw) - 1, len(raw)):
+        monkeypatch.setattr(candump, "BLOCK_BYTES", size)
+        assert _same(candump.regular_rows(raw), whole), size
+    monkeypatch.setattr(candump, "BLOCK_BYTES", len(lines[0]) - 1)  # no line fits in a block
+    assert candump.regular_rows(raw) is None
+    path = tmp_path / "b.log"
+    path.write_bytes(raw)
+    assert _same(R.read_can_rows(path), whole)  # the line reader then gives the same
