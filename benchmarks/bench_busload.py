@@ -38,7 +38,12 @@ host (``harness.uml.HostCpuSampler``), and the boot plays the full bus a third t
 navd. UML's CPU with navd minus without, over the same span of the play, is what navd costs,
 the UML kernel's work for its system calls included (a car computer's kernel does that far
 cheaper). It does not depend on UML's tick accounting, which gave 13.9-19.2 % for runs the
-host counted at 14.1-14.4 %.
+host counted at 14.1-14.4 %. And the host counts navd's own code apart: UML runs each guest
+address space in a host process of its own, the guest's user code natively and its system
+calls and faults trapped to UML's kernel process, so the user time of navd's host process
+(``harness.uml.busiest_guest_process``: the guest process already there when the play began,
+canplayer was not, that ran the most user code) is navd's work as any kernel would see it,
+without the kernel's part. Run without navd, the same rule's pick is printed beside it.
 
 Last line: ``cpu_percent_full_load: N.N``: the median over the ``--runs`` vcan runs of the
 host's count when they ran, else the virtual bus's figure.
@@ -51,6 +56,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import resource
@@ -190,7 +196,7 @@ def play_under_navd(play: Path, out: Path, name: str, profile: bool = False, bac
         tracer = subprocess.Popen(["strace", "-c", "-f", "-o", str(out / f"{name}-strace.txt"), "-p", str(navd.pid)])
         time.sleep(1.0)
     before = subprocess.run(["cangw", "-L"], capture_output=True, text=True).stdout
-    p0 = time.monotonic()
+    p0, pw = time.monotonic(), time.time()
     player = subprocess.Popen(["canplayer", "-I", str(play), "vcan1=vcan1"], stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True)
     # navd's CPU from WARMUP_S into the play: its first frames load the compiled kernels and
@@ -216,7 +222,7 @@ def play_under_navd(play: Path, out: Path, name: str, profile: bool = False, bac
     got = sum(1 for p in sorted(Path(f"/tmp/{name}-log").glob("*.mcap")) for fr in iter_can_frames(p)
               if fr["id"] in INPUT_IDS)
     return {"wall_s": wall, "cpu_s": (st1[0] + st1[1]) - (st0[0] + st0[1]), "play_s": play_s, "rc": rc, "vcan0_frames": handled,
-            "window": [w0, w1],
+            "window": [w0, w1], "play_start": pw,
             "cangw": rules[-500:], "inputs_in_log": got, "canplayer_rc": player.returncode,
             "canplayer_stderr": perr[-500:],
             "utime_s": st1[0] - st0[0], "stime_s": st1[1] - st0[1], "minflt": st1[2] - st0[2],
@@ -227,12 +233,14 @@ def play_alone(play: Path) -> dict:
     """``play`` onto vcan1 with no navd running: what the bus and the gateway cost UML by
     themselves. Returns the host wall-clock window from ``WARMUP_S`` into the play to its end,
     as ``play_under_navd`` counts navd's CPU."""
+    pw = time.time()
     player = subprocess.Popen(["canplayer", "-I", str(play), "vcan1=vcan1"], stdout=subprocess.DEVNULL,
                               stderr=subprocess.PIPE, text=True)
     time.sleep(WARMUP_S)
     w0 = time.time()
     _, perr = player.communicate()
-    return {"window": [w0, time.time()], "canplayer_rc": player.returncode, "canplayer_stderr": perr[-500:]}
+    return {"window": [w0, time.time()], "play_start": pw, "canplayer_rc": player.returncode,
+            "canplayer_stderr": perr[-500:]}
 
 
 def syscall_cost_us(n: int = 20000) -> float:
@@ -263,7 +271,8 @@ def inside_uml(out: Path, profile: bool = False, backend: str = "numba") -> None
 
 def bench_vcan(seconds: float, rate: float, profile: bool = False, backend: str = "numba") -> dict:
     sys.path.insert(0, str(REPO / "tests"))
-    from harness.uml import host_cpu_share, run_in_uml, user_numba_cache, warm_numba_cache, with_numba_cache
+    from harness.uml import (busiest_guest_process, host_cpu_share, run_in_uml, user_numba_cache,
+                             warm_numba_cache, with_numba_cache)
 
     with tempfile.TemporaryDirectory(prefix="navd-bench-") as d:
         out = Path(d)
@@ -298,6 +307,11 @@ def bench_vcan(seconds: float, rate: float, profile: bool = False, backend: str 
         host = out / "uml-host-cpu.jsonl"
         res["host_full"] = host_cpu_share(host, *res["window"])
         res["host_alone"] = host_cpu_share(host, *both["bus_alone"]["window"])
+        # navd's own process: the guest process there before the play began (canplayer was not)
+        # that ran the most user code through it; without navd, what that rule finds instead
+        res["navd_proc"] = busiest_guest_process(host, *res["window"], born_before=res["play_start"])
+        res["alone_proc"] = busiest_guest_process(host, *both["bus_alone"]["window"],
+                                                  born_before=both["bus_alone"]["play_start"])
         return res
 
 
@@ -372,7 +386,7 @@ def main() -> int:
               f"(inputs lost {r['inputs'] - (r['frames_in'] or 0)}: navd's bus filter passes only its input ids); navd CPU {pct:.1f} % of one core")
         headline = pct
     if a.only in (None, "vcan"):
-        pcts, ctls, hosts = [], [], []
+        pcts, ctls, hosts, users = [], [], [], []
         for _ in range(a.runs):
             r = bench_vcan(a.seconds, a.rate, a.profile, a.backend)
             pct = 100 * r["cpu_s"] / r["wall_s"]
@@ -384,6 +398,11 @@ def main() -> int:
             print(f"  run {len(pcts)}: host's count of UML's CPU: full load with navd {100 * hf['uml']:.1f} %, "
                   f"without navd {100 * ha['uml']:.1f} % -> navd {hosts[-1]:.1f} % (free for UML "
                   f"{hf['free_for_uml']:.2f} and {ha['free_for_uml']:.2f} cores)", flush=True)
+            npr, apr = r["navd_proc"] or {}, r["alone_proc"] or {}
+            users.append(100 * npr.get("user", math.nan))
+            print(f"  run {len(pcts)}: navd's process by the host: user {users[-1]:.1f} %, system "
+                  f"{100 * npr.get('system', math.nan):.1f} % (UML's traps for it) of a core; the same rule "
+                  f"without navd finds user {100 * apr.get('user', math.nan):.1f} %", flush=True)
             print(f"  run {len(pcts)}: full load {pct:.1f} %, inputs only {ctls[-1]:.1f} %, "
                   f"a system call {r['syscall_us']:.0f} us in this boot "
                   f"(vcan0 {c['vcan0_frames'] / c['play_s']:.0f} frames/s, {c['inputs']} inputs, "
@@ -414,6 +433,9 @@ def main() -> int:
         # the host's count does not depend on UML's ticks; it includes the UML kernel's work
         # for navd's system calls, which a car computer's kernel does far cheaper
         headline = statistics.median(hosts)
+        # navd's own code, as on any kernel: the user time of the host process that runs it
+        print(f"navd's user time by the host (its own code, no kernel work): "
+              f"{', '.join(f'{u:.1f}' for u in users)} % -> median {statistics.median(users):.1f} %")
         print(f"navd by the host's count (UML's CPU with navd - without, full load): "
               f"{', '.join(f'{h:.1f}' for h in hosts)} % -> median {headline:.1f} %")
     print(f"cpu_percent_full_load: {headline:.1f}")

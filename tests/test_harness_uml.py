@@ -294,7 +294,7 @@ def test_host_cpu_sampler_splits_the_host_between_uml_and_others(tmp_path, uml):
     import subprocess
     import sys
 
-    from harness.uml import host_cpu_share
+    from harness.uml import busiest_guest_process, host_cpu_share
 
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
@@ -309,3 +309,8 @@ def test_host_cpu_sampler_splits_the_host_between_uml_and_others(tmp_path, uml):
     assert 0.6 < h["uml"] <= 1.1, h  # UML has one CPU
     assert h["others"] > 0.8, h  # the host's hog had the other core
     assert h["free_for_uml"] == pytest.approx(h["ncores"] - h["others"] - h["steal"])
+    # the loop is a guest process: the host process that runs it counts it as user time
+    busiest = busiest_guest_process(tmp_path / "uml-host-cpu.jsonl", t0 + 0.5, t1 - 0.5)
+    print(f"busiest guest process over the loop: {busiest}")
+    assert busiest is not None and 0.6 < busiest["user"] <= 1.1, busiest
+    assert busiest["user"] + busiest["system"] <= h["uml"] + 0.05, (busiest, h)

@@ -268,8 +268,12 @@ class HostCpuSampler:
         self._stop.set()
         self._thread.join(timeout=5)
 
-    def _uml_cpu(self) -> float:
+    def _uml_cpu(self) -> tuple[float, dict[str, list[float]]]:
+        """The group's CPU s, and per live process [utime s, stime s]: UML runs each guest
+        address space in a host process of its own (the guest's user code natively, every
+        system call and fault trapped to the kernel process, the group's leader)."""
         ticks = 0
+        procs: dict[str, list[float]] = {}
         for d in os.listdir("/proc"):
             if not d.isdigit():
                 continue
@@ -279,7 +283,8 @@ class HostCpuSampler:
                 continue
             if int(f[2]) == self.pgid:  # pgrp; utime stime (+ cutime cstime of the kernel)
                 ticks += int(f[11]) + int(f[12]) + (int(f[13]) + int(f[14]) if int(d) == self.pgid else 0)
-        return ticks / self.tick
+                procs[d] = [int(f[11]) / self.tick, int(f[12]) / self.tick]
+        return ticks / self.tick, procs
 
     def _host(self) -> tuple[float, float]:
         v = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
@@ -290,8 +295,9 @@ class HostCpuSampler:
         with open(self.path, "w") as out:
             while True:
                 busy, steal = self._host()
-                out.write(json.dumps({"t": time.time(), "uml": self._uml_cpu(), "busy": busy,
-                                      "steal": steal, "ncores": self.ncores}) + "\n")
+                uml, procs = self._uml_cpu()
+                out.write(json.dumps({"t": time.time(), "uml": uml, "busy": busy, "steal": steal,
+                                      "ncores": self.ncores, "leader": self.pgid, "procs": procs}) + "\n")
                 out.flush()
                 if self._stop.wait(self.every):
                     break
@@ -318,6 +324,35 @@ def host_cpu_share(path: Path, t0: float, t1: float) -> dict[str, float]:
     ncores = rows[0]["ncores"]
     return {"uml": uml, "others": others, "steal": steal, "ncores": ncores,
             "free_for_uml": ncores - others - steal}
+
+
+def busiest_guest_process(path: Path, t0: float, t1: float, born_before: float | None = None
+                          ) -> dict[str, float] | None:
+    """From a :class:`HostCpuSampler` file, over host wall times ``t0``..``t1`` (s): the host
+    process of the guest (not UML's kernel process) that was there at ``born_before`` (default
+    ``t0``), lived through the span and ran the most user code, as ``{"pid", "user", "system"}``
+    in cores; None if none did.
+
+    Its user time is the guest program's own work, counted by the host as for any program:
+    UML traps its system calls and faults to the kernel process, so they are not in it (the
+    process's ``system`` is the host's ptrace stops and fault delivery for it, UML's cost)."""
+    rows = [json.loads(s) for s in Path(path).read_text().splitlines() if s.strip()]
+    before = [r for r in rows if r["t"] <= t0]
+    after = [r for r in rows if r["t"] >= t1]
+    born = [r for r in rows if r["t"] <= (t0 if born_before is None else born_before)]
+    if not before or not after or not born or "procs" not in rows[0]:
+        return None
+    a, b, old = before[-1], after[0], born[-1]["procs"]
+    best = None
+    for pid, (u1, s1) in b["procs"].items():
+        if pid == str(b.get("leader")) or pid not in a["procs"] or pid not in old:
+            continue
+        u0, s0 = a["procs"][pid]
+        span = b["t"] - a["t"]
+        cand = {"pid": int(pid), "user": (u1 - u0) / span, "system": (s1 - s0) / span}
+        if best is None or cand["user"] > best["user"]:
+            best = cand
+    return best
 
 
 def _kill_group(proc: subprocess.Popen, only_leftovers: bool = False) -> None:
