@@ -22,7 +22,11 @@ pipeline as printed in the status line is not used: the MCAP log's received-fram
   is counted from ``WARMUP_S`` into each play (its first frames load the compiled kernels);
   ``-v`` prints utime, stime, page faults and the CPU second by second;
 * ``virtual``: the same workload on python-can's virtual bus on the host, ``navd.daemon.Daemon``
-  in a thread of this process (its CPU is this process's minus the sender's, measured alone).
+  in a thread of this process, without its log (its CPU is this process's minus the sender's,
+  measured alone, counted after ``WARMUP_S`` of traffic). ``--rate 192`` sends only navd's
+  inputs: on a native kernel, what navd itself does at full load, where SocketCAN's filter
+  hands it only those (python-can's virtual bus deep-copies each frame navd sends, a cost a
+  socket does not have).
   The virtual bus has no kernel filter: navd's python-can filters all 8,700 frames/s in
   Python, where on SocketCAN the kernel hands it only its ~200 input frames/s.
   ``--profile``: the daemon's thread under cProfile (virtual), ``strace -c -f`` attached to
@@ -341,6 +345,9 @@ def bench_virtual(seconds: float, rate: float, profile: bool = False) -> dict:
         th.start()
         time.sleep(2.0)
         tx = can.Bus(interface="virtual", channel="navd-bench-load")
+        # as on vcan, WARMUP_S of traffic first: navd's first inputs load the compiled kernels
+        # (0.3-0.5 s of CPU), a start-up cost and not the load's
+        w_sent, w_inputs, _ = send(tx, second, WARMUP_S, rate)
         r0 = resource.getrusage(resource.RUSAGE_SELF)
         sent, inputs, wall = send(tx, second, seconds, rate)
         time.sleep(0.5)
@@ -354,7 +361,8 @@ def bench_virtual(seconds: float, rate: float, profile: bool = False) -> dict:
 
         pstats.Stats(prof).sort_stats("tottime").print_stats(18)
     total = (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)
-    return {"sent": sent, "inputs": inputs, "wall_s": wall, "cpu_s": total - sender_per_s * wall,
+    return {"sent": sent, "inputs": inputs, "warmup_sent": w_sent, "warmup_inputs": w_inputs, "wall_s": wall,
+            "cpu_s": total - sender_per_s * wall,
             "frames_in": frames_in}
 
 
@@ -381,9 +389,11 @@ def main() -> int:
     if a.only in (None, "virtual"):
         r = bench_virtual(a.seconds, a.rate, a.profile)
         pct = 100 * r["cpu_s"] / r["wall_s"]
-        print(f"virtual bus (host, in-process, estimator on {a.backend}): sent {r['sent']} frames in {r['wall_s']:.1f} s "
-              f"({r['sent'] / r['wall_s']:.0f}/s, {r['inputs']} inputs); navd counted {r['frames_in']} "
-              f"(inputs lost {r['inputs'] - (r['frames_in'] or 0)}: navd's bus filter passes only its input ids); navd CPU {pct:.1f} % of one core")
+        print(f"virtual bus (host, in-process, estimator on {a.backend}, no log): sent {r['sent']} frames in "
+              f"{r['wall_s']:.1f} s ({r['sent'] / r['wall_s']:.0f}/s, {r['inputs']} inputs) after {r['warmup_sent']} "
+              f"in {WARMUP_S} s of warm-up; navd counted {r['frames_in']} (inputs lost "
+              f"{r['inputs'] + r['warmup_inputs'] - (r['frames_in'] or 0)}: navd's bus filter passes only its input "
+              f"ids); navd CPU {pct:.1f} % of one core")
         headline = pct
     if a.only in (None, "vcan"):
         pcts, ctls, hosts, users = [], [], [], []
