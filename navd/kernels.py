@@ -6,7 +6,7 @@
   the covariance algebra written as explicit loops, which numba turns into tight machine code
   (for 8x8 matrices, numpy's per-call overhead dominates: loops are ~10x faster compiled).
 
-Both backends compute the same numbers to rounding; ``tests/test_kernels.py`` checks it. The
+Both backends compute the same numbers to rounding; ``tests/test_control.py`` checks it. The
 backend is chosen once at import: numba when importable, unless ``NAVD_NO_NUMBA=1``.
 Compilation is cached on disk (``cache=True``) so a restart does not pay for it again.
 
@@ -163,8 +163,21 @@ def _np_chol_ok(P: np.ndarray) -> bool:
 _DIAG = (np.arange(N_STATE), np.arange(N_STATE))
 
 
+def _np_f_and_jac(x, u, dt, p, x_out, F_out) -> None:
+    """``model.f_and_jac`` on Python floats: an element of a numpy array is a numpy scalar,
+    and its arithmetic costs several times a float's (the model step was a third of a numpy
+    replay). The same IEEE operations in the same order give the same bits. Where a float
+    would raise and a numpy scalar gives inf or NaN (a division by zero), the step is
+    computed again on the arrays, as before: it writes every output, so nothing of the first
+    try is left."""
+    try:
+        model.f_and_jac(x.tolist(), u.tolist(), dt, p.tolist(), x_out, F_out)
+    except ZeroDivisionError:
+        model.f_and_jac(x, u, dt, p, x_out, F_out)
+
+
 def _np_predict_step(x, P, u, dt, p, qdiag, F, x_out, P_out) -> bool:
-    model.f_and_jac(x, u, dt, p, x_out, F)
+    _np_f_and_jac(x, u, dt, p, x_out, F)
     x_out[NU] = (x_out[NU] + math.pi) % (2.0 * math.pi) - math.pi
     np.matmul(F @ P, F.T, out=P_out)
     # Q is diagonal: added to the diagonal alone, no 8x8 np.diag(qdiag * dt) built per step
@@ -176,7 +189,7 @@ _NP_CONTROL = _bind_control({"predict_step": _np_predict_step, "clamp_state": mo
 
 NUMPY = Kernels(
     name="numpy",
-    f_and_jac=model.f_and_jac,
+    f_and_jac=_np_f_and_jac,
     h_pose=model.h_pose,
     h_gnss_position=model.h_gnss_position,
     h_gnss_velocity=model.h_gnss_velocity,

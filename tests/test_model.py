@@ -247,3 +247,30 @@ def test_derived_matches_the_observation_models():
         z2 = np.empty(2)
         model.h_gnss_position(x, u, PA, lever, z2, np.empty((2, L.N_STATE)))
         np.testing.assert_allclose(d[9:11], z2, rtol=1e-13, atol=1e-9)
+
+
+def test_the_numpy_backends_step_on_floats_gives_the_bits_of_the_step_on_arrays():
+    """kernels._np_f_and_jac runs the model on Python floats (x.tolist()): the same bits as
+    on the arrays' numpy scalars, for every case; and where a float division by zero would
+    raise (C_af = 0), the inf and NaN the arrays give."""
+    from navd.kernels import _np_f_and_jac
+
+    cases = [(x, u) for x, u, _ in random_cases(400, seed=3)]
+    x0, u0 = cases[0]
+    bad = x0.copy()
+    bad[L.CAF] = 0.0
+    bad_u = u0.copy()
+    bad_u[L.DELTA] = 0.1  # delta - F_yf / C_af: the division by zero
+    cases.append((bad, bad_u))
+    with pytest.raises(ZeroDivisionError):  # on floats it raises: the fallback is what runs
+        model.f_and_jac(bad.tolist(), bad_u.tolist(), 0.01, PA.tolist(), np.empty(L.N_STATE),
+                        np.empty((L.N_STATE, L.N_STATE)))
+    for x, u in cases:
+        for dt in (0.0, 0.001, 0.05):
+            want_x, want_F = np.empty(L.N_STATE), np.empty((L.N_STATE, L.N_STATE))
+            got_x, got_F = np.full(L.N_STATE, 7.0), np.full((L.N_STATE, L.N_STATE), 7.0)
+            with np.errstate(all="ignore"):
+                model.f_and_jac(x, u, dt, PA, want_x, want_F)
+                _np_f_and_jac(x, u, dt, PA, got_x, got_F)
+            assert want_x.tobytes() == got_x.tobytes() and want_F.tobytes() == got_F.tobytes(), (x, u, dt)
+    assert not np.isfinite(want_F).all()  # the last case did divide by zero
