@@ -330,19 +330,20 @@ def busiest_guest_process(path: Path, t0: float, t1: float, born_before: float |
                           ) -> dict[str, float] | None:
     """From a :class:`HostCpuSampler` file, over host wall times ``t0``..``t1`` (s): the host
     process of the guest (not UML's kernel process) that was there at ``born_before`` (default
-    ``t0``), lived through the span and ran the most user code, as ``{"pid", "user", "system"}``
-    in cores; None if none did.
+    ``t0``), lived through the span (its first and last samples) and ran the most user code,
+    as ``{"pid", "user", "system"}`` in cores; None if none did.
 
     Its user time is the guest program's own work, counted by the host as for any program:
     UML traps its system calls and faults to the kernel process, so they are not in it (the
     process's ``system`` is the host's ptrace stops and fault delivery for it, UML's cost)."""
     rows = [json.loads(s) for s in Path(path).read_text().splitlines() if s.strip()]
-    before = [r for r in rows if r["t"] <= t0]
-    after = [r for r in rows if r["t"] >= t1]
+    # the samples just inside the span: a process stopped right at t1 (navd, once the play is
+    # over) has no sample after it
+    inside = [r for r in rows if t0 <= r["t"] <= t1]
     born = [r for r in rows if r["t"] <= (t0 if born_before is None else born_before)]
-    if not before or not after or not born or "procs" not in rows[0]:
+    if len(inside) < 2 or not born or "procs" not in rows[0]:
         return None
-    a, b, old = before[-1], after[0], born[-1]["procs"]
+    a, b, old = inside[0], inside[-1], born[-1]["procs"]
     best = None
     for pid, (u1, s1) in b["procs"].items():
         if pid == str(b.get("leader")) or pid not in a["procs"] or pid not in old:
