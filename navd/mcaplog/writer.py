@@ -393,7 +393,10 @@ class NavLog:
             t0 = b.t0
             # rows i+1.. join while t - t0 < bs and the batch has room (t - t0 rises with t)
             lim = min(j, i + bmax - len(b.rows))
-            e = bisect.bisect_left(times, True, i + 1, lim, key=lambda tt: tt - t0 >= bs) if lim > i + 1 else lim
+            if lim > i + 1 and times[lim - 1] - t0 >= bs:
+                e = bisect.bisect_left(times, True, i + 1, lim, key=lambda tt: tt - t0 >= bs)
+            else:  # all of them (most calls: a few frames between two wanted ones)
+                e = lim
             b.rows.extend(rows[i:e])
             i = e
 
