@@ -1,8 +1,8 @@
 """A candump ``-L`` file read in bulk with numpy, for the replay.
 
-``regular_rows(raw)`` parses a whole file at once when every line has the one layout candump
-writes, ``(SECONDS.FRACTION) CHANNEL ID#HEX``, with the timestamp the same width on every line
-of a block (the file is taken ``BLOCK_BYTES`` at a time, so that its arrays stay small).
+``regular_rows(raw)`` parses a file in bulk when every line has the one layout candump writes,
+``(SECONDS.FRACTION) CHANNEL ID#HEX``, with the timestamp the same width on every line of a
+block (the file is taken ``BLOCK_BYTES`` at a time, so that its arrays stay small).
 It gives exactly the rows of the line-by-line reader (``navd.replay.read_can_rows``), and None
 for any file it is not sure of (a blank line, CR, a tab, an FD or remote frame, an error frame,
 a timestamp of another width, an id of neither 3 nor 8 digits ...): that reader then decides.
