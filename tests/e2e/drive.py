@@ -20,9 +20,10 @@ Run inside UML by ``tests/e2e/common.py`` as ``python drive.py SPEC.json``. The 
                   the start of canplayer (wall clock)
     tail_s        s to keep navd running after canplayer ends, then SIGTERM
 
-Writes ``candump.log`` (every frame on vcan0, candump's log format), ``navd-stdout.txt``/``navd-stderr.txt``,
-and ``result.json`` (navd's exit status, the wall times of the start and of
-every event as ``[before, action, after]``, in UTC epoch s: the clock candump stamps with).
+Writes ``candump.log`` (every frame on vcan0, candump's log format),
+``navd-stdout.txt``/``navd-stderr.txt``, and ``result.json`` (navd's exit status, the wall times
+of the start and of every event as ``[before, action, after]``, in UTC epoch s: the clock
+candump stamps with).
 """
 
 from __future__ import annotations

@@ -303,6 +303,11 @@ class HostCpuSampler:
                     break
 
 
+def _samples(path: Path) -> list[dict]:
+    """The lines of a :class:`HostCpuSampler` file."""
+    return [json.loads(s) for s in Path(path).read_text().splitlines() if s.strip()]
+
+
 def host_cpu_share(path: Path, t0: float, t1: float) -> dict[str, float]:
     """From a :class:`HostCpuSampler` file, the mean over host wall times ``t0``..``t1`` (s),
     in cores: ``uml`` (the boot's use), ``others`` (every other process of the host), ``steal``
@@ -310,7 +315,7 @@ def host_cpu_share(path: Path, t0: float, t1: float) -> dict[str, float]:
     have had)."""
     import numpy as np
 
-    rows = [json.loads(s) for s in Path(path).read_text().splitlines() if s.strip()]
+    rows = _samples(path)
     if len(rows) < 2 or t1 <= t0:
         raise ValueError(f"{path}: no samples over {t0:.1f}..{t1:.1f}")
     t = np.array([r["t"] for r in rows])
@@ -336,7 +341,7 @@ def busiest_guest_process(path: Path, t0: float, t1: float, born_before: float |
     Its user time is the guest program's own work, counted by the host as for any program:
     UML traps its system calls and faults to the kernel process, so they are not in it (the
     process's ``system`` is the host's ptrace stops and fault delivery for it, UML's cost)."""
-    rows = [json.loads(s) for s in Path(path).read_text().splitlines() if s.strip()]
+    rows = _samples(path)
     # the samples just inside the span: a process stopped right at t1 (navd, once the play is
     # over) has no sample after it
     inside = [r for r in rows if t0 <= r["t"] <= t1]
@@ -344,12 +349,12 @@ def busiest_guest_process(path: Path, t0: float, t1: float, born_before: float |
     if len(inside) < 2 or not born or "procs" not in rows[0]:
         return None
     a, b, old = inside[0], inside[-1], born[-1]["procs"]
+    span = b["t"] - a["t"]
     best = None
     for pid, (u1, s1) in b["procs"].items():
         if pid == str(b.get("leader")) or pid not in a["procs"] or pid not in old:
             continue
         u0, s0 = a["procs"][pid]
-        span = b["t"] - a["t"]
         cand = {"pid": int(pid), "user": (u1 - u0) / span, "system": (s1 - s0) / span}
         if best is None or cand["user"] > best["user"]:
             best = cand
