@@ -298,8 +298,10 @@ def test_host_cpu_sampler_splits_the_host_between_uml_and_others(tmp_path, uml):
 
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
-        uml('date +%s.%N > t0; timeout 4 sh -c "while :; do :; done"; date +%s.%N > t1',
-            outdir=tmp_path, timeout=120, mem="256M").check()
+        # the loop starts a second before t0: its host process (made at its exec) is in the
+        # sampler's file before the span, as navd is before a play
+        uml('sh -c "while :; do :; done" & loop=$!; sleep 1; date +%s.%N > t0; sleep 4; '
+            'date +%s.%N > t1; kill $loop', outdir=tmp_path, timeout=120, mem="256M").check()
     finally:
         hog.kill()
         hog.wait()
