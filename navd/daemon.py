@@ -318,7 +318,8 @@ class Daemon:
             return False
         self._grow_receive_queue(bus)
         self.bus = bus
-        # SocketCAN: one system call per frame sent, two per frame received (navd.canio.rawio)
+        # SocketCAN: one system call per output step's frames, one per batch received
+        # (navd.canio.rawio)
         self._raw = RawSocketIO(bus, LOOP_S) if RawSocketIO.usable(bus) else None
         self._attempt = 0
         self._wait_link = False
@@ -327,7 +328,8 @@ class Daemon:
         self._set_bus_state("ok")
         log.info("bus %s %s open, receive filters %s, %s", self.config.can.interface, self.config.can.channel,
                  ", ".join(f"0x{f['can_id']:X}" for f in self.pipeline.decoder.can_filters),
-                 "raw socket I/O" if self._raw is not None else "python-can I/O")
+                 "python-can I/O" if self._raw is None else
+                 "raw socket I/O (recvmmsg, sendmmsg)" if self._raw.batched else "raw socket I/O")
         return True
 
     def _grow_receive_queue(self, bus: can.BusABC) -> None:
@@ -397,25 +399,33 @@ class Daemon:
                 self._set_bus_state("ok")
 
     def _send(self, frames: list[can.Message]) -> None:
-        for f in frames:
-            if f.arbitration_id not in self.own_ids:
-                # never transmit on an id that is not navd's own (a bug upstream must not reach the car)
-                self.counters["tx_refused"] += 1
-                continue
-            if self.bus is None:
-                self.counters["tx_dropped"] += 1
-                continue
+        own = [f for f in frames if f.arbitration_id in self.own_ids]
+        # never transmit on an id that is not navd's own (a bug upstream must not reach the car)
+        self.counters["tx_refused"] += len(frames) - len(own)
+        if self.bus is None:
+            self.counters["tx_dropped"] += len(own)
+            return
+        if self._raw is not None:  # the step's frames in one system call (navd.canio.rawio)
+            i = 0
+            while i < len(own):
+                n, exc = self._raw.send_many(own[i:] if i else own)
+                self.counters["tx"] += n
+                i += n
+                if exc is not None:
+                    self.counters["tx_dropped"] += 1
+                    i += 1
+                    if _errno_of(exc) not in _TRANSIENT_SEND:
+                        self._bus_failed(_describe(exc))
+                        return
+            return
+        for f in own:
             try:
-                if self._raw is not None:
-                    self._raw.send(f)
-                else:
-                    self.bus.send(f, timeout=0.01)
+                self.bus.send(f, timeout=0.01)
                 self.counters["tx"] += 1
             except (can.CanError, OSError) as exc:
-                if _errno_of(exc) in _TRANSIENT_SEND or isinstance(exc, can.CanOperationError) and "timed out" in str(exc).lower():
-                    self.counters["tx_dropped"] += 1
-                    continue
                 self.counters["tx_dropped"] += 1
+                if _errno_of(exc) in _TRANSIENT_SEND or isinstance(exc, can.CanOperationError) and "timed out" in str(exc).lower():
+                    continue
                 self._bus_failed(_describe(exc))
                 return
 

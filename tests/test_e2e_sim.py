@@ -92,9 +92,9 @@ def offline():
 def test_paper_frames_crc_counters_ids(paper):
     sim, cap, res, _ = paper
     assert res["navd_rc"] == 0, res
-    # on SocketCAN navd reads and writes the socket itself, one system call a frame
+    # on SocketCAN navd reads and writes the socket itself, a batch of frames a system call
     # (navd.canio.rawio), and says so at every bus open (twice: the link goes down and up)
-    assert res["navd_stderr"].count("raw socket I/O") >= 2, res["navd_stderr"][-2000:]
+    assert res["navd_stderr"].count("raw socket I/O (recvmmsg, sendmmsg)") >= 2, res["navd_stderr"][-2000:]
     assert cap.crc_errors == 0
     assert cap.foreign == {}, {hex(k): v for k, v in cap.foreign.items()}
     assert _counter_breaks(cap) == 0
