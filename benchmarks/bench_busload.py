@@ -33,6 +33,9 @@ pipeline as printed in the status line is not used: the MCAP log's received-fram
   ``navd run`` during the play (vcan: inside UML the system calls are the cost; cProfile's
   start-up of navd did not finish in 6 min there); the CPU figures then include their cost.
 
+``NAVD_NO_MMSG=1`` in the environment reaches ``navd run`` in UML: one system call per frame
+sent and received, as before ``navd.canio.rawio`` batched them (an A/B of the batching).
+
 ``--backend numpy`` runs navd's estimator on numpy (``NAVD_NO_NUMBA=1``), as the systemd unit
 does (numba cannot run under its ``MemoryDenyWriteExecute=yes``); the default is numba, as
 ``navd run`` from a shell with navd's ``fast`` extra installed.
@@ -296,7 +299,9 @@ def bench_vcan(seconds: float, rate: float, profile: bool = False, backend: str 
         script = (f"exec {shlex.quote(sys.executable)} {shlex.quote(str(Path(__file__).resolve()))} "
                   f"--in-uml {shlex.quote(str(out))} --backend {backend}{' --profile' if profile else ''}\n")
         run_in_uml(script, outdir=out, timeout=360 + 6 * seconds, vcan=("vcan0", "vcan1"),
-                   extra_modules=("net/can/can-gw.ko",), **with_numba_cache(cache)).check()
+                   extra_modules=("net/can/can-gw.ko",),
+                   **with_numba_cache(cache, {k: os.environ[k] for k in ("NAVD_NO_MMSG",) if k in os.environ})
+                   ).check()
         if profile:
             print((out / "full-strace.txt").read_text())
         both = json.loads((out / "busload.json").read_text())

@@ -319,8 +319,9 @@ class Daemon:
         self._grow_receive_queue(bus)
         self.bus = bus
         # SocketCAN: one system call per output step's frames, one per batch received
-        # (navd.canio.rawio)
-        self._raw = RawSocketIO(bus, LOOP_S) if RawSocketIO.usable(bus) else None
+        # (navd.canio.rawio); NAVD_NO_MMSG=1 sends and receives a frame per call, as before
+        batch = os.environ.get("NAVD_NO_MMSG", "") in ("", "0")
+        self._raw = RawSocketIO(bus, LOOP_S, batch=batch) if RawSocketIO.usable(bus) else None
         self._attempt = 0
         self._wait_link = False
         self.counters["bus_opens"] += 1
