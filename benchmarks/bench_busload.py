@@ -278,8 +278,8 @@ def inside_uml(out: Path, profile: bool = False, backend: str = "numba") -> None
 
 def bench_vcan(seconds: float, rate: float, profile: bool = False, backend: str = "numba") -> dict:
     sys.path.insert(0, str(REPO / "tests"))
-    from harness.uml import (busiest_guest_process, host_cpu_share, run_in_uml, user_numba_cache,
-                             warm_numba_cache, with_numba_cache)
+    from harness.uml import (busiest_guest_process, host_cpu_share, host_knobs, run_in_uml,
+                             user_numba_cache, warm_numba_cache, with_numba_cache)
 
     with tempfile.TemporaryDirectory(prefix="navd-bench-") as d:
         out = Path(d)
@@ -300,8 +300,7 @@ def bench_vcan(seconds: float, rate: float, profile: bool = False, backend: str 
                   f"--in-uml {shlex.quote(str(out))} --backend {backend}{' --profile' if profile else ''}\n")
         run_in_uml(script, outdir=out, timeout=360 + 6 * seconds, vcan=("vcan0", "vcan1"),
                    extra_modules=("net/can/can-gw.ko",),
-                   **with_numba_cache(cache, {k: os.environ[k] for k in ("NAVD_NO_MMSG",) if k in os.environ})
-                   ).check()
+                   **with_numba_cache(cache, host_knobs())).check()
         if profile:
             print((out / "full-strace.txt").read_text())
         both = json.loads((out / "busload.json").read_text())

@@ -20,6 +20,8 @@ deployed (the daemon sends an output step's frames before it logs the step). Pri
 (ms) of each; the headline (last line) is the vcan figure with the log, the real kernel path as
 deployed: ``latency_p99_ms: N``. ``--only virtual`` skips UML.
 
+``NAVD_NO_MMSG=1`` in the environment reaches ``navd run`` in UML (a frame per system call).
+
 ``--profile`` attaches ``strace -c -f`` to ``navd run`` inside UML while the frames are sent
 and prints its system calls (count, time): inside UML they are where the time goes (cProfile's
 start-up of navd there did not finish in 6 min). The latencies then include strace's cost.
@@ -182,7 +184,7 @@ def one_navd(cfg_path, cfg, bus, seconds: float, out: Path, profile: bool, extra
 
 def bench_vcan(seconds: float, profile: bool = False) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     sys.path.insert(0, str(REPO / "tests"))
-    from harness.uml import run_in_uml, user_numba_cache, warm_numba_cache, with_numba_cache
+    from harness.uml import host_knobs, run_in_uml, user_numba_cache, warm_numba_cache, with_numba_cache
 
     with tempfile.TemporaryDirectory(prefix="navd-bench-") as d:
         out = Path(d)
@@ -191,7 +193,7 @@ def bench_vcan(seconds: float, profile: bool = False) -> dict[str, tuple[np.ndar
         warm_numba_cache(cache, outdir=out / "warm")
         script = (f"exec {shlex.quote(sys.executable)} {shlex.quote(str(Path(__file__).resolve()))} "
                   f"--in-uml {shlex.quote(str(out))} --seconds {seconds}{' --profile' if profile else ''}\n")
-        r = run_in_uml(script, outdir=out, timeout=240 + 4 * seconds, **with_numba_cache(cache))
+        r = run_in_uml(script, outdir=out, timeout=240 + 4 * seconds, **with_numba_cache(cache, host_knobs()))
         r.check()
         if profile:
             print((out / "strace.txt").read_text())

@@ -512,6 +512,16 @@ def with_numba_cache(cache: Path, env: dict[str, str] | None = None,
     return {"env": {"NUMBA_CACHE_DIR": str(cache), **(env or {})}, "writable": (cache, *writable)}
 
 
+#: navd's switches that a benchmark run on the host hands on to navd in its UML boot
+HOST_KNOBS = ("NAVD_NO_MMSG",)
+
+
+def host_knobs() -> dict[str, str]:
+    """Those of :data:`HOST_KNOBS` set in this process's environment (for ``run_in_uml``'s env):
+    ``NAVD_NO_MMSG=1 python benchmarks/bench_busload.py`` runs navd in UML without batching."""
+    return {k: os.environ[k] for k in HOST_KNOBS if k in os.environ}
+
+
 def user_numba_cache() -> Path:
     """A numba cache for UML boots kept across runs (the benchmarks'):
     ``$XDG_CACHE_HOME/navd/uml-numba``, ``~/.cache`` when unset. numba checks each entry
