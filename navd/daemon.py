@@ -49,7 +49,7 @@ from typing import Any, Callable, TextIO
 
 import can
 
-from .canio.rawio import RawSocketIO
+from .canio.rawio import RawSocketIO, send_each
 from .config import Config
 from .errors import BusError, LogError
 from .gnss.clock import GnssClock
@@ -82,6 +82,12 @@ GNSS_NAMES = {GNSS_NONE: "none", GNSS_LOST: "lost", GNSS_OK: "ok", GNSS_DEAD_REC
 
 #: errnos of send() that mean "try later", not "the bus is gone" (a full transmit queue)
 _TRANSIENT_SEND = {errno.ENOBUFS, errno.EAGAIN}
+
+
+def _transient_send(exc: BaseException) -> bool:
+    """A send that failed for now (a full transmit queue), not because the bus is gone."""
+    return _errno_of(exc) in _TRANSIENT_SEND or (isinstance(exc, can.CanOperationError)
+                                                 and "timed out" in str(exc).lower())
 
 
 def _errno_of(exc: BaseException) -> int | None:
@@ -406,29 +412,25 @@ class Daemon:
         if self.bus is None:
             self.counters["tx_dropped"] += len(own)
             return
-        if self._raw is not None:  # the step's frames in one system call (navd.canio.rawio)
-            i = 0
-            while i < len(own):
-                n, exc = self._raw.send_many(own[i:] if i else own)
-                self.counters["tx"] += n
-                i += n
-                if exc is not None:
-                    self.counters["tx_dropped"] += 1
-                    i += 1
-                    if _errno_of(exc) not in _TRANSIENT_SEND:
-                        self._bus_failed(_describe(exc))
-                        return
-            return
-        for f in own:
-            try:
-                self.bus.send(f, timeout=0.01)
-                self.counters["tx"] += 1
-            except (can.CanError, OSError) as exc:
+        # SocketCAN: the step's frames in as few system calls as the kernel takes them
+        # (navd.canio.rawio); another bus: python-can's send, frame by frame
+        send_many = self._raw.send_many if self._raw is not None else self._bus_send_many
+        i = 0
+        while i < len(own):
+            n, exc = send_many(own[i:])
+            self.counters["tx"] += n
+            i += n
+            if exc is not None:  # own[i] was not sent
                 self.counters["tx_dropped"] += 1
-                if _errno_of(exc) in _TRANSIENT_SEND or isinstance(exc, can.CanOperationError) and "timed out" in str(exc).lower():
-                    continue
-                self._bus_failed(_describe(exc))
-                return
+                i += 1
+                if not _transient_send(exc):
+                    self._bus_failed(_describe(exc))
+                    return
+
+    def _bus_send_many(self, frames: list[can.Message]) -> tuple[int, Exception | None]:
+        """``RawSocketIO.send_many``'s contract on any python-can bus."""
+        bus = self.bus
+        return send_each(lambda f: bus.send(f, timeout=0.01), frames)
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> int:

@@ -37,7 +37,7 @@ import select
 import socket
 import struct
 from collections import deque
-from typing import Sequence
+from typing import Callable, Sequence
 
 import can
 
@@ -220,16 +220,11 @@ class RawSocketIO:
     def send(self, msg: can.Message) -> None:
         self.sock.send(build_can_frame(msg), socket.MSG_DONTWAIT)
 
-    def send_many(self, msgs: Sequence[can.Message]) -> tuple[int, OSError | None]:
+    def send_many(self, msgs: Sequence[can.Message]) -> tuple[int, Exception | None]:
         """Send from the start of ``msgs``: (frames the kernel took, None) when it took them
         all, else (k, the error of ``msgs[k]``). At most BATCH frames per system call."""
         if not self.batched:
-            for k, m in enumerate(msgs):
-                try:
-                    self.send(m)
-                except OSError as exc:
-                    return k, exc
-            return len(msgs), None
+            return send_each(self.send, msgs)
         tx = self._tx
         done = 0
         while done < len(msgs):
@@ -246,6 +241,17 @@ class RawSocketIO:
             # fewer than the chunk: the kernel stopped at a frame, and the next call says why
             done += n
         return done, None
+
+
+def send_each(send: Callable[[can.Message], None], msgs: Sequence[can.Message]) -> tuple[int, Exception | None]:
+    """``send_many``'s contract over a one-frame ``send`` (this socket's unbatched, or a
+    python-can bus's): (frames sent, None), or (k, the error ``send(msgs[k])`` raised)."""
+    for k, m in enumerate(msgs):
+        try:
+            send(m)
+        except (can.CanError, OSError) as exc:
+            return k, exc
+    return len(msgs), None
 
 
 def _message(frame: bytes, timestamp: float, msg_flags: int, channel: str | None) -> can.Message:
