@@ -668,8 +668,7 @@ class Daemon:
             if self.config.output.enabled:
                 frames = pipe.encoder.encode_status(status, now)
                 if self.navlog is not None:
-                    for f in frames:
-                        self.navlog.can_tx(f)
+                    self.navlog.can_tx_many(frames)
                 self._send(frames)
             self._save_learned()
             self._maybe_save_origin()

@@ -110,6 +110,8 @@ class Pipeline:
         self._deadline = -math.inf
         # the alerts were evaluated since the schedule last saw them
         self._alerts_dirty = True
+        # the replay's frames fed by index (attach_rows)
+        self._rows: list | None = None
 
     # ------------------------------------------------------------------ inputs
     def on_frame(self, msg: can.Message) -> Outputs:
@@ -144,9 +146,31 @@ class Pipeline:
         if self._pending_log:
             self.flush_log()
         self.frames_in += 1
-        log = self.log
-        if log is not None:
-            log.can_rx_row(t, can_id, extended, dlc, data_hex, channel, error, remote)
+        if self.log is not None:
+            self.log.can_rx_row(t, can_id, extended, dlc, data_hex, channel, error, remote)
+        return self._row_in(t, can_id, extended, dlc, data_hex, channel, error, remote)
+
+    def attach_rows(self, rows: list, times: list[float]) -> None:
+        """The frames to come, as ``CanRow`` tuples with ``times`` their receive times (not
+        decreasing), to be fed by index: ``on_row(k)`` and ``skip_rows(rows, times, i, j)``
+        then log them by index too (``NavLog.can_rx_source``): no call into the log per frame.
+        Same outputs, same log as ``on_raw`` for each."""
+        self._rows = rows
+        if self.log is not None:
+            self.log.can_rx_source(rows, times)
+
+    def on_row(self, k: int) -> Outputs:
+        """``on_raw(*rows[k])`` for the ``attach_rows`` rows; k is past every row fed before."""
+        if self._pending_log:
+            self.flush_log()
+        self.frames_in += 1
+        if self.log is not None:
+            self.log.can_rx_upto(k + 1)
+        return self._row_in(*self._rows[k])
+
+    def _row_in(self, t: float, can_id: int, extended: bool, dlc: int, data_hex: str,
+                channel: str | int | None, error: bool, remote: bool) -> Outputs:
+        """A received frame given by its fields, once counted and logged."""
         if can_id in self._wanted and not (error or remote):
             data = bytes.fromhex(data_hex)
             msg = can.Message(timestamp=t, arbitration_id=can_id, is_extended_id=extended, dlc=dlc,
@@ -164,9 +188,10 @@ class Pipeline:
         """Frames ``rows[i:j]`` (``CanRow``), all of ids navd does not read and with ``times``
         (their receive times) not decreasing: log and count, in bulk, those that arrive before
         the next output deadline, and return the index of the first that does not (``j`` if
-        none): the caller gives that one to ``on_raw``. Exactly what ``on_raw`` would do with
-        each (an ignored frame before the deadline only moves ``t_last``), at a fraction of the
-        cost: the replay's 126,000 ignored RAV4 frames cost 0.3 s one call each."""
+        none): the caller gives that one to ``on_raw`` (``on_row`` for attached rows). Exactly
+        what ``on_raw`` would do with each (an ignored frame before the deadline only moves
+        ``t_last``), at a fraction of the cost: the replay's 126,000 ignored RAV4 frames cost
+        0.3 s one call each."""
         if self._pending_log:
             self.flush_log()
         k = bisect.bisect_left(times, self._deadline, i, j)
@@ -174,8 +199,12 @@ class Pipeline:
             n = k - i
             self.frames_in += n
             self.decoder.ignored += n
-            if self.log is not None:
-                self.log.can_rx_rows(rows, times, i, k)
+            log = self.log
+            if log is not None:
+                if rows is self._rows:
+                    log.can_rx_upto(k)
+                else:
+                    log.can_rx_rows(rows, times, i, k)
             self.t_last = times[k - 1]
         return k
 
@@ -255,17 +284,12 @@ class Pipeline:
                 put(log.status, now, status)
             out.frames.extend(self.encoder.encode_status(status, now))
         if log is not None and out.frames:
-            put(self._log_tx, out.frames)
+            put(log.can_tx_many, out.frames)
         self._deadline = -math.inf if self._alerts_dirty else sched.next_due()
         return out
 
     def _defer(self, fn, *args) -> None:
         self._pending_log.append((fn, args))
-
-    def _log_tx(self, frames: list) -> None:
-        can_tx = self.log.can_tx
-        for f in frames:
-            can_tx(f)
 
     @property
     def log_pending(self) -> bool:
@@ -292,8 +316,7 @@ class Pipeline:
                 self.log.status(now, status)
             out.frames.extend(self.encoder.encode_status(status, now))
             if self.log is not None:
-                for f in out.frames:
-                    self.log.can_tx(f)
+                self.log.can_tx_many(out.frames)
         if self._deadline != -math.inf:
             self._deadline = self.schedule.next_due()
         return out

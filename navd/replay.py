@@ -502,6 +502,8 @@ def run_events(config: Config, frames: list[can.Message] | list[CanRow], fixes: 
     try:
         if bulk:
             wanted = pipe.decoder.wanted_ids
+            pipe.attach_rows(frames, times)
+            on_row = pipe.on_row
             n = len(frames)
             marks = [k for k, r in enumerate(frames) if r[1] in wanted or r[6] or r[7]]
             marks.append(n)
@@ -516,7 +518,7 @@ def run_events(config: Config, frames: list[can.Message] | list[CanRow], fixes: 
                     j = w if t_fix >= times[w - 1] else bisect_right(times, t_fix, i, w)
                     k = skip_rows(frames, times, i, j)
                     if k < j:  # the first frame at or past an output deadline
-                        o = on_raw(*frames[k])
+                        o = on_row(k)
                         if o is not NO_OUTPUTS:
                             outputs(o)
                         k += 1
@@ -527,7 +529,7 @@ def run_events(config: Config, frames: list[can.Message] | list[CanRow], fixes: 
                 if w < n:
                     if t_fix < times[w]:
                         fixes_before(times[w])
-                    o = on_raw(*frames[w])
+                    o = on_row(w)
                     if o is not NO_OUTPUTS:
                         outputs(o)
                     i = w + 1

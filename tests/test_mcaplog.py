@@ -282,3 +282,93 @@ def test_nan_numpy_and_flags(tmp_path):
     assert got["/nav/diagnostics"] == {"t": T0, "innovation": [1.5, None], "nis": 3.25, "count": 7, "gate": True}
     assert got["/nav/status"]["log_disk_full"] is False and got["/nav/status"]["log_dropped"] == 0
     assert got["/nav/status"]["mode"] == "init"
+
+
+def _rows_drive(log: NavLog, rows: list, by_index: bool, rng) -> list:
+    """Rows received in runs of random length, between the other records of a drive; by index
+    (``can_rx_source``/``can_rx_upto``) or one ``can_rx_row`` call each at the same points.
+    Returns the log's flags as read after each run."""
+    import numpy as np
+
+    flags = []
+    times = [r[0] for r in rows]
+    if by_index:
+        log.can_rx_source(rows, times)
+    k = 0
+    step = 0
+    while k < len(rows):
+        n = rng.choice((0, 1, 1, 3, 40, 300))
+        if by_index:
+            log.can_rx_upto(min(len(rows), k + n))
+        else:
+            for r in rows[k:k + n]:
+                log.can_rx_row(*r)
+        k = min(len(rows), k + n)
+        t = times[k - 1] if k else T0
+        step += 1
+        what = rng.random()
+        if what < 0.5:
+            st = state_at(t, step)
+            if step % 7 == 0:  # numpy values: the copy through jsonable, not orjson straight
+                st = {**st, "speed": np.float64(st["speed"]), "lat": np.float64(math.nan)}
+            elif step % 5 == 0:
+                st = {**st, "heading": math.inf, "x": math.nan}
+            log.state(st)
+        elif what < 0.7:
+            log.can_tx_many([can.Message(timestamp=t, arbitration_id=0x3A0 + j, data=bytes([step % 256, j]))
+                             for j in range(rng.randint(1, 7))])
+        elif what < 0.8:
+            log.status(t, {"mode": "fused", "log_check": log.flags()["log_dropped"]})
+        elif what < 0.85:
+            log.flush()
+        else:
+            log.diagnostics(t, {"kind": "gnss", "nis": 1.5})
+        flags.append(log.flags())
+    return flags
+
+
+@pytest.mark.parametrize("encoding", ["batch", "frame"])
+def test_rows_by_index_are_a_call_per_frame_byte_for_byte(tmp_path, encoding):
+    """``can_rx_source`` + ``can_rx_upto`` (the replay's way: the rows join their batches only
+    when the log next writes something else) write the file of one ``can_rx_row`` call per
+    frame, whatever falls between: states (orjson straight, or numpy values through jsonable),
+    sent frames, status with the log's flags, flushes ending chunks, diagnostics. The flags
+    read between are the same too, and so they are with the disk full from the start (every
+    message dropped and counted)."""
+    import random
+
+    rows = []
+    for i in range(6000):
+        f = frame(T0 + i * 7e-4, i, "can0" if i % 5 else "can1")
+        rows.append((f.timestamp, f.arbitration_id, f.is_extended_id, f.dlc, f.data.hex(), f.channel, False, False))
+    paths, flags, full = {}, {}, {}
+    for by_index in (False, True):
+        p = tmp_path / f"{encoding}-{by_index}.mcap"
+        with NavLog(p, can_encoding=encoding, can_batch_s=0.05, can_batch_max=64, chunk_bytes=64 * 1024) as log:
+            flags[by_index] = _rows_drive(log, rows, by_index, random.Random(11))
+        paths[by_index] = p
+        with NavLog(tmp_path / f"full-{by_index}" / "x.mcap", can_encoding=encoding, min_free_bytes=1 << 62) as log:
+            full[by_index] = _rows_drive(log, rows, by_index, random.Random(11))
+        assert log.dropped_frames > len(rows) and not log.files  # the sent frames too
+    assert paths[True].read_bytes() == paths[False].read_bytes()
+    assert flags[True] == flags[False] and full[True] == full[False]
+    assert full[True][-1]["log_disk_full"] and full[True][-1]["log_dropped"] > 100
+    frames = [m for _, _, m in read_log(paths[True], topics=["/can/rx"])]
+    got = list(iter_can_frames(paths[True]))
+    assert len(got) == len(rows) and [(g["t"], g["id"], g["data"]) for g in got] == [(r[0], r[1], r[4]) for r in rows]
+    assert frames
+
+
+def test_state_straight_through_orjson_is_the_jsonable_copy():
+    """``NavLog.state`` gives the estimator's dict (Python floats, ints, bools) to orjson as it
+    is: the bytes of ``dumps(jsonable(...))``, NaN and inf as null; numpy values and keys that
+    are not str go through the copy."""
+    import numpy as np
+
+    from navd.mcaplog.writer import _dumps_native, dumps, jsonable
+
+    st = {**state_at(T0, 3), "x": math.nan, "heading": -math.inf, "wheel_locked": True, "gnss_mode": 3,
+          "cov": (1.0, 2.5), "none": None, "tiny": 1e-300, "neg": -0.0}
+    assert _dumps_native(st) == dumps(jsonable(st))
+    assert b'"x":null' in _dumps_native(st) and b'"heading":null' in _dumps_native(st)
+    assert _dumps_native({"a": np.float64(1.0)}) is None and _dumps_native({1: 2.0}) is None

@@ -50,9 +50,9 @@ def _script(rng: random.Random) -> list[tuple]:
     return calls
 
 
-def _write(writer_cls, calls, compression) -> bytes:
+def _write(writer_cls, calls, compression, **kw) -> bytes:
     buf = io.BytesIO()
-    w = writer_cls(buf, compression=compression) if writer_cls is ChunkedWriter else \
+    w = writer_cls(buf, compression=compression, **kw) if writer_cls is ChunkedWriter else \
         writer_cls(buf, chunk_size=NEVER, compression=compression)
     for name, *args in calls:
         getattr(w, name)(*args)
@@ -64,7 +64,9 @@ def test_the_same_calls_write_the_bytes_of_mcaps_writer(compression):
     rng = random.Random(int(compression.value))
     for trial in range(40):
         calls = _script(rng)
-        ours, theirs = _write(ChunkedWriter, calls, compression), _write(Writer, calls, compression)
+        # at mcap's zstd level (zstd's default, 3): navd's own level 1 packs the same records
+        # into other bytes (read back below and in the tests of NavLog)
+        ours, theirs = _write(ChunkedWriter, calls, compression, zstd_level=3), _write(Writer, calls, compression)
         assert ours == theirs, f"trial {trial}: {len(ours)} bytes against {len(theirs)}"
 
 

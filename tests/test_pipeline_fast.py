@@ -201,6 +201,9 @@ def test_deferred_log_is_the_immediate_log_byte_for_byte(drive, tmp_path, monkey
         def on_raw(self, *args):
             return self._sent(super().on_raw(*args))
 
+        def on_row(self, k):
+            return self._sent(super().on_row(k))
+
         def on_frame(self, msg):
             return self._sent(super().on_frame(msg))
 

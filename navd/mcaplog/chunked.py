@@ -52,6 +52,11 @@ except ImportError:  # pragma: no cover - lz4 is optional
 
 from ..errors import LogError
 
+#: zstd's level for the chunks. navd's chunks are JSON full of floats: level 1 compressed the
+#: RAV4 replay's 16.6 MB of chunks to 2.89 MB in 35 ms, the library's default level 3 to
+#: 3.06 MB in 61 ms (lz4: 5.07 MB in 24 ms), so the fastest level is also the smallest here
+ZSTD_LEVEL = 1
+
 #: a Message record's head: opcode, record length, channel id, sequence, log and publish time
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 _MESSAGE_FIELDS = 2 + 4 + 8 + 8
@@ -62,15 +67,18 @@ class ChunkedWriter:
 
     stream: a binary file open for writing (its ``tell()`` gives the record offsets).
     compression: ``mcap.writer.CompressionType`` of every chunk.
+    zstd_level: zstd's level (``ZSTD_LEVEL``; mcap's writer uses zstd's default, 3).
     """
 
-    def __init__(self, stream: IO[bytes], compression: CompressionType = CompressionType.ZSTD):
+    def __init__(self, stream: IO[bytes], compression: CompressionType = CompressionType.ZSTD,
+                 zstd_level: int = ZSTD_LEVEL):
         if compression == CompressionType.ZSTD and zstandard is None:
             raise LogError("zstd compression needs the zstandard package")
         if compression == CompressionType.LZ4 and lz4_frame is None:
             raise LogError("lz4 compression needs the lz4 package")
         self._stream = stream
         self._compression = compression
+        self._zstd = zstandard.ZstdCompressor(level=zstd_level) if compression == CompressionType.ZSTD else None
         self._records = RecordBuilder()  # records outside chunks, written at each _flush
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
@@ -216,7 +224,7 @@ class ChunkedWriter:
         self._chunk_count += 1
         raw = bytes(self._chunk)
         if self._compression == CompressionType.ZSTD:
-            name, packed = "zstd", zstandard.compress(raw)
+            name, packed = "zstd", self._zstd.compress(raw)
         elif self._compression == CompressionType.LZ4:
             name, packed = "lz4", lz4_frame.compress(raw)
         else:

@@ -205,7 +205,31 @@ def _stamp(t_ns: int) -> dict:
 
 
 def _finite(*vals: Any) -> bool:
-    return all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals)
+    for v in vals:  # a loop, not all() over a generator: 0.4 of its 1 us, and it runs per step
+        if type(v) is float:
+            if v - v != 0.0:  # NaN or inf
+                return False
+        elif not (isinstance(v, (int, float)) and math.isfinite(v)):
+            return False
+    return True
+
+
+def _num(v: Any) -> Any:
+    """v, or None for a NaN or infinite float (as ``jsonable`` gives it)."""
+    return None if type(v) is float and v - v != 0.0 else v
+
+
+def _dumps_native(obj: Any) -> bytes | None:
+    """``dumps(jsonable(obj))`` for an object of Python's own types (str keys; float, int,
+    bool, str, None, lists, tuples, dicts of them), straight from orjson, which writes a
+    NaN or an infinity as null as ``jsonable`` does; None for anything else (a numpy value,
+    a key that is not a str: orjson refuses those), or without orjson."""
+    if _orjson is None:
+        return None
+    try:
+        return _orjson.dumps(obj)
+    except TypeError:
+        return None
 
 
 class _Batch:
@@ -294,6 +318,11 @@ class NavLog:
 
         self._rx = _Batch("/can/rx")
         self._tx = _Batch("/can/tx")
+        # can_rx_source: the rows received frames are taken from by index, rows[_src_done:
+        # _src_mark] received but not yet in the /can/rx batch (see can_rx_upto)
+        self._src_rows: list = []
+        self._src_times: list[float] = []
+        self._src_done = self._src_mark = 0
         self._f: Any = None
         self._w: ChunkedWriter | None = None
         self._path: Path | None = None
@@ -343,8 +372,38 @@ class NavLog:
         return md
 
     # ---- public API: inputs ---------------------------------------------------------------
+    def can_rx_source(self, rows: list, times: list[float]) -> None:
+        """Received frames to come from ``rows`` (rows in ``CAN_KEYS`` order, as
+        ``navd.replay.read_can_rows`` gives them; ``times`` their receive times, not
+        decreasing) by index: ``can_rx_upto(k)`` says rows[:k] have been received.
+
+        Why: the replay hands NavLog every received frame, 2,260 a second of the RAV4 drive,
+        and a call per frame (or per run of ignored frames between two wanted ones) cost 0.08 s
+        of its 0.6 s budget. ``can_rx_upto`` is one store; the rows join their /can/rx batches
+        only when the log next writes anything else (or flushes, or closes, or is asked its
+        counts: ``flags()``), in one ``can_rx_rows`` call. The batches, the order of the file's
+        messages and the counts are those of a ``can_rx_row`` call per frame at the time it was
+        received; only the counters read as attributes (``messages``, ``dropped``) leave the
+        waiting rows out until then."""
+        self._take_rx()
+        self._src_rows, self._src_times = rows, times
+        self._src_done = self._src_mark = 0
+
+    def can_rx_upto(self, k: int) -> None:
+        """Rows ``[:k]`` of the ``can_rx_source`` have been received (k never goes back)."""
+        self._src_mark = k
+
+    def _take_rx(self) -> None:
+        """The source's received rows not yet batched go to their batches, now."""
+        i, j = self._src_done, self._src_mark
+        if j > i:
+            self._src_done = j  # first: the batches' own messages come back through _add
+            self.can_rx_rows(self._src_rows, self._src_times, i, j)
+
     def can_rx(self, msg: Any) -> None:
         """One received CAN frame (``can.Message``; its timestamp in UTC epoch seconds)."""
+        if self._src_mark > self._src_done:
+            self._take_rx()
         if self._per_frame:
             self._frame("/can/rx", msg)
             return
@@ -362,6 +421,8 @@ class NavLog:
         """One received CAN frame given by its fields (``data_hex``: the payload as lowercase
         hex), as the replay reads them from a candump file without building a ``can.Message``;
         logged exactly as ``can_rx`` logs the message with those fields."""
+        if self._src_mark > self._src_done:
+            self._take_rx()
         if self._per_frame:
             self._add("/can/rx", to_ns(t), dumps(dict(zip(CAN_KEYS, (t, can_id, extended, dlc, data_hex,
                                                                       channel, error, remote)))), 1)
@@ -378,6 +439,8 @@ class NavLog:
         gives them; ``times`` their receive times, not decreasing), logged exactly as
         ``can_rx_row`` logs each: the same batches, found by bisection instead of a check per
         frame."""
+        if self._src_mark > self._src_done:
+            self._take_rx()
         if self._per_frame:
             for k in range(i, j):
                 self.can_rx_row(*rows[k])
@@ -412,6 +475,23 @@ class NavLog:
             b.t0 = msg.timestamp
         b.rows.append(_frame_row(msg))
 
+    def can_tx_many(self, msgs: list) -> None:
+        """``can_tx`` for each of ``msgs`` in order (an output step's frames): one call, not
+        seven, for the 150,000 frames navd sends an hour at its default rates."""
+        if self._per_frame:
+            for msg in msgs:
+                self._frame("/can/tx", msg)
+            return
+        b = self._tx
+        bs, bmax = self._batch_s, self._batch_max
+        for msg in msgs:
+            t = msg.timestamp
+            if b.rows and (t - b.t0 >= bs or len(b.rows) >= bmax):
+                self._flush_batch(b)
+            if not b.rows:
+                b.t0 = t
+            b.rows.append(_frame_row(msg))
+
     def gnss_fix(self, fix: Any, raw: str | None = None) -> None:
         """A GNSS fix (``navd.inputs.GnssFix``) and the raw sentence/report it came from.
 
@@ -441,17 +521,21 @@ class NavLog:
         """One output step: /nav/state (navd.State: every key of est, NaN as null), and where
         lat/lon are known /nav/fix (foxglove.LocationFix) and /nav/pose (foxglove.PoseInFrame,
         frame "enu": x east, y north in m; yaw = heading, rad counter-clockwise from east)."""
-        d = jsonable(est)
         t_ns = to_ns(est["t"])
-        self._add("/nav/state", t_ns, dumps(d))
-        lat, lon = d.get("lat"), d.get("lon")
+        # the estimator's dict holds only Python floats, ints and bools: orjson takes it as it
+        # is (jsonable's copy cost 4 us of a step's ~25)
+        data = _dumps_native(est)
+        d = est if data is not None else jsonable(est)
+        self._add("/nav/state", t_ns, data if data is not None else dumps(d))
+        get = d.get
+        lat, lon = _num(get("lat")), _num(get("lon"))
         if lat is not None and lon is not None:
-            loc = self._location(t_ns, "enu", lat, lon, d.get("alt"), d.get("std_x"), d.get("std_y"),
-                                 d.get("cov_xy"), (1.0, 0.3, 0.0, 1.0))
+            loc = self._location(t_ns, "enu", lat, lon, get("alt"), get("std_x"), get("std_y"),
+                                 get("cov_xy"), (1.0, 0.3, 0.0, 1.0))
             self._add("/nav/fix", t_ns, dumps(loc))
-        x, y, h = d.get("x"), d.get("y"), d.get("heading")
+        x, y, h = _num(get("x")), _num(get("y")), _num(get("heading"))
         if h is None:
-            h = d.get("course")
+            h = _num(get("course"))
         if x is not None and y is not None and h is not None:
             pose = {"timestamp": _stamp(t_ns), "frame_id": "enu",
                     "pose": {"position": {"x": x, "y": y, "z": 0.0},
@@ -486,6 +570,8 @@ class NavLog:
 
     def flags(self) -> dict[str, Any]:
         """The log's status: log_disk_full, log_dropped, log_error (errno name or None)."""
+        if self._src_mark > self._src_done:
+            self._take_rx()
         err = self.last_error
         return {"log_disk_full": self.disk_full, "log_dropped": self.dropped,
                 "log_dropped_frames": self.dropped_frames,
@@ -498,6 +584,7 @@ class NavLog:
 
     def flush(self) -> None:
         """Write the pending CAN batches and end the chunk in progress (fsync'ed)."""
+        self._take_rx()
         self._flush_batch(self._rx)
         self._flush_batch(self._tx)
         if self._w is not None and self._pending:
@@ -507,6 +594,7 @@ class NavLog:
         """Write everything pending and finalise the file (summary, indexes, footer)."""
         if self._closed:
             return
+        self._take_rx()
         self._flush_batch(self._rx)
         self._flush_batch(self._tx)
         self._finish()
@@ -564,6 +652,8 @@ class NavLog:
         """Hand one message to the writer; ``frames``: CAN frames it holds (for the counts)."""
         if self._closed:
             raise LogError(f"{self._path or self.directory}: message on {topic} after close()")
+        if self._src_mark > self._src_done:  # received frames come before this message
+            self._take_rx()
         if self._w is None and not self._open(t_ns):
             self.dropped += 1
             self.dropped_frames += frames
