@@ -138,15 +138,33 @@ def _block_rows(raw: bytes) -> list[tuple] | None:
     if np.any(_HEXVAL[buf[pos]][np.arange(16) < n_hex[:, None]] < 0):
         return None
 
-    text = raw.decode("ascii")
     low = raw.lower().decode("ascii")  # the payload's hex in lowercase, as the log keeps it
     a, b = d0.tolist(), d1.tolist()
     data = [low[i:j] for i, j in zip(a, b)]
-    names = [text[i:j] for i, j in zip((s1 + 1).tolist(), s2.tolist())]
-    channel = {c: int(c) if c.isdigit() else c for c in set(names)}
-    chans = list(map(channel.__getitem__, names))
+    chans = _channels(buf, s1 + 1, s2)
     no = repeat(False)
     return list(zip(t.tolist(), ids.tolist(), extended.tolist(), (n_hex // 2).tolist(), data, chans, no, no))
+
+
+def _channels(buf: np.ndarray, c0: np.ndarray, c1: np.ndarray):
+    """Each line's bus, the bytes buf[c0:c1] (an int when all digits, as python-can gives it).
+    A log holds a few buses: the distinct names are found over the bytes, for each width
+    apart, and the lines take them by index (a str sliced per line cost a fifth of the
+    block's time)."""
+    width = c1 - c0
+    codes = np.empty(len(c0), dtype=np.int64)
+    vals: list = []
+    for w in np.unique(width).tolist():
+        sel = np.flatnonzero(width == w)
+        names = np.ascontiguousarray(buf[c0[sel, None] + np.arange(w)]).view(f"S{w}").ravel()
+        uniq, inverse = np.unique(names, return_inverse=True)
+        codes[sel] = inverse.ravel() + len(vals)
+        for u in uniq.tolist():
+            c = u.decode("ascii")
+            vals.append(int(c) if c.isdigit() else c)
+    if len(vals) == 1:
+        return repeat(vals[0])
+    return list(map(vals.__getitem__, codes.tolist()))
 
 
 __all__ = ["regular_rows"]
