@@ -9,8 +9,8 @@ a timestamp of another width, an id of neither 3 nor 8 digits ...): that reader 
 
 Why: at 100x real time the whole budget of the 60 s RAV4 replay is 0.6 s, and reading its
 135,468 lines one by one cost 0.29-0.53 s. Here the checks and the numbers are array operations
-over the file's bytes; only the row tuples and their strings are built per frame, which is most
-of the 0.20 s this takes (1.4 to 1.8 times faster than the line reader, on a shared host).
+over the file's bytes; only the row tuples and their payload strings are built per frame, which
+is most of the 0.13 s this takes (the line reader: 0.22 s; best of 5, three times over).
 
 Exactness. A timestamp is parsed as the integer N of its digits and divided by 10**d (d
 fraction digits). For N < 2**53 both N and 10**d are exact doubles, and IEEE division

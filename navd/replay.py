@@ -262,8 +262,8 @@ def read_can_rows(path: str | os.PathLike) -> list[CanRow] | None:
     file holds anything but classic data frames (then ``read_can_log`` is the reader). The
     same frames as python-can's reader gives, without a ``can.Message`` for each (``Pipeline``
     takes the rows). A file of candump's regular layout is parsed in bulk
-    (``navd.candump.regular_rows``: 0.20 s against 0.29 s line by line for the RAV4 log, medians
-    of 7 interleaved; most of either is building the rows), any other line by line here.
+    (``navd.candump.regular_rows``: 0.13 s against 0.22 s line by line for the RAV4 log, best
+    of 5; most of either is building the rows), any other line by line here.
     Raises LogError naming the file when it cannot be read."""
     try:
         with open(path, "rb") as fh:
