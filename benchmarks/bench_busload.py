@@ -36,9 +36,11 @@ pipeline as printed in the status line is not used: the MCAP log's received-fram
 ``NAVD_NO_MMSG=1`` in the environment reaches ``navd run`` in UML: one system call per frame
 sent and received, as before ``navd.canio.rawio`` batched them (an A/B of the batching).
 
-``--backend numpy`` runs navd's estimator on numpy (``NAVD_NO_NUMBA=1``), as the systemd unit
-does (numba cannot run under its ``MemoryDenyWriteExecute=yes``); the default is numba, as
-``navd run`` from a shell with navd's ``fast`` extra installed.
+``--backend aot`` runs it on the kernels ``navd build-kernels`` compiled ahead of time
+(``NAVD_NO_NUMBA=1``: numba's code without its JIT), as the systemd unit does where they are
+built (numba's JIT cannot run under its ``MemoryDenyWriteExecute=yes``); ``--backend numpy``
+on numpy (``NAVD_NO_NUMBA=1 NAVD_NO_AOT=1``), as the unit does where they are not; the
+default is numba, as ``navd run`` from a shell with navd's ``fast`` extra installed.
 
 The host counts too (vcan): the harness samples the CPU of the UML boot's processes from the
 host (``harness.uml.HostCpuSampler``), and the boot plays the full bus a third time with no
@@ -56,7 +58,7 @@ Last line: ``cpu_percent_full_load: N.N``: the median over the ``--runs`` vcan r
 host's count when they ran, else the virtual bus's figure.
 
     python benchmarks/bench_busload.py [--seconds S] [--rate N] [--only virtual|vcan] [--runs N]
-                                       [--backend numba|numpy] [--profile] [-v]
+                                       [--backend numba|aot|numpy] [--profile] [-v]
 """
 
 from __future__ import annotations
@@ -181,6 +183,17 @@ def rcvlist_count(iface: str = "vcan0") -> int:
     return n
 
 
+def backend_env(backend: str) -> dict[str, str]:
+    """The environment that puts navd's estimator on ``backend``: numba's JIT, the kernels built
+    ahead of time (``navd build-kernels``, as the systemd unit runs them: no JIT), or numpy."""
+    if backend == "aot":
+        from navd import aot
+
+        if aot.load() is None:
+            sys.exit("--backend aot: the kernels are not built (or are stale): run navd build-kernels")
+    return {"NAVD_NO_NUMBA": "0" if backend == "numba" else "1", "NAVD_NO_AOT": "1" if backend == "numpy" else "0"}
+
+
 def play_under_navd(play: Path, out: Path, name: str, profile: bool = False, backend: str = "numba") -> dict:
     """Start ``navd run`` on vcan0, play ``play`` onto vcan1 with canplayer (the gateway's rules
     already set), stop navd; its CPU over the play and the input frames its log holds."""
@@ -188,7 +201,7 @@ def play_under_navd(play: Path, out: Path, name: str, profile: bool = False, bac
 
     cfg_path = config_file(Path("/tmp"), "socketcan", "vcan0", name)
     base = rcvlist_count()
-    env = {**os.environ, "NAVD_NO_NUMBA": "1" if backend == "numpy" else "0"}
+    env = {**os.environ, **backend_env(backend)}
     navd = subprocess.Popen([sys.executable, "-m", "navd", "run", "--config", str(cfg_path),
                              "--status-every", "1"], stdout=open(out / f"{name}-stdout.txt", "w"),
                             stderr=subprocess.STDOUT, env=env)
@@ -377,13 +390,14 @@ def main() -> int:
     ap.add_argument("--only", choices=("virtual", "vcan"))
     ap.add_argument("--profile", action="store_true", help="cProfile navd's thread (virtual bus); strace -c navd run at full load (vcan)")
     ap.add_argument("--runs", type=int, default=1, help="vcan runs; the headline is their median (default 1)")
-    ap.add_argument("--backend", choices=("numba", "numpy"), default="numba",
-                    help="navd's estimator backend (default numba; numpy is what the systemd unit runs)")
+    ap.add_argument("--backend", choices=("numba", "aot", "numpy"), default="numba",
+                    help="navd's estimator backend (default numba; the systemd unit runs aot, the kernels "
+                         "navd build-kernels compiled, where they are built, else numpy)")
     ap.add_argument("-v", "--verbose", action="store_true", help="print navd's CPU second by second (vcan)")
     ap.add_argument("--in-uml", metavar="OUTDIR", help=argparse.SUPPRESS)
     a = ap.parse_args()
     # the in-process daemon (virtual) picks its kernels at first use; navd run gets it in env
-    os.environ["NAVD_NO_NUMBA"] = "1" if a.backend == "numpy" else "0"
+    os.environ.update(backend_env(a.backend))
     if a.in_uml:
         inside_uml(Path(a.in_uml), a.profile, a.backend)
         return 0

@@ -32,7 +32,7 @@ gnss:
   lost_after_s: 2.0            # s without a fix before GNSS is lost; default 2.0
 
 filter:                        # the estimator (navd.core.FilterConfig)
-  backend: auto                # auto (numba when installed) | numba | numpy; default auto
+  backend: auto                # auto (numba when installed, else navd build-kernels' aot) | numba | aot | numpy; default auto
   relax: 0.5                   # relaxation gain lambda of the tyre-force update, (0, 1]; default 0.5
   history_s: 1.0               # s, how late a measurement may be and still be applied at its own time; default 1.0
   max_step_s: 0.05             # s, longest single prediction step (longer gaps are split); default 0.05

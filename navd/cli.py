@@ -25,6 +25,7 @@ COMMANDS = (
     "review",
     "check_config",
     "install_service",
+    "build_kernels",
 )
 
 

@@ -121,8 +121,8 @@ class FilterConfig:
 
     def validate(self) -> list[tuple[str, str]]:
         out = []
-        if self.backend not in ("auto", "numba", "numpy"):
-            out.append(("backend", "must be auto, numba or numpy"))
+        if self.backend not in ("auto", "numba", "aot", "numpy"):
+            out.append(("backend", "must be auto, numba, aot or numpy"))
         if not 0 < self.relax <= 1:
             out.append(("relax", "must be in (0, 1]"))
         for key in ("history_s", "max_step_s", "c_af", "c_ar", "init_std_pos", "init_std_nu", "init_std_r_rel",

@@ -257,7 +257,10 @@ class Daemon:
         if self.warm_up:
             t0 = time.monotonic()
             warm_up_estimator(cfg)
-            log.info("estimator warmed up in %.2f s", time.monotonic() - t0)
+            from .kernels import get_kernels
+
+            log.info("estimator warmed up in %.2f s (kernels: %s)", time.monotonic() - t0,
+                     get_kernels(cfg.filter.backend).name)
         if self.logging_enabled:
             self._open_log()
         learned = load_learned(cfg.state_dir, cfg)

@@ -10,6 +10,11 @@ Both backends compute the same numbers to rounding; ``tests/test_control.py`` ch
 backend is chosen once at import: numba when importable, unless ``NAVD_NO_NUMBA=1``.
 Compilation is cached on disk (``cache=True``) so a restart does not pay for it again.
 
+* ``aot``: the numba backend's kernels compiled ahead of time (``navd build-kernels``,
+  ``navd.aot``): numba's machine code in an extension module, for where a JIT cannot run
+  (systemd's MemoryDenyWriteExecute=yes). ``auto`` takes it when numba's JIT is off or
+  unusable and the module is built from the sources as they are.
+
 Each backend is a ``Kernels`` namespace with:
 
     f_and_jac(x, u, dt, p, x_out, F_out)
@@ -383,7 +388,8 @@ def _compile_numba() -> Kernels | None:
         import logging
 
         logging.getLogger("navd.kernels").warning(
-            "numba unusable (%s: %s): the estimator runs on numpy", type(exc).__name__, exc)
+            "numba unusable (%s: %s): the estimator runs on the kernels navd build-kernels built, "
+            "else on numpy", type(exc).__name__, exc)
         return None
     try:
         return _compile_with(numba)
@@ -391,7 +397,8 @@ def _compile_numba() -> Kernels | None:
         import logging
 
         logging.getLogger("navd.kernels").warning(
-            "numba failed to compile navd's kernels (%s: %s): the estimator runs on numpy",
+            "numba failed to compile navd's kernels (%s: %s): the estimator runs on the kernels "
+            "navd build-kernels built, else on numpy",
             type(exc).__name__, exc)
         return None
 
@@ -463,15 +470,43 @@ def numba_kernels() -> Kernels | None:
     return _NUMBA
 
 
+_AOT: Kernels | None = None
+_AOT_TRIED = False
+
+
+def aot_kernels() -> Kernels | None:
+    """The kernels compiled ahead of time by ``navd build-kernels`` (``navd.aot``), or None when
+    they are not built, are stale, or ``NAVD_NO_AOT=1``. numba's own code without numba: the
+    same numbers as the ``numba`` backend."""
+    global _AOT, _AOT_TRIED
+    if not _AOT_TRIED:
+        _AOT_TRIED = True
+        from . import aot
+
+        mod = aot.load()
+        if mod is not None:
+            _AOT = Kernels(name="aot", vector=_float_array, **{n: getattr(mod, n) for n in aot.ARGS})
+    return _AOT
+
+
 def get_kernels(name: str = "auto") -> Kernels:
-    """``"auto"`` (numba if available), ``"numba"`` (raises if unavailable) or ``"numpy"``."""
+    """``"auto"`` (numba's JIT if available, else the ahead-of-time build if there is one, else
+    numpy), ``"numba"`` or ``"aot"`` (each raises if unavailable) or ``"numpy"``."""
     if name == "numpy":
         return NUMPY
+    if name == "aot":
+        k = aot_kernels()
+        if k is None:
+            from .errors import EstimatorError
+
+            raise EstimatorError("backend 'aot' requested but the kernels are not built (or are stale): "
+                                 "run navd build-kernels")
+        return k
     k = numba_kernels()
     if k is None:
         if name == "numba":
             from .errors import EstimatorError
 
             raise EstimatorError("backend 'numba' requested but numba is not installed (pip install 'navd[fast]')")
-        return NUMPY
+        return aot_kernels() or NUMPY
     return k

@@ -28,6 +28,19 @@ from harness import uml as _uml  # noqa: E402
 REAL_PART_MARKERS = ("uml", "gpsd")
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """The estimator's kernels compiled ahead of time (``navd build-kernels``) are built, when
+    missing or stale and numba is installed, before any test module is collected: the ``aot``
+    backend is tested beside numba and numpy, and it is what the systemd unit runs in UML."""
+    import importlib.util
+
+    from navd import aot
+
+    if importlib.util.find_spec("numba") is not None and aot.load() is None:
+        print(f"\nbuilding {aot.MODULE} (navd build-kernels) ...", flush=True)
+        aot.build()
+
+
 def in_ci() -> bool:
     """True when running under CI (``CI=true``): real-part tests may not skip there."""
     return os.environ.get("CI", "").strip().lower() in ("1", "true", "yes", "on")

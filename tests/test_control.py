@@ -14,7 +14,8 @@ from navd import layout as L
 from navd.core import CarModel, Estimator, FilterConfig, _initial_held
 
 CAR = CarModel(a=1.2, b=1.4, mass=1500.0, nominal_radius=0.31, antenna_forward=1.0, antenna_left=0.0)
-BACKENDS = ["numpy"] + (["numba"] if kernels.numba_kernels() is not None else [])
+BACKENDS = (["numpy"] + (["numba"] if kernels.numba_kernels() is not None else [])
+            + (["aot"] if kernels.aot_kernels() is not None else []))
 T0 = 1.8e9
 
 
@@ -118,7 +119,7 @@ def test_steer_nonfinite_is_flagged_and_not_held():
     assert h[L.H_DELTA] == 0.03
 
 
-@pytest.mark.skipif(len(BACKENDS) < 2, reason="numba not installed")
+@pytest.mark.skipif("numba" not in BACKENDS, reason="numba not installed")
 def test_backends_take_the_same_decisions_and_give_the_same_numbers():
     """A random drive of steer and wheel inputs with locks, spins, GNSS speeds fresh and stale,
     and NaN rear wheels: the compiled step and the CPython one agree on every flag and held

@@ -97,7 +97,8 @@ def _late(inputs, every, delay):
     return out + pending
 
 
-BACKENDS = ["numpy"] + (["numba"] if kernels.numba_kernels() is not None else [])
+BACKENDS = (["numpy"] + (["numba"] if kernels.numba_kernels() is not None else [])
+            + (["aot"] if kernels.aot_kernels() is not None else []))
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

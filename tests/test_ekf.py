@@ -14,7 +14,8 @@ from navd import kernels
 from navd import model
 from navd.ekf import ExtendedKalmanFilter, chi2_ppf, wrap_angle
 
-BACKENDS = ["numpy"] + (["numba"] if kernels.numba_kernels() is not None else [])
+BACKENDS = (["numpy"] + (["numba"] if kernels.numba_kernels() is not None else [])
+            + (["aot"] if kernels.aot_kernels() is not None else []))
 
 
 @pytest.mark.parametrize("dof", [1, 2, 3, 4, 6])
@@ -110,7 +111,7 @@ def test_recovery_from_nonfinite_prediction(backend):
     assert f.counters.resets == 2
 
 
-@pytest.mark.skipif(len(BACKENDS) < 2, reason="numba not installed")
+@pytest.mark.skipif("numba" not in BACKENDS, reason="numba not installed")
 def test_backends_agree():
     """The compiled path and the pure-numpy fallback give the same numbers."""
     nb = kernels.get_kernels("numba")

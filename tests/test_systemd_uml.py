@@ -15,8 +15,9 @@ config, its gpsd source refused: gpsd is masked), ``systemctl enable --now navd`
 
 The test-only drop-in only sets ``NAVD_TEST_HOOKS=1``: every other setting is the shipped one,
 ``PrivateUsers=yes`` (the harness hands PID 1 over switch_root-style, so user namespaces work;
-navd's uid_map holds root and its dynamic user only) and ``MemoryDenyWriteExecute=yes`` (navd
-runs on numpy: no numba/llvmlite mapped in its process).
+navd's uid_map holds root and its dynamic user only) and ``MemoryDenyWriteExecute=yes`` (no
+numba/llvmlite mapped in navd's process: it runs the kernels ``navd build-kernels`` compiled
+ahead of time, mapped from their file).
 """
 
 from __future__ import annotations
@@ -78,6 +79,7 @@ show show-ready.txt
 PID0=$(systemctl show -p MainPID --value navd)
 cat /proc/"$PID0"/uid_map > uid_map.txt
 grep -c -e llvmlite -e numba /proc/"$PID0"/maps > jit-maps.txt
+grep -c _kernels_aot /proc/"$PID0"/maps > aot-maps.txt
 wait_for 20 has_status || exit 13
 systemctl status --no-pager -l navd > status.txt 2>&1
 
@@ -170,9 +172,13 @@ def test_navd_reaches_ready_under_the_hardened_unit(boot):
     print(f"navd's uid_map: {uid_map}")
     assert len(uid_map) == 2 and all(l[2] == "1" and l[0] == l[1] for l in uid_map), uid_map
     assert {l[0] for l in uid_map} >= {"0"}
-    # no JIT in the process MDWE protects (numba would not even import)
+    # no JIT in the process MDWE protects (numba would not even import), but numba's code
+    # all the same: the kernels navd build-kernels compiled ahead of time (conftest builds
+    # them), mapped from their file
     assert (outdir / "jit-maps.txt").read_text().strip() == "0"
+    assert int((outdir / "aot-maps.txt").read_text().strip()) >= 1
     journal = (outdir / "journal.txt").read_text()
+    assert "(kernels: aot)" in journal
     assert "numba" not in journal and "Failed at step" not in journal
     assert _props(outdir / "device.txt") == {"ActiveState": "active", "SubState": "plugged"}
     unit = (outdir / "installed.service").read_text()

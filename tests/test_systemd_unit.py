@@ -94,7 +94,8 @@ def test_unit_settings_the_issue_asks_for():
     assert s["SystemCallFilter"][0] == "@system-service"
     assert "PrivateNetwork" not in s  # it would hide can0
     # numba cannot even be imported under MemoryDenyWriteExecute (measured in UML): navd run
-    # imports none of it (test_run_imports_no_jit) and the estimator runs on numpy
+    # imports none of it (test_run_imports_no_jit) and the estimator runs on the kernels
+    # navd build-kernels compiled ahead of time (numpy where they are not built)
     assert one["MemoryDenyWriteExecute"] == "yes" and "NAVD_NO_NUMBA=1" in s["Environment"]
     assert one["PrivateUsers"] == "yes"
 
@@ -109,7 +110,8 @@ def test_run_imports_no_jit():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=60, env={**os.environ, "NAVD_NO_NUMBA": "1"})
     assert done.returncode == 0, done.stderr
-    assert done.stdout.split(" ", 1) == ["numpy", "[]\n"], done.stdout
+    # the kernels navd build-kernels compiled (conftest builds them): numba's code, no numba
+    assert done.stdout.split(" ", 1) == ["aot", "[]\n"], done.stdout
 
 
 def test_install_renders_exec_channel_and_home_binds(installed):
@@ -215,9 +217,11 @@ print(get_kernels().name)
 
 def test_numba_under_real_mdwe_falls_back_to_numpy():
     """The kernel's own W^X (prctl PR_SET_MDWE, what MemoryDenyWriteExecute=yes sets up, Linux
-    >= 6.3) with numba allowed: ``import numba`` raises PermissionError (not ImportError), and
+    >= 6.3) with numba allowed and no kernels built ahead of time (``NAVD_NO_AOT=1``; with them,
+    tests/test_kernels_aot.py): ``import numba`` raises PermissionError (not ImportError), and
     navd must carry on with numpy and say so, not crash at start."""
     env = {k: v for k, v in os.environ.items() if k != "NAVD_NO_NUMBA"}
+    env["NAVD_NO_AOT"] = "1"
     done = subprocess.run([sys.executable, "-c", MDWE_CHILD], capture_output=True, text=True,
                           timeout=60, env=env)
     assert done.returncode == 0, done.stderr
@@ -225,7 +229,7 @@ def test_numba_under_real_mdwe_falls_back_to_numpy():
         pytest.skip(f"this kernel has no PR_SET_MDWE (errno {done.stdout.split()[1]})")
     assert done.stdout.strip() == "numpy"
     assert "numba unusable (PermissionError" in done.stderr
-    assert "the estimator runs on numpy" in done.stderr
+    assert "else on numpy" in done.stderr
 
 
 def test_checkout_under_tmp_is_bound_into_the_private_tmp(tmp_path, analyze):

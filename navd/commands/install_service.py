@@ -273,6 +273,15 @@ def _run(args: argparse.Namespace) -> int:
     for p in result.kept:
         print(f"kept  {p} (already there; not overwritten)")
     print(result.exec_start)
+    from .. import aot
+
+    # under the unit's MemoryDenyWriteExecute=yes there is no JIT: the estimator runs on the
+    # kernels built ahead of time, else on numpy at about five times the CPU
+    if aot.load() is not None:
+        print("estimator: the kernels navd build-kernels compiled (numba's code, no JIT)")
+    else:
+        print("estimator: numpy (no JIT under MemoryDenyWriteExecute=yes); for numba's speed run "
+              "'navd build-kernels' first (needs navd[fast] and a C compiler)")
     if args.enable:
         for cmd in result.commands:
             print("+ " + " ".join(cmd))

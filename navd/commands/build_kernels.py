@@ -1,0 +1,39 @@
+"""``navd build-kernels [--out DIR]``: compile the estimator's kernels ahead of time.
+
+For a car computer whose navd runs under systemd: the unit's ``MemoryDenyWriteExecute=yes``
+leaves numba's JIT no memory to run in, and the estimator falls back to numpy at about five
+times the CPU. This builds numba's machine code once, at install, into an extension module
+beside navd's sources (``navd.aot``); the service loads it as any extension is loaded. Run it
+again after every update of navd: a module built from other sources is never used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+
+def _run(args: argparse.Namespace) -> int:
+    from .. import aot
+
+    where = args.out or aot.package_dir()
+    print(f"compiling navd's kernels ahead of time into {where} (numba.pycc; 15-60 s) ...", flush=True)
+    t0 = time.monotonic()
+    path = aot.build(args.out, verbose=args.verbose)
+    print(f"built {path} in {time.monotonic() - t0:.0f} s (stamp {aot.source_stamp():x}); "
+          f"navd uses it when numba's JIT is off (NAVD_NO_NUMBA=1, as the systemd unit sets it)")
+    return 0
+
+
+def add_subparser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "build-kernels",
+        help="compile the estimator's kernels ahead of time (for systemd's W^X)",
+        description=__doc__.split("\n\n", 1)[1].rsplit("\n", 1)[0] if __doc__ else None,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--out", metavar="DIR", default=None,
+                        help="write the module here instead of navd's package directory "
+                             "(navd only loads it from there)")
+    parser.add_argument("-v", "--verbose", action="store_true", help="print the compiler's steps")
+    parser.set_defaults(func=_run)
