@@ -37,8 +37,13 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     from navd import aot
 
     if importlib.util.find_spec("numba") is not None and aot.load() is None:
+        from navd.errors import EstimatorError
+
         print(f"\nbuilding {aot.MODULE} (navd build-kernels) ...", flush=True)
-        aot.build()
+        try:
+            aot.build()
+        except EstimatorError as exc:  # the tests of the aot backend fail, saying why
+            print(f"could not build {aot.MODULE}: {exc}", flush=True)
 
 
 def in_ci() -> bool:
