@@ -141,6 +141,11 @@ def build(out_dir: str | os.PathLike | None = None, *, verbose: bool = False) ->
     return path
 
 
+def _stale(where: object, built: int, stamp: int) -> None:
+    log.warning("%s was built from other sources (stamp %x, these are %x): not used; run "
+                "navd build-kernels again", where, built, stamp)
+
+
 def load() -> object | None:
     """The built module, or None: not built, or built from other sources (with a warning),
     or ``NAVD_NO_AOT=1``."""
@@ -152,8 +157,7 @@ def load() -> object | None:
     except (OSError, ValueError):
         return None  # not built (or a build that did not finish)
     if built_stamp != stamp:
-        log.warning("%s was built from other sources (stamp %x, these are %x): not used; run "
-                    "navd build-kernels again", package_dir() / MODULE_NAME, built_stamp, stamp)
+        _stale(package_dir() / MODULE_NAME, built_stamp, stamp)
         return None
     try:
         mod = importlib.import_module(MODULE)
@@ -164,8 +168,7 @@ def load() -> object | None:
         return None
     built = mod.source_stamp()
     if built != stamp:  # a module swapped under its stamp file
-        log.warning("%s was built from other sources (stamp %x, these are %x): not used; run "
-                    "navd build-kernels again", getattr(mod, "__file__", MODULE), built, stamp)
+        _stale(getattr(mod, "__file__", MODULE), built, stamp)
         sys.modules.pop(MODULE, None)
         return None
     return mod

@@ -7,8 +7,8 @@ without numba in the process, and never from a build of other sources.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
-import math
 import os
 import subprocess
 import sys
@@ -30,6 +30,7 @@ SECONDS = 20.0  # of the RAV4 drive
 pytestmark = pytest.mark.skipif(kernels.numba_kernels() is None, reason="numba (navd[fast]) not installed")
 
 
+@functools.lru_cache(maxsize=None)  # numba's states serve three tests: computed once
 def _states(backend: str) -> list[list[float]]:
     """Every output state of the first SECONDS of the RAV4 drive, on ``backend``."""
     cfg = load_config(CONFIG)
@@ -146,4 +147,20 @@ def test_every_kernel_is_in_the_table():
     types there, or the aot backend would lack it)."""
     fields = {f.name for f in dataclasses.fields(kernels.Kernels)} - {"name", "vector"}
     assert set(aot.ARGS) == fields
-    assert math.isfinite(float(aot.source_stamp()))
+
+
+def test_the_stamp_follows_every_source(tmp_path, monkeypatch):
+    """The stamp is the sources' as they are: the same for a copy of them, another as soon as
+    one byte of any of them changes."""
+    for name in aot.SOURCES:
+        (tmp_path / name).write_bytes((aot.package_dir() / name).read_bytes())
+    real = aot.source_stamp()
+    monkeypatch.setattr(aot, "package_dir", lambda: tmp_path)
+    assert aot.source_stamp() == real < 1 << 60
+    seen = {real}
+    for name in aot.SOURCES:
+        text = (tmp_path / name).read_bytes()
+        (tmp_path / name).write_bytes(text + b"#")
+        seen.add(aot.source_stamp())
+        (tmp_path / name).write_bytes(text)
+    assert len(seen) == 1 + len(aot.SOURCES) and aot.source_stamp() == real

@@ -64,7 +64,7 @@ import logging
 import math
 import os
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -402,8 +402,7 @@ class NavLog:
 
     def can_rx(self, msg: Any) -> None:
         """One received CAN frame (``can.Message``; its timestamp in UTC epoch seconds)."""
-        if self._src_mark > self._src_done:
-            self._take_rx()
+        self._take_rx()
         if self._per_frame:
             self._frame("/can/rx", msg)
             return
@@ -421,8 +420,7 @@ class NavLog:
         """One received CAN frame given by its fields (``data_hex``: the payload as lowercase
         hex), as the replay reads them from a candump file without building a ``can.Message``;
         logged exactly as ``can_rx`` logs the message with those fields."""
-        if self._src_mark > self._src_done:
-            self._take_rx()
+        self._take_rx()
         if self._per_frame:
             self._add("/can/rx", to_ns(t), dumps(dict(zip(CAN_KEYS, (t, can_id, extended, dlc, data_hex,
                                                                       channel, error, remote)))), 1)
@@ -439,8 +437,7 @@ class NavLog:
         gives them; ``times`` their receive times, not decreasing), logged exactly as
         ``can_rx_row`` logs each: the same batches, found by bisection instead of a check per
         frame."""
-        if self._src_mark > self._src_done:
-            self._take_rx()
+        self._take_rx()
         if self._per_frame:
             for k in range(i, j):
                 self.can_rx_row(*rows[k])
@@ -465,17 +462,9 @@ class NavLog:
 
     def can_tx(self, msg: Any) -> None:
         """One CAN frame navd sent (``can.Message``, timestamp = time sent, UTC epoch s)."""
-        if self._per_frame:
-            self._frame("/can/tx", msg)
-            return
-        b = self._tx
-        if b.rows and (msg.timestamp - b.t0 >= self._batch_s or len(b.rows) >= self._batch_max):
-            self._flush_batch(b)
-        if not b.rows:
-            b.t0 = msg.timestamp
-        b.rows.append(_frame_row(msg))
+        self.can_tx_many((msg,))
 
-    def can_tx_many(self, msgs: list) -> None:
+    def can_tx_many(self, msgs: Sequence[Any]) -> None:
         """``can_tx`` for each of ``msgs`` in order (an output step's frames): one call, not
         seven, for the 150,000 frames navd sends an hour at its default rates."""
         if self._per_frame:
@@ -524,9 +513,12 @@ class NavLog:
         t_ns = to_ns(est["t"])
         # the estimator's dict holds only Python floats, ints and bools: orjson takes it as it
         # is (jsonable's copy cost 4 us of a step's ~25)
+        d = est
         data = _dumps_native(est)
-        d = est if data is not None else jsonable(est)
-        self._add("/nav/state", t_ns, data if data is not None else dumps(d))
+        if data is None:  # numpy values, or keys that are not str
+            d = jsonable(est)
+            data = dumps(d)
+        self._add("/nav/state", t_ns, data)
         get = d.get
         lat, lon = _num(get("lat")), _num(get("lon"))
         if lat is not None and lon is not None:
@@ -570,8 +562,7 @@ class NavLog:
 
     def flags(self) -> dict[str, Any]:
         """The log's status: log_disk_full, log_dropped, log_error (errno name or None)."""
-        if self._src_mark > self._src_done:
-            self._take_rx()
+        self._take_rx()
         err = self.last_error
         return {"log_disk_full": self.disk_full, "log_dropped": self.dropped,
                 "log_dropped_frames": self.dropped_frames,
