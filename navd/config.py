@@ -72,8 +72,20 @@ def _positive(obj: Any, *names: str, strict: bool = True) -> None:
 # ---------------------------------------------------------------------------------------------
 
 
+class _CanInput:
+    """What the three CAN inputs share: a frame is late ``timeout_s`` after the last, which is
+    ``timeout`` when set and ten nominal periods otherwise (the issue's default)."""
+
+    period: float
+    timeout: Optional[float]
+
+    @property
+    def timeout_s(self) -> float:
+        return self.timeout if self.timeout is not None else 10.0 * self.period
+
+
 @dataclass(frozen=True)
-class SteeringConfig:
+class SteeringConfig(_CanInput):
     """Where the steering-wheel angle is on CAN and how to turn it into the road-wheel angle:
     ``delta = sign * (angle - offset) / ratio`` with ``angle = signal + sum(extra_signals)`` in
     ``unit``, then converted to rad."""
@@ -99,16 +111,12 @@ class SteeringConfig:
         _check_checksum_pair(self)
 
     @property
-    def timeout_s(self) -> float:
-        return self.timeout if self.timeout is not None else 10.0 * self.period
-
-    @property
     def signals_used(self) -> tuple[str, ...]:
         return (self.signal, *self.extra_signals)
 
 
 @dataclass(frozen=True)
-class WheelSpeedsConfig:
+class WheelSpeedsConfig(_CanInput):
     """Where the wheel speeds are on CAN; the car computes them as ``omega * nominal_radius``."""
 
     message: Union[str, int]
@@ -131,10 +139,6 @@ class WheelSpeedsConfig:
                 raise ConfigError("the front wheels fl and fr are required", key="signals")
         _positive(self, "nominal_radius", "period", "timeout")
         _check_checksum_pair(self)
-
-    @property
-    def timeout_s(self) -> float:
-        return self.timeout if self.timeout is not None else 10.0 * self.period
 
     @property
     def signals_used(self) -> tuple[str, ...]:
@@ -174,7 +178,7 @@ class AntennaConfig:
 
 
 @dataclass(frozen=True)
-class GnssCanConfig:
+class GnssCanConfig(_CanInput):
     """A GNSS receiver that puts its fixes on CAN (lat/lon in deg, accuracy in m)."""
 
     message: Union[str, int]
@@ -186,10 +190,6 @@ class GnssCanConfig:
 
     def validate(self) -> None:
         _positive(self, "period", "timeout")
-
-    @property
-    def timeout_s(self) -> float:
-        return self.timeout if self.timeout is not None else 10.0 * self.period
 
     @property
     def signals_used(self) -> tuple[str, ...]:

@@ -21,7 +21,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from mcap.records import Message
+from mcap.records import Channel, Message
 from mcap.writer import CompressionType, Writer
 
 from ..errors import LogError
@@ -116,6 +116,15 @@ def repair(path: str | os.PathLike) -> RepairReport:
             started = False
             schema_map: dict[int, int] = {}
             channel_map: dict[int, int] = {}
+
+            def copy_channel(ch: Channel) -> None:
+                """Register a channel of the scan (and its schema, once) with the new file."""
+                if ch.schema_id and ch.schema_id not in schema_map:
+                    s = scan.schemas[ch.schema_id]
+                    schema_map[s.id] = w.register_schema(s.name, s.encoding, s.data)
+                channel_map[ch.id] = w.register_channel(
+                    ch.topic, ch.message_encoding, schema_map.get(ch.schema_id, 0), dict(ch.metadata))
+
             for rec in scan_records(path, scan):
                 if not started and scan.header is not None:
                     w.start(profile=scan.header.profile, library=scan.header.library)
@@ -123,11 +132,7 @@ def repair(path: str | os.PathLike) -> RepairReport:
                 if isinstance(rec, Message):
                     ch = scan.channels[rec.channel_id]
                     if ch.id not in channel_map:
-                        if ch.schema_id and ch.schema_id not in schema_map:
-                            s = scan.schemas[ch.schema_id]
-                            schema_map[s.id] = w.register_schema(s.name, s.encoding, s.data)
-                        channel_map[ch.id] = w.register_channel(
-                            ch.topic, ch.message_encoding, schema_map.get(ch.schema_id, 0), dict(ch.metadata))
+                        copy_channel(ch)
                     w.add_message(channel_map[ch.id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
                     n += 1
             if not started:
@@ -135,11 +140,7 @@ def repair(path: str | os.PathLike) -> RepairReport:
             # channels with no recovered message are kept too, so the topic list stays whole
             for ch in scan.channels.values():
                 if ch.id not in channel_map:
-                    if ch.schema_id and ch.schema_id not in schema_map:
-                        s = scan.schemas[ch.schema_id]
-                        schema_map[s.id] = w.register_schema(s.name, s.encoding, s.data)
-                    channel_map[ch.id] = w.register_channel(
-                        ch.topic, ch.message_encoding, schema_map.get(ch.schema_id, 0), dict(ch.metadata))
+                    copy_channel(ch)
             for a in scan.attachments:
                 w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
             for m in scan.metadata:
