@@ -32,7 +32,6 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
-    MessageIndex,
     Metadata,
     MetadataIndex,
     Schema,
@@ -60,6 +59,8 @@ ZSTD_LEVEL = 1
 #: a Message record's head: opcode, record length, channel id, sequence, log and publish time
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 _MESSAGE_FIELDS = 2 + 4 + 8 + 8
+#: a MessageIndex record's head: opcode, record length, channel id, byte length of its entries
+_MESSAGE_INDEX_HEAD = struct.Struct("<BQHI")
 
 
 class ChunkedWriter:
@@ -241,11 +242,19 @@ class ChunkedWriter:
                            uncompressed_size=len(raw))
         self._flush()
         index_start = self._stream.tell()
+        # the MessageIndex records, each packed whole: mcap's record class makes two calls per
+        # message (a 60 s RAV4 replay's log holds 13,000 messages)
+        parts = []
+        length = 0
         for channel_id, records in self._chunk_index.items():
-            index.message_index_offsets[channel_id] = index_start + self._records.count
-            MessageIndex(channel_id=channel_id, records=records).write(self._records)
-        index.message_index_length = self._records.count
-        self._flush()
+            index.message_index_offsets[channel_id] = index_start + length
+            n = len(records)
+            part = _MESSAGE_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 2 + 4 + 16 * n, channel_id, 16 * n) + \
+                struct.pack(f"<{2 * n}Q", *[v for pair in records for v in pair])
+            parts.append(part)
+            length += len(part)
+        index.message_index_length = length
+        self._stream.write(b"".join(parts))
         self._chunk_indexes.append(index)
         self._chunk = bytearray()
         self._chunk_index = {}
