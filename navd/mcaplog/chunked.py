@@ -223,13 +223,13 @@ class ChunkedWriter:
         if not self._chunk_messages:
             return
         self._chunk_count += 1
-        raw = bytes(self._chunk)
+        raw = self._chunk  # compressed and summed as it is: a bytes copy of it cost 2 ms a chunk
         if self._compression == CompressionType.ZSTD:
             name, packed = "zstd", self._zstd.compress(raw)
         elif self._compression == CompressionType.LZ4:
             name, packed = "lz4", lz4_frame.compress(raw)
         else:
-            name, packed = "", raw
+            name, packed = "", bytes(raw)
         chunk = Chunk(compression=name, data=packed, message_start_time=self._chunk_start,
                       message_end_time=self._chunk_end, uncompressed_crc=zlib.crc32(raw),
                       uncompressed_size=len(raw))
