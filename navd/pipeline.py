@@ -172,10 +172,7 @@ class Pipeline:
                 channel: str | int | None, error: bool, remote: bool) -> Outputs:
         """A received frame given by its fields, once counted and logged."""
         if can_id in self._wanted and not (error or remote):
-            data = bytes.fromhex(data_hex)
-            msg = can.Message(timestamp=t, arbitration_id=can_id, is_extended_id=extended, dlc=dlc,
-                              data=data, channel=channel, check=False)
-            if self._feed(msg):
+            if self._take(self.decoder.feed_data(t, can_id, extended, bytes.fromhex(data_hex))):
                 return self._outputs(t)
         else:
             self.decoder.ignored += 1
@@ -211,7 +208,10 @@ class Pipeline:
     def _feed(self, msg: can.Message) -> bool:
         """Decode a frame of a wanted id and hand its input to the estimator; True when that
         left diagnostics to log (the outputs must then be looked at whatever the deadline)."""
-        inp = self.decoder.feed(msg)
+        return self._take(self.decoder.feed(msg))
+
+    def _take(self, inp: Any) -> bool:
+        """``_feed``'s second half: the decoder's input (None: nothing) to the estimator."""
         if inp is None:
             return False
         if isinstance(inp, GnssFix):

@@ -372,3 +372,37 @@ def test_state_straight_through_orjson_is_the_jsonable_copy():
     assert _dumps_native(st) == dumps(jsonable(st))
     assert b'"x":null' in _dumps_native(st) and b'"heading":null' in _dumps_native(st)
     assert _dumps_native({"a": np.float64(1.0)}) is None and _dumps_native({1: 2.0}) is None
+
+
+def test_fixes_and_diagnostics_straight_through_orjson_are_the_jsonable_copy(tmp_path):
+    """/gnss/input and /nav/diagnostics take orjson straight too: each message's bytes are
+    ``dumps(jsonable(...))`` of its fields, for plain values (NaN and inf as null) and, through
+    the copy, for numpy values, an int key and bytes in ``extra``."""
+    import numpy as np
+
+    from navd.mcaplog.writer import _FIX_KEYS, dumps, jsonable
+
+    fixes = [GnssFix(t=T0, lat=37.4, lon=-122.2, speed=math.inf, mode=2, source="nmea"),
+             GnssFix(t=T0 + 0.1, lat=37.4, lon=-122.2, std_east=np.float64(1.5),
+                     extra={"t_arrival": T0 + 0.25, "sats": np.int64(9), 3: b"\x01\xff"})]
+    diags = [{"kind": "gnss_pos", "nis": math.nan, "innovation": [1.0, -math.inf], "verdict": "gated"},
+             {"kind": "speed", "nis": np.float64(0.5), "innovation": np.array([0.25])}]
+    with NavLog(tmp_path / "x.mcap") as log:
+        for k, fx in enumerate(fixes):
+            log.gnss_fix(fx, raw=None if k else "$GPGGA,...")
+        for k, d in enumerate(diags):
+            log.diagnostics(T0 + k, d)
+    want_fix = []
+    for k, fx in enumerate(fixes):
+        d = {key: getattr(fx, key) for key in _FIX_KEYS}
+        d["raw"] = None if k else "$GPGGA,..."
+        if fx.extra:
+            d["extra"] = fx.extra
+        want_fix.append(dumps(jsonable(d)))
+    want_diag = [dumps(jsonable({"t": T0 + k, **d})) for k, d in enumerate(diags)]
+    with open(tmp_path / "x.mcap", "rb") as f:
+        got = {}
+        for _, channel, message in make_reader(f).iter_messages(topics=["/gnss/input", "/nav/diagnostics"]):
+            got.setdefault(channel.topic, []).append(message.data)
+    assert got["/gnss/input"] == want_fix and got["/nav/diagnostics"] == want_diag
+    assert b'"speed":null' in want_fix[0] and b'"3":"01ff"' in want_fix[1] and b'"nis":null' in want_diag[0]

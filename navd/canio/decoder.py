@@ -270,12 +270,18 @@ class CarDecoder:
     def feed(self, msg: can.Message) -> SteerAngle | WheelSpeeds | GnssFix | None:
         """Validate and decode one frame; None if it is unknown (counted in ``ignored``) or
         invalid (counted in ``counts``)."""
-        h = self._handlers.get(msg.arbitration_id)
-        if h is None or msg.is_extended_id != h.extended or msg.is_remote_frame or msg.is_error_frame:
+        if msg.is_remote_frame or msg.is_error_frame:
             self.ignored += 1
             return None
-        data = bytes(msg.data)
-        t = msg.timestamp
+        return self.feed_data(msg.timestamp, msg.arbitration_id, msg.is_extended_id, bytes(msg.data))
+
+    def feed_data(self, t: float, can_id: int, extended: bool, data: bytes) -> SteerAngle | WheelSpeeds | GnssFix | None:
+        """``feed`` for a data frame given by its fields (receive time s, id, 29-bit flag,
+        payload): the replay's rows, which need no ``can.Message`` built for them."""
+        h = self._handlers.get(can_id)
+        if h is None or extended != h.extended:
+            self.ignored += 1
+            return None
         if len(data) != h.length:
             return self._reject(h, "length", t, f"{len(data)} bytes, DBC says {h.length}")
         if h.checksum is not None:

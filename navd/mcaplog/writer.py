@@ -232,6 +232,11 @@ def _dumps_native(obj: Any) -> bytes | None:
         return None
 
 
+#: the fields of a ``navd.inputs.GnssFix`` on /gnss/input, in this order (then raw, extra)
+_FIX_KEYS = ("t", "lat", "lon", "alt", "std_east", "std_north", "speed", "course", "heading",
+             "std_speed", "std_course", "std_heading", "mode", "source")
+
+
 class _Batch:
     """CAN frames waiting to be written as one navd.CanFrameBatch message."""
 
@@ -488,13 +493,12 @@ class NavLog:
         /gnss/fix as foxglove.LocationFix (covariance: diagonal std_east^2, std_north^2 in ENU).
         """
         t_ns = to_ns(fix.t)
-        d = {k: jsonable(getattr(fix, k)) for k in (
-            "t", "lat", "lon", "alt", "std_east", "std_north", "speed", "course", "heading",
-            "std_speed", "std_course", "std_heading", "mode", "source")}
+        d = {k: getattr(fix, k) for k in _FIX_KEYS}
         d["raw"] = raw
         if fix.extra:
-            d["extra"] = jsonable(fix.extra)
-        self._add("/gnss/input", t_ns, dumps(d))
+            d["extra"] = fix.extra
+        data = _dumps_native(d)  # as in state(): jsonable's copy only for what orjson refuses
+        self._add("/gnss/input", t_ns, data if data is not None else dumps(jsonable(d)))
         if fix.mode >= 2 and _finite(fix.lat, fix.lon):
             loc = self._location(t_ns, "gnss", fix.lat, fix.lon, fix.alt, fix.std_east, fix.std_north,
                                  None, (0.0, 0.8, 1.0, 1.0))
@@ -552,7 +556,9 @@ class NavLog:
 
     def diagnostics(self, t: float, d: Mapping[str, Any]) -> None:
         """Innovations, gate verdicts, rejected inputs, resets at time t (/nav/diagnostics)."""
-        self._add("/nav/diagnostics", to_ns(t), dumps({"t": jsonable(t), **jsonable(d)}))
+        body = {"t": t, **d}
+        data = _dumps_native(body)
+        self._add("/nav/diagnostics", to_ns(t), data if data is not None else dumps(jsonable(body)))
 
     def status(self, t: float, d: Mapping[str, Any]) -> None:
         """A status report at time t (/nav/status); the log's own flags are added as log_*."""
