@@ -10,15 +10,36 @@ reported. The last line is ``replay_speed_x_realtime: N``, drive time over the m
 time with MCAP output: on a shared machine the wall time is hostage to the other jobs (it was
 twice the CPU time under a load of 3.6 on 2 CPUs), the CPU time much less so. ``--profile``
 prints the top functions (cProfile) of one run with MCAP output.
+
+Side by side, for a change (each figure measured in the same spell as its baseline's):
+
+    python benchmarks/bench_replay.py --against REV [--rounds 5] [--instructions]
+
+``--against REV`` checks REV out in a temporary git worktree and times the two trees' replays
+alternately, ``--rounds`` rounds of ``--runs`` runs each (each tree's navd imported in a
+process of its own, with this script's code), and prints each tree's median CPU time and the
+median of the paired ratios. ``--instructions`` counts the instructions of one replay with
+MCAP output under valgrind's callgrind (``valgrind`` must be installed): the count of two
+replays in one process less that of one, so start-up and first-use costs cancel out. Unlike
+a time, the count does not depend on what else the host runs (hash seed fixed, kernels on the
+``aot`` backend: ``navd build-kernels`` is run for a tree that lacks the module). It is a
+count of work, not a time: an instruction that misses the cache costs more than one that
+hits, so quote it beside the times.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import re
+import shutil
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -37,12 +58,109 @@ def one(cfg, data: Path, out: Path | None) -> tuple[float, float, float]:
     return time.perf_counter() - w0, time.process_time() - c0, res.duration_s
 
 
+def worker(tree: Path, data: Path, runs: int, warm: bool) -> None:
+    """In a process whose navd is ``tree``'s: ``runs`` replays with MCAP output (after one
+    warm-up if ``warm``); prints their CPU times and the backend as one JSON line."""
+    import navd
+    from navd.config import load_config
+    from navd.kernels import get_kernels
+
+    if Path(navd.__file__).resolve().parent != (tree / "navd").resolve():
+        raise SystemExit(f"bench_replay: navd came from {navd.__file__}, not from {tree}")
+    cfg = load_config(tree / "config" / "examples" / "toyota-rav4.yaml")
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "bench.mcap"
+        if warm:
+            one(cfg, data, out)
+        cpu = [one(cfg, data, out)[1] for _ in range(runs)]
+    print(json.dumps({"cpu": cpu, "backend": get_kernels("auto").name}))
+
+
+def _run_worker(tree: Path, data: Path, runs: int, warm: bool, *, callgrind: bool = False) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(tree), PYTHONHASHSEED="0")
+    cmd = [sys.executable, str(Path(__file__).resolve()), str(data), "--worker", str(tree), "--runs", str(runs)]
+    if not warm:
+        cmd.append("--cold")
+    if callgrind:
+        env["NAVD_NO_NUMBA"] = "1"  # the aot backend: numba's JIT under valgrind takes minutes
+        cmd = ["valgrind", "--tool=callgrind", "--callgrind-out-file=/dev/null"] + cmd
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise SystemExit(f"bench_replay: the replay of {tree} failed:\n{res.stderr[-2000:]}")
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    if callgrind:
+        m = re.search(r"Collected : (\d+)", res.stderr)
+        if m is None:
+            raise SystemExit(f"bench_replay: no instruction count from callgrind:\n{res.stderr[-2000:]}")
+        out["instructions"] = int(m.group(1))
+    return out
+
+
+def instructions(tree: Path, data: Path) -> tuple[int, str]:
+    """(instructions of one replay with MCAP output, backend) of ``tree``: see the docstring.
+    The two counts run at once, one process each."""
+    with ThreadPoolExecutor(2) as pool:
+        one_run, two_runs = pool.map(lambda n: _run_worker(tree, data, n, False, callgrind=True), (1, 2))
+    if one_run["backend"] != "aot":
+        raise SystemExit(f"bench_replay: {tree} ran on {one_run['backend']}, not aot (run navd build-kernels): "
+                         "counts would not compare")
+    return two_runs["instructions"] - one_run["instructions"], one_run["backend"]
+
+
+def side_by_side(rev: str, data: Path, runs: int, rounds: int, count: bool) -> None:
+    """This tree against ``rev`` (see the module docstring)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        base = Path(tmp) / "base"
+        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "-q", str(base), rev], check=True)
+        try:
+            trees = {"this tree": REPO, rev: base}
+            if count:
+                built = subprocess.run([sys.executable, "-m", "navd", "build-kernels", "--out", str(base / "navd")],
+                                       env=dict(os.environ, PYTHONPATH=str(base)), capture_output=True, text=True)
+                if built.returncode != 0:
+                    raise SystemExit(f"bench_replay: navd build-kernels failed in {rev}:\n{built.stderr[-2000:]}")
+            cpu: dict[str, list[float]] = {k: [] for k in trees}
+            for r in range(rounds):
+                for name, tree in (trees.items() if r % 2 == 0 else reversed(trees.items())):
+                    cpu[name].append(statistics.median(_run_worker(tree, data, runs, True)["cpu"]))
+            for name in trees:
+                print(f"{name:>12s}: {statistics.median(cpu[name]):.3f} s CPU per replay with MCAP "
+                      f"(median of {rounds} rounds of {runs}): {', '.join(f'{c:.3f}' for c in cpu[name])}")
+            ratios = [b / a for a, b in zip(cpu["this tree"], cpu[rev])]
+            print(f"paired ratio {rev} / this tree: median {statistics.median(ratios):.3f} "
+                  f"({', '.join(f'{q:.2f}' for q in ratios)})")
+            if count:
+                n = {name: instructions(tree, data)[0] for name, tree in trees.items()}
+                for name in trees:
+                    print(f"{name:>12s}: {n[name] / 1e6:,.1f} M instructions per replay with MCAP (callgrind, aot)")
+                print(f"instructions {rev} / this tree: {n[rev] / n['this tree']:.4f}")
+        finally:
+            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(base)], check=False)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("data", nargs="?", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--against", metavar="REV", help="time this tree against git revision REV, side by side")
+    ap.add_argument("--rounds", type=int, default=5, help="with --against: rounds of alternate runs")
+    ap.add_argument("--instructions", action="store_true",
+                    help="count one replay's instructions under callgrind (with --against: both trees')")
+    ap.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--cold", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.worker is not None:
+        worker(args.worker, args.data, args.runs, not args.cold)
+        return 0
+    if args.against or args.instructions:
+        if args.instructions and shutil.which("valgrind") is None:
+            raise SystemExit("bench_replay: --instructions needs valgrind (apt-get install valgrind)")
+        if args.against:
+            side_by_side(args.against, args.data, args.runs, args.rounds, args.instructions)
+        else:
+            n, backend = instructions(REPO, args.data)
+            print(f"{n / 1e6:,.1f} M instructions per replay with MCAP (callgrind, {backend})")
     from navd.config import load_config
 
     cfg = load_config(CONFIG)
