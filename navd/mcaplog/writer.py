@@ -232,6 +232,13 @@ def _dumps_native(obj: Any) -> bytes | None:
         return None
 
 
+def _json_of(obj: Any) -> bytes:
+    """``dumps(jsonable(obj))``: straight from orjson when it takes obj as it is
+    (``_dumps_native``), through jsonable's copy only when it does not."""
+    data = _dumps_native(obj)
+    return data if data is not None else dumps(jsonable(obj))
+
+
 #: the fields of a ``navd.inputs.GnssFix`` on /gnss/input, in this order (then raw, extra)
 _FIX_KEYS = ("t", "lat", "lon", "alt", "std_east", "std_north", "speed", "course", "heading",
              "std_speed", "std_course", "std_heading", "mode", "source")
@@ -497,8 +504,7 @@ class NavLog:
         d["raw"] = raw
         if fix.extra:
             d["extra"] = fix.extra
-        data = _dumps_native(d)  # as in state(): jsonable's copy only for what orjson refuses
-        self._add("/gnss/input", t_ns, data if data is not None else dumps(jsonable(d)))
+        self._add("/gnss/input", t_ns, _json_of(d))
         if fix.mode >= 2 and _finite(fix.lat, fix.lon):
             loc = self._location(t_ns, "gnss", fix.lat, fix.lon, fix.alt, fix.std_east, fix.std_north,
                                  None, (0.0, 0.8, 1.0, 1.0))
@@ -556,15 +562,13 @@ class NavLog:
 
     def diagnostics(self, t: float, d: Mapping[str, Any]) -> None:
         """Innovations, gate verdicts, rejected inputs, resets at time t (/nav/diagnostics)."""
-        body = {"t": t, **d}
-        data = _dumps_native(body)
-        self._add("/nav/diagnostics", to_ns(t), data if data is not None else dumps(jsonable(body)))
+        self._add("/nav/diagnostics", to_ns(t), _json_of({"t": t, **d}))
 
     def status(self, t: float, d: Mapping[str, Any]) -> None:
         """A status report at time t (/nav/status); the log's own flags are added as log_*."""
-        body = {"t": jsonable(t), **jsonable(d)}
+        body = {"t": t, **d}
         body.update(self.flags())
-        self._add("/nav/status", to_ns(t), dumps(body))
+        self._add("/nav/status", to_ns(t), _json_of(body))
 
     def flags(self) -> dict[str, Any]:
         """The log's status: log_disk_full, log_dropped, log_error (errno name or None)."""
