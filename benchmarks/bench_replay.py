@@ -96,15 +96,15 @@ def _run_worker(tree: Path, data: Path, runs: int, warm: bool, *, callgrind: boo
     return out
 
 
-def instructions(tree: Path, data: Path) -> tuple[int, str]:
-    """(instructions of one replay with MCAP output, backend) of ``tree``: see the docstring.
-    The two counts run at once, one process each."""
+def instructions(tree: Path, data: Path) -> int:
+    """Instructions of one replay with MCAP output, on the aot backend, of ``tree``: see the
+    docstring. The two counts run at once, one process each."""
     with ThreadPoolExecutor(2) as pool:
         one_run, two_runs = pool.map(lambda n: _run_worker(tree, data, n, False, callgrind=True), (1, 2))
     if one_run["backend"] != "aot":
         raise SystemExit(f"bench_replay: {tree} ran on {one_run['backend']}, not aot (run navd build-kernels): "
                          "counts would not compare")
-    return two_runs["instructions"] - one_run["instructions"], one_run["backend"]
+    return two_runs["instructions"] - one_run["instructions"]
 
 
 def side_by_side(rev: str, data: Path, runs: int, rounds: int, count: bool) -> None:
@@ -130,7 +130,7 @@ def side_by_side(rev: str, data: Path, runs: int, rounds: int, count: bool) -> N
             print(f"paired ratio {rev} / this tree: median {statistics.median(ratios):.3f} "
                   f"({', '.join(f'{q:.2f}' for q in ratios)})")
             if count:
-                n = {name: instructions(tree, data)[0] for name, tree in trees.items()}
+                n = {name: instructions(tree, data) for name, tree in trees.items()}
                 for name in trees:
                     print(f"{name:>12s}: {n[name] / 1e6:,.1f} M instructions per replay with MCAP (callgrind, aot)")
                 print(f"instructions {rev} / this tree: {n[rev] / n['this tree']:.4f}")
@@ -159,8 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.against:
             side_by_side(args.against, args.data, args.runs, args.rounds, args.instructions)
         else:
-            n, backend = instructions(REPO, args.data)
-            print(f"{n / 1e6:,.1f} M instructions per replay with MCAP (callgrind, {backend})")
+            print(f"{instructions(REPO, args.data) / 1e6:,.1f} M instructions per replay with MCAP (callgrind, aot)")
     from navd.config import load_config
 
     cfg = load_config(CONFIG)
