@@ -41,10 +41,12 @@ MODULE_NAME = MODULE.rsplit(".", 1)[1]
 STAMP_FILE = f"{MODULE_NAME}.stamp"
 
 #: the sources compiled into the module: an edit of any of them makes a built module stale
-SOURCES = ("model.py", "control.py", "kernels.py", "layout.py", "aot.py")
+SOURCES = ("model.py", "control.py", "kernels.py", "layout.py", "aot.py", "canio/pack.py")
 
-# argument types, as numba spells them: 1-, 2- and 3-d C-ordered float64 arrays, a float, an int
+# argument types, as numba spells them: 1-, 2- and 3-d C-ordered float64 arrays, a float, an int;
+# and the int64 and uint8 arrays of the frame packer
 _A1, _A2, _A3, _F, _I = "float64[::1]", "float64[:, ::1]", "float64[:, :, ::1]", "float64", "int64"
+_I1, _I2, _U1 = "int64[::1]", "int64[:, ::1]", "uint8[::1]"
 
 #: each kernel's arguments (the names of ``navd.kernels``' docstring)
 ARGS: dict[str, tuple[str, ...]] = {
@@ -70,6 +72,7 @@ ARGS: dict[str, tuple[str, ...]] = {
     # k, u, F, x_tmp, P_tmp
     "apply_entries": (_A1, _A2, _A1, _F, _A1, _A1, _A1, _A1, _I, _I, _A2, _A3, _A2, _A1, _A1, _A1, _A1, _A1,
                       _A1, _A1, _A2, _A1, _A2),
+    "pack_frames": (_A1, _A2, _I2, _I2, _I1, _I1, _U1),  # vals, sigf, sigi, msgi, crc, counters, out
 }
 
 
@@ -106,7 +109,7 @@ def build(out_dir: str | os.PathLike | None = None, *, verbose: bool = False) ->
     cc.verbose = verbose
     for name, args in ARGS.items():
         disp = getattr(jit, name)
-        sig = tuple(numba.types.Array(numba.float64, a.count(",") + 1, "C") if a.startswith("float64[")
+        sig = tuple(numba.types.Array(getattr(numba.types, a.split("[")[0]), a.count(",") + 1, "C") if "[" in a
                     else getattr(numba.types, a) for a in args)
         disp.compile(sig)  # the JIT says the return type (and refuses a wrong table at once)
         ret = disp.overloads[sig].signature.return_type

@@ -34,6 +34,10 @@ Each backend is a ``Kernels`` namespace with:
     chol_ok(P) -> bool                              P symmetric positive definite (Cholesky)
     controls / predict_to / apply_control / apply_entries
                                                     the control step (see navd.control)
+    pack_frames(vals, sigf, sigi, msgi, crc, counters, out) -> clipped
+                                                    an output step's CAN frames, packed
+                                                    (navd.canio.pack; NavdEncoder takes it from a
+                                                    compiled backend)
     vector(values)                                  the held vector and the step's constants in
                                                     the type the control step runs fastest on:
                                                     a list of Python floats under CPython (5x
@@ -52,6 +56,7 @@ from typing import Callable
 import numpy as np
 
 from . import control, model
+from .canio import pack
 from .layout import N_STATE, NU
 
 _MODEL_FUNCS = ("arc_sc", "_slip_partials", "_beta_grad", "_yaw_grad", "f_and_jac", "h_pose", "h_gnss_position",
@@ -78,6 +83,7 @@ class Kernels:
     predict_to: Callable
     apply_control: Callable
     apply_entries: Callable
+    pack_frames: Callable
     vector: Callable
 
 
@@ -211,6 +217,7 @@ NUMPY = Kernels(
     predict_to=_NP_CONTROL["predict_to"],
     apply_control=_NP_CONTROL["apply_control"],
     apply_entries=_NP_CONTROL["apply_entries"],
+    pack_frames=pack.pack_frames,
     vector=list,
 )
 
@@ -449,6 +456,7 @@ def _compile_with(numba) -> Kernels:
         predict_to=ctl["predict_to"],
         apply_control=ctl["apply_control"],
         apply_entries=ctl["apply_entries"],
+        pack_frames=njit(pack.pack_frames),
         vector=_float_array,
     )
 

@@ -90,7 +90,8 @@ class Pipeline:
         self._pending_log: list[tuple[Any, tuple]] = []
         self.decoder = CarDecoder(config.car)
         self.estimator = Estimator(car_model(config), config.filter, config.alerts, frame=frame, learned=learned)
-        self.encoder = NavdEncoder(config.output)
+        # the state frames packed by the estimator's backend when it is compiled (navd.canio.pack)
+        self.encoder = NavdEncoder(config.output, kernels=self.estimator.k)
         self.schedule = OutputSchedule(config.output)
         self.sanity = FixSanity(config.gnss)
         self.log = log

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import math
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from navd.canio.encoder import ALERTS, STATE_SIGNALS, NavdEncoder, frame_crc
 from navd.config import OutputConfig
+from navd.kernels import get_kernels
 
 OUT = OutputConfig()
 
@@ -68,3 +70,27 @@ def test_missing_keys_go_as_nan_and_are_clipped():
     a, b = fast.encode_state({"t": 1.0}), ref.encode_state({"t": 1.0})
     assert [bytes(m.data) for m in a] == [bytes(m.data) for m in b]
     assert len(fast.clipped) == sum(len(s) for s in STATE_SIGNALS.values())
+
+
+@pytest.mark.parametrize("backend", ["numba", "aot"])
+@settings(max_examples=200, deadline=None)
+@given(states=st.lists(st.fixed_dictionaries(STATE_KEYS), min_size=1, max_size=20))
+def test_compiled_state_frames_are_the_packers_bytes(backend, states):
+    """``navd.canio.pack.pack_frames`` on a compiled backend (what a Pipeline on numba or aot
+    encodes the state with) against the generated packers: the same seven frames, counters
+    and clipping record, step after step (the counters roll over at 16)."""
+    compiled = NavdEncoder(OUT, kernels=get_kernels(backend))
+    packers = NavdEncoder(OUT)
+    assert compiled._batch is not None and packers._batch is None
+    for i, est in enumerate(states * 2):
+        est = dict(est, t=1000.0 + i * 0.02)
+        a, b = compiled.encode_state(est), packers.encode_state(est)
+        assert [bytes(m.data) for m in a] == [bytes(m.data) for m in b]
+        assert [(m.arbitration_id, m.timestamp, m.dlc, m.is_extended_id) for m in a] == \
+               [(m.arbitration_id, m.timestamp, m.dlc, m.is_extended_id) for m in b]
+    assert compiled.clipped == packers.clipped and compiled.clipped_total == packers.clipped_total
+
+
+def test_numpy_backend_keeps_the_packers():
+    """Under CPython the generated packers are the faster form: no batch on numpy."""
+    assert NavdEncoder(OUT, kernels=get_kernels("numpy"))._batch is None

@@ -153,6 +153,7 @@ def test_the_stamp_follows_every_source(tmp_path, monkeypatch):
     """The stamp is the sources' as they are: the same for a copy of them, another as soon as
     one byte of any of them changes."""
     for name in aot.SOURCES:
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / name).write_bytes((aot.package_dir() / name).read_bytes())
     real = aot.source_stamp()
     monkeypatch.setattr(aot, "package_dir", lambda: tmp_path)

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Optional
 
 import can
+import numpy as np
 
 from ..checksums import _table as _crc_table
 from ..checksums import crc8_sae_j1850
@@ -161,13 +162,32 @@ class _Out:
     clip: Optional[Callable] = None
 
 
+@dataclass
+class _StateBatch:
+    """The state frames packed by ``navd.canio.pack.pack_frames`` (its tables, in the state
+    plan's order of messages and signals)."""
+
+    keys: tuple[str, ...]  # each signal's key of the estimate
+    angles: tuple[int, ...]  # the signals sent wrapped to (-pi, pi]
+    names: tuple[tuple[str, str], ...]  # each signal's (message, signal), for the clip record
+    vals: np.ndarray
+    sigf: np.ndarray
+    sigi: np.ndarray
+    msgi: np.ndarray
+    crc: np.ndarray
+    counters: np.ndarray
+    out: np.ndarray
+    outs: tuple[_Out, ...]
+    pack: Callable
+
+
 class NavdEncoder:
     """Encode navd's outputs into python-can messages on the configured ids.
 
     ``clipped`` holds the (message, signal) pairs clipped since the last status frame.
     """
 
-    def __init__(self, output: OutputConfig, dbc_path: Optional[Path] = None):
+    def __init__(self, output: OutputConfig, dbc_path: Optional[Path] = None, *, kernels: Any = None):
         self.output = output
         path = Path(dbc_path) if dbc_path is not None else output.dbc_path
         self.db = load_dbc(path)
@@ -208,6 +228,41 @@ class NavdEncoder:
             order = tuple(c.name for c in o.sigs) if o.sigs is not None else tuple(sig_keys)
             keys = tuple(sig_keys[n] for n in order)
             self._state_plan.append((o, keys, order, tuple(i for i, k in enumerate(keys) if k in _ANGLES)))
+        self._batch = self._state_batch(kernels)
+
+    def _state_batch(self, kernels: Any) -> Optional[_StateBatch]:
+        """The tables of ``navd.canio.pack`` for the state frames, when ``kernels`` (a
+        ``navd.kernels.Kernels``) is a compiled backend and every state message is of
+        little-endian integer signals; else None (the generated packers do it)."""
+        if kernels is None or kernels.name == "numpy" or not self._state_plan:
+            return None
+        plan = self._state_plan
+        if any(o.sigs is None or not all(c.little for c in o.sigs) or not o.counter_sig.little for o, *_ in plan):
+            return None
+        sigs = [c for o, *_ in plan for c in o.sigs]  # type: ignore[union-attr]
+        if len(sigs) > 62:  # the clip mask is an int64
+            return None
+        msgi, first = [], 0
+        for o, *_ in plan:
+            msgi.append((first, len(o.sigs), o.counter_sig.shift, o.counter_sig.mask, o.crc_init))
+            first += len(o.sigs)
+        # the angles' indexes among all the state signals, and each message's estimate keys
+        angles = tuple(i for i, k in enumerate(k for _, keys, _, _ in plan for k in keys) if k in _ANGLES)
+        return _StateBatch(
+            keys=tuple(k for _, keys, _, _ in plan for k in keys),
+            angles=angles,
+            names=tuple((o.name, c.name) for o, *_ in plan for c in o.sigs),
+            vals=np.zeros(len(sigs)),
+            sigf=np.array([(c.scale, c.offset, c.lo, c.hi, min(max(0.0, c.lo), c.hi)) for c in sigs],
+                          dtype=np.float64).reshape(len(sigs), 5),
+            sigi=np.array([(c.shift, c.mask) for c in sigs], dtype=np.int64).reshape(len(sigs), 2),
+            msgi=np.array(msgi, dtype=np.int64).reshape(len(plan), 5),
+            crc=np.array(_CRC, dtype=np.int64),
+            counters=np.zeros(len(plan), dtype=np.int64),
+            out=np.zeros(8 * len(plan), dtype=np.uint8),
+            outs=tuple(o for o, *_ in plan),
+            pack=kernels.pack_frames,
+        )
 
     @property
     def frame_ids(self) -> dict[str, int]:
@@ -267,10 +322,12 @@ class NavdEncoder:
         alpha_f, alpha_r, std_x, std_y, std_heading. A missing key is sent as NaN is.
         """
         t = est.get("t")
-        out = []
         get = est.get
         nan = math.nan
         isfinite = math.isfinite
+        if self._batch is not None:
+            return self._encode_state_batch(self._batch, est, t)
+        out = []
         for o, keys, sigs, angles in self._state_plan:
             vals = [float(get(k, nan)) for k in keys]
             for i in angles:
@@ -281,6 +338,31 @@ class NavdEncoder:
             else:
                 out.append(self._frame(o.name, dict(zip(sigs, vals)), t))
         return out
+
+    def _encode_state_batch(self, b: _StateBatch, est: Mapping[str, float], t: Optional[float]) -> list[can.Message]:
+        """``encode_state`` by one call of the compiled ``pack_frames``: the same frames."""
+        get = est.get
+        nan = math.nan
+        vals = [float(get(k, nan)) for k in b.keys]
+        for i in b.angles:
+            if math.isfinite(vals[i]):
+                vals[i] = _wrap(vals[i])
+        b.vals[:] = vals
+        # the state messages' counters are b.counters on this path (their _Out.counter stays 0)
+        clipped = b.pack(b.vals, b.sigf, b.sigi, b.msgi, b.crc, b.counters, b.out)
+        if clipped:
+            for i, pair in enumerate(b.names):
+                if clipped >> i & 1:
+                    self.clipped.add(pair)
+                    self._clipped_total += 1
+        data = b.out.tobytes()
+        ts = 0.0 if t is None else t
+        ext = self.extended
+        frames = []
+        for m, o in enumerate(b.outs):
+            frames.append(can.Message(timestamp=ts, arbitration_id=o.frame_id, is_extended_id=ext, dlc=8,
+                                      data=data[8 * m:8 * m + 8], check=False))
+        return frames
 
     def encode_alerts(self, alerts: Mapping[str, tuple[bool, int]], t: Optional[float] = None) -> list[can.Message]:
         """NAVD_ALERTS from {alert name: (active, level 0..3)}; absent alerts are sent inactive."""
