@@ -14,7 +14,9 @@ How an input is handled (each step numbered as in the code):
 3. Apply the input: a steer angle or wheel speeds change the held controls; a GNSS fix or a
    pose observation updates the filter through its observation model and chi-square gate.
    Steps 2 and 3 of a control input are one call of the control step (``navd.control``, pure
-   functions over the held-control vector ``self.held``, compiled with the model).
+   functions over the held-control vector ``self.held``, compiled with the model). With
+   ``defer_controls`` (the replay's choice) in-order controls wait in the history until the
+   state is next read, then go through that step in one call: the same numbers, less dispatch.
 
 Wheel lock. A locked front wheel stops turning while the car slides on, so omega says the car
 stopped. The paper sees this as R rising to an absurd value; a filter that keeps trusting the
@@ -217,6 +219,9 @@ class _Ctl:
         return c
 
 
+#: the inputs that are controls (navd.control's step), which ``defer_controls`` defers
+_CONTROL_TYPES = (SteerAngle, WheelSpeeds)
+
 #: a history row's kind for inputs that are not controls (fixes, poses); controls are
 #: navd.control's STEER and WHEELS
 OTHER = -1
@@ -412,6 +417,15 @@ class Estimator:
         self._z = {m: np.empty(m) for m in (1, 2, 3)}
         self._H = {m: np.empty((m, L.N_STATE)) for m in (1, 2, 3)}
         self.diagnostics: list[UpdateResult] = []  # updates since the caller last drained them
+        # defer_controls: in-order control inputs wait in the history, unapplied, until
+        # anything needs the state (``flush``); a run of them then costs one call of the
+        # compiled control step instead of one each. The replay sets it (``Pipeline``'s
+        # ``defer_controls``): between two output steps come ~3 controls of the RAV4 drive,
+        # and a call's dispatch and bookkeeping cost more than its arithmetic. The same
+        # arithmetic in the same order: the same numbers, bit for bit.
+        self.defer_controls = False
+        self._deferred = 0  # rows at the history's end pushed but not applied
+        self._deferred_t = -math.inf  # the last one's time
 
     # ------------------------------------------------------------------ inputs
     def process(self, inp) -> None:
@@ -421,7 +435,15 @@ class Estimator:
             self.counters.nonfinite_inputs += 1
             return
         self.counters.inputs += 1
+        if self._deferred:
+            if t >= self._deferred_t and type(inp) in _CONTROL_TYPES:
+                self._defer(inp, t)
+                return
+            self.flush()
         if self.t is None or t >= self.t:
+            if self.defer_controls and type(inp) in _CONTROL_TYPES:
+                self._defer(inp, t)
+                return
             self._record_and_apply(inp)
             self._trim_history()
             return
@@ -432,6 +454,24 @@ class Estimator:
             return
         self.counters.late_applied += 1
         self._rewind_and_apply(inp)
+
+    def _defer(self, inp, t: float) -> None:
+        """An in-order control input into the history, to be applied by ``flush``."""
+        if self.t is None:
+            self.t = t
+        self.history.push(inp, *_row_of(inp), t)
+        self._deferred += 1
+        self._deferred_t = t
+
+    def flush(self) -> None:
+        """Apply the deferred control inputs (``defer_controls``), in one run: the state is
+        then what applying each on arrival would have made it. Every reader of the state here
+        calls it; a caller reading ``ekf``, ``held`` or ``t`` directly calls it first."""
+        n = self._deferred
+        if n:
+            self._deferred = 0
+            self._apply_rows(self.history.hi - n)
+            self._trim_history()
 
     def _record_and_apply(self, inp) -> None:
         t = float(inp.t)
@@ -708,6 +748,8 @@ class Estimator:
     # ------------------------------------------------------------------ outputs
     def estimate(self) -> dict:
         """The current estimate as a dict with STATE_FIELDS (SI units, radians ENU)."""
+        if self._deferred:
+            self.flush()
         x = self.ekf.x
         P = self.ekf.P
         u = self._controls()
@@ -765,6 +807,8 @@ class Estimator:
 
     def health(self) -> dict:
         """Facts the alerts and the status message need besides the state."""
+        if self._deferred:
+            self.flush()
         c = self.ctl
         t = self.t if self.t is not None else math.nan
         return {
@@ -791,5 +835,6 @@ class Estimator:
 
     def learned(self) -> dict:
         """The parameters worth keeping across restarts."""
+        self.flush()
         x = self.ekf.x
         return {"R": float(x[L.R]), "C_af": float(x[L.CAF]), "C_ar": float(x[L.CAR])}

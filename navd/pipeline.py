@@ -79,7 +79,7 @@ class Pipeline:
     """
 
     def __init__(self, config: Config, *, log: Any = None, frame: Any = None, learned: dict | None = None,
-                 gnss_expected: bool | None = None, defer_log: bool = False):
+                 gnss_expected: bool | None = None, defer_log: bool = False, defer_controls: bool = False):
         self.config = config
         # defer_log: a frame's and its output step's log records (the received frame, state,
         # alerts, status, sent frames) wait in _pending_log until flush_log(), so that the
@@ -90,6 +90,9 @@ class Pipeline:
         self._pending_log: list[tuple[Any, tuple]] = []
         self.decoder = CarDecoder(config.car)
         self.estimator = Estimator(car_model(config), config.filter, config.alerts, frame=frame, learned=learned)
+        # defer_controls: the estimator applies the controls between two output steps in one
+        # run (``Estimator.defer_controls``; the replay's choice: same outputs, less dispatch)
+        self.estimator.defer_controls = defer_controls
         # the state frames packed by the estimator's backend when it is compiled (navd.canio.pack)
         self.encoder = NavdEncoder(config.output, kernels=self.estimator.k)
         self.schedule = OutputSchedule(config.output)

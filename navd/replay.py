@@ -447,7 +447,7 @@ def run_events(config: Config, frames: list[can.Message] | list[CanRow], fixes: 
                      config_name=cname, chunk_s=REPLAY_CHUNK_S, chunk_bytes=REPLAY_CHUNK_BYTES,
                      can_batch_s=REPLAY_CAN_BATCH_S, can_batch_max=REPLAY_CAN_BATCH_MAX)
     w0 = time.perf_counter()
-    pipe = Pipeline(config, log=log, gnss_expected=bool(fixes) or None)
+    pipe = Pipeline(config, log=log, gnss_expected=bool(fixes) or None, defer_controls=True)
     total = len(frames) + len(fixes)
     step = 4096
     done = 0
@@ -548,6 +548,7 @@ def run_events(config: Config, frames: list[can.Message] | list[CanRow], fixes: 
                 if progress is not None and done % step == 0:
                     progress(done, total)
         fixes_before(None)
+        pipe.estimator.flush()  # the last controls, as if each had been applied on arrival
     finally:
         if log is not None:
             log.close()

@@ -135,6 +135,46 @@ def test_late_controls_and_poses_rewind_through_a_small_history(backend):
     np.testing.assert_allclose(small.ekf.P, on_time.ekf.P, rtol=1e-7, atol=1e-12)
 
 
+def _state_eq(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]) for k in a)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_deferred_controls_give_the_states_of_controls_applied_on_arrival(backend):
+    """``defer_controls`` (the replay's): controls wait unapplied until something reads the
+    state, then go in one run. Late controls and poses (rewinds), poses in order, estimates
+    read at irregular moments, a too-late input: every estimate, the final state and every
+    count are those of applying each control on arrival, to the bit."""
+    inputs, _ = drive(n=900)
+    inputs = _late(inputs, 7, 0.15)
+    inputs.insert(1000, SteerAngle(inputs[999].t - 5.0, 0.1))  # too late: dropped and counted
+    eager = Estimator(CAR, FilterConfig(backend=backend))
+    lazy = Estimator(CAR, FilterConfig(backend=backend))
+    lazy.defer_controls = True
+    waiting, reads = 0, 0
+    for n, inp in enumerate(inputs):
+        eager.process(inp)
+        lazy.process(inp)
+        waiting = max(waiting, lazy._deferred)
+        if n % 11 in (0, 4):  # an output step now and then, as the 50 Hz schedule reads it
+            reads += 1
+            assert _state_eq(lazy.estimate(), eager.estimate()), n
+            assert lazy.health() == eager.health()
+    assert waiting >= 4 and reads > 300  # controls did wait, several at a time
+    t_end = max(i.t for i in inputs)
+    for inp in (SteerAngle(t_end + 0.01, 0.02), WheelSpeeds(t_end + 0.01, 9.0, 9.0, 9.0, 9.0)):
+        eager.process(inp)
+        lazy.process(inp)
+    assert lazy._deferred == 2  # the last ones wait still: learned() (a reader) applies them
+    assert lazy.learned() == eager.learned() and lazy._deferred == 0
+    assert lazy.counters == eager.counters and lazy.counters.late_dropped == 1
+    assert lazy.counters.late_applied == eager.counters.late_applied > 100
+    np.testing.assert_array_equal(lazy.ekf.x, eager.ekf.x)
+    np.testing.assert_array_equal(lazy.ekf.P, eager.ekf.P)
+    np.testing.assert_array_equal(np.array(lazy.held), np.array(eager.held))
+    assert lazy.t == eager.t and lazy.ekf.counters == eager.ekf.counters
+
+
 def test_too_late_is_dropped_and_counted_never_applied_as_current():
     inputs, _ = drive(n=600)
     base = run(inputs)

@@ -216,3 +216,31 @@ def test_deferred_log_is_the_immediate_log_byte_for_byte(drive, tmp_path, monkey
     R.run_events(cfg, rows, fixes, b)
     assert checked["states"] > 1000
     assert a.read_bytes() == b.read_bytes()
+
+
+@pytest.mark.parametrize("kind", ["messages", "rows"])
+def test_replay_with_controls_deferred_is_the_eager_log_byte_for_byte(drive, tmp_path, monkeypatch, kind):
+    """The replay's pipeline defers the controls between output steps (``defer_controls``):
+    its log (states, alerts, frames, diagnostics) is that of a pipeline applying every
+    control on arrival, byte for byte, over the paper drive (its SKID and GNSS outage)."""
+    cfg, paths, msgs, fixes = drive
+    rows = msgs if kind == "messages" else R.read_can_rows(paths["can"])
+    seen = {"deferred": 0}
+
+    class Eager(Pipeline):
+        def __init__(self, *a, **kw):
+            assert kw.pop("defer_controls") is True  # what the replay asks for
+            super().__init__(*a, defer_controls=False, **kw)
+
+    class Watched(Pipeline):
+        def _outputs(self, now):
+            seen["deferred"] = max(seen["deferred"], self.estimator._deferred)
+            return super()._outputs(now)
+
+    a, b = tmp_path / "deferred.mcap", tmp_path / "eager.mcap"
+    monkeypatch.setattr(R, "Pipeline", Watched)
+    ra = R.run_events(cfg, rows, fixes, a)
+    monkeypatch.setattr(R, "Pipeline", Eager)
+    rb = R.run_events(cfg, rows, fixes, b)
+    assert seen["deferred"] >= 2 and ra.states == rb.states > 1000
+    assert a.read_bytes() == b.read_bytes()
