@@ -410,6 +410,12 @@ class Estimator:
         self._F = np.empty((L.N_STATE, L.N_STATE))
         self._u = np.zeros(L.N_CONTROL)
         self._derived = np.empty(len(DERIVED))
+        # lat/lon of the position and the antenna: (x, y, antenna x, y) in, (lat, lon) x2 out,
+        # with the constants of the frame they were taken for
+        self._en = self.k.vector([0.0] * 4)
+        self._latlon = self.k.vector([0.0] * 4)
+        self._frame_of_c = None
+        self._frame_c = None
         # process noise spectral densities (per second): Q = diag(qdiag) * dt
         self._qdiag = np.array([cfg.q_pos, cfg.q_pos, cfg.q_nu, cfg.q_r, cfg.q_force, cfg.q_force, cfg.q_c, cfg.q_c]) ** 2
         self._qdiag_lock = self._qdiag.copy()
@@ -798,11 +804,14 @@ class Estimator:
         c = self.ctl
         if out["t"] - c.slip_gnss_t <= self.alerts.config.slip_gnss_max_age_s:
             out["alpha_f_gnss"], out["alpha_r_gnss"] = c.alpha_f_gnss, c.alpha_r_gnss
-        if self.frame is not None:
-            lat, lon, _ = self.frame.to_wgs84(out["x"], out["y"], 0.0)
-            out["lat"], out["lon"] = float(lat), float(lon)
-            lat, lon, _ = self.frame.to_wgs84(out["antenna_x"], out["antenna_y"], 0.0)
-            out["antenna_lat"], out["antenna_lon"] = float(lat), float(lon)
+        frame = self.frame
+        if frame is not None:
+            if frame is not self._frame_of_c:
+                self._frame_of_c, self._frame_c = frame, self.k.vector(frame.consts.tolist())
+            en, ll = self._en, self._latlon
+            en[0], en[1], en[2], en[3] = xs[L.X], xs[L.Y], ant_x, ant_y
+            self.k.latlon_of_enu(self._frame_c, en, ll)
+            out["lat"], out["lon"], out["antenna_lat"], out["antenna_lon"] = ll if type(ll) is list else ll.tolist()
         return out
 
     def health(self) -> dict:

@@ -76,6 +76,38 @@ def _ecef_to_geodetic_s(x: float, y: float, z: float) -> tuple[float, float, flo
     return math.degrees(phi), math.degrees(lam), h
 
 
+def latlon_of_enu(c, en, out):
+    """The (lat, lon) degrees of points (east, north, up 0) of a local frame, for the state
+    output: ``c`` the frame's constants (``LocalFrame.consts``: the origin in ECEF, then the
+    rows of its rotation), ``en`` the points (e0, n0, e1, n1, ...), written to ``out`` as
+    (lat0, lon0, lat1, lon1, ...); NaN for a point that is not finite.
+
+    ``LocalFrame.to_wgs84``'s scalar path, step for step (the same doubles), without the
+    height, as a pure function over arrays that ``navd.kernels`` compiles: two points of the
+    state cost ~5 us through ``to_wgs84`` under CPython, the kernel well under one."""
+    ox, oy, oz = c[0], c[1], c[2]
+    r00, r01, r10, r11, r12, r20, r21, r22 = c[3], c[4], c[6], c[7], c[8], c[9], c[10], c[11]
+    for i in range(len(en) // 2):
+        e, n, u = en[2 * i], en[2 * i + 1], 0.0
+        x = ox + r00 * e + r10 * n + r20 * u
+        y = oy + r01 * e + r11 * n + r21 * u
+        z = oz + r12 * n + r22 * u
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            out[2 * i] = math.nan
+            out[2 * i + 1] = math.nan
+            continue
+        p = math.hypot(x, y)
+        lam = math.atan2(y, x)
+        beta = math.atan2(z, (1.0 - F) * p)
+        phi = beta
+        for _ in range(4):
+            sb, cb = math.sin(beta), math.cos(beta)
+            phi = math.atan2(z + EP2 * B * sb * sb * sb, p - E2 * A * cb * cb * cb)
+            beta = math.atan2((1.0 - F) * math.sin(phi), math.cos(phi))
+        out[2 * i] = math.degrees(phi)
+        out[2 * i + 1] = math.degrees(lam)
+
+
 def geodetic_to_ecef(lat, lon, alt=0.0):
     """WGS84 geodetic (deg, deg, m) to ECEF (x, y, z) in metres."""
     if _scalars(lat, lon, alt):
@@ -126,7 +158,7 @@ class LocalFrame:
     x east, y north, z up, metres; the frame of navd's state (``navd.layout``).
     """
 
-    __slots__ = ("lat0", "lon0", "alt0", "_o", "_r", "_os", "_rs")
+    __slots__ = ("lat0", "lon0", "alt0", "_o", "_r", "_os", "_rs", "consts")
 
     def __init__(self, lat0: float, lon0: float, alt0: float = 0.0):
         lat0, lon0, alt0 = float(lat0), float(lon0), float(alt0)
@@ -150,6 +182,8 @@ class LocalFrame:
             ]
         )
         self._rs = tuple(tuple(float(v) for v in row) for row in self._r)
+        #: the origin (ECEF) and the rotation's rows, as ``latlon_of_enu`` takes them
+        self.consts = np.concatenate([self._o, self._r.ravel()])
 
     def __repr__(self) -> str:
         return f"LocalFrame({self.lat0!r}, {self.lon0!r}, {self.alt0!r})"

@@ -34,6 +34,7 @@ Each backend is a ``Kernels`` namespace with:
     chol_ok(P) -> bool                              P symmetric positive definite (Cholesky)
     controls / predict_to / apply_control / apply_entries
                                                     the control step (see navd.control)
+    latlon_of_enu(c, en, out)                       lat/lon of local-frame points (navd.geo)
     pack_frames(vals, sigf, sigi, msgi, crc, counters, out) -> clipped
                                                     an output step's CAN frames, packed
                                                     (navd.canio.pack; NavdEncoder takes it from a
@@ -55,7 +56,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import control, model
+from . import control, geo, model
 from .canio import pack
 from .layout import N_STATE, NU
 
@@ -83,6 +84,7 @@ class Kernels:
     predict_to: Callable
     apply_control: Callable
     apply_entries: Callable
+    latlon_of_enu: Callable
     pack_frames: Callable
     vector: Callable
 
@@ -217,6 +219,7 @@ NUMPY = Kernels(
     predict_to=_NP_CONTROL["predict_to"],
     apply_control=_NP_CONTROL["apply_control"],
     apply_entries=_NP_CONTROL["apply_entries"],
+    latlon_of_enu=geo.latlon_of_enu,
     pack_frames=pack.pack_frames,
     vector=list,
 )
@@ -456,6 +459,9 @@ def _compile_with(numba) -> Kernels:
         predict_to=ctl["predict_to"],
         apply_control=ctl["apply_control"],
         apply_entries=ctl["apply_entries"],
+        # math.hypot compiled is the C library's, which differs from CPython's own in the last
+        # bit at times: lat/lon on a compiled backend agree with numpy's to rounding
+        latlon_of_enu=njit(geo.latlon_of_enu),
         pack_frames=njit(pack.pack_frames),
         vector=_float_array,
     )

@@ -166,3 +166,32 @@ def test_scalar_path_kinds_and_non_finite():
     assert all(math.isnan(v) for v in f.to_enu(math.nan, 11.5))
     # a 0-d array stays on the array path (and still gives floats)
     assert all(type(v) is float for v in f.to_wgs84(np.array(1.0), np.array(2.0)))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-89.0, 89.0), st.floats(-180.0, 180.0), st.floats(-5e4, 5e4), st.floats(-5e4, 5e4),
+       st.floats(-5e4, 5e4), st.floats(-5e4, 5e4))
+def test_latlon_kernel_is_to_wgs84(lat0, lon0, e0, n0, e1, n1):
+    """``latlon_of_enu`` (the state output's two points in one call): under CPython the very
+    doubles of ``to_wgs84``; compiled (numba, aot) the same to rounding, far below a
+    nanometre (the C library's hypot can differ from CPython's in the last bit)."""
+    from navd import kernels
+
+    f = LocalFrame(lat0, lon0, 0.0)
+    want = [v for e, n in ((e0, n0), (e1, n1)) for v in f.to_wgs84(e, n, 0.0)[:2]]
+    out = [0.0] * 4
+    geo.latlon_of_enu(f.consts.tolist(), [e0, n0, e1, n1], out)
+    assert out == want
+    for name in ("numba", "aot"):
+        k = kernels.get_kernels(name)
+        got = np.empty(4)
+        k.latlon_of_enu(f.consts, np.array([e0, n0, e1, n1]), got)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+def test_latlon_kernel_non_finite_points_are_nan():
+    f = LocalFrame(48.0, 11.0, 500.0)
+    out = [0.0] * 6
+    geo.latlon_of_enu(f.consts.tolist(), [math.nan, 0.0, 10.0, 20.0, math.inf, 1.0], out)
+    assert math.isnan(out[0]) and math.isnan(out[1]) and math.isnan(out[4]) and math.isnan(out[5])
+    assert out[2:4] == list(f.to_wgs84(10.0, 20.0, 0.0)[:2])
