@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import can
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -94,3 +95,16 @@ def test_compiled_state_frames_are_the_packers_bytes(backend, states):
 def test_numpy_backend_keeps_the_packers():
     """Under CPython the generated packers are the faster form: no batch on numpy."""
     assert NavdEncoder(OUT, kernels=get_kernels("numpy"))._batch is None
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_frames_are_plain_data_frames(backend):
+    """The encoder builds its messages with positional arguments (python-can's keywords cost
+    more than the packing): each field lands where python-can's keywords would put it."""
+    enc = NavdEncoder(OUT, kernels=get_kernels(backend))
+    for m in enc.encode_state({"t": 12.5, "x": 1.0}) + enc.encode_alerts({}, 12.5) + \
+            enc.encode_status({"health": 1}, 12.5):
+        ref = can.Message(timestamp=12.5, arbitration_id=m.arbitration_id, is_extended_id=OUT.extended,
+                          dlc=8, data=bytes(m.data))
+        assert m.equals(ref, timestamp_delta=0.0) and type(m.data) is bytearray and len(m.data) == 8
+        assert (m.is_remote_frame, m.is_error_frame, m.channel, m.is_fd, m.is_rx) == (False, False, None, False, True)

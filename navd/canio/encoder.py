@@ -304,8 +304,9 @@ class NavdEncoder:
         cantools gives (tests/test_canio_encoder_fast.py checks it) in a fraction of its time."""
         data = o.packer(vals, o.counter, o.clip)  # type: ignore[misc]
         o.counter = (o.counter + 1) & 0xF
-        return can.Message(timestamp=0.0 if t is None else t, arbitration_id=o.frame_id,
-                           is_extended_id=self.extended, dlc=8, data=data, check=False)
+        # positional, as in _encode_state_batch (timestamp, id, extended, remote, error,
+        # channel, dlc, data)
+        return can.Message(0.0 if t is None else t, o.frame_id, self.extended, False, False, None, 8, data)
 
     def _clip_recorder(self, name: str) -> Callable[[str], None]:
         def clip(sig: str) -> None:
@@ -355,14 +356,14 @@ class NavdEncoder:
                 if clipped >> i & 1:
                     self.clipped.add(pair)
                     self._clipped_total += 1
-        data = b.out.tobytes()
+        data = bytearray(b.out)  # its slices are bytearrays: Message keeps them as they are
         ts = 0.0 if t is None else t
         ext = self.extended
-        frames = []
-        for m, o in enumerate(b.outs):
-            frames.append(can.Message(timestamp=ts, arbitration_id=o.frame_id, is_extended_id=ext, dlc=8,
-                                      data=data[8 * m:8 * m + 8], check=False))
-        return frames
+        msg = can.Message
+        # positional: (timestamp, arbitration_id, is_extended_id, is_remote_frame,
+        # is_error_frame, channel, dlc, data); python-can's keywords cost 1 us of a frame's 1.6
+        return [msg(ts, o.frame_id, ext, False, False, None, 8, data[8 * m:8 * m + 8])
+                for m, o in enumerate(b.outs)]
 
     def encode_alerts(self, alerts: Mapping[str, tuple[bool, int]], t: Optional[float] = None) -> list[can.Message]:
         """NAVD_ALERTS from {alert name: (active, level 0..3)}; absent alerts are sent inactive."""
