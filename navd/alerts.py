@@ -156,14 +156,21 @@ class AlertEngine:
         self.learned_c = [c_af0, c_ar0]
         self._prev: tuple[float, float] | None = None  # (t, R_rel) for the R rate
         self._r_rate = 0.0
+        self._state = self._snapshot()
+
+    def _snapshot(self) -> dict[str, tuple[bool, int]]:
+        return {n: (self.latches[n].active, self.levels[n]) for n in ALERT_NAMES}
 
     def state(self) -> dict[str, tuple[bool, int]]:
-        return {n: (self.latches[n].active, self.levels[n]) for n in ALERT_NAMES}
+        """{alert name: (active, level)} as the last ``update`` left them. The same dict until
+        the next update (taken four times an output step, built once): read it, do not
+        modify it."""
+        return self._state
 
     def update(self, t: float, est: dict) -> list[tuple[str, bool, int]]:
         """Evaluate all alerts at time t; returns the changes as (name, active, level)."""
         c = self.config
-        before = self.state()
+        before = self._state
         speed = est["speed"]
         moving = speed > c.min_speed
 
@@ -224,5 +231,5 @@ class AlertEngine:
         deg = self.latches["ESTIMATE_DEGRADED"].update(t, any(reasons))
         self.levels["ESTIMATE_DEGRADED"] = (3 if std_pos > 2 * c.degraded_std_m else 2) if deg else 0
 
-        after = self.state()
+        after = self._state = self._snapshot()
         return [(n, after[n][0], after[n][1]) for n in ALERT_NAMES if after[n][0] != before[n][0]]
