@@ -45,12 +45,23 @@ _MAX_DIGITS = 18  # N fits an int64; below 2**53 it is exact as a double (checke
 BLOCK_BYTES = 1 << 20
 
 
-def regular_rows(raw: bytes) -> list[tuple] | None:
+class CanRows(list):
+    """``regular_rows``' list of rows, with two columns of them as they were read: ``times``
+    (each row's receive time, a list of floats) and ``ids`` (an int64 array), so that the
+    replay need not go over 135,000 rows in Python to collect them (it did, twice: 2 % of
+    it). They describe the rows as read: a caller that changes the list drops them."""
+
+    __slots__ = ("times", "ids")
+
+
+def regular_rows(raw: bytes) -> CanRows | None:
     """The rows (``navd.replay.CanRow``) of a candump -L file's bytes, or None when any line is
     not of the regular layout (see the module docstring)."""
     if not raw or raw[-1:] != b"\n" or not raw.isascii() or raw.translate(None, _ALLOWED):
         return None
-    out: list[tuple] = []
+    out = CanRows()
+    times: list[float] = []
+    ids: list[np.ndarray] = []
     # the cyclic GC would walk the growing list again and again, and tuples of numbers and
     # strings cannot form a cycle: off while it is built (0.21 s against 0.23 s here)
     was_on = gc.isenabled()
@@ -61,19 +72,25 @@ def regular_rows(raw: bytes) -> list[tuple] | None:
             end = n if n - start <= BLOCK_BYTES else raw.rfind(b"\n", start, start + BLOCK_BYTES) + 1
             if end <= start:  # a line longer than a block
                 return None
-            rows = _block_rows(raw[start:end])
-            if rows is None:
+            block = _block_rows(raw[start:end])
+            if block is None:
                 return None
+            rows, t, cid = block
             out.extend(rows)
+            times.extend(t)
+            ids.append(cid)
             start = end
     finally:
         if was_on:
             gc.enable()
+    out.times = times
+    out.ids = np.concatenate(ids) if ids else np.zeros(0, dtype=np.int64)
     return out
 
 
-def _block_rows(raw: bytes) -> list[tuple] | None:
-    """``regular_rows`` of whole lines (ASCII, printable, ending in a newline: checked)."""
+def _block_rows(raw: bytes) -> tuple[list[tuple], list[float], np.ndarray] | None:
+    """``regular_rows`` of whole lines (ASCII, printable, ending in a newline: checked): the
+    rows, their times and their ids."""
     buf = np.frombuffer(raw, dtype=np.uint8)
     ends = np.flatnonzero(buf == _NL)  # each line's newline
     starts = np.empty_like(ends)
@@ -143,7 +160,8 @@ def _block_rows(raw: bytes) -> list[tuple] | None:
     data = [low[i:j] for i, j in zip(a, b)]
     chans = _channels(buf, s1 + 1, s2)
     no = repeat(False)
-    return list(zip(t.tolist(), ids.tolist(), extended.tolist(), (n_hex // 2).tolist(), data, chans, no, no))
+    times = t.tolist()
+    return list(zip(times, ids.tolist(), extended.tolist(), (n_hex // 2).tolist(), data, chans, no, no)), times, ids
 
 
 def _channels(buf: np.ndarray, c0: np.ndarray, c1: np.ndarray):
@@ -167,4 +185,4 @@ def _channels(buf: np.ndarray, c0: np.ndarray, c1: np.ndarray):
     return list(map(vals.__getitem__, codes.tolist()))
 
 
-__all__ = ["regular_rows"]
+__all__ = ["CanRows", "regular_rows"]

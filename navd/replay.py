@@ -40,9 +40,10 @@ from pathlib import Path
 from typing import Any
 
 import can
+import numpy as np
 import yaml
 
-from .candump import regular_rows
+from .candump import CanRows, regular_rows
 from .config import Config, load_config
 from .errors import ConfigError, LogError, NavdError
 from .gnss.nmea import NmeaParser
@@ -495,17 +496,27 @@ def run_events(config: Config, frames: list[can.Message] | list[CanRow], fixes: 
             if progress is not None and done % step == 0:
                 progress(done, total)
 
-    times = [r[0] for r in frames] if rows else []
+    # the bulk reader's rows come with their times and ids (navd.candump.CanRows), when the
+    # list is still the one it read
+    cols = isinstance(frames, CanRows) and len(frames.times) == len(frames)
+    times = frames.times if cols else [r[0] for r in frames] if rows else []  # type: ignore[union-attr]
     # rows in time order (a candump file almost always is) take the bulk path: the frames of
     # ids navd does not read go to Pipeline.skip_rows by runs, not one call each
-    bulk = rows and all(a <= b for a, b in zip(times, times[1:]))
+    if cols:
+        t = np.asarray(times)
+        bulk = rows and bool(np.all(t[1:] >= t[:-1]))
+    else:
+        bulk = rows and all(a <= b for a, b in zip(times, times[1:]))
     try:
         if bulk:
             wanted = pipe.decoder.wanted_ids
             pipe.attach_rows(frames, times)
             on_row = pipe.on_row
             n = len(frames)
-            marks = [k for k, r in enumerate(frames) if r[1] in wanted or r[6] or r[7]]
+            if cols:  # regular rows are data frames: no error or remote flag to look at
+                marks = np.flatnonzero(np.isin(frames.ids, np.array(sorted(wanted), dtype=np.int64))).tolist()  # type: ignore[union-attr]
+            else:
+                marks = [k for k, r in enumerate(frames) if r[1] in wanted or r[6] or r[7]]
             marks.append(n)
             skip_rows = pipe.skip_rows
             bisect_right = bisect.bisect_right

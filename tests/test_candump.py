@@ -8,6 +8,7 @@ import random
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 
 from navd import candump
@@ -71,6 +72,9 @@ def test_random_regular_files_give_python_cans_rows(tmp_path):
         assert _same(bulk, _python_can(path)), trial
         assert _same(bulk, R._line_rows(raw)), trial
         assert R.read_can_rows(path) == bulk
+        # the columns read beside the rows (navd.candump.CanRows) are the rows' own
+        assert bulk.times == [r[0] for r in bulk] and all(type(v) is float for v in bulk.times)
+        assert bulk.ids.dtype == np.int64 and bulk.ids.tolist() == [r[1] for r in bulk]
 
 
 def test_a_short_timestamp_of_one_width_is_regular_too(tmp_path):
