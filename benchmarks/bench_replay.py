@@ -115,8 +115,11 @@ def side_by_side(rev: str, data: Path, runs: int, rounds: int, count: bool) -> N
         try:
             trees = {"this tree": REPO, rev: base}
             if count:
+                # cwd: "python -m" puts the working directory first on sys.path, and from a tree
+                # of navd that navd would be built (its stamp, refused by REV's sources)
                 built = subprocess.run([sys.executable, "-m", "navd", "build-kernels", "--out", str(base / "navd")],
-                                       env=dict(os.environ, PYTHONPATH=str(base)), capture_output=True, text=True)
+                                       env=dict(os.environ, PYTHONPATH=str(base)), capture_output=True, text=True,
+                                       cwd=base)
                 if built.returncode != 0:
                     raise SystemExit(f"bench_replay: navd build-kernels failed in {rev}:\n{built.stderr[-2000:]}")
             cpu: dict[str, list[float]] = {k: [] for k in trees}
