@@ -41,7 +41,7 @@ MODULE_NAME = MODULE.rsplit(".", 1)[1]
 STAMP_FILE = f"{MODULE_NAME}.stamp"
 
 #: the sources compiled into the module: an edit of any of them makes a built module stale
-SOURCES = ("model.py", "control.py", "kernels.py", "layout.py", "aot.py", "geo.py", "canio/pack.py")
+SOURCES = ("model.py", "control.py", "kernels.py", "layout.py", "aot.py", "geo.py", "canpack.py")
 
 # argument types, as numba spells them: 1-, 2- and 3-d C-ordered float64 arrays, a float, an int;
 # and the int64 and uint8 arrays of the frame packer

@@ -82,9 +82,11 @@ def latlon_of_enu(c, en, out):
     rows of its rotation), ``en`` the points (e0, n0, e1, n1, ...), written to ``out`` as
     (lat0, lon0, lat1, lon1, ...); NaN for a point that is not finite.
 
-    ``LocalFrame.to_wgs84``'s scalar path, step for step (the same doubles), without the
-    height, as a pure function over arrays that ``navd.kernels`` compiles: two points of the
-    state cost ~5 us through ``to_wgs84`` under CPython, the kernel well under one."""
+    ``LocalFrame.to_wgs84``'s scalar path, step for step, without the height, as a pure
+    function over arrays that ``navd.kernels`` compiles: two points of the state cost ~5 us
+    through ``to_wgs84`` under CPython, the kernel well under one. Under CPython it gives the
+    very doubles of ``to_wgs84``; compiled, ``math.hypot`` is the C library's, which can
+    differ from CPython's own in the last bit."""
     ox, oy, oz = c[0], c[1], c[2]
     r00, r01, r10, r11, r12, r20, r21, r22 = c[3], c[4], c[6], c[7], c[8], c[9], c[10], c[11]
     for i in range(len(en) // 2):

@@ -37,7 +37,7 @@ Each backend is a ``Kernels`` namespace with:
     latlon_of_enu(c, en, out)                       lat/lon of local-frame points (navd.geo)
     pack_frames(vals, sigf, sigi, msgi, crc, counters, out) -> clipped
                                                     an output step's CAN frames, packed
-                                                    (navd.canio.pack; NavdEncoder takes it from a
+                                                    (navd.canpack; NavdEncoder takes it from a
                                                     compiled backend)
     vector(values)                                  the held vector and the step's constants in
                                                     the type the control step runs fastest on:
@@ -57,7 +57,7 @@ from typing import Callable
 import numpy as np
 
 from . import control, geo, model
-from .canio import pack
+from . import canpack
 from .layout import N_STATE, NU
 
 _MODEL_FUNCS = ("arc_sc", "_slip_partials", "_beta_grad", "_yaw_grad", "f_and_jac", "h_pose", "h_gnss_position",
@@ -220,7 +220,7 @@ NUMPY = Kernels(
     apply_control=_NP_CONTROL["apply_control"],
     apply_entries=_NP_CONTROL["apply_entries"],
     latlon_of_enu=geo.latlon_of_enu,
-    pack_frames=pack.pack_frames,
+    pack_frames=canpack.pack_frames,
     vector=list,
 )
 
@@ -462,7 +462,7 @@ def _compile_with(numba) -> Kernels:
         # math.hypot compiled is the C library's, which differs from CPython's own in the last
         # bit at times: lat/lon on a compiled backend agree with numpy's to rounding
         latlon_of_enu=njit(geo.latlon_of_enu),
-        pack_frames=njit(pack.pack_frames),
+        pack_frames=njit(canpack.pack_frames),
         vector=_float_array,
     )
 

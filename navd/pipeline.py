@@ -93,7 +93,7 @@ class Pipeline:
         # defer_controls: the estimator applies the controls between two output steps in one
         # run (``Estimator.defer_controls``; the replay's choice: same outputs, less dispatch)
         self.estimator.defer_controls = defer_controls
-        # the state frames packed by the estimator's backend when it is compiled (navd.canio.pack)
+        # the state frames packed by the estimator's backend when it is compiled (navd.canpack)
         self.encoder = NavdEncoder(config.output, kernels=self.estimator.k)
         self.schedule = OutputSchedule(config.output)
         self.sanity = FixSanity(config.gnss)

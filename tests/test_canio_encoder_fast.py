@@ -77,7 +77,7 @@ def test_missing_keys_go_as_nan_and_are_clipped():
 @settings(max_examples=200, deadline=None)
 @given(states=st.lists(st.fixed_dictionaries(STATE_KEYS), min_size=1, max_size=20))
 def test_compiled_state_frames_are_the_packers_bytes(backend, states):
-    """``navd.canio.pack.pack_frames`` on a compiled backend (what a Pipeline on numba or aot
+    """``navd.canpack.pack_frames`` on a compiled backend (what a Pipeline on numba or aot
     encodes the state with) against the generated packers: the same seven frames, counters
     and clipping record, step after step (the counters roll over at 16)."""
     compiled = NavdEncoder(OUT, kernels=get_kernels(backend))

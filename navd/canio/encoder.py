@@ -164,7 +164,7 @@ class _Out:
 
 @dataclass
 class _StateBatch:
-    """The state frames packed by ``navd.canio.pack.pack_frames`` (its tables, in the state
+    """The state frames packed by ``navd.canpack.pack_frames`` (its tables, in the state
     plan's order of messages and signals)."""
 
     keys: tuple[str, ...]  # each signal's key of the estimate
@@ -231,7 +231,7 @@ class NavdEncoder:
         self._batch = self._state_batch(kernels)
 
     def _state_batch(self, kernels: Any) -> Optional[_StateBatch]:
-        """The tables of ``navd.canio.pack`` for the state frames, when ``kernels`` (a
+        """The tables of ``navd.canpack`` for the state frames, when ``kernels`` (a
         ``navd.kernels.Kernels``) is a compiled backend and every state message is of
         little-endian integer signals; else None (the generated packers do it)."""
         if kernels is None or kernels.name == "numpy" or not self._state_plan:
@@ -323,11 +323,11 @@ class NavdEncoder:
         alpha_f, alpha_r, std_x, std_y, std_heading. A missing key is sent as NaN is.
         """
         t = est.get("t")
+        if self._batch is not None:
+            return self._encode_state_batch(self._batch, est, t)
         get = est.get
         nan = math.nan
         isfinite = math.isfinite
-        if self._batch is not None:
-            return self._encode_state_batch(self._batch, est, t)
         out = []
         for o, keys, sigs, angles in self._state_plan:
             vals = [float(get(k, nan)) for k in keys]

@@ -3,10 +3,11 @@
 ``NavdEncoder`` packs a frame with a packer generated per message (``encoder._make_packer``):
 unrolled Python, the fastest form under CPython, and the reference. Where the estimator runs on
 compiled kernels (``navd.kernels``: numba, or the ahead-of-time build), ``pack_frames`` below,
-compiled by the same backend, packs every state frame of an output step at once: the
-interpreter's share of the seven packers (their rounding, shifts and 49 CRC table lookups)
-was about a tenth of a replay. Same bytes, same clipping, same counters as the packers
-(``tests/test_canio_encoder_fast.py`` checks it on every backend).
+compiled by the same backend, packs every state frame of an output step at once: the seven
+packers' rounding, shifts and 49 CRC table lookups in the interpreter made ``encode_state``
+24 us a step, against 14 so (20,000 steps, quiet host; most of the rest is the seven
+``can.Message``). Same bytes, same clipping, same counters as the packers
+(``tests/test_canio_encoder_fast.py`` checks it on both compiled backends).
 
 Tables (built by ``NavdEncoder`` from the DBC; little-endian integer signals only, byte 7 the
 CRC, as ``encoder``'s docstring lays navd's frames out):
