@@ -3,14 +3,15 @@
 ``regular_rows(raw)`` parses a file in bulk when every line has the one layout candump writes,
 ``(SECONDS.FRACTION) CHANNEL ID#HEX``, with the timestamp the same width on every line of a
 block (the file is taken ``BLOCK_BYTES`` at a time, so that its arrays stay small).
-It gives exactly the rows of the line-by-line reader (``navd.replay.read_can_rows``), and None
-for any file it is not sure of (a blank line, CR, a tab, an FD or remote frame, an error frame,
-a timestamp of another width, an id of neither 3 nor 8 digits ...): that reader then decides.
+It gives exactly the rows of the line-by-line reader (``navd.replay.read_can_rows``), as a
+``CanRows`` sequence that keeps them in columns, and None for any file it is not sure of (a
+blank line, CR, a tab, an FD or remote frame, an error frame, a timestamp of another width, an
+id of neither 3 nor 8 digits ...): that reader then decides.
 
 Why: at 100x real time the whole budget of the 60 s RAV4 replay is 0.6 s, and reading its
 135,468 lines one by one cost 0.29-0.53 s. Here the checks and the numbers are array operations
-over the file's bytes; only the row tuples and their payload strings are built per frame, which
-is most of the 0.13 s this takes (the line reader: 0.22 s; best of 5, three times over).
+over the file's bytes; only the payload strings are built per frame (the line reader took
+0.22 s, the bulk one with a tuple per row 0.13 s; best of 5, three times over).
 
 Exactness. A timestamp is parsed as the integer N of its digits and divided by 10**d (d
 fraction digits). For N < 2**53 both N and 10**d are exact doubles, and IEEE division
@@ -20,8 +21,7 @@ which is correctly rounded too.
 
 from __future__ import annotations
 
-import gc
-from itertools import repeat
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -45,13 +45,48 @@ _MAX_DIGITS = 18  # N fits an int64; below 2**53 it is exact as a double (checke
 BLOCK_BYTES = 1 << 20
 
 
-class CanRows(list):
-    """``regular_rows``' list of rows, with two columns of them as they were read: ``times``
-    (each row's receive time, a list of floats) and ``ids`` (an int64 array), so that the
-    replay need not go over 135,000 rows in Python to collect them (it did, twice: 2 % of
-    it). They describe the rows as read: a caller that changes the list drops them."""
+class CanRows(Sequence):
+    """``regular_rows``' rows (``navd.replay.CanRow`` tuples) kept as the columns they were
+    parsed into: ``columns``, one list per field of a row (t, id, extended, dlc, data,
+    channel, error, remote), ``times`` (the first) and ``ids`` (the ids as an int64 array).
+    A read-only sequence of the rows: an index gives a row's tuple, a slice a list of them.
 
-    __slots__ = ("times", "ids")
+    Why columns: the replay's log writes the received frames as /can/rx batches of columns
+    (``NavLog.can_rx_source`` takes slices of these), and the replay takes the times and the
+    wanted rows from them; of the 135,468 RAV4 rows it only ever looks at 10,000 one by one.
+    Building every row's tuple, then transposing the batches back into columns, cost 6 % of
+    the replay."""
+
+    __slots__ = ("columns", "times", "ids")
+
+    def __init__(self, columns: tuple[list, ...], ids: np.ndarray):
+        self.columns = columns
+        self.times: list[float] = columns[0]
+        self.ids = ids
+
+    def __len__(self) -> int:
+        return len(self.times)
+
+    def __getitem__(self, k):  # type: ignore[override]
+        if isinstance(k, slice):
+            return list(zip(*(c[k] for c in self.columns)))
+        t, i, e, d, x, ch, err, rem = self.columns
+        return (t[k], i[k], e[k], d[k], x[k], ch[k], err[k], rem[k])
+
+    def __iter__(self):
+        return zip(*self.columns)
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, CanRows):
+            return self.columns == other.columns
+        if isinstance(other, Sequence) and not isinstance(other, (str, bytes)):
+            return len(self) == len(other) and all(a == b for a, b in zip(self, other))
+        return NotImplemented
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __repr__(self) -> str:
+        return f"CanRows({len(self)} rows)"
 
 
 def regular_rows(raw: bytes) -> CanRows | None:
@@ -59,38 +94,27 @@ def regular_rows(raw: bytes) -> CanRows | None:
     not of the regular layout (see the module docstring)."""
     if not raw or raw[-1:] != b"\n" or not raw.isascii() or raw.translate(None, _ALLOWED):
         return None
-    out = CanRows()
-    times: list[float] = []
+    columns: tuple[list, ...] = tuple([] for _ in range(8))
     ids: list[np.ndarray] = []
-    # the cyclic GC would walk the growing list again and again, and tuples of numbers and
-    # strings cannot form a cycle: off while it is built (0.21 s against 0.23 s here)
-    was_on = gc.isenabled()
-    gc.disable()
-    try:
-        start, n = 0, len(raw)
-        while start < n:
-            end = n if n - start <= BLOCK_BYTES else raw.rfind(b"\n", start, start + BLOCK_BYTES) + 1
-            if end <= start:  # a line longer than a block
-                return None
-            block = _block_rows(raw[start:end])
-            if block is None:
-                return None
-            rows, t, cid = block
-            out.extend(rows)
-            times.extend(t)
-            ids.append(cid)
-            start = end
-    finally:
-        if was_on:
-            gc.enable()
-    out.times = times
-    out.ids = np.concatenate(ids) if ids else np.zeros(0, dtype=np.int64)
-    return out
+    start, n = 0, len(raw)
+    while start < n:
+        end = n if n - start <= BLOCK_BYTES else raw.rfind(b"\n", start, start + BLOCK_BYTES) + 1
+        if end <= start:  # a line longer than a block
+            return None
+        block = _block_rows(raw[start:end])
+        if block is None:
+            return None
+        cols, cid = block
+        for whole, part in zip(columns, cols):
+            whole.extend(part)
+        ids.append(cid)
+        start = end
+    return CanRows(columns, np.concatenate(ids) if ids else np.zeros(0, dtype=np.int64))
 
 
-def _block_rows(raw: bytes) -> tuple[list[tuple], list[float], np.ndarray] | None:
+def _block_rows(raw: bytes) -> tuple[tuple[list, ...], np.ndarray] | None:
     """``regular_rows`` of whole lines (ASCII, printable, ending in a newline: checked): the
-    rows, their times and their ids."""
+    rows' columns (lists, in a row's order) and their ids as an array."""
     buf = np.frombuffer(raw, dtype=np.uint8)
     ends = np.flatnonzero(buf == _NL)  # each line's newline
     starts = np.empty_like(ends)
@@ -159,9 +183,8 @@ def _block_rows(raw: bytes) -> tuple[list[tuple], list[float], np.ndarray] | Non
     a, b = d0.tolist(), d1.tolist()
     data = [low[i:j] for i, j in zip(a, b)]
     chans = _channels(buf, s1 + 1, s2)
-    no = repeat(False)
-    times = t.tolist()
-    return list(zip(times, ids.tolist(), extended.tolist(), (n_hex // 2).tolist(), data, chans, no, no)), times, ids
+    no = [False] * len(data)
+    return (t.tolist(), ids.tolist(), extended.tolist(), (n_hex // 2).tolist(), data, chans, no, no), ids
 
 
 def _channels(buf: np.ndarray, c0: np.ndarray, c1: np.ndarray):
@@ -181,7 +204,7 @@ def _channels(buf: np.ndarray, c0: np.ndarray, c1: np.ndarray):
             c = u.decode("ascii")
             vals.append(int(c) if c.isdigit() else c)
     if len(vals) == 1:
-        return repeat(vals[0])
+        return [vals[0]] * len(c0)
     return list(map(vals.__getitem__, codes.tolist()))
 
 

@@ -496,9 +496,8 @@ def run_events(config: Config, frames: list[can.Message] | list[CanRow], fixes: 
             if progress is not None and done % step == 0:
                 progress(done, total)
 
-    # the bulk reader's rows come with their times and ids (navd.candump.CanRows), when the
-    # list is still the one it read
-    cols = isinstance(frames, CanRows) and len(frames.times) == len(frames)
+    # the bulk reader's rows come with their times and ids (navd.candump.CanRows)
+    cols = isinstance(frames, CanRows)
     times = frames.times if cols else [r[0] for r in frames] if rows else []  # type: ignore[union-attr]
     # rows in time order (a candump file almost always is) take the bulk path: the frames of
     # ids navd does not read go to Pipeline.skip_rows by runs, not one call each

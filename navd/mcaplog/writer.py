@@ -72,6 +72,7 @@ from typing import Any
 from mcap.writer import CompressionType
 
 from .. import __version__
+from ..candump import CanRows
 from ..errors import LogError
 from .chunked import ChunkedWriter
 
@@ -245,14 +246,35 @@ _FIX_KEYS = ("t", "lat", "lon", "alt", "std_east", "std_north", "speed", "course
 
 
 class _Batch:
-    """CAN frames waiting to be written as one navd.CanFrameBatch message."""
+    """CAN frames waiting to be written as one navd.CanFrameBatch message: ``rows`` (tuples in
+    ``CAN_KEYS`` order), or, while every frame of it is one run ``src[lo:hi]`` of a
+    ``navd.candump.CanRows``, that span (then its columns are the message's, sliced)."""
 
-    __slots__ = ("topic", "t0", "rows")
+    __slots__ = ("topic", "t0", "rows", "src", "lo", "hi")
 
     def __init__(self, topic: str):
         self.topic = topic
         self.t0 = 0.0
         self.rows: list[tuple] = []
+        self.src: CanRows | None = None
+        self.lo = self.hi = 0
+
+    def __len__(self) -> int:
+        return self.hi - self.lo if self.src is not None else len(self.rows)
+
+    def unspan(self) -> None:
+        """The span as row tuples, for a frame that is not of it to follow."""
+        if self.src is not None:
+            self.rows = self.src[self.lo:self.hi]
+            self.src = None
+
+    def columns(self) -> tuple[int, list]:
+        """(frames, their columns in CAN_KEYS order), and the batch empty again."""
+        if self.src is not None:
+            src, lo, hi, self.src = self.src, self.lo, self.hi, None
+            return hi - lo, [c[lo:hi] for c in src.columns]
+        rows, self.rows = self.rows, []
+        return len(rows), list(zip(*rows))
 
 
 def _frame_row(msg: Any) -> tuple:
@@ -424,10 +446,11 @@ class NavLog:
             return
         b = self._rx
         t = msg.timestamp
-        if b.rows and (t - b.t0 >= self._batch_s or len(b.rows) >= self._batch_max):
+        if b and (t - b.t0 >= self._batch_s or len(b) >= self._batch_max):
             self._flush_batch(b)
-        if not b.rows:
+        if not b:
             b.t0 = t
+        b.unspan()
         b.rows.append((t, msg.arbitration_id, msg.is_extended_id, msg.dlc, msg.data.hex(),
                        msg.channel, msg.is_error_frame, msg.is_remote_frame))
 
@@ -442,10 +465,11 @@ class NavLog:
                                                                       channel, error, remote)))), 1)
             return
         b = self._rx
-        if b.rows and (t - b.t0 >= self._batch_s or len(b.rows) >= self._batch_max):
+        if b and (t - b.t0 >= self._batch_s or len(b) >= self._batch_max):
             self._flush_batch(b)
-        if not b.rows:
+        if not b:
             b.t0 = t
+        b.unspan()
         b.rows.append((t, can_id, extended, dlc, data_hex, channel, error, remote))
 
     def can_rx_rows(self, rows: list, times: list[float], i: int, j: int) -> None:
@@ -460,20 +484,27 @@ class NavLog:
             return
         b = self._rx
         bs, bmax = self._batch_s, self._batch_max
+        columns = isinstance(rows, CanRows)
         while i < j:
             t = times[i]
-            if b.rows and (t - b.t0 >= bs or len(b.rows) >= bmax):
+            if b and (t - b.t0 >= bs or len(b) >= bmax):
                 self._flush_batch(b)
-            if not b.rows:
+            if not b:
                 b.t0 = t
             t0 = b.t0
             # rows i+1.. join while t - t0 < bs and the batch has room (t - t0 rises with t)
-            lim = min(j, i + bmax - len(b.rows))
+            lim = min(j, i + bmax - len(b))
             if lim > i + 1 and times[lim - 1] - t0 >= bs:
                 e = bisect.bisect_left(times, True, i + 1, lim, key=lambda tt: tt - t0 >= bs)
             else:  # all of them (most calls: a few frames between two wanted ones)
                 e = lim
-            b.rows.extend(rows[i:e])
+            if columns and not b:  # a span of the reader's columns (no row tuples)
+                b.src, b.lo, b.hi = rows, i, e  # type: ignore[assignment]
+            elif columns and b.src is rows and b.hi == i:
+                b.hi = e
+            else:
+                b.unspan()
+                b.rows.extend(rows[i:e])
             i = e
 
     def can_tx(self, msg: Any) -> None:
@@ -633,11 +664,10 @@ class NavLog:
         self._add(topic, to_ns(row[0]), dumps(dict(zip(CAN_KEYS, row))), 1)
 
     def _flush_batch(self, b: _Batch) -> None:
-        if not b.rows:
+        if not b:
             return
-        rows, b.rows = b.rows, []
-        cols = list(zip(*rows))
-        body: dict[str, Any] = {"n": len(rows)}
+        n, cols = b.columns()
+        body: dict[str, Any] = {"n": n}
         for k, col in zip(CAN_KEYS, cols):
             body[k] = col
         # a bus is named by a str (or an int index); check the few distinct values, not each frame
@@ -650,7 +680,7 @@ class NavLog:
         except ValueError:  # a NaN timestamp: rare, so pay for the slow path only then
             body["t"] = [jsonable(t) for t in body["t"]]
             data = dumps(body)
-        self._add(b.topic, to_ns(b.t0), data, len(rows))
+        self._add(b.topic, to_ns(b.t0), data, n)
 
     # ---- the file -------------------------------------------------------------------------
     def _add(self, topic: str, t_ns: int, data: bytes, frames: int = 0) -> None:
