@@ -134,3 +134,22 @@ def test_blocks_cut_at_line_ends_give_the_same_rows(tmp_path, monkeypatch):
     path = tmp_path / "b.log"
     path.write_bytes(raw)
     assert _same(R.read_can_rows(path), whole)  # the line reader then gives the same
+
+
+def test_canrows_is_a_read_only_sequence_of_the_rows(tmp_path):
+    """The bulk reader's ``CanRows``: the rows as the line reader's list gives them, by index
+    (negative too), slice, iteration and comparison; its columns and ids are the rows' own;
+    it cannot be changed in place (a caller wanting to edit takes a list)."""
+    path = tmp_path / "c.log"
+    path.write_text("(1.000000) can0 1A2#DEADbeef\n(1.500000) can1 12345678#\n(2.000000) can0 100#01\n")
+    raw = path.read_bytes()
+    rows, want = candump.regular_rows(raw), R._line_rows(raw)
+    assert isinstance(rows, candump.CanRows) and len(rows) == 3 and rows
+    assert rows == want and want == rows and rows == candump.regular_rows(raw) and rows != want[:2]
+    assert rows[0] == want[0] and rows[-1] == want[-1] and rows[1:] == want[1:] and list(rows) == want
+    assert rows.times == [1.0, 1.5, 2.0] and rows.ids.tolist() == [0x1A2, 0x12345678, 0x100]
+    assert [list(c) for c in rows.columns] == [list(c) for c in zip(*want)]
+    with pytest.raises(TypeError):
+        rows[0] = want[1]  # type: ignore[index]
+    with pytest.raises(IndexError):
+        rows[3]

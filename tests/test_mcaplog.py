@@ -321,26 +321,36 @@ def _rows_drive(log: NavLog, rows: list, by_index: bool, rng) -> list:
             log.status(t, {"mode": "fused", "log_check": log.flags()["log_dropped"]})
         elif what < 0.85:
             log.flush()
-        else:
+        elif what < 0.95:
             log.diagnostics(t, {"kind": "gnss", "nis": 1.5})
+        else:  # a frame from elsewhere, between the source's: it joins the batch in progress
+            log.can_rx_row(t, 0x7FF, False, 1, "ff", "can2")
         flags.append(log.flags())
     return flags
 
 
+@pytest.mark.parametrize("source", ["list", "columns"])
 @pytest.mark.parametrize("encoding", ["batch", "frame"])
-def test_rows_by_index_are_a_call_per_frame_byte_for_byte(tmp_path, encoding):
+def test_rows_by_index_are_a_call_per_frame_byte_for_byte(tmp_path, encoding, source):
     """``can_rx_source`` + ``can_rx_upto`` (the replay's way: the rows join their batches only
     when the log next writes something else) write the file of one ``can_rx_row`` call per
     frame, whatever falls between: states (orjson straight, or numpy values through jsonable),
-    sent frames, status with the log's flags, flushes ending chunks, diagnostics. The flags
-    read between are the same too, and so they are with the disk full from the start (every
-    message dropped and counted)."""
+    sent frames, status with the log's flags, flushes ending chunks, diagnostics, frames from
+    elsewhere. The flags read between are the same too, and so they are with the disk full
+    from the start (every message dropped and counted). So for rows in a list and for the
+    bulk reader's columns (``navd.candump.CanRows``: the batches are spans of them)."""
     import random
+
+    import numpy as np
+
+    from navd.candump import CanRows
 
     rows = []
     for i in range(6000):
         f = frame(T0 + i * 7e-4, i, "can0" if i % 5 else "can1")
         rows.append((f.timestamp, f.arbitration_id, f.is_extended_id, f.dlc, f.data.hex(), f.channel, False, False))
+    if source == "columns":
+        rows = CanRows(tuple(list(c) for c in zip(*rows)), np.array([r[1] for r in rows], dtype=np.int64))
     paths, flags, full = {}, {}, {}
     for by_index in (False, True):
         p = tmp_path / f"{encoding}-{by_index}.mcap"
@@ -354,7 +364,7 @@ def test_rows_by_index_are_a_call_per_frame_byte_for_byte(tmp_path, encoding):
     assert flags[True] == flags[False] and full[True] == full[False]
     assert full[True][-1]["log_disk_full"] and full[True][-1]["log_dropped"] > 100
     frames = [m for _, _, m in read_log(paths[True], topics=["/can/rx"])]
-    got = list(iter_can_frames(paths[True]))
+    got = [g for g in iter_can_frames(paths[True]) if g["id"] != 0x7FF]
     assert len(got) == len(rows) and [(g["t"], g["id"], g["data"]) for g in got] == [(r[0], r[1], r[4]) for r in rows]
     assert frames
 
