@@ -34,7 +34,7 @@ import os
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -258,14 +258,14 @@ def _read_candump(path: str | os.PathLike) -> list[can.Message] | None:
 #: hex, bus: str, or int when all digits as python-can gives it, error frame, remote frame)
 CanRow = tuple[float, int, bool, int, str, "str | int", bool, bool]
 
-def read_can_rows(path: str | os.PathLike) -> list[CanRow] | None:
+def read_can_rows(path: str | os.PathLike) -> Sequence[CanRow] | None:
     """The frames of a candump ``-L`` file as ``CanRow`` tuples, in file order; None when the
     file holds anything but classic data frames (then ``read_can_log`` is the reader). The
     same frames as python-can's reader gives, without a ``can.Message`` for each (``Pipeline``
     takes the rows). A file of candump's regular layout is parsed in bulk
     (``navd.candump.regular_rows``: 0.13 s against 0.22 s line by line for the RAV4 log, best
-    of 5; most of either is building the rows), any other line by line here.
-    Raises LogError naming the file when it cannot be read."""
+    of 5) into a read-only ``navd.candump.CanRows`` that keeps the rows in columns; any other
+    line by line here, into a list. Raises LogError naming the file when it cannot be read."""
     try:
         with open(path, "rb") as fh:
             raw = fh.read()
@@ -370,7 +370,7 @@ def read_mcap_inputs(path: str | os.PathLike) -> tuple[list[can.Message], list[t
     return frames, fixes
 
 
-def merge(frames: list[can.Message] | list[CanRow],
+def merge(frames: Sequence[can.Message] | Sequence[CanRow],
           fixes: list[tuple[float, GnssFix, Any]]) -> Iterator[tuple[bool, Any]]:
     """Events in arrival order: ``(True, frame)`` for a frame (a ``can.Message`` or a
     ``CanRow``), ``(False, (t, fix, raw))`` for a fix; a frame goes before a fix arriving at
@@ -428,7 +428,7 @@ class ReplayResult:
         return self.duration_s / self.wall_s if self.wall_s > 0 else math.nan
 
 
-def run_events(config: Config, frames: list[can.Message] | list[CanRow], fixes: list[tuple[float, GnssFix, Any]],
+def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow], fixes: list[tuple[float, GnssFix, Any]],
                out: str | os.PathLike | None = None, *, attachments: Mapping[str, bytes] | None = None,
                metadata: Mapping[str, Any] | None = None, progress: Progress | None = None,
                on_state: Callable[[dict], None] | None = None, source: str = "") -> ReplayResult:
