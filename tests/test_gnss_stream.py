@@ -77,6 +77,11 @@ def test_pty_garbage_and_bad_checksums_counted_dropped():
         fixes = drain(q, 20, 5.0)
         assert len(fixes) == 20
         p = src.parser
+        # the corrupt line written after the last epoch comes after its fix: on a loaded host
+        # the reader thread may not have got to it when the fix is out (a race seen in CI)
+        deadline = time.monotonic() + 5.0
+        while p.counts["checksum"] < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
         assert p.counts["checksum"] == 2
         assert p.counts["non-ascii"] == 2 * 5  # the two binary junk lines, five times
         assert p.counts["garbage"] == 2 * 5 and p.counts["truncated"] == 5  # text, bad "*ZZ"
