@@ -67,6 +67,18 @@ def _wrap(a: float) -> float:
     return math.pi if w == -math.pi else w
 
 
+def _state_values(est: Mapping[str, float], keys: tuple[str, ...], angles: tuple[int, ...]) -> list[float]:
+    """The estimate's values of ``keys`` as floats (a missing one NaN), the ``angles``-th of
+    them wrapped to (-pi, pi] where finite."""
+    get = est.get
+    nan = math.nan
+    vals = [float(get(k, nan)) for k in keys]
+    for i in angles:
+        if math.isfinite(vals[i]):
+            vals[i] = _wrap(vals[i])
+    return vals
+
+
 #: CRC-8/SAE-J1850 lookup table (poly 0x1D)
 _CRC = _crc_table(0x1D)
 
@@ -325,15 +337,9 @@ class NavdEncoder:
         t = est.get("t")
         if self._batch is not None:
             return self._encode_state_batch(self._batch, est, t)
-        get = est.get
-        nan = math.nan
-        isfinite = math.isfinite
         out = []
         for o, keys, sigs, angles in self._state_plan:
-            vals = [float(get(k, nan)) for k in keys]
-            for i in angles:
-                if isfinite(vals[i]):
-                    vals[i] = _wrap(vals[i])
+            vals = _state_values(est, keys, angles)
             if o.sigs is not None:
                 out.append(self._pack(o, vals, t))
             else:
@@ -342,13 +348,7 @@ class NavdEncoder:
 
     def _encode_state_batch(self, b: _StateBatch, est: Mapping[str, float], t: Optional[float]) -> list[can.Message]:
         """``encode_state`` by one call of the compiled ``pack_frames``: the same frames."""
-        get = est.get
-        nan = math.nan
-        vals = [float(get(k, nan)) for k in b.keys]
-        for i in b.angles:
-            if math.isfinite(vals[i]):
-                vals[i] = _wrap(vals[i])
-        b.vals[:] = vals
+        b.vals[:] = _state_values(est, b.keys, b.angles)
         # the state messages' counters are b.counters on this path (their _Out.counter stays 0)
         clipped = b.pack(b.vals, b.sigf, b.sigi, b.msgi, b.crc, b.counters, b.out)
         if clipped:

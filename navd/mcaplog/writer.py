@@ -444,15 +444,8 @@ class NavLog:
         if self._per_frame:
             self._frame("/can/rx", msg)
             return
-        b = self._rx
-        t = msg.timestamp
-        if b and (t - b.t0 >= self._batch_s or len(b) >= self._batch_max):
-            self._flush_batch(b)
-        if not b:
-            b.t0 = t
-        b.unspan()
-        b.rows.append((t, msg.arbitration_id, msg.is_extended_id, msg.dlc, msg.data.hex(),
-                       msg.channel, msg.is_error_frame, msg.is_remote_frame))
+        self._rx_row((msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.dlc, msg.data.hex(),
+                      msg.channel, msg.is_error_frame, msg.is_remote_frame))
 
     def can_rx_row(self, t: float, can_id: int, extended: bool, dlc: int, data_hex: str,
                    channel: str | int | None = None, error: bool = False, remote: bool = False) -> None:
@@ -464,13 +457,19 @@ class NavLog:
             self._add("/can/rx", to_ns(t), dumps(dict(zip(CAN_KEYS, (t, can_id, extended, dlc, data_hex,
                                                                       channel, error, remote)))), 1)
             return
+        self._rx_row((t, can_id, extended, dlc, data_hex, channel, error, remote))
+
+    def _rx_row(self, row: tuple) -> None:
+        """One received frame's row (``CAN_KEYS`` order) into the /can/rx batch, which is
+        written first when the row would take it past its time span or size."""
         b = self._rx
+        t = row[0]
         if b and (t - b.t0 >= self._batch_s or len(b) >= self._batch_max):
             self._flush_batch(b)
         if not b:
             b.t0 = t
         b.unspan()
-        b.rows.append((t, can_id, extended, dlc, data_hex, channel, error, remote))
+        b.rows.append(row)
 
     def can_rx_rows(self, rows: list, times: list[float], i: int, j: int) -> None:
         """Frames ``rows[i:j]`` (rows in ``CAN_KEYS`` order, as ``navd.replay.read_can_rows``
