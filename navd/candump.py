@@ -54,8 +54,9 @@ class CanRows(Sequence):
     Why columns: the replay's log writes the received frames as /can/rx batches of columns
     (``NavLog.can_rx_source`` takes slices of these), and the replay takes the times and the
     wanted rows from them; of the 135,468 RAV4 rows it only ever looks at 10,000 one by one.
-    Building every row's tuple, then transposing the batches back into columns, cost 6 % of
-    the replay."""
+    Building every row's tuple, then transposing the batches back into columns, cost 2.7 % of
+    a replay's instructions (callgrind); the two passes for the times and the wanted rows were
+    about 2 % of its time."""
 
     __slots__ = ("columns", "times", "ids")
 

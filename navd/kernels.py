@@ -56,8 +56,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import control, geo, model
-from . import canpack
+from . import canpack, control, geo, model
 from .layout import N_STATE, NU
 
 _MODEL_FUNCS = ("arc_sc", "_slip_partials", "_beta_grad", "_yaw_grad", "f_and_jac", "h_pose", "h_gnss_position",
