@@ -22,7 +22,8 @@ median of the paired ratios. ``--instructions`` counts the instructions of one r
 MCAP output under valgrind's callgrind (``valgrind`` must be installed): the count of two
 replays in one process less that of one, so start-up and first-use costs cancel out. Unlike
 a time, the count does not depend on what else the host runs (hash seed fixed, kernels on the
-``aot`` backend: ``navd build-kernels`` is run for a tree that lacks the module). It is a
+``aot`` backend: ``navd build-kernels`` is run for REV's tree; this tree's module must be
+built and current, or the count stops). It is a
 count of work, not a time: an instruction that misses the cache costs more than one that
 hits, so quote it beside the times.
 """
