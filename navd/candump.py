@@ -49,29 +49,66 @@ class CanRows(Sequence):
     """``regular_rows``' rows (``navd.replay.CanRow`` tuples) kept as the columns they were
     parsed into: ``columns``, one list per field of a row (t, id, extended, dlc, data,
     channel, error, remote), ``times`` (the first) and ``ids`` (the ids as an int64 array).
-    A read-only sequence of the rows: an index gives a row's tuple, a slice a list of them.
+    A read-only sequence of the rows: an index gives a row's tuple, a slice a list of them;
+    ``span(lo, hi)`` the columns of rows lo..hi.
 
     Why columns: the replay's log writes the received frames as /can/rx batches of columns
-    (``NavLog.can_rx_source`` takes slices of these), and the replay takes the times and the
+    (``NavLog.can_rx_source`` takes spans of these), and the replay takes the times and the
     wanted rows from them; of the 135,468 RAV4 rows it only ever looks at 10,000 one by one.
     Building every row's tuple, then transposing the batches back into columns, cost 2.7 % of
     a replay's instructions (callgrind); the two passes for the times and the wanted rows were
-    about 2 % of its time."""
+    about 2 % of its time.
 
-    __slots__ = ("columns", "times", "ids")
+    Why the payloads wait: their 135,468 strings were 40 % of the reader's time, and only the
+    log reads them all. From the reader they are offsets into the file's text, and a payload
+    string is cut when a row or a span is asked for (the whole column once, when ``columns``
+    is read). A replay without a log never builds them; a replay whose log is written in a
+    process of its own (``navd.mcaplog.LogProcess``) builds them there."""
 
-    def __init__(self, columns: tuple[list, ...], ids: np.ndarray):
-        self.columns = columns
+    __slots__ = ("times", "ids", "_cols", "_text", "_d0", "_d1")
+
+    def __init__(self, columns: tuple[list, ...], ids: np.ndarray, *,
+                 text: str | None = None, d0: np.ndarray | None = None, d1: np.ndarray | None = None):
+        # columns[4] (the payloads) is None when text and the offset arrays d0, d1 give them:
+        # text[d0[k]:d1[k]] (arrays: 270,000 int objects cost more than the strings)
+        self._cols = list(columns)
         self.times: list[float] = columns[0]
         self.ids = ids
+        self._text, self._d0, self._d1 = text, d0, d1
+
+    def _data(self, lo: int, hi: int) -> list[str]:
+        col = self._cols[4]
+        if col is not None:
+            return col[lo:hi]
+        text = self._text
+        return [text[i:j] for i, j in zip(self._d0[lo:hi].tolist(), self._d1[lo:hi].tolist())]  # type: ignore[union-attr,index]
+
+    @property
+    def columns(self) -> tuple[list, ...]:
+        """The eight columns, the payloads' built on the first call."""
+        if self._cols[4] is None:
+            self._cols[4] = self._data(0, len(self.times))
+            self._text = self._d0 = self._d1 = None
+        return tuple(self._cols)
+
+    def span(self, lo: int, hi: int) -> list[list]:
+        """The columns of rows ``lo:hi`` (0 <= lo <= hi <= len), the payloads of those rows only."""
+        c = self._cols
+        return [c[0][lo:hi], c[1][lo:hi], c[2][lo:hi], c[3][lo:hi], self._data(lo, hi), c[5][lo:hi],
+                c[6][lo:hi], c[7][lo:hi]]
 
     def __len__(self) -> int:
         return len(self.times)
 
     def __getitem__(self, k):  # type: ignore[override]
         if isinstance(k, slice):
-            return list(zip(*(c[k] for c in self.columns)))
-        t, i, e, d, x, ch, err, rem = self.columns
+            lo, hi, step = k.indices(len(self.times))
+            if step != 1:
+                return list(zip(*self.columns))[k]
+            return list(zip(*self.span(lo, max(lo, hi))))
+        t, i, e, d, x, ch, err, rem = self._cols
+        if x is None:  # t[k] first: a list's IndexError; the offsets are numpy ints, indexes too
+            return (t[k], i[k], e[k], d[k], self._text[self._d0[k]:self._d1[k]], ch[k], err[k], rem[k])  # type: ignore
         return (t[k], i[k], e[k], d[k], x[k], ch[k], err[k], rem[k])
 
     def __iter__(self):
@@ -96,26 +133,38 @@ def regular_rows(raw: bytes) -> CanRows | None:
     if not raw or raw[-1:] != b"\n" or not raw.isascii() or raw.translate(None, _ALLOWED):
         return None
     columns: tuple[list, ...] = tuple([] for _ in range(8))
+    d0: list[np.ndarray] = []
+    d1: list[np.ndarray] = []
     ids: list[np.ndarray] = []
     start, n = 0, len(raw)
     while start < n:
         end = n if n - start <= BLOCK_BYTES else raw.rfind(b"\n", start, start + BLOCK_BYTES) + 1
         if end <= start:  # a line longer than a block
             return None
-        block = _block_rows(raw[start:end])
+        block = _block_rows(raw[start:end], start)
         if block is None:
             return None
-        cols, cid = block
+        cols, cid, (a, b) = block
         for whole, part in zip(columns, cols):
-            whole.extend(part)
+            if part is not None:
+                whole.extend(part)
+        d0.append(a)
+        d1.append(b)
         ids.append(cid)
         start = end
-    return CanRows(columns, np.concatenate(ids) if ids else np.zeros(0, dtype=np.int64))
+    # the payloads' hex in lowercase, as the log keeps it: cut from this text when asked for
+    text = raw.lower().decode("ascii")
+    def whole(parts: list[np.ndarray]) -> np.ndarray:
+        return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+
+    return CanRows(columns[:4] + (None,) + columns[5:], whole(ids), text=text, d0=whole(d0), d1=whole(d1))
 
 
-def _block_rows(raw: bytes) -> tuple[tuple[list, ...], np.ndarray] | None:
-    """``regular_rows`` of whole lines (ASCII, printable, ending in a newline: checked): the
-    rows' columns (lists, in a row's order) and their ids as an array."""
+def _block_rows(raw: bytes, offset: int) -> tuple[tuple[list | None, ...], np.ndarray, tuple[np.ndarray, np.ndarray]] | None:
+    """``regular_rows`` of whole lines (ASCII, printable, ending in a newline: checked) that
+    start at byte ``offset`` of the file: the rows' columns (lists, in a row's order; None for
+    the payloads), their ids as an array, and where each payload's hex starts and ends in the
+    file."""
     buf = np.frombuffer(raw, dtype=np.uint8)
     ends = np.flatnonzero(buf == _NL)  # each line's newline
     starts = np.empty_like(ends)
@@ -180,33 +229,38 @@ def _block_rows(raw: bytes) -> tuple[tuple[list, ...], np.ndarray] | None:
     if np.any(_HEXVAL[buf[pos]][np.arange(16) < n_hex[:, None]] < 0):
         return None
 
-    low = raw.lower().decode("ascii")  # the payload's hex in lowercase, as the log keeps it
-    a, b = d0.tolist(), d1.tolist()
-    data = [low[i:j] for i, j in zip(a, b)]
     chans = _channels(buf, s1 + 1, s2)
-    no = [False] * len(data)
-    return (t.tolist(), ids.tolist(), extended.tolist(), (n_hex // 2).tolist(), data, chans, no, no), ids
+    no = [False] * len(ends)
+    return ((t.tolist(), ids.tolist(), extended.tolist(), (n_hex // 2).tolist(), None, chans, no, no), ids,
+            (d0 + offset, d1 + offset))
 
 
 def _channels(buf: np.ndarray, c0: np.ndarray, c1: np.ndarray):
     """Each line's bus, the bytes buf[c0:c1] (an int when all digits, as python-can gives it).
-    A log holds a few buses: the distinct names are found over the bytes, for each width
-    apart, and the lines take them by index (a str sliced per line cost a fifth of the
-    block's time)."""
+    A log holds a few buses: the distinct names are found over the bytes and the lines take
+    them by index (a str sliced per line cost a fifth of the block's time). A name of up to 8
+    bytes is found as one integer, its bytes zero-padded (no name holds a NUL: checked), which
+    sorts in a tenth of the time of the names as strings."""
     width = c1 - c0
-    codes = np.empty(len(c0), dtype=np.int64)
-    vals: list = []
-    for w in np.unique(width).tolist():
-        sel = np.flatnonzero(width == w)
-        names = np.ascontiguousarray(buf[c0[sel, None] + np.arange(w)]).view(f"S{w}").ravel()
-        uniq, inverse = np.unique(names, return_inverse=True)
-        codes[sel] = inverse.ravel() + len(vals)
-        for u in uniq.tolist():
-            c = u.decode("ascii")
-            vals.append(int(c) if c.isdigit() else c)
+    if int(width.max()) <= 8:
+        b = buf[np.minimum(c0[:, None] + np.arange(8), len(buf) - 1)].astype(np.uint64)
+        b[np.arange(8) >= width[:, None]] = 0
+        keys = (b << (np.arange(8, dtype=np.uint64) * np.uint64(8))).sum(axis=1)
+        uniq, first, codes = np.unique(keys, return_index=True, return_inverse=True)
+        vals = [buf[c0[k]:c1[k]].tobytes().decode("ascii") for k in first.tolist()]
+    else:
+        codes = np.empty(len(c0), dtype=np.int64)
+        vals = []
+        for w in np.unique(width).tolist():
+            sel = np.flatnonzero(width == w)
+            names = np.ascontiguousarray(buf[c0[sel, None] + np.arange(w)]).view(f"S{w}").ravel()
+            uniq, inverse = np.unique(names, return_inverse=True)
+            codes[sel] = inverse.ravel() + len(vals)
+            vals.extend(u.decode("ascii") for u in uniq.tolist())
+    vals = [int(c) if c.isdigit() else c for c in vals]
     if len(vals) == 1:
         return [vals[0]] * len(c0)
-    return list(map(vals.__getitem__, codes.tolist()))
+    return list(map(vals.__getitem__, codes.ravel().tolist()))
 
 
 __all__ = ["CanRows", "regular_rows"]
