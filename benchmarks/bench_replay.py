@@ -1,15 +1,22 @@
 """Replay speed on the real RAV4 log (60 s, 135,468 frames, 579 fixes), x real time.
 
-    python benchmarks/bench_replay.py [DATA_DIR] [--runs 3] [--profile]
+    python benchmarks/bench_replay.py [DATA_DIR] [--runs 5] [--profile]
 
 Each run reads the files as ``navd replay`` does (``navd.replay.read_can_rows``, else
-``read_can_log``; ``read_nmea``) and runs the Pipeline, with the MCAP output and without it (to
-show the log's share); the figure is the median of ``--runs`` runs, after one warm-up run
-(numba's compiled kernels load on first use). Wall time and process CPU time are both
-reported. The last line is ``replay_speed_x_realtime: N``, drive time over the median *CPU*
-time with MCAP output: on a shared machine the wall time is hostage to the other jobs (it was
-twice the CPU time under a load of 3.6 on 2 CPUs), the CPU time much less so. ``--profile``
-prints the top functions (cProfile) of one run with MCAP output.
+``read_can_log``; ``read_nmea``) and runs the Pipeline three ways, one after the other in each
+round so that the three share the host's spells: without MCAP output, with it written in this
+process, and with it written by a process of its own (``navd.mcaplog.LogProcess``, the default
+of ``navd replay``). Each figure is the median of ``--runs`` rounds, after one warm-up round
+(numba's compiled kernels load on first use). For each: the wall time, and the CPU time of
+the replay's process and of the log's.
+
+The last line is ``replay_speed_x_realtime: N``, drive time over the median *wall* time with
+the log in its own process: that log's work is on the other core, so the CPU time of the
+replay's process leaves it out and the sum of the two counts it as if on the replay's path;
+the wall time is what the user waits. The wall time is hostage to the other jobs on a shared
+machine (it was twice the CPU time under a load of 3.6 on 2 CPUs): quote it with the load,
+and beside the CPU times printed above it. ``--profile`` prints the top functions (cProfile)
+of one run with the log in this process.
 
 Side by side, for a change (each figure measured in the same spell as its baseline's):
 
@@ -17,10 +24,12 @@ Side by side, for a change (each figure measured in the same spell as its baseli
 
 ``--against REV`` checks REV out in a temporary git worktree and times the two trees' replays
 alternately, ``--rounds`` rounds of ``--runs`` runs each (each tree's navd imported in a
-process of its own, with this script's code), and prints each tree's median CPU time and the
-median of the paired ratios. ``--instructions`` counts the instructions of one replay with
-MCAP output under valgrind's callgrind (``valgrind`` must be installed): the count of two
-replays in one process less that of one, so start-up and first-use costs cancel out. Unlike
+process of its own, with this script's code, each tree's ``run_events`` with its defaults),
+and prints each tree's median wall time and CPU time (the log process's included) and the
+medians of the paired ratios. ``--instructions`` counts the instructions of one replay with
+MCAP output under valgrind's callgrind (``valgrind`` must be installed; a log process is
+counted too, as valgrind follows a fork): the count of two replays in one process less that
+of one, so start-up and first-use costs cancel out. Unlike
 a time, the count does not depend on what else the host runs (hash seed fixed, kernels on the
 ``aot`` backend: ``navd build-kernels`` is run for REV's tree; this tree's module must be
 built and current, or the count stops). It is a
@@ -48,20 +57,23 @@ DEFAULT_DATA = REPO.parent / "shared" / "data" / "comma2k19-rav4"
 CONFIG = REPO / "config" / "examples" / "toyota-rav4.yaml"
 
 
-def one(cfg, data: Path, out: Path | None) -> tuple[float, float, float]:
-    """(wall s, cpu s, drive s) of reading the inputs and replaying them."""
+def one(cfg, data: Path, out: Path | None, **kw) -> tuple[float, float, float, float]:
+    """(wall s, cpu s of this process, cpu s of the log process, drive s) of reading the inputs
+    and replaying them; ``kw`` to ``run_events``."""
     from navd.replay import read_can_log, read_can_rows, read_nmea, run_events
 
     w0, c0 = time.perf_counter(), time.process_time()
     frames = read_can_rows(data / "can.log") or read_can_log(data / "can.log")
     fixes = read_nmea(data / "gnss_ublox.nmea", cfg)
-    res = run_events(cfg, frames, fixes, out)
-    return time.perf_counter() - w0, time.process_time() - c0, res.duration_s
+    res = run_events(cfg, frames, fixes, out, **kw)
+    return (time.perf_counter() - w0, time.process_time() - c0, getattr(res, "log_cpu_s", 0.0),
+            res.duration_s)
 
 
 def worker(tree: Path, data: Path, runs: int, warm: bool) -> None:
     """In a process whose navd is ``tree``'s: ``runs`` replays with MCAP output (after one
-    warm-up if ``warm``); prints their CPU times and the backend as one JSON line."""
+    warm-up if ``warm``); prints their wall and CPU times (the log process's included) and
+    the backend as one JSON line."""
     import navd
     from navd.config import load_config
     from navd.kernels import get_kernels
@@ -73,8 +85,9 @@ def worker(tree: Path, data: Path, runs: int, warm: bool) -> None:
         out = Path(tmp) / "bench.mcap"
         if warm:
             one(cfg, data, out)
-        cpu = [one(cfg, data, out)[1] for _ in range(runs)]
-    print(json.dumps({"cpu": cpu, "backend": get_kernels("auto").name}))
+        runs_ = [one(cfg, data, out) for _ in range(runs)]
+    print(json.dumps({"wall": [r[0] for r in runs_], "cpu": [r[1] + r[2] for r in runs_],
+                      "backend": get_kernels("auto").name}))
 
 
 def _run_worker(tree: Path, data: Path, runs: int, warm: bool, *, callgrind: bool = False) -> dict:
@@ -90,10 +103,10 @@ def _run_worker(tree: Path, data: Path, runs: int, warm: bool, *, callgrind: boo
         raise SystemExit(f"bench_replay: the replay of {tree} failed:\n{res.stderr[-2000:]}")
     out = json.loads(res.stdout.strip().splitlines()[-1])
     if callgrind:
-        m = re.search(r"Collected : (\d+)", res.stderr)
-        if m is None:
+        counts = re.findall(r"Collected : (\d+)", res.stderr)  # one per process: a log process's too
+        if not counts:
             raise SystemExit(f"bench_replay: no instruction count from callgrind:\n{res.stderr[-2000:]}")
-        out["instructions"] = int(m.group(1))
+        out["instructions"] = sum(int(c) for c in counts)
     return out
 
 
@@ -123,16 +136,20 @@ def side_by_side(rev: str, data: Path, runs: int, rounds: int, count: bool) -> N
                                        cwd=base)
                 if built.returncode != 0:
                     raise SystemExit(f"bench_replay: navd build-kernels failed in {rev}:\n{built.stderr[-2000:]}")
-            cpu: dict[str, list[float]] = {k: [] for k in trees}
+            got: dict[str, dict[str, list[float]]] = {k: {"wall": [], "cpu": []} for k in trees}
             for r in range(rounds):
                 for name, tree in (trees.items() if r % 2 == 0 else reversed(trees.items())):
-                    cpu[name].append(statistics.median(_run_worker(tree, data, runs, True)["cpu"]))
-            for name in trees:
-                print(f"{name:>12s}: {statistics.median(cpu[name]):.3f} s CPU per replay with MCAP "
-                      f"(median of {rounds} rounds of {runs}): {', '.join(f'{c:.3f}' for c in cpu[name])}")
-            ratios = [b / a for a, b in zip(cpu["this tree"], cpu[rev])]
-            print(f"paired ratio {rev} / this tree: median {statistics.median(ratios):.3f} "
-                  f"({', '.join(f'{q:.2f}' for q in ratios)})")
+                    w = _run_worker(tree, data, runs, True)
+                    for key in ("wall", "cpu"):
+                        got[name][key].append(statistics.median(w.get(key, w["cpu"])))
+            for key, what in (("wall", "s wall"), ("cpu", "s CPU (the log process's included)")):
+                for name in trees:
+                    v = got[name][key]
+                    print(f"{name:>12s}: {statistics.median(v):.3f} {what} per replay with MCAP "
+                          f"(median of {rounds} rounds of {runs}): {', '.join(f'{c:.3f}' for c in v)}")
+                ratios = [b / a for a, b in zip(got["this tree"][key], got[rev][key])]
+                print(f"paired {key} ratio {rev} / this tree: median {statistics.median(ratios):.3f} "
+                      f"({', '.join(f'{q:.2f}' for q in ratios)})")
             if count:
                 n = {name: instructions(tree, data) for name, tree in trees.items()}
                 for name in trees:
@@ -145,7 +162,7 @@ def side_by_side(rev: str, data: Path, runs: int, rounds: int, count: bool) -> N
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("data", nargs="?", type=Path, default=DEFAULT_DATA)
-    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--against", metavar="REV", help="time this tree against git revision REV, side by side")
     ap.add_argument("--rounds", type=int, default=5, help="with --against: rounds of alternate runs")
@@ -167,20 +184,29 @@ def main(argv: list[str] | None = None) -> int:
     from navd.config import load_config
 
     cfg = load_config(CONFIG)
+    modes = {"without MCAP": (False, {}), "MCAP, this process": (True, {"log_process": False}),
+             "MCAP, log process": (True, {})}
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.mcap"
-        one(cfg, args.data, None)  # warm-up
+        runs: dict[str, list] = {m: [] for m in modes}
+        load = os.getloadavg()[0]
+        for r in range(args.runs + 1):  # round 0: the warm-up
+            for m, (logged, kw) in modes.items():
+                got = one(cfg, args.data, out if logged else None, **kw)
+                if r:
+                    runs[m].append(got)
         res = {}
-        for label, target in (("without MCAP", None), ("with MCAP", out)):
-            runs = [one(cfg, args.data, target) for _ in range(args.runs)]
-            wall = statistics.median(r[0] for r in runs)
-            cpu = statistics.median(r[1] for r in runs)
-            drive = runs[0][2]
-            res[label] = (wall, cpu, drive)
-            print(f"{label:13s}: {drive:.1f} s of drive in {wall:.2f} s wall ({drive / wall:.1f}x), "
-                  f"{cpu:.2f} s CPU ({drive / cpu:.1f}x)  [median of {args.runs}]")
-        w_log = res["with MCAP"][1] - res["without MCAP"][1]
-        print(f"MCAP log share: {w_log:.2f} s CPU of {res['with MCAP'][1]:.2f} s")
+        print(f"load average (1 min) before: {load:.2f}, after: {os.getloadavg()[0]:.2f}; medians of {args.runs} rounds")
+        for m, rr in runs.items():
+            wall, cpu, cpu_log = (statistics.median(r[k] for r in rr) for k in range(3))
+            drive = rr[0][3]
+            res[m] = (wall, cpu, cpu_log, drive)
+            print(f"{m:18s}: {drive:.1f} s of drive in {wall:.3f} s wall ({drive / wall:.1f}x); CPU "
+                  f"{cpu:.3f} s here ({drive / cpu:.1f}x)" + (f" + {cpu_log:.3f} s the log process's" if cpu_log else ""))
+        base, inline, proc = (res[m] for m in modes)
+        print(f"MCAP log share, in this process: {inline[1] - base[1]:.3f} s CPU of {inline[1]:.3f} s")
+        print(f"the log in a process: the replay's process {proc[1] - base[1]:+.3f} s CPU against no log, "
+              f"wall one process / log process: {statistics.median(a[0] / b[0] for a, b in zip(runs['MCAP, this process'], runs['MCAP, log process'])):.3f} (paired)")
         if args.profile:
             import cProfile
             import pstats
@@ -191,11 +217,11 @@ def main(argv: list[str] | None = None) -> int:
             fixes = read_nmea(args.data / "gnss_ublox.nmea", cfg)
             pr = cProfile.Profile()
             pr.enable()
-            run_events(cfg, frames, fixes, out)
+            run_events(cfg, frames, fixes, out, log_process=False)
             pr.disable()
             pstats.Stats(pr).sort_stats("tottime").print_stats(20)
-    _, cpu, drive = res["with MCAP"]
-    print(f"replay_speed_x_realtime: {drive / cpu:.0f}")
+    wall, _, _, drive = res["MCAP, log process"]
+    print(f"replay_speed_x_realtime: {drive / wall:.0f}")
     return 0
 
 

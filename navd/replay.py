@@ -415,6 +415,8 @@ class ReplayResult:
     t_last: float = math.nan
     distance_m: float = 0.0
     wall_s: float = 0.0
+    #: CPU time of the process that wrote the log (``navd.mcaplog.LogProcess``), 0 when none
+    log_cpu_s: float = 0.0
     error: str | None = None
     alert_changes: list = field(default_factory=list)  # (t, name, active)
 
@@ -431,12 +433,15 @@ class ReplayResult:
 def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow], fixes: list[tuple[float, GnssFix, Any]],
                out: str | os.PathLike | None = None, *, attachments: Mapping[str, bytes] | None = None,
                metadata: Mapping[str, Any] | None = None, progress: Progress | None = None,
-               on_state: Callable[[dict], None] | None = None, source: str = "") -> ReplayResult:
+               on_state: Callable[[dict], None] | None = None, source: str = "",
+               log_process: bool = True) -> ReplayResult:
     """Feed frames (``can.Message`` objects, or ``CanRow`` tuples from ``read_can_rows``: the
     same outputs and log) and fixes through a ``Pipeline`` in arrival order, logging to
     ``out`` (an ``.mcap`` path, or None for no log). ``on_state`` sees every state output;
-    ``progress(done, total)`` is called every few thousand events."""
-    from .mcaplog import NavLog
+    ``progress(done, total)`` is called every few thousand events. ``log_process``: the log
+    is written by a process of its own where one can run (``navd.mcaplog.LogProcess``: the
+    same file, on another core); False keeps it in this one."""
+    from .mcaplog import LogProcess, NavLog
 
     res = ReplayResult(source=source, out=str(out) if out is not None else None)
     log = None
@@ -448,6 +453,12 @@ def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow],
                      config_name=cname, chunk_s=REPLAY_CHUNK_S, chunk_bytes=REPLAY_CHUNK_BYTES,
                      can_batch_s=REPLAY_CAN_BATCH_S, can_batch_max=REPLAY_CAN_BATCH_MAX)
     w0 = time.perf_counter()
+    # the bulk reader's rows come with their times and ids (navd.candump.CanRows)
+    rows = bool(frames) and isinstance(frames[0], tuple)
+    cols = isinstance(frames, CanRows)
+    times = frames.times if cols else [r[0] for r in frames] if rows else []  # type: ignore[union-attr]
+    if log is not None and log_process:
+        log = LogProcess.start(log, inherit=(frames, times)) or log
     pipe = Pipeline(config, log=log, gnss_expected=bool(fixes) or None, defer_controls=True)
     total = len(frames) + len(fixes)
     step = 4096
@@ -458,7 +469,6 @@ def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow],
     states = raised = 0
     changes = res.alert_changes
     on_frame, on_raw, on_fix = pipe.on_frame, pipe.on_raw, pipe.on_fix
-    rows = bool(frames) and isinstance(frames[0], tuple)
 
     def outputs(o: Outputs) -> None:
         nonlocal states, raised, dist, last_t, last_v
@@ -496,9 +506,6 @@ def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow],
             if progress is not None and done % step == 0:
                 progress(done, total)
 
-    # the bulk reader's rows come with their times and ids (navd.candump.CanRows)
-    cols = isinstance(frames, CanRows)
-    times = frames.times if cols else [r[0] for r in frames] if rows else []  # type: ignore[union-attr]
     # rows in time order (a candump file almost always is) take the bulk path: the frames of
     # ids navd does not read go to Pipeline.skip_rows by runs, not one call each
     if cols:
@@ -562,6 +569,8 @@ def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow],
     finally:
         if log is not None:
             log.close()
+    if isinstance(log, LogProcess):
+        res.log_cpu_s = log.summary.get("cpu_s", 0.0)
     if progress is not None:
         progress(total, total)
     res.wall_s = time.perf_counter() - w0

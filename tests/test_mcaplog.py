@@ -284,14 +284,14 @@ def test_nan_numpy_and_flags(tmp_path):
     assert got["/nav/status"]["mode"] == "init"
 
 
-def _rows_drive(log: NavLog, rows: list, by_index: bool, rng) -> list:
+def _rows_drive(log: NavLog, rows: list, by_index: bool, rng, times: list | None = None) -> list:
     """Rows received in runs of random length, between the other records of a drive; by index
-    (``can_rx_source``/``can_rx_upto``) or one ``can_rx_row`` call each at the same points.
-    Returns the log's flags as read after each run."""
+    (``can_rx_source``/``can_rx_upto``, ``times`` the rows' times) or one ``can_rx_row`` call
+    each at the same points. Returns the log's flags as read after each run."""
     import numpy as np
 
     flags = []
-    times = [r[0] for r in rows]
+    times = times if times is not None else [r[0] for r in rows]
     if by_index:
         log.can_rx_source(rows, times)
     k = 0

@@ -213,7 +213,7 @@ def test_deferred_log_is_the_immediate_log_byte_for_byte(drive, tmp_path, monkey
     a, b = tmp_path / "immediate.mcap", tmp_path / "deferred.mcap"
     R.run_events(cfg, rows, fixes, a)
     monkeypatch.setattr(R, "Pipeline", AsTheDaemon)
-    R.run_events(cfg, rows, fixes, b)
+    R.run_events(cfg, rows, fixes, b, log_process=False)  # the daemon's log: in its process
     assert checked["states"] > 1000
     assert a.read_bytes() == b.read_bytes()
 

@@ -34,11 +34,12 @@ def _run(args: argparse.Namespace) -> int:
     if args.log is not None:
         if args.can or args.gnss:
             raise ConfigError("give either LOG.mcap or --can/--gnss, not both", key="replay")
-        res = R.replay_mcap(args.log, args.out, args.config, progress=progress)
+        res = R.replay_mcap(args.log, args.out, args.config, progress=progress, log_process=not args.one_process)
     else:
         if args.can is None or args.config is None:
             raise ConfigError("give LOG.mcap, a directory, or --config FILE --can LOG", key="replay")
-        res = R.replay_files(args.config, args.can, args.gnss, args.out, progress=progress)
+        res = R.replay_files(args.config, args.can, args.gnss, args.out, progress=progress,
+                             log_process=not args.one_process)
     print(f"{res.frames} frames, {res.fixes} fixes, {res.states} states, {res.alerts_raised} alerts raised, "
           f"{res.duration_s:.1f} s of drive in {res.wall_s:.2f} s ({res.speed_x:.0f}x real time)"
           + (f" -> {res.out}" if res.out else ""), file=sys.stderr)
@@ -83,4 +84,7 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--interface", default="socketcan", help="python-can interface for --to-bus (default socketcan)")
     p.add_argument("--realtime", action="store_true", help="with --to-bus: pace frames by their recorded times")
     p.add_argument("--no-progress", action="store_true", help="no progress bar even on a terminal")
+    p.add_argument("--one-process", action="store_true",
+                   help="write the MCAP log in this process (default: in a process of its own, on another "
+                        "core, where one can run; the same bytes either way)")
     p.set_defaults(func=_run)

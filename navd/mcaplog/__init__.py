@@ -1,4 +1,5 @@
-"""navd's MCAP log: the writer (``NavLog``), the crash repair (``recover``) and the reader.
+"""navd's MCAP log: the writer (``NavLog``; ``LogProcess`` runs one in a process of its own),
+the crash repair (``recover``) and the reader.
 
     from navd.mcaplog import NavLog, read_log, repair, find_unfinished
 
@@ -7,12 +8,14 @@ Topics, schemas and the on-disk conventions are described in ``navd.mcaplog.writ
 
 from __future__ import annotations
 
+from .process import LogProcess
 from .reader import LogSummary, attachments, iter_can_frames, metadata, read_log, summarize
 from .recover import RepairReport, find_unfinished, is_finalised, repair
 from .writer import TOPICS, NavLog, load_schema
 
 __all__ = [
     "NavLog",
+    "LogProcess",
     "TOPICS",
     "load_schema",
     "read_log",

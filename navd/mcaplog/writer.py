@@ -272,9 +272,23 @@ class _Batch:
         """(frames, their columns in CAN_KEYS order), and the batch empty again."""
         if self.src is not None:
             src, lo, hi, self.src = self.src, self.lo, self.hi, None
-            return hi - lo, [c[lo:hi] for c in src.columns]
+            return hi - lo, src.span(lo, hi)
         rows, self.rows = self.rows, []
         return len(rows), list(zip(*rows))
+
+
+def rx_fields(msg: Any) -> tuple:
+    """A received ``can.Message``'s fields in ``CAN_KEYS`` order, as they are (the /can/rx
+    batch takes them so; one message per frame takes ``_clean_row`` of them)."""
+    return (msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.dlc, msg.data.hex(),
+            msg.channel, msg.is_error_frame, msg.is_remote_frame)
+
+
+def _clean_row(row: tuple) -> tuple:
+    """``_frame_row`` of the message whose ``rx_fields`` are ``row``."""
+    t, i, e, d, x, ch, err, rem = row
+    return (float(t), int(i), bool(e), int(d), x, ch if ch is None or isinstance(ch, (str, int)) else None,
+            bool(err), bool(rem))
 
 
 def _frame_row(msg: Any) -> tuple:
@@ -440,12 +454,17 @@ class NavLog:
 
     def can_rx(self, msg: Any) -> None:
         """One received CAN frame (``can.Message``; its timestamp in UTC epoch seconds)."""
+        self.can_rx_fields(rx_fields(msg))
+
+    def can_rx_fields(self, row: tuple) -> None:
+        """``can_rx`` of the message whose fields are ``row`` (``rx_fields``): the log process
+        (``navd.mcaplog.LogProcess``) is handed the fields, not the message."""
         self._take_rx()
         if self._per_frame:
-            self._frame("/can/rx", msg)
+            row = _clean_row(row)
+            self._add("/can/rx", to_ns(row[0]), dumps(dict(zip(CAN_KEYS, row))), 1)
             return
-        self._rx_row((msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.dlc, msg.data.hex(),
-                      msg.channel, msg.is_error_frame, msg.is_remote_frame))
+        self._rx_row(row)
 
     def can_rx_row(self, t: float, can_id: int, extended: bool, dlc: int, data_hex: str,
                    channel: str | int | None = None, error: bool = False, remote: bool = False) -> None:
@@ -513,19 +532,23 @@ class NavLog:
     def can_tx_many(self, msgs: Sequence[Any]) -> None:
         """``can_tx`` for each of ``msgs`` in order (an output step's frames): one call, not
         seven, for the 150,000 frames navd sends an hour at its default rates."""
+        self.can_tx_rows([_frame_row(msg) for msg in msgs])
+
+    def can_tx_rows(self, rows: Sequence[tuple]) -> None:
+        """``can_tx_many`` of the messages whose rows (``_frame_row``) are ``rows``."""
         if self._per_frame:
-            for msg in msgs:
-                self._frame("/can/tx", msg)
+            for row in rows:
+                self._add("/can/tx", to_ns(row[0]), dumps(dict(zip(CAN_KEYS, row))), 1)
             return
         b = self._tx
         bs, bmax = self._batch_s, self._batch_max
-        for msg in msgs:
-            t = msg.timestamp
+        for row in rows:
+            t = row[0]
             if b.rows and (t - b.t0 >= bs or len(b.rows) >= bmax):
                 self._flush_batch(b)
             if not b.rows:
                 b.t0 = t
-            b.rows.append(_frame_row(msg))
+            b.rows.append(row)
 
     def gnss_fix(self, fix: Any, raw: str | None = None) -> None:
         """A GNSS fix (``navd.inputs.GnssFix``) and the raw sentence/report it came from.
@@ -657,10 +680,6 @@ class NavLog:
                 "altitude": alt if _finite(alt) else 0.0, "position_covariance": cov,
                 "position_covariance_type": ctype,
                 "color": {"r": color[0], "g": color[1], "b": color[2], "a": color[3]}}
-
-    def _frame(self, topic: str, msg: Any) -> None:
-        row = _frame_row(msg)
-        self._add(topic, to_ns(row[0]), dumps(dict(zip(CAN_KEYS, row))), 1)
 
     def _flush_batch(self, b: _Batch) -> None:
         if not b:

@@ -1,0 +1,171 @@
+"""The log written by a process of its own (``navd.mcaplog.LogProcess``): the file is the
+in-process ``NavLog``'s, byte for byte, for the same calls; its errors reach the parent as
+``LogError`` naming the file; a parent that goes away leaves a finished file behind.
+
+Real parts: a real fork, a real pipe, the real ``NavLog`` in the child; the files are read
+back by the mcap library's reader, which is not our writer."""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import threading
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from navd.candump import CanRows
+from navd.config import load_config
+from navd.errors import LogError
+from navd.mcaplog import LogProcess, NavLog
+from navd.replay import read_can_log, read_can_rows, read_nmea, run_events
+
+from test_mcaplog import T0, _rows_drive, frame, state_at
+
+REPO = Path(__file__).resolve().parents[1]
+RAV4 = REPO.parent / "shared" / "data" / "comma2k19-rav4"
+
+
+def _messages(path: Path) -> list[tuple[str, int, bytes]]:
+    with open(path, "rb") as f:
+        return [(ch.topic, m.log_time, m.data) for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+
+
+@pytest.mark.parametrize("source", ["list", "columns"])
+def test_the_same_calls_make_the_same_file(tmp_path, source):
+    """``_rows_drive`` (received rows by index and one by one, states with numpy values, sent
+    frames, status reading the flags, flushes, diagnostics, frames from elsewhere) through a
+    LogProcess is the in-process file, byte for byte, and so are the flags read on the way,
+    each a round trip to the child. With the rows inherited and with the rows sent."""
+    rows = []
+    for i in range(3000):
+        f = frame(T0 + i * 7e-4, i, "can0" if i % 5 else "can1")
+        rows.append((f.timestamp, f.arbitration_id, f.is_extended_id, f.dlc, f.data.hex(), f.channel, False, False))
+    if source == "columns":
+        rows = CanRows(tuple(list(c) for c in zip(*rows)), np.array([r[1] for r in rows], dtype=np.int64))
+    times = [r[0] for r in rows]
+    kw = dict(can_batch_s=0.05, can_batch_max=64, chunk_bytes=64 * 1024)
+    with NavLog(tmp_path / "in.mcap", **kw) as log:
+        want = _rows_drive(log, rows, True, random.Random(5), times=times)
+    for inherit in ((rows, times), None):
+        out = tmp_path / f"proc-{inherit is None}.mcap"
+        lp = LogProcess.start(NavLog(out, **kw), inherit=inherit)
+        assert lp is not None
+        got = _rows_drive(lp, rows, True, random.Random(5), times=times)
+        lp.close()
+        assert got == want
+        assert out.read_bytes() == (tmp_path / "in.mcap").read_bytes()
+        assert lp.summary["messages"] == log.messages and lp.summary["cpu_s"] > 0
+        assert len(_messages(out)) == log.messages
+
+
+def test_messages_received_as_can_message_and_fixes(tmp_path):
+    """``can_rx`` of ``can.Message`` objects (ASC, BLF: the replay's path without rows), in
+    both CAN encodings, states, fixes, alerts and events: the in-process file."""
+    from navd.inputs import GnssFix
+
+    def drive(log):
+        for i in range(1500):
+            t = T0 + i * 1e-3
+            log.can_rx(frame(t, i, "can0" if i % 3 else "can1"))
+            if i % 20 == 0:
+                log.state(state_at(t, i) if i % 200 else {**state_at(t, i), "extra": [1, 2]})
+            if i % 100 == 0:
+                log.gnss_fix(GnssFix(t=t - 0.1, lat=37.4, lon=-122.2, alt=12.5, std_east=1.5, std_north=2.0,
+                                     speed=15.0, course=0.12, mode=3, source="nmea"), raw="$GPGGA,...")
+                log.can_tx(can.Message(timestamp=t, arbitration_id=0x3A0, data=bytes([i % 256, 1])))
+            if i == 700:
+                log.alert(t, "SKID", True, 2, "a lock-up")
+                log.event(t, "warning", "a reset", name="navd.core")
+        log.close()
+
+    for enc in ("batch", "frame"):
+        a, b = tmp_path / f"a-{enc}.mcap", tmp_path / f"b-{enc}.mcap"
+        drive(NavLog(a, can_encoding=enc))
+        lp = LogProcess.start(NavLog(b, can_encoding=enc))
+        drive(lp)
+        assert b.read_bytes() == a.read_bytes(), enc
+
+
+@pytest.mark.skipif(not (RAV4 / "can.log").exists(), reason="the RAV4 drive is in ../shared/data")
+def test_the_rav4_replay_with_its_log_in_a_process_is_the_inline_replay(tmp_path):
+    """The real drive (135,468 frames, 579 fixes), through ``run_events`` with the log in a
+    process and in this one: the same file, byte for byte, from the bulk reader's rows (the
+    child inherits them) and from python-can's messages (sent through the pipe)."""
+    cfg = load_config(REPO / "config" / "examples" / "toyota-rav4.yaml")
+    fixes = read_nmea(RAV4 / "gnss_ublox.nmea", cfg)
+    rows = read_can_rows(RAV4 / "can.log")
+    assert isinstance(rows, CanRows)
+    a, b = tmp_path / "inline.mcap", tmp_path / "process.mcap"
+    ra = run_events(cfg, rows, fixes, a, log_process=False)
+    rb = run_events(cfg, rows, fixes, b)
+    assert ra.log_cpu_s == 0 and rb.log_cpu_s > 0  # the second did run a log process
+    assert a.read_bytes() == b.read_bytes()
+    msgs = read_can_log(RAV4 / "can.log")[:20000]
+    c, d = tmp_path / "msg-inline.mcap", tmp_path / "msg-process.mcap"
+    run_events(cfg, msgs, fixes[:80], c, log_process=False)
+    assert run_events(cfg, msgs, fixes[:80], d).log_cpu_s > 0
+    assert c.read_bytes() == d.read_bytes()
+
+
+def test_an_error_in_the_child_is_a_log_error_naming_the_file_which_is_finished(tmp_path):
+    """A call the child's NavLog refuses (a state without its time): the parent raises
+    LogError naming the file and the child's error; what came before is in a whole file."""
+    out = tmp_path / "err.mcap"
+    lp = LogProcess.start(NavLog(out))
+    for i in range(50):
+        lp.state(state_at(T0 + 0.02 * i, i))
+    with pytest.raises(KeyError):
+        NavLog(tmp_path / "inline.mcap").state({"x": 1.0})  # as the in-process log
+    lp.state({"x": 1.0})
+    with pytest.raises(LogError, match=rf"{out}: the log process failed: KeyError"):
+        lp.close()
+    assert [t for t, _, _ in _messages(out)].count("/nav/state") == 50
+
+
+def test_a_killed_child_is_a_log_error(tmp_path):
+    out = tmp_path / "killed.mcap"
+    lp = LogProcess.start(NavLog(out))
+    lp.state(state_at(T0, 0))
+    os.kill(lp._proc.pid, signal.SIGKILL)
+    lp._proc.join(5)
+    with pytest.raises(LogError, match=rf"{out}: the log process died \(exit code -9\)"):
+        for i in range(2000):  # a batch is sent, or close() waits for the word
+            lp.state(state_at(T0 + 0.02 * i, i))
+        lp.close()
+
+
+def test_a_parent_gone_leaves_a_finished_file_and_sigint_is_the_parents(tmp_path):
+    """The child ignores SIGINT (the parent closes the log in order); when the pipe ends
+    without a close (the parent died), it finishes the file with the batches that came."""
+    out = tmp_path / "orphan.mcap"
+    lp = LogProcess.start(NavLog(out))
+    os.kill(lp._proc.pid, signal.SIGINT)
+    for i in range(600):
+        lp.state(state_at(T0 + 0.02 * i, i))
+    sent = 600 - len(lp._calls)
+    assert sent > 0
+    lp._conn.close()  # as a dead parent's end of the pipe
+    lp._proc.join(10)
+    assert lp._proc.exitcode == 0
+    assert [t for t, _, _ in _messages(out)].count("/nav/state") == sent
+
+
+def test_no_process_with_another_thread_running_or_a_log_that_wrote(tmp_path):
+    stop = threading.Event()
+    th = threading.Thread(target=stop.wait)
+    th.start()
+    try:
+        assert LogProcess.start(NavLog(tmp_path / "t.mcap")) is None
+    finally:
+        stop.set()
+        th.join()
+    log = NavLog(tmp_path / "w.mcap")
+    log.state(state_at(T0, 0))
+    with pytest.raises(LogError, match="has written nothing"):
+        LogProcess.start(log)
+    log.close()
