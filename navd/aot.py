@@ -41,7 +41,7 @@ MODULE_NAME = MODULE.rsplit(".", 1)[1]
 STAMP_FILE = f"{MODULE_NAME}.stamp"
 
 #: the sources compiled into the module: an edit of any of them makes a built module stale
-SOURCES = ("model.py", "control.py", "kernels.py", "layout.py", "aot.py", "geo.py", "canpack.py")
+SOURCES = ("model.py", "control.py", "kernels.py", "layout.py", "aot.py", "geo.py", "canpack.py", "candump.py")
 
 # argument types, as numba spells them: 1-, 2- and 3-d C-ordered float64 arrays, a float, an int;
 # and the int64 and uint8 arrays of the frame packer
@@ -74,6 +74,8 @@ ARGS: dict[str, tuple[str, ...]] = {
                       _A1, _A1, _A2, _A1, _A2),
     "latlon_of_enu": (_A1, _A1, _A1),  # c, en, out
     "pack_frames": (_A1, _A2, _I2, _I2, _I1, _I1, _U1),  # vals, sigf, sigi, msgi, crc, counters, out
+    # buf, lo, hi, hexval, t, ids, ext, dlc, d0, d1, chan, names
+    "scan_candump": (_U1, _I, _I, _I1, _A1, _I1, _U1, _I1, _I1, _I1, _I1, _I1),
 }
 
 

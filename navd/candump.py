@@ -1,4 +1,4 @@
-"""A candump ``-L`` file read in bulk with numpy, for the replay.
+"""A candump ``-L`` file read in bulk, for the replay: one compiled pass, or numpy arrays.
 
 ``regular_rows(raw)`` parses a file in bulk when every line has the one layout candump writes,
 ``(SECONDS.FRACTION) CHANNEL ID#HEX``, with the timestamp the same width on every line of a
@@ -9,9 +9,12 @@ blank line, CR, a tab, an FD or remote frame, an error frame, a timestamp of ano
 id of neither 3 nor 8 digits ...): that reader then decides.
 
 Why: at 100x real time the whole budget of the 60 s RAV4 replay is 0.6 s, and reading its
-135,468 lines one by one cost 0.29-0.53 s. Here the checks and the numbers are array operations
-over the file's bytes; only the payload strings are built per frame (the line reader took
-0.22 s, the bulk one with a tuple per row 0.13 s; best of 5, three times over).
+135,468 lines one by one cost 0.29-0.53 s. On numpy the checks and the numbers are array
+operations over the file's bytes (the line reader took 0.22 s, the bulk one with a tuple per
+row 0.13 s; best of 5, three times over). On numba and aot one compiled pass over the bytes
+(``scan_lines``) makes the same checks and numbers: 28 ms against numpy's 111 ms (medians of
+9, alternated). Both leave the payload strings and the buses to be made when asked for
+(``CanRows``).
 
 Exactness. A timestamp is parsed as the integer N of its digits and divided by 10**d (d
 fraction digits). For N < 2**53 both N and 10**d are exact doubles, and IEEE division
@@ -38,6 +41,133 @@ for _i, _c in enumerate("0123456789abcdef"):
 
 _MAX_DIGITS = 18  # N fits an int64; below 2**53 it is exact as a double (checked)
 
+#: the most distinct buses a file may name for ``scan_lines`` (more: the numpy path decides)
+MAX_BUSES = 64
+
+
+def scan_lines(buf, lo, hi, hexval, t, ids, ext, dlc, d0, d1, chan, names):
+    """The lines ``buf[lo:hi]`` (``buf`` the file's bytes as uint8, ASCII and printable with
+    newlines, checked by the caller; ``buf[hi - 1]`` a newline) parsed in one pass, as the
+    numpy path ``_block_rows`` parses them, for the compiled backends (``navd.kernels``: it is
+    the same check of every byte as there, in a loop instead of array operations, and the same
+    numbers: tests/test_candump.py compares the two). Line k's time, id, 29-bit flag, length,
+    payload's first and past-last byte offsets, and bus go to ``t[k]``, ``ids[k]``,
+    ``ext[k]``, ``dlc[k]``, ``d0[k]``, ``d1[k]``, ``chan[k]``; ``chan[k]`` indexes the buses
+    in ``names`` (``names[0]`` their count, then each one's offset and length in ``buf``; a
+    bus not there yet is added). ``hexval``: ``_HEXVAL``. Returns the number of lines, or -1
+    when a line is not of the regular layout (the same lines as ``_block_rows`` refuses, with
+    the timestamp's width and dot taken from the first line), -2 when the lines name more than
+    ``MAX_BUSES`` buses (the numpy path then parses the file)."""
+    k = 0
+    pos = lo
+    w = -1
+    dot = -1
+    p10 = 1.0
+    nnames = names[0]
+    while pos < hi:
+        # the line's two spaces, its '#' and its newline
+        s1 = -1
+        s2 = -1
+        h = -1
+        q = pos
+        while buf[q] != 10:
+            c = buf[q]
+            if c == 32:
+                if s1 < 0:
+                    s1 = q
+                elif s2 < 0:
+                    s2 = q
+                else:
+                    return -1
+            elif c == 35:
+                if h >= 0:
+                    return -1
+                h = q
+            q += 1
+        nl = q
+        if nl == pos or s2 < 0 or h < s2 or s2 - s1 < 2:
+            return -1
+        # the timestamp: "(" digits "." digits ")", its width and dot those of the first line
+        if w < 0:
+            w = s1 - pos
+            if w < 4 or w - 3 > 18:
+                return -1
+            for j in range(pos + 1, s1 - 1):
+                if buf[j] == 46:
+                    if dot >= 0:
+                        return -1
+                    dot = j - pos
+            if dot < 0 or w - 2 - dot < 1:
+                return -1
+            for _ in range(w - 2 - dot):
+                p10 *= 10.0  # 10**n, exact as a double up to n = 22
+        elif s1 - pos != w:
+            return -1
+        if buf[pos] != 40 or buf[s1 - 1] != 41:
+            return -1
+        n = 0
+        for j in range(pos + 1, s1 - 1):
+            c = buf[j]
+            if j - pos == dot:
+                if c != 46:
+                    return -1
+            elif c < 48 or c > 57:
+                return -1
+            else:
+                n = n * 10 + (c - 48)
+        if n >= 9007199254740992:  # 2**53
+            return -1
+        t[k] = n / p10
+        # the id: 3 hex digits or 8, not the error flag
+        id_len = h - s2 - 1
+        if id_len != 3 and id_len != 8:
+            return -1
+        v = 0
+        for j in range(s2 + 1, h):
+            x = hexval[buf[j]]
+            if x < 0:
+                return -1
+            v = v * 16 + x
+        if id_len == 8 and (v & 0x20000000) != 0:
+            return -1
+        ids[k] = v
+        ext[k] = 1 if id_len == 8 else 0
+        # the payload: an even number of hex digits, at most 16
+        nh = nl - h - 1
+        if nh % 2 != 0 or nh > 16:
+            return -1
+        for j in range(h + 1, nl):
+            if hexval[buf[j]] < 0:
+                return -1
+        dlc[k] = nh // 2
+        d0[k] = h + 1
+        d1[k] = nl
+        # the bus, by its bytes
+        cs = s1 + 1
+        cl = s2 - cs
+        code = -1
+        for m in range(nnames):
+            if names[2 + 2 * m] == cl:
+                ms = names[1 + 2 * m]
+                j = 0
+                while j < cl and buf[ms + j] == buf[cs + j]:
+                    j += 1
+                if j == cl:
+                    code = m
+                    break
+        if code < 0:
+            if nnames == (len(names) - 1) // 2:
+                return -2
+            names[1 + 2 * nnames] = cs
+            names[2 + 2 * nnames] = cl
+            code = nnames
+            nnames += 1
+        chan[k] = code
+        k += 1
+        pos = nl + 1
+    names[0] = nnames
+    return k
+
 
 #: the file is parsed this many bytes at a time (cut at a line's end): a block's arrays take
 #: about 20 times its size. RAV4 log (6.2 MB, rows 31 MB): peak 50 MB at 1 MiB, as the line
@@ -54,48 +184,68 @@ class CanRows(Sequence):
 
     Why columns: the replay's log writes the received frames as /can/rx batches of columns
     (``NavLog.can_rx_source`` takes spans of these), and the replay takes the times and the
-    wanted rows from them; of the 135,468 RAV4 rows it only ever looks at 10,000 one by one.
+    wanted rows from them; of the 135,468 RAV4 rows it only ever looks at 13,000 one by one.
     Building every row's tuple, then transposing the batches back into columns, cost 2.7 % of
     a replay's instructions (callgrind); the two passes for the times and the wanted rows were
     about 2 % of its time.
 
-    Why the payloads wait: their 135,468 strings were 40 % of the reader's time, and only the
-    log reads them all. From the reader they are offsets into the file's text, and a payload
-    string is cut when a row or a span is asked for (the whole column once, when ``columns``
-    is read). A replay without a log never builds them; a replay whose log is written in a
-    process of its own (``navd.mcaplog.LogProcess``) builds them there."""
+    Why the payloads and buses wait: their 135,468 strings were 40 % of the reader's time, and
+    only the log reads them all. From the reader they are offsets into the file (and, from the
+    compiled reader, each row's bus as an index into the buses): a row's are made when the row
+    is asked for; a span's, or the whole column's (``columns``), with the file's text
+    lowercased once. A replay without a log never makes them; a replay whose log is written in
+    a process of its own (``navd.mcaplog.LogProcess``) makes them there."""
 
-    __slots__ = ("times", "ids", "_cols", "_text", "_d0", "_d1")
+    __slots__ = ("times", "ids", "_cols", "_raw", "_text", "_d0", "_d1", "_chan", "_buses")
 
-    def __init__(self, columns: tuple[list, ...], ids: np.ndarray, *,
-                 text: str | None = None, d0: np.ndarray | None = None, d1: np.ndarray | None = None):
-        # columns[4] (the payloads) is None when text and the offset arrays d0, d1 give them:
-        # text[d0[k]:d1[k]] (arrays: 270,000 int objects cost more than the strings)
+    def __init__(self, columns: tuple[list | None, ...], ids: np.ndarray, *, raw: bytes | None = None,
+                 d0: np.ndarray | None = None, d1: np.ndarray | None = None, chan: np.ndarray | None = None,
+                 buses: list | None = None):
+        # columns[4], the payloads, None: raw[d0[k]:d1[k]] in lowercase (offsets in arrays:
+        # 270,000 int objects cost more than the strings); columns[5], the buses, None:
+        # buses[chan[k]]
         self._cols = list(columns)
-        self.times: list[float] = columns[0]
+        self.times: list[float] = columns[0]  # type: ignore[assignment]
         self.ids = ids
-        self._text, self._d0, self._d1 = text, d0, d1
+        self._raw, self._d0, self._d1 = raw, d0, d1
+        self._text: str | None = None
+        self._chan, self._buses = chan, buses
 
-    def _data(self, lo: int, hi: int) -> list[str]:
+    def _payloads(self, lo: int, hi: int) -> list[str]:
         col = self._cols[4]
         if col is not None:
             return col[lo:hi]
+        if self._text is None:
+            self._text = self._raw.lower().decode("ascii")  # type: ignore[union-attr]
         text = self._text
-        return [text[i:j] for i, j in zip(self._d0[lo:hi].tolist(), self._d1[lo:hi].tolist())]  # type: ignore[union-attr,index]
+        return [text[i:j] for i, j in zip(self._d0[lo:hi].tolist(), self._d1[lo:hi].tolist())]  # type: ignore
+
+    def _bus_list(self, lo: int, hi: int) -> list:
+        col = self._cols[5]
+        if col is not None:
+            return col[lo:hi]
+        buses = self._buses
+        if len(buses) == 1:  # type: ignore[arg-type]
+            return buses * (hi - lo)  # type: ignore[operator]
+        return list(map(buses.__getitem__, self._chan[lo:hi].tolist()))  # type: ignore
 
     @property
     def columns(self) -> tuple[list, ...]:
-        """The eight columns, the payloads' built on the first call."""
+        """The eight columns (the payloads' and buses' made on the first call)."""
+        n = len(self.times)
         if self._cols[4] is None:
-            self._cols[4] = self._data(0, len(self.times))
-            self._text = self._d0 = self._d1 = None
-        return tuple(self._cols)
+            self._cols[4] = self._payloads(0, n)
+            self._raw = self._text = self._d0 = self._d1 = None
+        if self._cols[5] is None:
+            self._cols[5] = self._bus_list(0, n)
+            self._chan = self._buses = None
+        return tuple(self._cols)  # type: ignore[arg-type]
 
     def span(self, lo: int, hi: int) -> list[list]:
-        """The columns of rows ``lo:hi`` (0 <= lo <= hi <= len), the payloads of those rows only."""
+        """The columns of rows ``lo:hi`` (0 <= lo <= hi <= len), made for those rows only."""
         c = self._cols
-        return [c[0][lo:hi], c[1][lo:hi], c[2][lo:hi], c[3][lo:hi], self._data(lo, hi), c[5][lo:hi],
-                c[6][lo:hi], c[7][lo:hi]]
+        return [c[0][lo:hi], c[1][lo:hi], c[2][lo:hi], c[3][lo:hi], self._payloads(lo, hi),  # type: ignore
+                self._bus_list(lo, hi), c[6][lo:hi], c[7][lo:hi]]  # type: ignore[index]
 
     def __len__(self) -> int:
         return len(self.times)
@@ -106,10 +256,16 @@ class CanRows(Sequence):
             if step != 1:
                 return list(zip(*self.columns))[k]
             return list(zip(*self.span(lo, max(lo, hi))))
-        t, i, e, d, x, ch, err, rem = self._cols
-        if x is None:  # t[k] first: a list's IndexError; the offsets are numpy ints, indexes too
-            return (t[k], i[k], e[k], d[k], self._text[self._d0[k]:self._d1[k]], ch[k], err[k], rem[k])  # type: ignore
-        return (t[k], i[k], e[k], d[k], x[k], ch[k], err[k], rem[k])
+        t, i, e, d, x, ch, err, rem = self._cols  # type: ignore[misc]
+        tk = t[k]  # type: ignore[index]  # first: a list's IndexError; numpy's ints index too
+        if x is None:
+            text = self._text
+            x = (text[self._d0[k]:self._d1[k]] if text is not None  # type: ignore[index]
+                 else self._raw[self._d0[k]:self._d1[k]].decode("ascii").lower())  # type: ignore[index]
+        else:
+            x = x[k]
+        ch = ch[k] if ch is not None else self._buses[self._chan[k]]  # type: ignore[index]
+        return (tk, i[k], e[k], d[k], x, ch, err[k], rem[k])  # type: ignore[index]
 
     def __iter__(self):
         return zip(*self.columns)
@@ -127,21 +283,29 @@ class CanRows(Sequence):
         return f"CanRows({len(self)} rows)"
 
 
-def regular_rows(raw: bytes) -> CanRows | None:
+def regular_rows(raw: bytes, *, kernels=None) -> CanRows | None:
     """The rows (``navd.replay.CanRow``) of a candump -L file's bytes, or None when any line is
-    not of the regular layout (see the module docstring)."""
+    not of the regular layout (see the module docstring). ``kernels``: a ``navd.kernels``
+    backend (default: ``get_kernels("auto")``); a compiled one parses with ``scan_lines``,
+    numpy's with array operations: the same rows."""
     if not raw or raw[-1:] != b"\n" or not raw.isascii() or raw.translate(None, _ALLOWED):
         return None
+    if kernels is None:
+        from .kernels import get_kernels
+
+        kernels = get_kernels("auto")
+    if kernels.scan_candump is not None:
+        rows = _scanned_rows(raw, kernels.scan_candump)
+        if rows is not False:
+            return rows
     columns: tuple[list, ...] = tuple([] for _ in range(8))
     d0: list[np.ndarray] = []
     d1: list[np.ndarray] = []
     ids: list[np.ndarray] = []
-    start, n = 0, len(raw)
-    while start < n:
-        end = n if n - start <= BLOCK_BYTES else raw.rfind(b"\n", start, start + BLOCK_BYTES) + 1
-        if end <= start:  # a line longer than a block
+    for span in _blocks(raw):
+        if span is None:  # a line longer than a block
             return None
-        block = _block_rows(raw[start:end], start)
+        block = _block_rows(raw[span[0]:span[1]], span[0])
         if block is None:
             return None
         cols, cid, (a, b) = block
@@ -151,13 +315,49 @@ def regular_rows(raw: bytes) -> CanRows | None:
         d0.append(a)
         d1.append(b)
         ids.append(cid)
-        start = end
-    # the payloads' hex in lowercase, as the log keeps it: cut from this text when asked for
-    text = raw.lower().decode("ascii")
     def whole(parts: list[np.ndarray]) -> np.ndarray:
         return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
 
-    return CanRows(columns[:4] + (None,) + columns[5:], whole(ids), text=text, d0=whole(d0), d1=whole(d1))
+    return CanRows(columns[:4] + (None,) + columns[5:], whole(ids), raw=raw, d0=whole(d0), d1=whole(d1))
+
+
+def _blocks(raw: bytes):
+    """(start, end) of each block of whole lines, ``BLOCK_BYTES`` at most (None: a line longer)."""
+    start, n = 0, len(raw)
+    while start < n:
+        end = n if n - start <= BLOCK_BYTES else raw.rfind(b"\n", start, start + BLOCK_BYTES) + 1
+        if end <= start:
+            yield None
+            return
+        yield start, end
+        start = end
+
+
+def _scanned_rows(raw: bytes, scan) -> CanRows | None | bool:
+    """``regular_rows`` by a compiled ``scan_lines``, a block at a time (each block's lines of
+    one timestamp width, as on the numpy path); False for a file of more buses than it keeps."""
+    m = raw.count(b"\n")
+    buf = np.frombuffer(raw, dtype=np.uint8)
+    t = np.empty(m, dtype=np.float64)
+    ids, dlc, d0, d1, chan = (np.empty(m, dtype=np.int64) for _ in range(5))
+    ext = np.empty(m, dtype=np.uint8)
+    names = np.zeros(1 + 2 * MAX_BUSES, dtype=np.int64)
+    k = 0
+    for block in _blocks(raw):
+        if block is None:
+            return None
+        got = scan(buf, block[0], block[1], _HEXVAL, t[k:], ids[k:], ext[k:], dlc[k:], d0[k:], d1[k:], chan[k:],
+                   names)
+        if got < 0:
+            return None if got == -1 else False
+        k += got
+    buses = []
+    for i in range(int(names[0])):
+        c = raw[names[1 + 2 * i]:names[1 + 2 * i] + names[2 + 2 * i]].decode("ascii")
+        buses.append(int(c) if c.isdigit() else c)
+    no = [False] * m
+    return CanRows((t.tolist(), ids.tolist(), ext.astype(bool).tolist(), dlc.tolist(), None, None, no, no), ids,
+                   raw=raw, d0=d0, d1=d1, chan=chan, buses=buses)
 
 
 def _block_rows(raw: bytes, offset: int) -> tuple[tuple[list | None, ...], np.ndarray, tuple[np.ndarray, np.ndarray]] | None:

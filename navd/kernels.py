@@ -39,6 +39,10 @@ Each backend is a ``Kernels`` namespace with:
                                                     an output step's CAN frames, packed
                                                     (navd.canpack; NavdEncoder takes it from a
                                                     compiled backend)
+    scan_candump(buf, lo, hi, hexval, t, ids, ext, dlc, d0, d1, chan, names) -> lines
+                                                    a candump -L file's lines parsed in one
+                                                    pass (navd.candump.scan_lines; None on
+                                                    numpy, whose path is array operations)
     vector(values)                                  the held vector and the step's constants in
                                                     the type the control step runs fastest on:
                                                     a list of Python floats under CPython (5x
@@ -56,7 +60,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import canpack, control, geo, model
+from . import candump, canpack, control, geo, model
 from .layout import N_STATE, NU
 
 _MODEL_FUNCS = ("arc_sc", "_slip_partials", "_beta_grad", "_yaw_grad", "f_and_jac", "h_pose", "h_gnss_position",
@@ -85,6 +89,7 @@ class Kernels:
     apply_entries: Callable
     latlon_of_enu: Callable
     pack_frames: Callable
+    scan_candump: Callable | None
     vector: Callable
 
 
@@ -220,6 +225,7 @@ NUMPY = Kernels(
     apply_entries=_NP_CONTROL["apply_entries"],
     latlon_of_enu=geo.latlon_of_enu,
     pack_frames=canpack.pack_frames,
+    scan_candump=None,  # candump's own numpy path: a loop over the bytes would be slow here
     vector=list,
 )
 
@@ -462,6 +468,7 @@ def _compile_with(numba) -> Kernels:
         # bit at times: lat/lon on a compiled backend agree with numpy's to rounding
         latlon_of_enu=njit(geo.latlon_of_enu),
         pack_frames=njit(canpack.pack_frames),
+        scan_candump=njit(candump.scan_lines),
         vector=_float_array,
     )
 

@@ -11,8 +11,26 @@ import can
 import numpy as np
 import pytest
 
-from navd import candump
+from navd import candump, kernels
 from navd import replay as R
+
+BACKENDS = (["numpy"] + (["numba"] if kernels.numba_kernels() is not None else [])
+            + (["aot"] if kernels.aot_kernels() is not None else []))
+
+
+@pytest.fixture(autouse=True, params=BACKENDS)
+def backend(request, monkeypatch):
+    """Every test of the bulk reader on each backend: numpy's array operations, and the
+    compiled ``scan_lines`` of numba and of navd build-kernels (the same rows, the same None)."""
+    k = kernels.get_kernels(request.param)
+    plain = candump.regular_rows
+
+    def regular_rows(raw, *, kernels=k):
+        return plain(raw, kernels=kernels)
+
+    monkeypatch.setattr(candump, "regular_rows", regular_rows)
+    monkeypatch.setattr(R, "regular_rows", regular_rows)
+    return k
 
 RAV4 = Path(__file__).resolve().parents[2] / "shared" / "data" / "comma2k19-rav4" / "can.log"
 
@@ -153,3 +171,13 @@ def test_canrows_is_a_read_only_sequence_of_the_rows(tmp_path):
         rows[0] = want[1]  # type: ignore[index]
     with pytest.raises(IndexError):
         rows[3]
+
+
+def test_a_file_of_more_buses_than_the_scan_keeps_is_read_by_the_numpy_path(tmp_path, backend):
+    """``scan_lines`` keeps MAX_BUSES buses; a file naming more is parsed by the numpy path:
+    the same rows on every backend."""
+    n = candump.MAX_BUSES + 3
+    raw = "".join(f"({1.0 + k * 0.001:.6f}) bus{k} {k:03x}#{k:02x}\n" for k in range(n)).encode()
+    rows = candump.regular_rows(raw)
+    assert rows is not None and len(rows) == n
+    assert [r[5] for r in rows] == [f"bus{k}" for k in range(n)] and _same(rows, R._line_rows(raw))
