@@ -27,9 +27,10 @@ alternately, ``--rounds`` rounds of ``--runs`` runs each (each tree's navd impor
 process of its own, with this script's code, each tree's ``run_events`` with its defaults),
 and prints each tree's median wall time and CPU time (the log process's included) and the
 medians of the paired ratios. ``--instructions`` counts the instructions of one replay with
-MCAP output under valgrind's callgrind (``valgrind`` must be installed; a log process is
-counted too, as valgrind follows a fork): the count of two replays in one process less that
-of one, so start-up and first-use costs cancel out. Unlike
+MCAP output under valgrind's callgrind (``valgrind`` must be installed), of the replay's
+process only (a forked log process's count starts from its parent's, so it cannot be told
+apart): the count of two replays in one process less that of one, so start-up and first-use
+costs cancel out. Unlike
 a time, the count does not depend on what else the host runs (hash seed fixed, kernels on the
 ``aot`` backend: ``navd build-kernels`` is run for REV's tree; this tree's module must be
 built and current, or the count stops). It is a
@@ -103,10 +104,12 @@ def _run_worker(tree: Path, data: Path, runs: int, warm: bool, *, callgrind: boo
         raise SystemExit(f"bench_replay: the replay of {tree} failed:\n{res.stderr[-2000:]}")
     out = json.loads(res.stdout.strip().splitlines()[-1])
     if callgrind:
-        counts = re.findall(r"Collected : (\d+)", res.stderr)  # one per process: a log process's too
+        # one count per process; the replay's is the first to start (the lowest pid): a forked
+        # log process's count starts from its parent's at the fork, so it is left out
+        counts = sorted((int(p), int(c)) for p, c in re.findall(r"==(\d+)== Collected : (\d+)", res.stderr))
         if not counts:
             raise SystemExit(f"bench_replay: no instruction count from callgrind:\n{res.stderr[-2000:]}")
-        out["instructions"] = sum(int(c) for c in counts)
+        out["instructions"] = counts[0][1]
     return out
 
 
@@ -153,7 +156,8 @@ def side_by_side(rev: str, data: Path, runs: int, rounds: int, count: bool) -> N
             if count:
                 n = {name: instructions(tree, data) for name, tree in trees.items()}
                 for name in trees:
-                    print(f"{name:>12s}: {n[name] / 1e6:,.1f} M instructions per replay with MCAP (callgrind, aot)")
+                    print(f"{name:>12s}: {n[name] / 1e6:,.1f} M instructions per replay with MCAP "
+                          "(callgrind, aot, the replay's process)")
                 print(f"instructions {rev} / this tree: {n[rev] / n['this tree']:.4f}")
         finally:
             subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(base)], check=False)
@@ -180,7 +184,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.against:
             side_by_side(args.against, args.data, args.runs, args.rounds, args.instructions)
         else:
-            print(f"{instructions(REPO, args.data) / 1e6:,.1f} M instructions per replay with MCAP (callgrind, aot)")
+            print(f"{instructions(REPO, args.data) / 1e6:,.1f} M instructions per replay with MCAP, the replay's process "
+                  "(callgrind, aot)")
     from navd.config import load_config
 
     cfg = load_config(CONFIG)

@@ -257,6 +257,11 @@ class Pipeline:
         sched = self.schedule
         log = self.log
         put = self._defer if self.defer_log else _call
+        # a log that encodes (the replay's log process, LogProcess.encodes) makes the output
+        # frames itself, with its copy of this encoder, from the records it is sent: they
+        # only go to the log there, and the replay's process is spared their packing
+        enc_log = log is not None and getattr(log, "encodes", False)
+        encoded = False
         if log is not None and est.diagnostics:
             for d in est.diagnostics:
                 put(log.diagnostics, d.t, {
@@ -276,18 +281,32 @@ class Pipeline:
                 put(log.state, state)
                 for name, active, level in out.alert_changes:
                     put(log.alert, now, name, active, level, _alert_text(name, active, state))
-            out.frames.extend(self.encoder.encode_state(state))
+            if enc_log:
+                put(log.encode_state)  # the state it was just given
+                encoded = True
+            else:
+                out.frames.extend(self.encoder.encode_state(state))
         if self._alerts_dirty or not now < sched.next_alerts:
             self._alerts_dirty = False
             alerts = est.alerts.state()
             if sched.alerts_due(now, alerts):
-                out.frames.extend(self.encoder.encode_alerts(alerts, now))
+                if enc_log:
+                    put(log.encode_alerts, alerts, now)
+                    encoded = True
+                else:
+                    out.frames.extend(self.encoder.encode_alerts(alerts, now))
         if sched.status_due(now):
             status = self.status(now)
             if log is not None:
                 put(log.status, now, status)
-            out.frames.extend(self.encoder.encode_status(status, now))
-        if log is not None and out.frames:
+            if enc_log:
+                put(log.encode_status)  # the status it was just given
+                encoded = True
+            else:
+                out.frames.extend(self.encoder.encode_status(status, now))
+        if encoded:
+            put(log.sent_encoded)  # type: ignore[union-attr]  # the frames it made: as can_tx_many
+        elif log is not None and out.frames:
             put(log.can_tx_many, out.frames)
         self._deadline = -math.inf if self._alerts_dirty else sched.next_due()
         return out
@@ -316,11 +335,16 @@ class Pipeline:
         out = Outputs()
         if self.schedule.status_due(now):
             status = self.status(now)
-            if self.log is not None:
-                self.log.status(now, status)
-            out.frames.extend(self.encoder.encode_status(status, now))
-            if self.log is not None:
-                self.log.can_tx_many(out.frames)
+            log = self.log
+            if log is not None:
+                log.status(now, status)
+            if log is not None and getattr(log, "encodes", False):
+                log.encode_status()
+                log.sent_encoded()
+            else:
+                out.frames.extend(self.encoder.encode_status(status, now))
+                if log is not None:
+                    log.can_tx_many(out.frames)
         if self._deadline != -math.inf:
             self._deadline = self.schedule.next_due()
         return out

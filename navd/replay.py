@@ -457,9 +457,10 @@ def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow],
     rows = bool(frames) and isinstance(frames[0], tuple)
     cols = isinstance(frames, CanRows)
     times = frames.times if cols else [r[0] for r in frames] if rows else []  # type: ignore[union-attr]
-    if log is not None and log_process:
-        log = LogProcess.start(log, inherit=(frames, times)) or log
     pipe = Pipeline(config, log=log, gnss_expected=bool(fixes) or None, defer_controls=True)
+    if log is not None and log_process:
+        # the child inherits the rows and the pipeline's encoder, and makes the output frames
+        log = pipe.log = LogProcess.start(log, inherit=(frames, times), encoder=pipe.encoder) or log
     total = len(frames) + len(fixes)
     step = 4096
     done = 0

@@ -169,3 +169,36 @@ def test_no_process_with_another_thread_running_or_a_log_that_wrote(tmp_path):
     with pytest.raises(LogError, match="has written nothing"):
         LogProcess.start(log)
     log.close()
+
+
+def test_the_frames_made_in_the_child_are_the_frames_made_here(tmp_path):
+    """run_events hands the log process the pipeline's encoder: the state, alert and status
+    frames are then made in the child (``LogProcess.encodes``), from the state and status it
+    was sent. Over the simulator's paper drive (its SKID lock-up raises and clears alerts, its
+    GNSS outage changes the status), from python-can's messages and from the bulk reader's
+    rows: the file of the pipeline that makes the frames itself, byte for byte, and every
+    /can/tx frame's counter and CRC checks."""
+    from navd.canio.encoder import NavdDecoder
+    from navd.mcaplog import read_log
+    from navd.sim import simulate, write
+
+    paths = write(simulate("paper", seed=0), tmp_path / "sim")
+    cfg = load_config(REPO / "config" / "examples" / "reference-car.yaml")
+    fixes = read_nmea(paths["nmea"], cfg)
+    for name, frames in (("messages", read_can_log(paths["can"])), ("rows", read_can_rows(paths["can"]))):
+        a, b = tmp_path / f"{name}-here.mcap", tmp_path / f"{name}-child.mcap"
+        run_events(cfg, frames, fixes, a, log_process=False)
+        res = run_events(cfg, frames, fixes, b)
+        assert res.log_cpu_s > 0, name
+        assert b.read_bytes() == a.read_bytes(), name
+    alerts = [m for _, _, m in read_log(b, topics=["/nav/alerts"])]
+    assert any(m["name"] == "SKID" and m["active"] for m in alerts)
+    dec = NavdDecoder(cfg.output)  # raises ChecksumError on a bad CRC
+    names = []
+    for m in (m for _, _, m in read_log(b, topics=["/can/tx"])):
+        for t, i, ext, data in zip(m["t"], m["id"], m["extended"], m["data"]):
+            got = dec.decode(can.Message(timestamp=t, arbitration_id=i, is_extended_id=ext, data=bytes.fromhex(data)))
+            assert got is not None and got.counter_ok, (hex(i), t)
+            names.append(got.name)
+    assert len(names) > 7 * 1000 and dec.counter_errors == 0
+    assert {"NAVD_ALERTS", "NAVD_STATUS"} <= set(names)

@@ -16,6 +16,13 @@ GIL), and the goal is 100 times real time, 0.6 s. Handing the calls over costs t
 about a tenth of what making them did. The CPU time is not less (more, by the pickling on
 both sides): the wall time is, on a machine with a core to spare.
 
+The output frames too. In a replay they only go to the log, so the child makes them: it is
+handed the pipeline's encoder with the rest (``start(encoder=...)``), and the pipeline sends
+``encode_state``, ``encode_alerts``, ``encode_status`` and ``sent_encoded`` records instead
+of frames (``Pipeline._outputs``, ``encodes``). The encoder makes the same calls in the same
+order there, so the frames, counters and CRCs are the same. The replay's process then runs
+fewer instructions than without a log (2,563 M against 2,652 M, callgrind, aot).
+
 What the child needs and does not get through the pipe, it inherits: the ``NavLog`` itself
 (built but not yet writing: a ``NavLog`` opens its file at its first message) and the rows of
 the CAN log (``inherit``), whose received frames the log writes by index
@@ -35,6 +42,7 @@ thread may hold).
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import multiprocessing
 import os
@@ -45,7 +53,8 @@ import time
 from typing import Any, Sequence
 
 from ..errors import LogError
-from .writer import NavLog, _frame_row, rx_fields
+from ..inputs import GnssFix
+from .writer import NavLog, frame_fields, row_of_fields, rx_fields
 
 #: calls per batch: a batch is pickled and sent when it holds this many (the RAV4 replay
 #: makes 8,700 calls: 34 batches; the child then lags the replay by at most one)
@@ -55,13 +64,21 @@ _SOURCE = "_inherited_source"  # can_rx_source of the inherited rows
 _CLOSE = "_close"
 _FLAGS = "_flags"
 _STATE = "_state"  # state(dict(zip(keys, values))), keys those of the last given when None
+_TX = "_tx"  # can_tx_rows of the frame_fields of the frames sent
+_FIX = "_fix"  # gnss_fix(GnssFix(*fields), raw)
+# the output frames made in the child (LogProcess.encodes): the encoder's calls on the last
+# state and status given, and the frames made since the last _SENT logged as can_tx_many
+_ENC_STATE, _ENC_ALERTS, _ENC_STATUS, _SENT = "_enc_state", "_enc_alerts", "_enc_status", "_sent"
+_FIX_FIELDS = tuple(f.name for f in dataclasses.fields(GnssFix))
 
 
 class LogProcess:
     """``NavLog``'s calls, made by a child process on its copy of ``log`` (see the module)."""
 
-    def __init__(self, log: NavLog, conn: Any, proc: Any, inherit: tuple | None):
+    def __init__(self, log: NavLog, conn: Any, proc: Any, inherit: tuple | None, encodes: bool = False):
         self._name = str(log._single or log.directory)
+        #: the child makes the output frames (``start``'s encoder): see ``Pipeline._outputs``
+        self.encodes = encodes
         self._conn = conn
         self._proc = proc
         self._inherit = inherit
@@ -74,10 +91,14 @@ class LogProcess:
         self.summary: dict[str, Any] = {}
 
     @classmethod
-    def start(cls, log: NavLog, *, inherit: tuple | None = None) -> LogProcess | None:
+    def start(cls, log: NavLog, *, inherit: tuple | None = None, encoder: Any = None) -> LogProcess | None:
         """A child process that will write ``log`` (a ``NavLog`` that has written nothing yet),
         or None where one cannot run (see the module docstring). ``inherit``: ``(rows,
-        times)`` of the CAN log, for ``can_rx_source`` to name without sending them."""
+        times)`` of the CAN log, for ``can_rx_source`` to name without sending them.
+        ``encoder``: the pipeline's ``NavdEncoder``, before its first frame: the child then
+        makes the output frames with its copy (``encodes``; the Pipeline sends it
+        ``encode_state`` and the like instead of the frames), and the same frames they are,
+        counters and all, as the encoder makes the same calls in the same order."""
         if not hasattr(os, "fork") or "fork" not in multiprocessing.get_all_start_methods():
             return None
         if multiprocessing.current_process().daemon or threading.active_count() > 1:
@@ -86,7 +107,7 @@ class LogProcess:
             raise LogError(f"{log._single or log.directory}: a log process takes a NavLog that has written nothing")
         ctx = multiprocessing.get_context("fork")
         parent, child = ctx.Pipe(duplex=True)
-        proc = ctx.Process(target=_serve, args=(child, parent, log, inherit), name="navd-log", daemon=True)
+        proc = ctx.Process(target=_serve, args=(child, parent, log, inherit, encoder), name="navd-log", daemon=True)
         # the child reads the inherited objects but never frees them: with the collector's
         # objects frozen, its passes do not touch (and so copy) their pages
         gc.freeze()
@@ -95,7 +116,7 @@ class LogProcess:
         finally:
             gc.unfreeze()
         child.close()
-        return cls(log, parent, proc, inherit)
+        return cls(log, parent, proc, inherit, encoder is not None)
 
     # ---- the calls (NavLog's, as Pipeline makes them) -------------------------------------------
     def _call(self, name: str, args: tuple) -> None:
@@ -128,23 +149,41 @@ class LogProcess:
     def can_rx_row(self, *fields: Any) -> None:
         self._call("can_rx_row", fields)
 
+    # state and can_tx_many: once or twice an output step, so _call's work is written out in
+    # them (the RAV4 replay makes 6,400 of these calls)
     def can_tx(self, msg: Any) -> None:
-        self._call("can_tx_rows", ([_frame_row(msg)],))
+        self.can_tx_many((msg,))
 
     def can_tx_many(self, msgs: Sequence[Any]) -> None:
-        self._call("can_tx_rows", ([_frame_row(m) for m in msgs],))
-
-    def gnss_fix(self, fix: Any, raw: str | None = None) -> None:
-        self._call("gnss_fix", (fix, raw))
+        if self._closed or self._mark != self._sent_mark:
+            self._call(_TX, (list(map(frame_fields, msgs)),))
+            return
+        calls = self._calls
+        calls.append((_TX, (list(map(frame_fields, msgs)),)))
+        if len(calls) >= BATCH_CALLS:
+            self._send()
 
     def state(self, est: dict) -> None:
         # the keys, the same at every output step, go once: a dict's pickle repeats each key
         keys = tuple(est)
         if keys == self._state_keys:
-            self._call(_STATE, (None, tuple(est.values())))
+            rec = (_STATE, (None, tuple(est.values())))
         else:
             self._state_keys = keys
-            self._call(_STATE, (keys, tuple(est.values())))
+            rec = (_STATE, (keys, tuple(est.values())))
+        if self._closed or self._mark != self._sent_mark:
+            self._call(*rec)
+            return
+        calls = self._calls
+        calls.append(rec)
+        if len(calls) >= BATCH_CALLS:
+            self._send()
+
+    def gnss_fix(self, fix: Any, raw: str | None = None) -> None:
+        if type(fix) is GnssFix:
+            self._call(_FIX, (tuple(getattr(fix, f) for f in _FIX_FIELDS), raw))
+        else:
+            self._call("gnss_fix", (fix, raw))
 
     def alert(self, t: float, name: str, active: bool, level: str | int, text: str = "") -> None:
         self._call("alert", (t, name, active, level, text))
@@ -157,6 +196,21 @@ class LogProcess:
 
     def status(self, t: float, d: dict) -> None:
         self._call("status", (t, d))
+
+    def encode_state(self) -> None:
+        """The output frames of the last state given, made in the child (``encodes``)."""
+        self._call(_ENC_STATE, ())
+
+    def encode_alerts(self, alerts: dict, t: float) -> None:
+        self._call(_ENC_ALERTS, (alerts, t))
+
+    def encode_status(self) -> None:
+        """The status frame of the last status given, made in the child."""
+        self._call(_ENC_STATUS, ())
+
+    def sent_encoded(self) -> None:
+        """The frames made since the last call, logged as ``can_tx_many`` logs them."""
+        self._call(_SENT, ())
 
     def flush(self) -> None:
         self._call("flush", ())
@@ -196,7 +250,7 @@ class LogProcess:
         if self._conn.poll():  # the child has spoken before its time: an error
             self._reply(None)
         try:
-            self._conn.send_bytes(pickle.dumps(calls, protocol=pickle.HIGHEST_PROTOCOL))
+            self._conn.send_bytes(_pack(calls))
         except (BrokenPipeError, ConnectionResetError) as exc:
             self._closed = True
             raise LogError(f"{self._name}: the log process died (exit code {self._exitcode()})") from exc
@@ -219,15 +273,29 @@ class LogProcess:
         return self._proc.exitcode
 
 
-def _serve(conn: Any, parents: Any, log: NavLog, inherit: tuple | None) -> None:
+def _pack(calls: list) -> bytes:
+    """The batch's bytes. Pickle, not marshal, which is a third faster but takes a float's
+    subclass for a float (numpy's float64): the child's log would then see other types than
+    the caller gave, and may write other bytes."""
+    return pickle.dumps(calls, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def _unpack(blob: bytes) -> list:
+    return pickle.loads(blob)
+
+
+def _serve(conn: Any, parents: Any, log: NavLog, inherit: tuple | None, encoder: Any) -> None:
     """The child: the recorded calls, on ``log``, until close (or the parent's end)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     parents.close()  # the fork's copy of the parent's end: else the pipe never ends here
     keys: tuple = ()
+    state: dict = {}
+    status: tuple = ()
+    made: list = []  # the frames encoded since the last _SENT
     try:
         while True:
             try:
-                calls = pickle.loads(conn.recv_bytes())
+                calls = _unpack(conn.recv_bytes())
             except EOFError:  # the parent is gone: the file ends with what came
                 log.close()
                 return
@@ -235,7 +303,24 @@ def _serve(conn: Any, parents: Any, log: NavLog, inherit: tuple | None) -> None:
                 if name == _STATE:
                     if args[0] is not None:
                         keys = args[0]
-                    log.state(dict(zip(keys, args[1])))
+                    state = dict(zip(keys, args[1]))
+                    log.state(state)
+                elif name == "status":
+                    status = args
+                    log.status(*args)
+                elif name == _ENC_STATE:
+                    made.extend(encoder.encode_state(state))
+                elif name == _ENC_ALERTS:
+                    made.extend(encoder.encode_alerts(*args))
+                elif name == _ENC_STATUS:
+                    made.extend(encoder.encode_status(status[1], status[0]))
+                elif name == _SENT:
+                    log.can_tx_many(made)
+                    made = []
+                elif name == _TX:
+                    log.can_tx_rows([row_of_fields(f) for f in args[0]])
+                elif name == _FIX:
+                    log.gnss_fix(GnssFix(*args[0]), args[1])
                 elif name == _SOURCE:
                     log.can_rx_source(*inherit)  # type: ignore[misc]
                 elif name == _FLAGS:

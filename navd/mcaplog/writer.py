@@ -62,6 +62,7 @@ import hashlib
 import json
 import logging
 import math
+import operator
 import os
 import time
 from collections.abc import Mapping, Sequence
@@ -291,6 +292,20 @@ def _clean_row(row: tuple) -> tuple:
             bool(err), bool(rem))
 
 
+#: a ``can.Message``'s fields in ``CAN_KEYS`` order, as they are (the payload a bytearray), in
+#: one C call: what the log process is sent of a frame navd sent (``row_of_fields`` makes the
+#: row of them)
+frame_fields = operator.attrgetter("timestamp", "arbitration_id", "is_extended_id", "dlc", "data", "channel",
+                                   "is_error_frame", "is_remote_frame")
+
+
+def row_of_fields(f: tuple) -> tuple:
+    """``_frame_row`` of the message whose ``frame_fields`` are ``f``."""
+    t, i, e, d, data, ch, err, rem = f
+    return (float(t), int(i), bool(e), int(d), data.hex() if type(data) in (bytes, bytearray) else bytes(data).hex(),
+            ch if ch is None or isinstance(ch, (str, int)) else None, bool(err), bool(rem))
+
+
 def _frame_row(msg: Any) -> tuple:
     # a can.Message's data is a bytearray: its hex() needs no bytes() copy; a channel is most
     # often None, checked before the isinstance (a frame costs 0.37 us so, against 0.72)
@@ -316,6 +331,10 @@ class NavLog:
     retry_s: while the disk is full, check again every retry_s seconds of message time.
     can_encoding: "batch" (navd.CanFrameBatch) or "frame" (navd.CanFrame, one per frame).
     """
+
+    #: whether the log makes the output frames itself (``navd.mcaplog.LogProcess`` does; see
+    #: ``Pipeline._outputs``): a NavLog is handed them
+    encodes = False
 
     def __init__(
         self,
