@@ -196,20 +196,27 @@ class CanRows(Sequence):
     lowercased once. A replay without a log never makes them; a replay whose log is written in
     a process of its own (``navd.mcaplog.LogProcess``) makes them there."""
 
-    __slots__ = ("times", "ids", "_cols", "_raw", "_text", "_d0", "_d1", "_chan", "_buses")
+    __slots__ = ("times", "ids", "_t", "_cols", "_raw", "_text", "_d0", "_d1", "_chan", "_buses")
 
-    def __init__(self, columns: tuple[list | None, ...], ids: np.ndarray, *, raw: bytes | None = None,
-                 d0: np.ndarray | None = None, d1: np.ndarray | None = None, chan: np.ndarray | None = None,
-                 buses: list | None = None):
+    def __init__(self, columns: tuple[list | None, ...], ids: np.ndarray, *, t: np.ndarray | None = None,
+                 raw: bytes | None = None, d0: np.ndarray | None = None, d1: np.ndarray | None = None,
+                 chan: np.ndarray | None = None, buses: list | None = None):
         # columns[4], the payloads, None: raw[d0[k]:d1[k]] in lowercase (offsets in arrays:
         # 270,000 int objects cost more than the strings); columns[5], the buses, None:
         # buses[chan[k]]
         self._cols = list(columns)
         self.times: list[float] = columns[0]  # type: ignore[assignment]
         self.ids = ids
+        self._t = t  # the times as parsed, a float64 array (or None)
         self._raw, self._d0, self._d1 = raw, d0, d1
         self._text: str | None = None
         self._chan, self._buses = chan, buses
+
+    def in_time_order(self) -> bool:
+        """Whether the times never decrease (on the parsed array where there is one: turning
+        the 135,468 floats of the list into one cost the replay 5 ms)."""
+        t = self._t if self._t is not None else np.asarray(self.times, dtype=np.float64)
+        return bool(np.all(t[1:] >= t[:-1]))
 
     def _payloads(self, lo: int, hi: int) -> list[str]:
         col = self._cols[4]
@@ -357,7 +364,7 @@ def _scanned_rows(raw: bytes, scan) -> CanRows | None | bool:
         buses.append(int(c) if c.isdigit() else c)
     no = [False] * m
     return CanRows((t.tolist(), ids.tolist(), ext.astype(bool).tolist(), dlc.tolist(), None, None, no, no), ids,
-                   raw=raw, d0=d0, d1=d1, chan=chan, buses=buses)
+                   t=t, raw=raw, d0=d0, d1=d1, chan=chan, buses=buses)
 
 
 def _block_rows(raw: bytes, offset: int) -> tuple[tuple[list | None, ...], np.ndarray, tuple[np.ndarray, np.ndarray]] | None:

@@ -264,11 +264,7 @@ class Pipeline:
         encoded = False
         if log is not None and est.diagnostics:
             for d in est.diagnostics:
-                put(log.diagnostics, d.t, {
-                    "kind": d.kind, "verdict": d.verdict, "nis": d.nis, "gate": d.gate,
-                    "innovation": [float(v) for v in d.innovation],
-                    "innovation_std": [math.sqrt(v) if v >= 0 else math.nan for v in d.S_diag],
-                })
+                put(log.update_diagnostics, d)
         est.diagnostics.clear()
         if sched.state_due(now):
             state = est.estimate()

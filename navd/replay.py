@@ -510,8 +510,7 @@ def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow],
     # rows in time order (a candump file almost always is) take the bulk path: the frames of
     # ids navd does not read go to Pipeline.skip_rows by runs, not one call each
     if cols:
-        t = np.asarray(times)
-        bulk = rows and bool(np.all(t[1:] >= t[:-1]))
+        bulk = frames.in_time_order()  # type: ignore[union-attr]
     else:
         bulk = rows and all(a <= b for a, b in zip(times, times[1:]))
     try:

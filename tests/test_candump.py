@@ -181,3 +181,14 @@ def test_a_file_of_more_buses_than_the_scan_keeps_is_read_by_the_numpy_path(tmp_
     rows = candump.regular_rows(raw)
     assert rows is not None and len(rows) == n
     assert [r[5] for r in rows] == [f"bus{k}" for k in range(n)] and _same(rows, R._line_rows(raw))
+
+
+def test_in_time_order_from_the_parsed_times(tmp_path):
+    """``CanRows.in_time_order`` (the replay's choice of its bulk path) says whether the times
+    never decrease: ties are in order, one step back is not; built from columns alike."""
+    ok = b"(1.000000) can0 100#01\n(1.000000) can0 101#02\n(1.500000) can0 102#03\n"
+    back = b"(1.000000) can0 100#01\n(1.600000) can0 101#02\n(1.500000) can0 102#03\n"
+    a, b = candump.regular_rows(ok), candump.regular_rows(back)
+    assert a.in_time_order() and not b.in_time_order()
+    plain = candump.CanRows(tuple(list(c) for c in zip(*list(b))), b.ids)
+    assert not plain.in_time_order() and candump.CanRows(tuple(list(c) for c in zip(*list(a))), a.ids).in_time_order()

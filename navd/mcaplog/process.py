@@ -52,9 +52,11 @@ import threading
 import time
 from typing import Any, Sequence
 
+import numpy as np
+
 from ..errors import LogError
 from ..inputs import GnssFix
-from .writer import NavLog, frame_fields, row_of_fields, rx_fields
+from .writer import NavLog, frame_fields, row_of_fields, rx_fields, update_record
 
 #: calls per batch: a batch is pickled and sent when it holds this many (the RAV4 replay
 #: makes 8,700 calls: 34 batches; the child then lags the replay by at most one)
@@ -66,6 +68,7 @@ _FLAGS = "_flags"
 _STATE = "_state"  # state(dict(zip(keys, values))), keys those of the last given when None
 _TX = "_tx"  # can_tx_rows of the frame_fields of the frames sent
 _FIX = "_fix"  # gnss_fix(GnssFix(*fields), raw)
+_UPDATE = "_update"  # diagnostics(t, update_record(...)) of an update's fields, arrays as lists
 # the output frames made in the child (LogProcess.encodes): the encoder's calls on the last
 # state and status given, and the frames made since the last _SENT logged as can_tx_many
 _ENC_STATE, _ENC_ALERTS, _ENC_STATUS, _SENT = "_enc_state", "_enc_alerts", "_enc_status", "_sent"
@@ -194,6 +197,9 @@ class LogProcess:
     def diagnostics(self, t: float, d: dict) -> None:
         self._call("diagnostics", (t, d))
 
+    def update_diagnostics(self, u: Any) -> None:
+        self._call(_UPDATE, (u.t, u.kind, u.verdict, u.nis, u.gate, _listed(u.innovation), _listed(u.S_diag)))
+
     def status(self, t: float, d: dict) -> None:
         self._call("status", (t, d))
 
@@ -273,6 +279,11 @@ class LogProcess:
         return self._proc.exitcode
 
 
+def _listed(v: Any) -> list:
+    """An array's numbers as a list (what crosses the pipe fastest)."""
+    return v.tolist() if isinstance(v, np.ndarray) else list(v)
+
+
 def _pack(calls: list) -> bytes:
     """The batch's bytes. Pickle, not marshal, which is a third faster but takes a float's
     subclass for a float (numpy's float64): the child's log would then see other types than
@@ -317,6 +328,8 @@ def _serve(conn: Any, parents: Any, log: NavLog, inherit: tuple | None, encoder:
                 elif name == _SENT:
                     log.can_tx_many(made)
                     made = []
+                elif name == _UPDATE:
+                    log.diagnostics(args[0], update_record(*args[1:]))
                 elif name == _TX:
                     log.can_tx_rows([row_of_fields(f) for f in args[0]])
                 elif name == _FIX:

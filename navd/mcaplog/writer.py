@@ -278,6 +278,14 @@ class _Batch:
         return len(rows), list(zip(*rows))
 
 
+def update_record(kind: str, verdict: str, nis: Any, gate: Any, innovation: Any, s_diag: Any) -> dict:
+    """/nav/diagnostics' record of an update (``NavLog.update_diagnostics``), its innovation and
+    innovation variances as sequences of numbers (arrays or lists: the same record)."""
+    return {"kind": kind, "verdict": verdict, "nis": nis, "gate": gate,
+            "innovation": [float(v) for v in innovation],
+            "innovation_std": [math.sqrt(v) if v >= 0 else math.nan for v in s_diag]}
+
+
 def rx_fields(msg: Any) -> tuple:
     """A received ``can.Message``'s fields in ``CAN_KEYS`` order, as they are (the /can/rx
     batch takes them so; one message per frame takes ``_clean_row`` of them)."""
@@ -639,6 +647,11 @@ class NavLog:
     def diagnostics(self, t: float, d: Mapping[str, Any]) -> None:
         """Innovations, gate verdicts, rejected inputs, resets at time t (/nav/diagnostics)."""
         self._add("/nav/diagnostics", to_ns(t), _json_of({"t": t, **d}))
+
+    def update_diagnostics(self, u: Any) -> None:
+        """One measurement update's diagnostics (``navd.ekf.UpdateResult``) on /nav/diagnostics:
+        kind, verdict, NIS, gate, the innovation and its standard deviations."""
+        self.diagnostics(u.t, update_record(u.kind, u.verdict, u.nis, u.gate, u.innovation, u.S_diag))
 
     def status(self, t: float, d: Mapping[str, Any]) -> None:
         """A status report at time t (/nav/status); the log's own flags are added as log_*."""
