@@ -1,8 +1,9 @@
 """A ``NavLog`` written by a process of its own: the replay's log on the machine's second core.
 
     log = NavLog(out, ...)                      # checked and built here, as always
-    log = LogProcess.start(log, inherit=(rows, times)) or log
-    ... Pipeline(config, log=log) ...
+    pipe = Pipeline(config, log=log, ...)
+    log = pipe.log = LogProcess.start(log, inherit=(rows, times), encoder=pipe.encoder) or log
+    ... pipe.on_row(k) ...
     log.close()                                 # the file is whole when this returns
 
 ``LogProcess`` has the calls of ``NavLog`` that ``Pipeline`` makes. Each call is recorded (its
@@ -21,7 +22,12 @@ handed the pipeline's encoder with the rest (``start(encoder=...)``), and the pi
 ``encode_state``, ``encode_alerts``, ``encode_status`` and ``sent_encoded`` records instead
 of frames (``Pipeline._outputs``, ``encodes``). The encoder makes the same calls in the same
 order there, so the frames, counters and CRCs are the same. The replay's process then runs
-fewer instructions than without a log (2,563 M against 2,652 M, callgrind, aot).
+fewer instructions than without a log (2,488 M against 2,652 M for the RAV4 replay,
+callgrind, aot).
+
+Memory: the child's pages are the parent's until either writes to them. For the RAV4 replay
+the parent's peak RSS was 199 MB (211 MB with the log in it), the child's 130 MB, most of it
+shared.
 
 What the child needs and does not get through the pipe, it inherits: the ``NavLog`` itself
 (built but not yet writing: a ``NavLog`` opens its file at its first message) and the rows of
@@ -36,8 +42,9 @@ parent's to handle (it closes the log in order); the child ignores it.
 
 Where it does not run (``start`` returns None, and the log stays in the process): without
 ``fork`` (not Linux, not macOS), in a daemonic process (a worker of ``replay_dir --jobs``,
-whose cores are taken already), with another thread running (a fork copies the locks that
-thread may hold).
+whose cores are taken already), with another Python thread running (a fork copies the
+locks that thread may hold). numpy's BLAS keeps threads of its own, which a fork does not
+copy: the child never calls BLAS.
 """
 
 from __future__ import annotations
