@@ -210,8 +210,13 @@ def main(argv: list[str] | None = None) -> int:
                   f"{cpu:.3f} s here ({drive / cpu:.1f}x)" + (f" + {cpu_log:.3f} s the log process's" if cpu_log else ""))
         base, inline, proc = (res[m] for m in modes)
         print(f"MCAP log share, in this process: {inline[1] - base[1]:.3f} s CPU of {inline[1]:.3f} s")
-        print(f"the log in a process: the replay's process {proc[1] - base[1]:+.3f} s CPU against no log, "
-              f"wall one process / log process: {statistics.median(a[0] / b[0] for a, b in zip(runs['MCAP, this process'], runs['MCAP, log process'])):.3f} (paired)")
+        def paired(a: str, b: str) -> float:  # the median of a round's wall time of a over b's
+            return statistics.median(x[0] / y[0] for x, y in zip(runs[a], runs[b]))
+
+        print(f"the log in a process: the replay's process {proc[1] - base[1]:+.3f} s CPU against no log; "
+              f"wall one process / log process {paired('MCAP, this process', 'MCAP, log process'):.3f}, "
+              f"log process / no log {paired('MCAP, log process', 'without MCAP'):.3f} (paired: the host's "
+              "speed, which moved by half within minutes here, cancels out)")
         if args.profile:
             import cProfile
             import pstats
