@@ -3,7 +3,9 @@
 ``Pipeline`` is what ``navd run`` wraps with sockets and ``navd replay`` with files: both hand
 it raw CAN frames (``on_frame``) and GNSS fixes (``on_fix``) in arrival order, and it returns
 the frames navd should transmit. No sockets here, no wall clock: the time is the inputs' own
-(CAN receive stamps, fix times), so a replay reproduces a drive exactly.
+(CAN receive stamps, fix times), so a replay reproduces a drive exactly. (With a log that
+``encodes``, the replay's ``navd.mcaplog.LogProcess``, the frames are made by the log, which
+is all they go to there, and the outputs carry none.)
 
 Output timing (``navd.canio.encoder.OutputSchedule``): the state at ``output.state_hz``, the
 alerts on a change and at ``output.alerts_hz``, the status at ``output.status_hz``. Alerts are
