@@ -287,17 +287,11 @@ def update_record(kind: str, verdict: str, nis: Any, gate: Any, innovation: Any,
 
 
 def rx_fields(msg: Any) -> tuple:
-    """A received ``can.Message``'s fields in ``CAN_KEYS`` order, as they are (the /can/rx
-    batch takes them so; one message per frame takes ``_clean_row`` of them)."""
+    """A received ``can.Message``'s fields in ``CAN_KEYS`` order, as they are, the payload as
+    hex (the /can/rx batch takes them so; one message per frame takes ``row_of_fields`` of
+    them)."""
     return (msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.dlc, msg.data.hex(),
             msg.channel, msg.is_error_frame, msg.is_remote_frame)
-
-
-def _clean_row(row: tuple) -> tuple:
-    """``_frame_row`` of the message whose ``rx_fields`` are ``row``."""
-    t, i, e, d, x, ch, err, rem = row
-    return (float(t), int(i), bool(e), int(d), x, ch if ch is None or isinstance(ch, (str, int)) else None,
-            bool(err), bool(rem))
 
 
 #: a ``can.Message``'s fields in ``CAN_KEYS`` order, as they are (the payload a bytearray), in
@@ -308,13 +302,18 @@ frame_fields = operator.attrgetter("timestamp", "arbitration_id", "is_extended_i
 
 
 def row_of_fields(f: tuple) -> tuple:
-    """``_frame_row`` of the message whose ``frame_fields`` are ``f``."""
+    """``_frame_row`` of the message whose ``frame_fields`` (or ``rx_fields``: the payload
+    already hex) are ``f``."""
     t, i, e, d, data, ch, err, rem = f
-    return (float(t), int(i), bool(e), int(d), data.hex() if type(data) in (bytes, bytearray) else bytes(data).hex(),
-            ch if ch is None or isinstance(ch, (str, int)) else None, bool(err), bool(rem))
+    if type(data) is not str:
+        data = data.hex() if type(data) in (bytes, bytearray) else bytes(data).hex()
+    return (float(t), int(i), bool(e), int(d), data, ch if ch is None or isinstance(ch, (str, int)) else None,
+            bool(err), bool(rem))
 
 
 def _frame_row(msg: Any) -> tuple:
+    """``row_of_fields(frame_fields(msg))``, written out: the in-process log's path for each
+    frame navd sends (0.69 us against 0.85)."""
     # a can.Message's data is a bytearray: its hex() needs no bytes() copy; a channel is most
     # often None, checked before the isinstance (a frame costs 0.37 us so, against 0.72)
     d, ch = msg.data, msg.channel
@@ -488,7 +487,7 @@ class NavLog:
         (``navd.mcaplog.LogProcess``) is handed the fields, not the message."""
         self._take_rx()
         if self._per_frame:
-            row = _clean_row(row)
+            row = row_of_fields(row)
             self._add("/can/rx", to_ns(row[0]), dumps(dict(zip(CAN_KEYS, row))), 1)
             return
         self._rx_row(row)
