@@ -259,11 +259,7 @@ class Pipeline:
         sched = self.schedule
         log = self.log
         put = self._defer if self.defer_log else _call
-        # a log that encodes (the replay's log process, LogProcess.encodes) makes the output
-        # frames itself, with its copy of this encoder, from the records it is sent: they
-        # only go to the log there, and the replay's process is spared their packing
-        enc_log = log is not None and getattr(log, "encodes", False)
-        encoded = False
+        enc = self.frame_maker()
         if log is not None and est.diagnostics:
             for d in est.diagnostics:
                 put(log.update_diagnostics, d)
@@ -279,35 +275,32 @@ class Pipeline:
                 put(log.state, state)
                 for name, active, level in out.alert_changes:
                     put(log.alert, now, name, active, level, _alert_text(name, active, state))
-            if enc_log:
-                put(log.encode_state)  # the state it was just given
-                encoded = True
-            else:
-                out.frames.extend(self.encoder.encode_state(state))
+            out.frames.extend(enc.encode_state(state))
         if self._alerts_dirty or not now < sched.next_alerts:
             self._alerts_dirty = False
             alerts = est.alerts.state()
             if sched.alerts_due(now, alerts):
-                if enc_log:
-                    put(log.encode_alerts, alerts, now)
-                    encoded = True
-                else:
-                    out.frames.extend(self.encoder.encode_alerts(alerts, now))
+                out.frames.extend(enc.encode_alerts(alerts, now))
         if sched.status_due(now):
             status = self.status(now)
             if log is not None:
                 put(log.status, now, status)
-            if enc_log:
-                put(log.encode_status)  # the status it was just given
-                encoded = True
-            else:
-                out.frames.extend(self.encoder.encode_status(status, now))
-        if encoded:
-            put(log.sent_encoded)  # type: ignore[union-attr]  # the frames it made: as can_tx_many
-        elif log is not None and out.frames:
+            out.frames.extend(enc.encode_status(status, now))
+        if log is not None and (out.frames or enc is log):
             put(log.can_tx_many, out.frames)
         self._deadline = -math.inf if self._alerts_dirty else sched.next_due()
         return out
+
+    def frame_maker(self) -> Any:
+        """What makes the output frames: the encoder; or a log that ``encodes`` (the replay's
+        ``navd.mcaplog.LogProcess``, whose frames only go to the log), which makes them with
+        its copy of the encoder from the state and status it was just given, and returns
+        none. Not while the log's records are deferred (``defer_log``): its calls would then
+        come before the records they follow."""
+        log = self.log
+        if log is not None and not self.defer_log and getattr(log, "encodes", False):
+            return log
+        return self.encoder
 
     def _defer(self, fn, *args) -> None:
         self._pending_log.append((fn, args))
@@ -333,16 +326,11 @@ class Pipeline:
         out = Outputs()
         if self.schedule.status_due(now):
             status = self.status(now)
-            log = self.log
-            if log is not None:
-                log.status(now, status)
-            if log is not None and getattr(log, "encodes", False):
-                log.encode_status()
-                log.sent_encoded()
-            else:
-                out.frames.extend(self.encoder.encode_status(status, now))
-                if log is not None:
-                    log.can_tx_many(out.frames)
+            if self.log is not None:
+                self.log.status(now, status)
+            out.frames.extend(self.frame_maker().encode_status(status, now))
+            if self.log is not None:
+                self.log.can_tx_many(out.frames)
         if self._deadline != -math.inf:
             self._deadline = self.schedule.next_due()
         return out

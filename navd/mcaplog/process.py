@@ -19,8 +19,8 @@ both sides): the wall time is, on a machine with a core to spare.
 
 The output frames too. In a replay they only go to the log, so the child makes them: it is
 handed the pipeline's encoder with the rest (``start(encoder=...)``), and the pipeline sends
-``encode_state``, ``encode_alerts``, ``encode_status`` and ``sent_encoded`` records instead
-of frames (``Pipeline._outputs``, ``encodes``). The encoder makes the same calls in the same
+``encode_state``, ``encode_alerts`` and ``encode_status`` calls, as it would its encoder,
+and then ``can_tx_many`` of no frames (``Pipeline.frame_maker``, ``encodes``). The encoder makes the same calls in the same
 order there, so the frames, counters and CRCs are the same. The replay's process then runs
 fewer instructions than without a log (2,488 M against 2,652 M for the RAV4 replay,
 callgrind, aot).
@@ -78,6 +78,7 @@ _FIX = "_fix"  # gnss_fix(GnssFix(*fields), raw)
 _UPDATE = "_update"  # diagnostics(t, update_record(...)) of an update's fields, arrays as lists
 # the output frames made in the child (LogProcess.encodes): the encoder's calls on the last
 # state and status given, and the frames made since the last _SENT logged as can_tx_many
+# logs them
 _ENC_STATE, _ENC_ALERTS, _ENC_STATUS, _SENT = "_enc_state", "_enc_alerts", "_enc_status", "_sent"
 _FIX_FIELDS = tuple(f.name for f in dataclasses.fields(GnssFix))
 
@@ -95,6 +96,7 @@ class LogProcess:
         self._calls: list[tuple[str, tuple]] = []
         self._mark = self._sent_mark = 0
         self._state_keys: tuple = ()
+        self._made = False  # the child made frames that no can_tx_many has logged yet
         self._closed = False
         #: after close(): the child's counts (NavLog's messages, dropped, dropped_frames,
         #: flushed_messages, files, disk_full) and its CPU time, s
@@ -106,8 +108,8 @@ class LogProcess:
         or None where one cannot run (see the module docstring). ``inherit``: ``(rows,
         times)`` of the CAN log, for ``can_rx_source`` to name without sending them.
         ``encoder``: the pipeline's ``NavdEncoder``, before its first frame: the child then
-        makes the output frames with its copy (``encodes``; the Pipeline sends it
-        ``encode_state`` and the like instead of the frames), and the same frames they are,
+        makes the output frames with its copy (``encodes``; the Pipeline makes its encoder's
+        calls on this object instead, which returns no frames), and the same frames they are,
         counters and all, as the encoder makes the same calls in the same order."""
         if not hasattr(os, "fork") or "fork" not in multiprocessing.get_all_start_methods():
             return None
@@ -159,35 +161,26 @@ class LogProcess:
     def can_rx_row(self, *fields: Any) -> None:
         self._call("can_rx_row", fields)
 
-    # state and can_tx_many: once or twice an output step, so _call's work is written out in
-    # them (the RAV4 replay makes 6,400 of these calls)
     def can_tx(self, msg: Any) -> None:
         self.can_tx_many((msg,))
 
     def can_tx_many(self, msgs: Sequence[Any]) -> None:
-        if self._closed or self._mark != self._sent_mark:
+        """The frames of an output step: those the child made since the last call (its
+        ``encode_*``), then ``msgs``."""
+        if self._made:
+            self._made = False
+            self._call(_SENT, ())
+        if msgs:
             self._call(_TX, (list(map(frame_fields, msgs)),))
-            return
-        calls = self._calls
-        calls.append((_TX, (list(map(frame_fields, msgs)),)))
-        if len(calls) >= BATCH_CALLS:
-            self._send()
 
     def state(self, est: dict) -> None:
         # the keys, the same at every output step, go once: a dict's pickle repeats each key
         keys = tuple(est)
         if keys == self._state_keys:
-            rec = (_STATE, (None, tuple(est.values())))
+            self._call(_STATE, (None, tuple(est.values())))
         else:
             self._state_keys = keys
-            rec = (_STATE, (keys, tuple(est.values())))
-        if self._closed or self._mark != self._sent_mark:
-            self._call(*rec)
-            return
-        calls = self._calls
-        calls.append(rec)
-        if len(calls) >= BATCH_CALLS:
-            self._send()
+            self._call(_STATE, (keys, tuple(est.values())))
 
     def gnss_fix(self, fix: Any, raw: str | None = None) -> None:
         if type(fix) is GnssFix:
@@ -210,20 +203,23 @@ class LogProcess:
     def status(self, t: float, d: dict) -> None:
         self._call("status", (t, d))
 
-    def encode_state(self) -> None:
-        """The output frames of the last state given, made in the child (``encodes``)."""
+    # the encoder's calls (``encodes``): the child makes the frames, so none are made here
+    def encode_state(self, est: dict) -> tuple:
+        """The output frames of ``est``, made in the child from the state it was just given."""
         self._call(_ENC_STATE, ())
+        self._made = True
+        return ()
 
-    def encode_alerts(self, alerts: dict, t: float) -> None:
+    def encode_alerts(self, alerts: dict, t: float) -> tuple:
         self._call(_ENC_ALERTS, (alerts, t))
+        self._made = True
+        return ()
 
-    def encode_status(self) -> None:
-        """The status frame of the last status given, made in the child."""
+    def encode_status(self, status: dict, t: float) -> tuple:
+        """The status frame, made in the child from the status it was just given."""
         self._call(_ENC_STATUS, ())
-
-    def sent_encoded(self) -> None:
-        """The frames made since the last call, logged as ``can_tx_many`` logs them."""
-        self._call(_SENT, ())
+        self._made = True
+        return ()
 
     def flush(self) -> None:
         self._call("flush", ())
