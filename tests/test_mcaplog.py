@@ -16,6 +16,7 @@ from harness.mcapjs import node_read
 from mcap.reader import make_reader
 
 from navd import __version__
+from navd.candump import CanRows
 from navd.inputs import GnssFix
 from navd.mcaplog import (
     TOPICS, NavLog, attachments, find_unfinished, iter_can_frames, load_schema, metadata, read_log, summarize,
@@ -284,6 +285,20 @@ def test_nan_numpy_and_flags(tmp_path):
     assert got["/nav/status"]["mode"] == "init"
 
 
+def received_rows(n: int, source: str) -> list | CanRows:
+    """``n`` received frames' rows (``CAN_KEYS`` order) 0.7 ms apart on two buses, in a list
+    (``source`` "list") or as the bulk reader's columns ("columns": ``navd.candump.CanRows``)."""
+    import numpy as np
+
+    rows = []
+    for i in range(n):
+        f = frame(T0 + i * 7e-4, i, "can0" if i % 5 else "can1")
+        rows.append((f.timestamp, f.arbitration_id, f.is_extended_id, f.dlc, f.data.hex(), f.channel, False, False))
+    if source == "columns":
+        return CanRows(tuple(list(c) for c in zip(*rows)), np.array([r[1] for r in rows], dtype=np.int64))
+    return rows
+
+
 def _rows_drive(log: NavLog, rows: list, by_index: bool, rng, times: list | None = None) -> list:
     """Rows received in runs of random length, between the other records of a drive; by index
     (``can_rx_source``/``can_rx_upto``, ``times`` the rows' times) or one ``can_rx_row`` call
@@ -341,16 +356,7 @@ def test_rows_by_index_are_a_call_per_frame_byte_for_byte(tmp_path, encoding, so
     bulk reader's columns (``navd.candump.CanRows``: the batches are spans of them)."""
     import random
 
-    import numpy as np
-
-    from navd.candump import CanRows
-
-    rows = []
-    for i in range(6000):
-        f = frame(T0 + i * 7e-4, i, "can0" if i % 5 else "can1")
-        rows.append((f.timestamp, f.arbitration_id, f.is_extended_id, f.dlc, f.data.hex(), f.channel, False, False))
-    if source == "columns":
-        rows = CanRows(tuple(list(c) for c in zip(*rows)), np.array([r[1] for r in rows], dtype=np.int64))
+    rows = received_rows(6000, source)
     paths, flags, full = {}, {}, {}
     for by_index in (False, True):
         p = tmp_path / f"{encoding}-{by_index}.mcap"

@@ -14,7 +14,6 @@ import threading
 from pathlib import Path
 
 import can
-import numpy as np
 import pytest
 from mcap.reader import make_reader
 
@@ -24,7 +23,7 @@ from navd.errors import LogError
 from navd.mcaplog import LogProcess, NavLog
 from navd.replay import read_can_log, read_can_rows, read_nmea, run_events
 
-from test_mcaplog import T0, _rows_drive, frame, state_at
+from test_mcaplog import T0, _rows_drive, frame, received_rows, state_at
 
 REPO = Path(__file__).resolve().parents[1]
 RAV4 = REPO.parent / "shared" / "data" / "comma2k19-rav4"
@@ -41,12 +40,7 @@ def test_the_same_calls_make_the_same_file(tmp_path, source):
     frames, status reading the flags, flushes, diagnostics, frames from elsewhere) through a
     LogProcess is the in-process file, byte for byte, and so are the flags read on the way,
     each a round trip to the child. With the rows inherited and with the rows sent."""
-    rows = []
-    for i in range(3000):
-        f = frame(T0 + i * 7e-4, i, "can0" if i % 5 else "can1")
-        rows.append((f.timestamp, f.arbitration_id, f.is_extended_id, f.dlc, f.data.hex(), f.channel, False, False))
-    if source == "columns":
-        rows = CanRows(tuple(list(c) for c in zip(*rows)), np.array([r[1] for r in rows], dtype=np.int64))
+    rows = received_rows(3000, source)
     times = [r[0] for r in rows]
     kw = dict(can_batch_s=0.05, can_batch_max=64, chunk_bytes=64 * 1024)
     with NavLog(tmp_path / "in.mcap", **kw) as log:
