@@ -24,6 +24,7 @@ which is correctly rounded too.
 
 from __future__ import annotations
 
+import binascii
 from collections.abc import Sequence
 
 import numpy as np
@@ -194,20 +195,26 @@ class CanRows(Sequence):
     compiled reader, each row's bus as an index into the buses): a row's are made when the row
     is asked for; a span's, or the whole column's (``columns``), with the file's text
     lowercased once. A replay without a log never makes them; a replay whose log is written in
-    a process of its own (``navd.mcaplog.LogProcess``) makes them there."""
+    a process of its own (``navd.mcaplog.LogProcess``) makes them there. The compiled reader's
+    ids, 29-bit flags and lengths wait likewise, as arrays (``arrays``): only the log reads
+    them all (their lists were 6 ms of the replay's process).
 
-    __slots__ = ("times", "ids", "_t", "_cols", "_raw", "_text", "_d0", "_d1", "_chan", "_buses")
+    ``data_rows(idx)`` gives the rows the replay decodes, (t, id, 29-bit flag, payload bytes),
+    made in one pass: one by one, as tuples with the payload's hex, they were 18 ms of it."""
+
+    __slots__ = ("times", "ids", "_t", "_cols", "_arrays", "_raw", "_text", "_d0", "_d1", "_chan", "_buses")
 
     def __init__(self, columns: tuple[list | None, ...], ids: np.ndarray, *, t: np.ndarray | None = None,
                  raw: bytes | None = None, d0: np.ndarray | None = None, d1: np.ndarray | None = None,
-                 chan: np.ndarray | None = None, buses: list | None = None):
+                 chan: np.ndarray | None = None, buses: list | None = None, arrays: tuple | None = None):
         # columns[4], the payloads, None: raw[d0[k]:d1[k]] in lowercase (offsets in arrays:
         # 270,000 int objects cost more than the strings); columns[5], the buses, None:
-        # buses[chan[k]]
+        # buses[chan[k]]; columns[1..3] None: ``arrays``' ids, 29-bit flags (bool) and lengths
         self._cols = list(columns)
         self.times: list[float] = columns[0]  # type: ignore[assignment]
         self.ids = ids
         self._t = t  # the times as parsed, a float64 array (or None)
+        self._arrays = (None,) + tuple(arrays) if arrays is not None else (None,) * 4
         self._raw, self._d0, self._d1 = raw, d0, d1
         self._text: str | None = None
         self._chan, self._buses = chan, buses
@@ -227,6 +234,11 @@ class CanRows(Sequence):
         text = self._text
         return [text[i:j] for i, j in zip(self._d0[lo:hi].tolist(), self._d1[lo:hi].tolist())]  # type: ignore
 
+    def _listed(self, c: int, lo: int, hi: int) -> list:
+        """Rows lo..hi of column ``c`` (1: ids, 2: 29-bit flags, 3: lengths; 0, 6, 7: always lists)."""
+        col = self._cols[c]
+        return col[lo:hi] if col is not None else self._arrays[c][lo:hi].tolist()  # type: ignore[index]
+
     def _bus_list(self, lo: int, hi: int) -> list:
         col = self._cols[5]
         if col is not None:
@@ -240,6 +252,10 @@ class CanRows(Sequence):
     def columns(self) -> tuple[list, ...]:
         """The eight columns (the payloads' and buses' made on the first call)."""
         n = len(self.times)
+        for c in (1, 2, 3):
+            if self._cols[c] is None:
+                self._cols[c] = self._listed(c, 0, n)
+        self._arrays = (None,) * 4
         if self._cols[4] is None:
             self._cols[4] = self._payloads(0, n)
             self._raw = self._text = self._d0 = self._d1 = None
@@ -251,8 +267,31 @@ class CanRows(Sequence):
     def span(self, lo: int, hi: int) -> list[list]:
         """The columns of rows ``lo:hi`` (0 <= lo <= hi <= len), made for those rows only."""
         c = self._cols
-        return [c[0][lo:hi], c[1][lo:hi], c[2][lo:hi], c[3][lo:hi], self._payloads(lo, hi),  # type: ignore
-                self._bus_list(lo, hi), c[6][lo:hi], c[7][lo:hi]]  # type: ignore[index]
+        return [c[0][lo:hi], self._listed(1, lo, hi), self._listed(2, lo, hi), self._listed(3, lo, hi),  # type: ignore
+                self._payloads(lo, hi), self._bus_list(lo, hi), c[6][lo:hi], c[7][lo:hi]]  # type: ignore[index]
+
+    def data_rows(self, idx: np.ndarray) -> list[tuple[float, int, bool, bytes]]:
+        """(t, id, 29-bit flag, payload bytes) of rows ``idx`` (an int array), in one pass: what
+        the replay decodes of the rows of the ids it reads (``navd.pipeline.Pipeline.on_data_row``)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        if not len(idx):
+            return []
+        t = self._t[idx].tolist() if self._t is not None else [self.times[k] for k in idx.tolist()]
+        ids = self.ids[idx].tolist()
+        ext = self._listed_at(2, idx)
+        if self._cols[4] is None:
+            raw, unhex = self._raw, binascii.unhexlify
+            data = [unhex(raw[a:b]) for a, b in zip(self._d0[idx].tolist(), self._d1[idx].tolist())]  # type: ignore
+        else:
+            col, fromhex = self._cols[4], bytes.fromhex
+            data = [fromhex(col[k]) for k in idx.tolist()]
+        return list(zip(t, ids, ext, data))
+
+    def _listed_at(self, c: int, idx: np.ndarray) -> list:
+        col = self._cols[c]
+        if col is None:
+            return self._arrays[c][idx].tolist()  # type: ignore[index]
+        return [col[k] for k in idx.tolist()]
 
     def __len__(self) -> int:
         return len(self.times)
@@ -265,6 +304,11 @@ class CanRows(Sequence):
             return list(zip(*self.span(lo, max(lo, hi))))
         t, i, e, d, x, ch, err, rem = self._cols  # type: ignore[misc]
         tk = t[k]  # type: ignore[index]  # first: a list's IndexError; numpy's ints index too
+        if i is None:  # the compiled reader's arrays: the Python ints and bools of the lists
+            _, ia, ea, da = self._arrays
+            head = (tk, int(ia[k]), bool(ea[k]), int(da[k]))  # type: ignore[index]
+        else:
+            head = (tk, i[k], e[k], d[k])  # type: ignore[index]
         if x is None:
             text = self._text
             x = (text[self._d0[k]:self._d1[k]] if text is not None  # type: ignore[index]
@@ -272,7 +316,7 @@ class CanRows(Sequence):
         else:
             x = x[k]
         ch = ch[k] if ch is not None else self._buses[self._chan[k]]  # type: ignore[index]
-        return (tk, i[k], e[k], d[k], x, ch, err[k], rem[k])  # type: ignore[index]
+        return (*head, x, ch, err[k], rem[k])  # type: ignore[index]
 
     def __iter__(self):
         return zip(*self.columns)
@@ -363,8 +407,8 @@ def _scanned_rows(raw: bytes, scan) -> CanRows | None | bool:
         c = raw[names[1 + 2 * i]:names[1 + 2 * i] + names[2 + 2 * i]].decode("ascii")
         buses.append(int(c) if c.isdigit() else c)
     no = [False] * m
-    return CanRows((t.tolist(), ids.tolist(), ext.astype(bool).tolist(), dlc.tolist(), None, None, no, no), ids,
-                   t=t, raw=raw, d0=d0, d1=d1, chan=chan, buses=buses)
+    return CanRows((t.tolist(), None, None, None, None, None, no, no), ids, t=t, raw=raw, d0=d0, d1=d1, chan=chan,
+                   buses=buses, arrays=(ids, ext.astype(bool), dlc))
 
 
 def _block_rows(raw: bytes, offset: int) -> tuple[tuple[list | None, ...], np.ndarray, tuple[np.ndarray, np.ndarray]] | None:

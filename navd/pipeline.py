@@ -118,6 +118,7 @@ class Pipeline:
         self._alerts_dirty = True
         # the replay's frames fed by index (attach_rows)
         self._rows: list | None = None
+        self._times: list[float] = []
 
     # ------------------------------------------------------------------ inputs
     def on_frame(self, msg: can.Message) -> Outputs:
@@ -161,18 +162,38 @@ class Pipeline:
         decreasing), to be fed by index: ``on_row(k)`` and ``skip_rows(rows, times, i, j)``
         then log them by index too (``NavLog.can_rx_source``): no call into the log per frame.
         Same outputs, same log as ``on_raw`` for each."""
-        self._rows = rows
+        self._rows, self._times = rows, times
         if self.log is not None:
             self.log.can_rx_source(rows, times)
 
     def on_row(self, k: int) -> Outputs:
         """``on_raw(*rows[k])`` for the ``attach_rows`` rows; k is past every row fed before."""
+        self._row_taken(k)
+        return self._row_in(*self._rows[k])
+
+    def on_data_row(self, k: int, t: float, can_id: int, extended: bool, data: bytes) -> Outputs:
+        """``on_row(k)`` for a row that is a data frame of an id navd reads, given by its time,
+        id, 29-bit flag and payload (``navd.candump.CanRows.data_rows``: the replay makes the
+        13,000 of the RAV4 log in one pass, not a row's tuple and its hex each)."""
+        self._row_taken(k)
+        if self._take(self.decoder.feed_data(t, can_id, extended, data)):
+            return self._outputs(t)
+        return self._due(t)
+
+    def on_ignored_row(self, k: int) -> Outputs:
+        """``on_row(k)`` for a row that is a data frame of an id navd does not read: the one at an
+        output deadline that ``skip_rows`` stops at. Only its time is looked at."""
+        self._row_taken(k)
+        self.decoder.ignored += 1
+        return self._due(self._times[k])
+
+    def _row_taken(self, k: int) -> None:
+        """An attached row's count and log: the log takes rows ..k by index."""
         if self._pending_log:
             self.flush_log()
         self.frames_in += 1
         if self.log is not None:
             self.log.can_rx_upto(k + 1)
-        return self._row_in(*self._rows[k])
 
     def _row_in(self, t: float, can_id: int, extended: bool, dlc: int, data_hex: str,
                 channel: str | int | None, error: bool, remote: bool) -> Outputs:
@@ -182,6 +203,10 @@ class Pipeline:
                 return self._outputs(t)
         else:
             self.decoder.ignored += 1
+        return self._due(t)
+
+    def _due(self, t: float) -> Outputs:
+        """The outputs due at input time t (none before the deadline: only ``t_last`` moves)."""
         if t < self._deadline:
             self.t_last = t
             return NO_OUTPUTS

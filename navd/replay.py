@@ -517,17 +517,20 @@ def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow],
         if bulk:
             wanted = pipe.decoder.wanted_ids
             pipe.attach_rows(frames, times)
-            on_row = pipe.on_row
+            on_row, on_data_row, on_ignored_row = pipe.on_row, pipe.on_data_row, pipe.on_ignored_row
             n = len(frames)
             if cols:  # regular rows are data frames: no error or remote flag to look at
-                marks = np.flatnonzero(np.isin(frames.ids, np.array(sorted(wanted), dtype=np.int64))).tolist()  # type: ignore[union-attr]
+                at = np.flatnonzero(np.isin(frames.ids, np.array(sorted(wanted), dtype=np.int64)))  # type: ignore[union-attr]
+                data = frames.data_rows(at)  # type: ignore[union-attr]
+                marks = at.tolist()
             else:
+                data = None
                 marks = [k for k, r in enumerate(frames) if r[1] in wanted or r[6] or r[7]]
             marks.append(n)
             skip_rows = pipe.skip_rows
             bisect_right = bisect.bisect_right
             i = 0
-            for w in marks:
+            for m, w in enumerate(marks):
                 while i < w:  # the ignored frames before the next wanted one
                     if t_fix < times[i]:
                         fixes_before(times[i])
@@ -535,7 +538,7 @@ def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow],
                     j = w if t_fix >= times[w - 1] else bisect_right(times, t_fix, i, w)
                     k = skip_rows(frames, times, i, j)
                     if k < j:  # the first frame at or past an output deadline
-                        o = on_row(k)
+                        o = on_ignored_row(k)
                         if o is not NO_OUTPUTS:
                             outputs(o)
                         k += 1
@@ -546,7 +549,7 @@ def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow],
                 if w < n:
                     if t_fix < times[w]:
                         fixes_before(times[w])
-                    o = on_row(w)
+                    o = on_data_row(w, *data[m]) if data is not None else on_row(w)
                     if o is not NO_OUTPUTS:
                         outputs(o)
                     i = w + 1

@@ -173,6 +173,23 @@ def test_canrows_is_a_read_only_sequence_of_the_rows(tmp_path):
         rows[3]
 
 
+def test_data_rows_are_the_rows_decoded_fields(tmp_path):
+    """``CanRows.data_rows`` (what the replay decodes) gives each asked row's time, id, 29-bit
+    flag and payload bytes, of the types the rows hold, whether the columns are made yet or
+    not, and from a CanRows built of lists; the rows by index and by span stay the rows."""
+    raw = b"(1.000000) can0 1A2#DEADbeef\n(1.500000) can1 12345678#\n(2.000000) can0 100#01\n(2.500000) can0 7FF#0001020304050607\n"
+    want = R._line_rows(raw)
+    idx = np.array([3, 0, 1], dtype=np.int64)
+    expect = [(want[k][0], want[k][1], want[k][2], bytes.fromhex(want[k][4])) for k in idx.tolist()]
+    fresh, whole = candump.regular_rows(raw), candump.regular_rows(raw)
+    whole.columns  # every column made
+    plain = candump.CanRows(tuple(list(c) for c in zip(*want)), np.array([r[1] for r in want], dtype=np.int64))
+    for rows in (fresh, whole, plain):
+        got = rows.data_rows(idx)
+        assert _same(got, expect) and rows.data_rows(idx[:0]) == []
+        assert _same([rows[k] for k in range(4)], want) and _same(list(zip(*rows.span(1, 3))), want[1:3])
+
+
 def test_a_file_of_more_buses_than_the_scan_keeps_is_read_by_the_numpy_path(tmp_path, backend):
     """``scan_lines`` keeps MAX_BUSES buses; a file naming more is parsed by the numpy path:
     the same rows on every backend."""

@@ -204,6 +204,12 @@ def test_deferred_log_is_the_immediate_log_byte_for_byte(drive, tmp_path, monkey
         def on_row(self, k):
             return self._sent(super().on_row(k))
 
+        def on_data_row(self, k, *fields):
+            return self._sent(super().on_data_row(k, *fields))
+
+        def on_ignored_row(self, k):
+            return self._sent(super().on_ignored_row(k))
+
         def on_frame(self, msg):
             return self._sent(super().on_frame(msg))
 
