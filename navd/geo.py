@@ -238,12 +238,18 @@ class LocalFrame:
 
 def wrap_angle(a):
     """Wrap an angle (rad) into [-pi, pi)."""
+    if type(a) is float:
+        # a fix's angle, one at a time: Python's float % is numpy's mod (fmod, then the
+        # divisor's sign), the same bits at a tenth of the cost (tests/test_geo.py)
+        return (a + math.pi) % (2.0 * math.pi) - math.pi
     return _out(np.mod(np.asarray(a, dtype=np.float64) + math.pi, 2.0 * math.pi) - math.pi)
 
 
 def enu_course(track_deg_cw_north):
     """NMEA/gpsd track (degrees clockwise from true north) to an ENU angle (rad,
     counter-clockwise from east), wrapped into [-pi, pi)."""
+    if type(track_deg_cw_north) is float:  # math.radians is x * (pi / 180), as np.radians
+        return wrap_angle(math.pi / 2.0 - math.radians(track_deg_cw_north))
     return wrap_angle(math.pi / 2.0 - np.radians(np.asarray(track_deg_cw_north, dtype=np.float64)))
 
 

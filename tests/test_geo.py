@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from navd import geo
-from navd.geo import LocalFrame, enu_course, track_from_enu
+from navd.geo import LocalFrame, enu_course, track_from_enu, wrap_angle
 
 
 def test_ecef_known_point_geographiclib():
@@ -114,6 +114,23 @@ def test_origin_validation_and_dict():
 def test_enu_course(track, course):
     assert enu_course(track) == pytest.approx(course, abs=1e-12)
     assert track_from_enu(course) == pytest.approx(track % 360.0, abs=1e-9)
+
+
+def test_scalar_angles_are_the_array_path_bit_for_bit():
+    """``wrap_angle`` and ``enu_course`` of a Python float take math's path: the very numbers
+    (sign of zero included) of numpy's, over every range a fix or a residual can hold, the
+    far ones, the edges and the non-finite."""
+    rng = np.random.default_rng(7)
+    vals = np.concatenate([rng.uniform(-1e4, 1e4, 20000), rng.uniform(-10.0, 10.0, 20000),
+                           [0.0, -0.0, math.pi, -math.pi, 2 * math.pi, 90.0, 180.0, 270.0, 360.0, 359.9999999,
+                            1e300, -1e300, 5e-324, math.inf, -math.inf, math.nan]])
+    for fn in (wrap_angle, enu_course):
+        scalar = np.array([fn(float(v)) for v in vals.tolist()])
+        with np.errstate(invalid="ignore"):  # inf % x is nan, and numpy says so
+            array = fn(vals)
+        assert np.array_equal(scalar, array, equal_nan=True)
+        assert np.array_equal(np.signbit(scalar), np.signbit(array))
+        assert type(fn(1.0)) is float
 
 
 def test_course_vectorised_round_trip():
