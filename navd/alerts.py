@@ -163,14 +163,18 @@ class AlertEngine:
 
     def state(self) -> dict[str, tuple[bool, int]]:
         """{alert name: (active, level)} as the last ``update`` left them. The same dict until
-        the next update (taken four times an output step, built once): read it, do not
-        modify it."""
+        an update changes an alert's activity or level (taken four times an output step,
+        built only then): read it, do not modify it."""
         return self._state
 
-    def update(self, t: float, est: dict) -> list[tuple[str, bool, int]]:
-        """Evaluate all alerts at time t; returns the changes as (name, active, level)."""
+    def update(self, t: float, est: dict, health: dict | None = None) -> list[tuple[str, bool, int]]:
+        """Evaluate all alerts at time t from an estimate (``Estimator.estimate``) and the
+        core's ``health()`` (None: ``est`` holds its keys too); returns the changes as
+        (name, active, level)."""
         c = self.config
         before = self._state
+        levels_before = tuple(self.levels.values())
+        h = est if health is None else health
         speed = est["speed"]
         moving = speed > c.min_speed
 
@@ -216,8 +220,8 @@ class AlertEngine:
             self.levels[name] = _level((c.traction_ratio - ratio) / c.traction_ratio) if on else 0
 
         # -- GNSS_LOST
-        since = est.get("gnss_age_s", math.inf)
-        had = est.get("gnss_seen", False)
+        since = h.get("gnss_age_s", math.inf)
+        had = h.get("gnss_seen", False)
         lost = self.latches["GNSS_LOST"].update(t, bool(had) and since > c.gnss_lost_s)
         self.levels["GNSS_LOST"] = 2 if lost else 0
 
@@ -225,11 +229,14 @@ class AlertEngine:
         std_pos = max(est["std_x"], est["std_y"])
         reasons = (
             std_pos > c.degraded_std_m,
-            est.get("gnss_gated_run", 0) >= c.degraded_gated,
-            t - est.get("last_reset_t", -math.inf) < c.degraded_reset_hold_s,
+            h.get("gnss_gated_run", 0) >= c.degraded_gated,
+            t - h.get("last_reset_t", -math.inf) < c.degraded_reset_hold_s,
         )
         deg = self.latches["ESTIMATE_DEGRADED"].update(t, any(reasons))
         self.levels["ESTIMATE_DEGRADED"] = (3 if std_pos > 2 * c.degraded_std_m else 2) if deg else 0
 
+        if tuple(self.levels.values()) == levels_before and all(
+                self.latches[n].active == before[n][0] for n in ALERT_NAMES):
+            return []  # the usual step: nothing changed, and state() stays the same dict
         after = self._state = self._snapshot()
         return [(n, after[n][0], after[n][1]) for n in ALERT_NAMES if after[n][0] != before[n][0]]

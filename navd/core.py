@@ -838,9 +838,9 @@ class Estimator:
 
     def evaluate_alerts(self, est: dict | None = None) -> list[tuple[str, bool, int]]:
         """Update the alerts from an estimate (``estimate()`` if None); returns the changes."""
-        est = dict(est or self.estimate())
-        est.update(self.health())
-        return self.alerts.update(est["t"], est)
+        if est is None:
+            est = self.estimate()
+        return self.alerts.update(est["t"], est, self.health())
 
     def learned(self) -> dict:
         """The parameters worth keeping across restarts."""

@@ -520,7 +520,8 @@ def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow],
             on_row, on_data_row, on_ignored_row = pipe.on_row, pipe.on_data_row, pipe.on_ignored_row
             n = len(frames)
             if cols:  # regular rows are data frames: no error or remote flag to look at
-                at = np.flatnonzero(np.isin(frames.ids, np.array(sorted(wanted), dtype=np.int64)))  # type: ignore[union-attr]
+                ids = np.array(sorted(wanted), dtype=np.int64)
+                at = np.flatnonzero(np.isin(frames.ids, ids))  # type: ignore[union-attr]
                 data = frames.data_rows(at)  # type: ignore[union-attr]
                 marks = at.tolist()
             else:

@@ -177,7 +177,8 @@ def test_data_rows_are_the_rows_decoded_fields(tmp_path):
     """``CanRows.data_rows`` (what the replay decodes) gives each asked row's time, id, 29-bit
     flag and payload bytes, of the types the rows hold, whether the columns are made yet or
     not, and from a CanRows built of lists; the rows by index and by span stay the rows."""
-    raw = b"(1.000000) can0 1A2#DEADbeef\n(1.500000) can1 12345678#\n(2.000000) can0 100#01\n(2.500000) can0 7FF#0001020304050607\n"
+    raw = (b"(1.000000) can0 1A2#DEADbeef\n(1.500000) can1 12345678#\n(2.000000) can0 100#01\n"
+           b"(2.500000) can0 7FF#0001020304050607\n")
     want = R._line_rows(raw)
     idx = np.array([3, 0, 1], dtype=np.int64)
     expect = [(want[k][0], want[k][1], want[k][2], bytes.fromhex(want[k][4])) for k in idx.tolist()]

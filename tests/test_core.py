@@ -293,6 +293,32 @@ def test_gnss_lost_raised_and_cleared():
     assert eng.update(5.0, dict(base, gnss_age_s=0.05)) == [("GNSS_LOST", False, 0)]
 
 
+def test_alert_state_is_rebuilt_only_on_a_change_and_health_may_come_apart():
+    """``AlertEngine.state()`` stays the same dict while no alert changes its activity or
+    level, and is a new one, with the change, when one does (a level alone too); the core's
+    health given apart from the estimate gives what the two merged give."""
+    base = dict(speed=20.0, yaw_rate=0.0, R_rel=1.0, C_af=1e5, C_ar=1e5, std_x=0.5, std_y=0.5, alpha_f=0.0,
+                alpha_r=0.0)
+    merged, apart = (AlertEngine(AlertConfig(degraded_std_m=5.0), 1e5, 1e5) for _ in range(2))
+    first = merged.state()
+    seen = []
+    for k, (std, age) in enumerate([(0.5, 0.1), (0.5, 0.2), (6.0, 0.3), (6.0, 0.4), (11.0, 0.5), (11.0, 3.0),
+                                    (0.5, 0.1)]):
+        prev = merged.state()
+        est, health = dict(base, std_x=std), dict(gnss_seen=True, gnss_age_s=age)
+        changes = merged.update(k * 0.02, {**est, **health})
+        seen += [(k, name, on) for name, on, _ in changes]
+        assert apart.update(k * 0.02, est, health) == changes and apart.state() == merged.state()
+        now = merged.state()
+        assert (now is prev) == (now == prev)
+        if k == 1:
+            assert now is first and changes == []
+        if k == 4:  # the level of an active alert went up: a new state, no change of activity
+            assert now["ESTIMATE_DEGRADED"] == (True, 3) and changes == []
+    # raised at once; GNSS_LOST cleared at once, ESTIMATE_DEGRADED held 1 s after it clears
+    assert seen == [(2, "ESTIMATE_DEGRADED", True), (5, "GNSS_LOST", True), (6, "GNSS_LOST", False)]
+
+
 def _drive_east(est, t0, seconds, v=15.0, frame=None, fix_offset=(0.0, 0.0), fixes=True, x0=0.0):
     """Straight east at v m/s with fixes at 10 Hz (optionally offset), wheels at 100 Hz."""
     t = t0
