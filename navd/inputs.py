@@ -6,16 +6,21 @@ clock and corrected for the receiver's latency). Never the time it was processed
 
 These are plain, frozen value objects: the CAN layer, the GNSS layer, the replay and the tests
 build them; the core (``navd.core``) consumes them. No I/O here.
+
+The two control inputs, which come at 80-100 Hz each, are named tuples: a frozen dataclass's
+``__init__`` sets each field through ``object.__setattr__``, 1.2 us for a ``WheelSpeeds``
+against 0.35 us for the tuple, at 10,000 frames a minute of the RAV4 replay. The fixes and
+poses, at 10 Hz, stay dataclasses.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 
-@dataclass(frozen=True, slots=True)
-class SteerAngle:
+class SteerAngle(NamedTuple):
     """Road-wheel steer angle (rad, positive = left), already converted from the
     steering-wheel angle with the car profile's offset and ratio."""
 
@@ -23,8 +28,7 @@ class SteerAngle:
     delta: float
 
 
-@dataclass(frozen=True, slots=True)
-class WheelSpeeds:
+class WheelSpeeds(NamedTuple):
     """The four wheel speeds in m/s, as the car computes them with its own nominal radius
     (``omega = v / nominal_radius``). ``nan`` for a wheel the car does not report."""
 

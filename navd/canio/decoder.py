@@ -224,7 +224,11 @@ class CarDecoder:
             d = dict(zip(wheels, v))
             return WheelSpeeds(t, d["fl"] * k, d["fr"] * k, d.get("rl", nan) * k, d.get("rr", nan) * k)
 
-        return names, build
+        def build4(t: float, v: list[float]) -> WheelSpeeds:  # all four, in order: no dict
+            fl, fr, rl, rr = v
+            return WheelSpeeds(t, fl * k, fr * k, rl * k, rr * k)
+
+        return names, build4 if len(wheels) == 4 else build
 
     @staticmethod
     def _gnss_builder(car: CarConfig) -> tuple[tuple[str, ...], Callable]:
