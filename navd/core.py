@@ -422,6 +422,7 @@ class Estimator:
         self._qdiag_lock[L.R] = cfg.q_r_lock**2
         self._z = {m: np.empty(m) for m in (1, 2, 3)}
         self._H = {m: np.empty((m, L.N_STATE)) for m in (1, 2, 3)}
+        self._R = {m: np.zeros((m, m)) for m in (1, 2, 3)}  # see _noise
         self.diagnostics: list[UpdateResult] = []  # updates since the caller last drained them
         # defer_controls: in-order control inputs wait in the history, unapplied, until
         # anything needs the state (``flush``); a run of them then costs one call of the
@@ -601,7 +602,7 @@ class Estimator:
         z[0] = obs.x
         z[1] = obs.y
         z[2] = obs.psi
-        Rm = np.diag([obs.std_xy**2, obs.std_xy**2, obs.std_psi**2])
+        Rm = self._noise(obs.std_xy**2, obs.std_xy**2, obs.std_psi**2)
         self._update("pose", obs.t, z, hx, H, Rm, angles=(2,), gate=self.cfg.gate_pose)
 
     def _gnss(self, fix: GnssFix) -> None:
@@ -636,7 +637,7 @@ class Estimator:
         H = self._H[2]
         u = self._controls()
         self.k.h_gnss_position(self.ekf.x, u, self._p, self._lever, hx, H)
-        Rm = np.diag([std_e**2, std_n**2])
+        Rm = self._noise(std_e**2, std_n**2)
         res = self._update("gnss_pos", fix.t, z, hx, H, Rm, gate=cfg.gate_gnss_pos)
         if res.accepted:
             c.last_gnss_t = fix.t
@@ -670,12 +671,12 @@ class Estimator:
             else:
                 std = fix.std_course if math.isfinite(fix.std_course) and fix.std_course > 0 else cfg.gnss_std_course
                 self.k.h_gnss_velocity(self.ekf.x, u, self._p, self._lever, hv, Hv)
-                self._update("course", fix.t, np.array([fix.course]), hv[:1], Hv[:1].copy(), np.array([[std**2]]),
+                self._update("course", fix.t, np.array([fix.course]), hv[:1], Hv[:1].copy(), self._noise(std**2),
                              angles=(0,), gate=cfg.gate_course)
         if math.isfinite(fix.speed) and fix.speed > cfg.min_speed_for_speed:
             std = fix.std_speed if math.isfinite(fix.std_speed) and fix.std_speed > 0 else cfg.gnss_std_speed
             self.k.h_gnss_velocity(self.ekf.x, u, self._p, self._lever, hv, Hv)
-            self._update("speed", fix.t, np.array([fix.speed]), hv[1:], Hv[1:].copy(), np.array([[std**2]]),
+            self._update("speed", fix.t, np.array([fix.speed]), hv[1:], Hv[1:].copy(), self._noise(std**2),
                          gate=cfg.gate_speed)
         if math.isfinite(fix.heading):
             self._measured_slip(fix)
@@ -683,7 +684,7 @@ class Estimator:
             hx1 = np.empty(1)
             H1 = self._H[1]
             self.k.h_heading(self.ekf.x, u, self._p, hx1, H1)
-            self._update("heading", fix.t, np.array([fix.heading]), hx1, H1, np.array([[std**2]]), angles=(0,),
+            self._update("heading", fix.t, np.array([fix.heading]), hx1, H1, self._noise(std**2), angles=(0,),
                          gate=cfg.gate_heading)
 
     def _measured_slip(self, fix: GnssFix) -> None:
@@ -713,6 +714,14 @@ class Estimator:
         c.alpha_r_gnss = -math.atan2(vy - r * (car.b + lf), vx)
         c.alpha_f_gnss = wrap_angle(float(self.held[L.H_DELTA]) - math.atan2(vy + r * (car.a - lf), vx))
         c.slip_gnss_t = t
+
+    def _noise(self, *variances: float) -> np.ndarray:
+        """The measurement noise diag(variances), in the scratch matrix of its size: an update
+        reads it and keeps nothing of it, and np.diag cost 2 us (its off-diagonal stays 0)."""
+        Rm = self._R[len(variances)]
+        for i, v in enumerate(variances):
+            Rm[i, i] = v
+        return Rm
 
     def _update(self, kind, t, z, hx, H, Rm, *, angles=(), gate=0.999) -> UpdateResult:
         res = self.ekf.update(kind, t, z, hx, H, Rm, angles=angles, gate_prob=gate)
