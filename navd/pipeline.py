@@ -216,8 +216,8 @@ class Pipeline:
         """Frames ``rows[i:j]`` (``CanRow``), all of ids navd does not read and with ``times``
         (their receive times) not decreasing: log and count, in bulk, those that arrive before
         the next output deadline, and return the index of the first that does not (``j`` if
-        none): the caller gives that one to ``on_raw`` (``on_row`` for attached rows). Exactly
-        what ``on_raw`` would do with each (an ignored frame before the deadline only moves
+        none): the caller gives that one to ``on_raw`` (``on_ignored_row`` for attached rows).
+        Exactly what ``on_raw`` would do with each (an ignored frame before the deadline only moves
         ``t_last``), at a fraction of the cost: the replay's 126,000 ignored RAV4 frames cost
         0.3 s one call each."""
         if self._pending_log:
