@@ -164,11 +164,18 @@ def test_the_daemons_log_replays_from_its_own_attachments(drive, tmp_path):
     res = replay_mcap(path, tmp_path / "replayed.mcap")
     from navd.mcaplog.reader import iter_can_frames
 
-    assert res.frames == sum(1 for _ in iter_can_frames(path)) > 8000
+    frame_t = [f["t"] for f in iter_can_frames(path)]
+    assert res.frames == len(frame_t) > 8000
     assert res.fixes == sum(1 for _ in read_log(path, topics=("/gnss/input",))) > 400
-    ours = [m for _, _, m in read_log(path, topics=("/nav/state",))]
-    theirs = [m for _, _, m in read_log(tmp_path / "replayed.mcap", topics=("/nav/state",))]
-    assert abs(len(theirs) - len(ours)) <= 5
+    # over the CAN stream's span: a fix that arrived outside it (after the last frame: 2-6 of
+    # them here, how many is the machine's doing, the NMEA feeder running ahead of the player)
+    # the daemon never handed over, as the bus never reached it, and the replay gives it at its
+    # arrival, with a state (a loaded CI run replayed 13 states more than the daemon's 2,101,
+    # where 0-1 more is the rule here)
+    lo, hi = frame_t[0], frame_t[-1]
+    ours = [m for _, _, m in read_log(path, topics=("/nav/state",)) if lo <= m["t"] <= hi]
+    theirs = [m for _, _, m in read_log(tmp_path / "replayed.mcap", topics=("/nav/state",)) if lo <= m["t"] <= hi]
+    assert abs(len(theirs) - len(ours)) <= 5, (len(theirs), len(ours))
     t = np.array([m["t"] for m in ours])
     tr = np.array([m["t"] for m in theirs])
     lat0 = math.radians(ours[len(ours) // 2]["lat"])
