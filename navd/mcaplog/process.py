@@ -22,7 +22,7 @@ handed the pipeline's encoder with the rest (``start(encoder=...)``), and the pi
 ``encode_state``, ``encode_alerts`` and ``encode_status`` calls, as it would its encoder,
 and then ``can_tx_many`` of no frames (``Pipeline.frame_maker``, ``encodes``). The encoder makes the same calls in the same
 order there, so the frames, counters and CRCs are the same. The replay's process then runs
-fewer instructions than without a log (2,488 M against 2,652 M for the RAV4 replay,
+fewer instructions than without a log (2,258 M against 2,361 M for the RAV4 replay,
 callgrind, aot).
 
 Memory: the child's pages are the parent's until either writes to them. For the RAV4 replay
