@@ -46,6 +46,11 @@ _MAX_DIGITS = 18  # N fits an int64; below 2**53 it is exact as a double (checke
 MAX_BUSES = 64
 
 
+def bus_name(text: str) -> str | int:
+    """A candump line's bus as python-can's reader gives it: an int when all digits."""
+    return int(text) if text.isdigit() else text
+
+
 def scan_lines(buf, lo, hi, hexval, t, ids, ext, dlc, d0, d1, chan, names):
     """The lines ``buf[lo:hi]`` (``buf`` the file's bytes as uint8, ASCII and printable with
     newlines, checked by the caller; ``buf[hi - 1]`` a newline) parsed in one pass, as the
@@ -402,10 +407,8 @@ def _scanned_rows(raw: bytes, scan) -> CanRows | None | bool:
         if got < 0:
             return None if got == -1 else False
         k += got
-    buses = []
-    for i in range(int(names[0])):
-        c = raw[names[1 + 2 * i]:names[1 + 2 * i] + names[2 + 2 * i]].decode("ascii")
-        buses.append(int(c) if c.isdigit() else c)
+    buses = [bus_name(raw[names[1 + 2 * i]:names[1 + 2 * i] + names[2 + 2 * i]].decode("ascii"))
+             for i in range(int(names[0]))]
     no = [False] * m
     return CanRows((t.tolist(), None, None, None, None, None, no, no), ids, t=t, raw=raw, d0=d0, d1=d1, chan=chan,
                    buses=buses, arrays=(ids, ext.astype(bool), dlc))
@@ -508,10 +511,10 @@ def _channels(buf: np.ndarray, c0: np.ndarray, c1: np.ndarray):
             uniq, inverse = np.unique(names, return_inverse=True)
             codes[sel] = inverse.ravel() + len(vals)
             vals.extend(u.decode("ascii") for u in uniq.tolist())
-    vals = [int(c) if c.isdigit() else c for c in vals]
+    vals = [bus_name(c) for c in vals]
     if len(vals) == 1:
         return [vals[0]] * len(c0)
     return list(map(vals.__getitem__, codes.ravel().tolist()))
 
 
-__all__ = ["CanRows", "regular_rows"]
+__all__ = ["CanRows", "bus_name", "regular_rows"]

@@ -43,7 +43,7 @@ import can
 import numpy as np
 import yaml
 
-from .candump import CanRows, regular_rows
+from .candump import CanRows, bus_name, regular_rows
 from .config import Config, load_config
 from .errors import ConfigError, LogError, NavdError
 from .gnss.nmea import NmeaParser
@@ -248,7 +248,7 @@ def _read_candump(path: str | os.PathLike) -> list[can.Message] | None:
             except ValueError:
                 return None
             append(Message(timestamp=float(ts[1:-1]), arbitration_id=can_id, is_extended_id=len(cid) > 3,
-                           dlc=len(payload), data=payload, channel=int(chan) if chan.isdigit() else chan,
+                           dlc=len(payload), data=payload, channel=bus_name(chan),
                            check=False))
     return out
 
@@ -293,7 +293,7 @@ def _line_rows(raw: bytes) -> list[CanRow] | None:
                 return None
             ch = chans.get(chan)
             if ch is None:
-                ch = chans[chan] = int(chan) if chan.isdigit() else chan
+                ch = chans[chan] = bus_name(chan)
             can_id = int(cid, 16)
             if len(cid) > 3:
                 if can_id & 0x20000000:  # CAN_ERR_FLAG: python-can's own handling
