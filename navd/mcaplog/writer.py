@@ -487,8 +487,7 @@ class NavLog:
         (``navd.mcaplog.LogProcess``) is handed the fields, not the message."""
         self._take_rx()
         if self._per_frame:
-            row = row_of_fields(row)
-            self._add("/can/rx", to_ns(row[0]), dumps(dict(zip(CAN_KEYS, row))), 1)
+            self._frame("/can/rx", row_of_fields(row))
             return
         self._rx_row(row)
 
@@ -499,8 +498,7 @@ class NavLog:
         logged exactly as ``can_rx`` logs the message with those fields."""
         self._take_rx()
         if self._per_frame:
-            self._add("/can/rx", to_ns(t), dumps(dict(zip(CAN_KEYS, (t, can_id, extended, dlc, data_hex,
-                                                                      channel, error, remote)))), 1)
+            self._frame("/can/rx", (t, can_id, extended, dlc, data_hex, channel, error, remote))
             return
         self._rx_row((t, can_id, extended, dlc, data_hex, channel, error, remote))
 
@@ -564,7 +562,7 @@ class NavLog:
         """``can_tx_many`` of the messages whose rows (``_frame_row``) are ``rows``."""
         if self._per_frame:
             for row in rows:
-                self._add("/can/tx", to_ns(row[0]), dumps(dict(zip(CAN_KEYS, row))), 1)
+                self._frame("/can/tx", row)
             return
         b = self._tx
         bs, bmax = self._batch_s, self._batch_max
@@ -711,6 +709,10 @@ class NavLog:
                 "altitude": alt if _finite(alt) else 0.0, "position_covariance": cov,
                 "position_covariance_type": ctype,
                 "color": {"r": color[0], "g": color[1], "b": color[2], "a": color[3]}}
+
+    def _frame(self, topic: str, row: tuple) -> None:
+        """One frame's row (``CAN_KEYS`` order) as a message of its own (``can_encoding="frame"``)."""
+        self._add(topic, to_ns(row[0]), dumps(dict(zip(CAN_KEYS, row))), 1)
 
     def _flush_batch(self, b: _Batch) -> None:
         if not b:
