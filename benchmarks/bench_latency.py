@@ -16,7 +16,9 @@ Two buses:
   (about 4,000 frames/s): this is an upper bound of what a real kernel gives.
 
 Each bus runs navd twice, side by side: without its log (``--no-log``) and with its MCAP log, as
-deployed (the daemon sends an output step's frames before it logs the step). Prints p50/p99
+deployed (the daemon sends an output step's frames before it logs the step). The receiver takes
+NAVD_MOTION alone, through a receive filter (see ``measure``); on vcan a third run, with the log,
+has it take every frame, as it did before, to show the receiver's own share. Prints p50/p99
 (ms) of each; the headline (last line) is the vcan figure with the log, the real kernel path as
 deployed: ``latency_p99_ms: N``. ``--only virtual`` skips UML.
 
@@ -33,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 import subprocess
 import sys
@@ -58,7 +59,8 @@ def input_frames(seconds: float) -> list[can.Message]:
     return [m for m in sim.can_frames if m.arbitration_id in INPUT_IDS and m.timestamp - t0 < seconds]
 
 
-def measure(bus: can.BusABC, frames: list[can.Message], motion_id: int) -> tuple[np.ndarray, np.ndarray]:
+def measure(bus: can.BusABC, frames: list[can.Message], motion_id: int,
+            every_frame: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Send ``frames`` at their spacing on ``bus`` and take navd's NAVD_MOTION frames from it.
 
     Returns two latency arrays (s), each NAVD_MOTION against the last input sent before it:
@@ -70,7 +72,22 @@ def measure(bus: can.BusABC, frames: list[can.Message], motion_id: int) -> tuple
 
     One bus sends and receives: a second, send-only bus would be one more listener that navd's
     every frame is copied to (python-can's virtual bus deep-copies a frame for each; the
-    kernel queues it to each socket), a cost of the test rig's, not of navd's."""
+    kernel queues it to each socket), a cost of the test rig's, not of navd's.
+
+    The receiver takes NAVD_MOTION alone (a receive filter, in the kernel on SocketCAN), as a
+    consumer of navd's state would: NAVD_MOTION is the 4th of an output step's 7 state frames,
+    and a receiver of all of them first reads the 3 before it, each a ``select``, a ``recvmsg``
+    and an ``ioctl`` in python-can, in the thread that then stamps NAVD_MOTION's arrival.
+    ``every_frame`` takes every frame, to show what that costs."""
+    if not every_frame:
+        bus.set_filters([{"can_id": motion_id, "can_mask": 0x7FF, "extended": False}])
+    try:
+        return _measure(bus, frames, motion_id)
+    finally:
+        bus.set_filters(None)
+
+
+def _measure(bus: can.BusABC, frames: list[can.Message], motion_id: int) -> tuple[np.ndarray, np.ndarray]:
     sent: list[float] = []
     sent_wall: list[float] = []
     got: list[float] = []
@@ -151,13 +168,14 @@ def inside_uml(seconds: float, out: Path, profile: bool = False) -> None:
     cfg = load_config(cfg_path)
     bus = can.Bus(interface="socketcan", channel="vcan0")
     res = {}
-    for mode in ("log", "no-log"):
+    for mode in ("log", "no-log", "log-every-frame"):
         res[mode] = one_navd(cfg_path, cfg, bus, seconds, out, profile and mode == "log",
-                             [] if mode == "log" else ["--no-log"])
+                             ["--no-log"] if mode == "no-log" else [], every_frame=mode == "log-every-frame")
     (out / "latency.json").write_text(json.dumps(res))
 
 
-def one_navd(cfg_path, cfg, bus, seconds: float, out: Path, profile: bool, extra: list[str]) -> dict:
+def one_navd(cfg_path, cfg, bus, seconds: float, out: Path, profile: bool, extra: list[str],
+             every_frame: bool = False) -> dict:
     """Start ``navd run`` (with ``extra`` options), measure, stop it."""
     while bus.recv(timeout=0.2) is not None:
         pass  # an earlier navd's frames: its status must not pass for this one's
@@ -173,7 +191,7 @@ def one_navd(cfg_path, cfg, bus, seconds: float, out: Path, profile: bool, extra
     if profile:
         tracer = subprocess.Popen(["strace", "-c", "-f", "-o", str(out / "strace.txt"), "-p", str(navd.pid)])
         time.sleep(1.0)
-    lat, lat_bus = measure(bus, input_frames(seconds), cfg.output.frame_ids["NAVD_MOTION"])
+    lat, lat_bus = measure(bus, input_frames(seconds), cfg.output.frame_ids["NAVD_MOTION"], every_frame)
     if tracer is not None:
         tracer.send_signal(2)  # SIGINT: strace detaches and writes its summary
         tracer.wait(timeout=60)
@@ -230,6 +248,8 @@ def main() -> int:
     if a.only in (None, "vcan"):
         res = bench_vcan(a.seconds, a.profile)
         report("vcan0 in User-Mode Linux, navd run as a process, no log", res["no-log"])
+        report("vcan0 in User-Mode Linux, navd run as a process, with its MCAP log, the receiver "
+               "taking every frame (not only NAVD_MOTION)", res["log-every-frame"])
         report("vcan0 in User-Mode Linux, navd run as a process, with its MCAP log", res["log"])
         headline = res["log"]
     print(f"latency_p99_ms: {np.percentile(headline[0] * 1e3, 99):.3f}")
