@@ -54,6 +54,12 @@ calls and faults trapped to UML's kernel process, so the user time of navd's hos
 canplayer was not, that ran the most user code) is navd's work as any kernel would see it,
 without the kernel's part. Run without navd, the same rule's pick is printed beside it.
 
+Around each vcan run the host's price of waking is measured (``wake_cost``): a fixed piece of
+Python, about 20 us, timed back to back and once after each 5 ms sleep. On this shared virtual
+machine the second has been 2.5 to 4 times the first, varying from hour to hour; navd, with
+a wake-up for each of its 192 input frames/s, pays that price each time. Printed per run, so a
+run's CPU can be read beside the host it had.
+
 Last line: ``cpu_percent_full_load: N.N``: the median over the ``--runs`` vcan runs of the
 host's count when they ran, else the virtual bus's figure.
 
@@ -289,6 +295,33 @@ def inside_uml(out: Path, profile: bool = False, backend: str = "numba") -> None
     (out / "busload.json").write_text(json.dumps(res))
 
 
+def _fixed_work() -> dict:
+    """A fixed piece of Python (dict stores and loads, floats): about 20 us on this host, warm."""
+    d: dict = {}
+    for i in range(200):
+        d[i & 31] = (i * 0.5, i)
+    return d
+
+
+def wake_cost(gap_s: float = 0.005, n: int = 300) -> tuple[float, float]:
+    """This host's price of waking up, measured here (not in UML): the median thread CPU (us)
+    of ``_fixed_work`` run back to back, and run once after each ``gap_s`` sleep, as navd runs
+    its loop for a frame every 5 ms. Why: on this shared virtual machine the same code costs
+    several times more after a sleep (caches, the CPU handed to others meanwhile), and by how
+    much varies from hour to hour; navd's CPU at 192 input frames/s is mostly such wake-ups."""
+    def one(gap: float) -> float:
+        ts = []
+        for _ in range(n):
+            if gap:
+                time.sleep(gap)
+            t = time.thread_time_ns()
+            _fixed_work()
+            ts.append(time.thread_time_ns() - t)
+        return statistics.median(ts) / 1e3
+
+    return one(0.0), one(gap_s)
+
+
 def bench_vcan(seconds: float, rate: float, profile: bool = False, backend: str = "numba") -> dict:
     sys.path.insert(0, str(REPO / "tests"))
     from harness.uml import (busiest_guest_process, host_cpu_share, host_knobs, run_in_uml,
@@ -414,9 +447,12 @@ def main() -> int:
               f"ids); navd CPU {pct:.1f} % of one core")
         headline = pct
     if a.only in (None, "vcan"):
-        pcts, ctls, hosts, users = [], [], [], []
+        pcts, ctls, hosts, users, wakes = [], [], [], [], []
         for _ in range(a.runs):
+            warm, cold = wake_cost()
             r = bench_vcan(a.seconds, a.rate, a.profile, a.backend)
+            warm2, cold2 = wake_cost()
+            wakes.append((cold + cold2) / (warm + warm2))
             pct = 100 * r["cpu_s"] / r["wall_s"]
             pcts.append(pct)
             c = r["inputs_only"]
@@ -431,6 +467,9 @@ def main() -> int:
             print(f"  run {len(pcts)}: navd's process by the host: user {users[-1]:.1f} %, system "
                   f"{100 * npr.get('system', math.nan):.1f} % (UML's traps for it) of a core; the same rule "
                   f"without navd finds user {100 * apr.get('user', math.nan):.1f} %", flush=True)
+            print(f"  run {len(pcts)}: this host, before and after the boot: a fixed piece of Python took "
+                  f"{warm:.0f} and {warm2:.0f} us back to back, {cold:.0f} and {cold2:.0f} us after a 5 ms sleep "
+                  f"(x{wakes[-1]:.1f})", flush=True)
             print(f"  run {len(pcts)}: full load {pct:.1f} %, inputs only {ctls[-1]:.1f} %, "
                   f"a system call {r['syscall_us']:.0f} us in this boot "
                   f"(vcan0 {c['vcan0_frames'] / c['play_s']:.0f} frames/s, {c['inputs']} inputs, "
@@ -464,6 +503,8 @@ def main() -> int:
         # navd's own code, as on any kernel: the user time of the host process that runs it
         print(f"navd's user time by the host (its own code, no kernel work): "
               f"{', '.join(f'{u:.1f}' for u in users)} % -> median {statistics.median(users):.1f} %")
+        print(f"this host's price of waking (after a 5 ms sleep / back to back, see wake_cost): "
+              f"{', '.join(f'x{w:.1f}' for w in wakes)}")
         print(f"navd by the host's count (UML's CPU with navd - without, full load): "
               f"{', '.join(f'{h:.1f}' for h in hosts)} % -> median {headline:.1f} %")
     print(f"cpu_percent_full_load: {headline:.1f}")
