@@ -15,8 +15,9 @@ How an input is handled (each step numbered as in the code):
    pose observation updates the filter through its observation model and chi-square gate.
    Steps 2 and 3 of a control input are one call of the control step (``navd.control``, pure
    functions over the held-control vector ``self.held``, compiled with the model). With
-   ``defer_controls`` (the replay's choice) in-order controls wait in the history until the
-   state is next read, then go through that step in one call: the same numbers, less dispatch.
+   ``defer_controls`` (the replay's and the daemon's choice) in-order controls wait in the
+   history until the state is next read, then go through that step in one call: the same
+   numbers, less dispatch.
 
 Wheel lock. A locked front wheel stops turning while the car slides on, so omega says the car
 stopped. The paper sees this as R rising to an absurd value; a filter that keeps trusting the
@@ -426,8 +427,8 @@ class Estimator:
         self.diagnostics: list[UpdateResult] = []  # updates since the caller last drained them
         # defer_controls: in-order control inputs wait in the history, unapplied, until
         # anything needs the state (``flush``); a run of them then costs one call of the
-        # compiled control step instead of one each. The replay sets it (``Pipeline``'s
-        # ``defer_controls``): between two output steps come ~3 controls of the RAV4 drive,
+        # compiled control step instead of one each. The replay and the daemon set it
+        # (``Pipeline``'s ``defer_controls``): between two output steps come ~3 controls,
         # and a call's dispatch and bookkeeping cost more than its arithmetic. The same
         # arithmetic in the same order: the same numbers, bit for bit.
         self.defer_controls = False

@@ -266,7 +266,11 @@ class Daemon:
         learned = load_learned(cfg.state_dir, cfg)
         frame = resolve_origin(cfg.gnss.origin, cfg.state_dir)
         self._origin_saved = frame is not None
-        self.pipeline = Pipeline(cfg, log=self.navlog, frame=frame, learned=learned, defer_log=True)
+        # defer_controls: the input frames that make no output only go into the history, and
+        # the next output step applies them in one compiled call; the same numbers, and on the
+        # reference car's drive 7 % fewer instructions a frame (callgrind; see the commit)
+        self.pipeline = Pipeline(cfg, log=self.navlog, frame=frame, learned=learned, defer_log=True,
+                                 defer_controls=True)
         if self.time_scale > 1.0:
             # "stale" is arrival minus time of validity on navd's clock: scaled as well
             self.pipeline.sanity.max_age_s *= self.time_scale

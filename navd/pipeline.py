@@ -93,7 +93,8 @@ class Pipeline:
         self.decoder = CarDecoder(config.car)
         self.estimator = Estimator(car_model(config), config.filter, config.alerts, frame=frame, learned=learned)
         # defer_controls: the estimator applies the controls between two output steps in one
-        # run (``Estimator.defer_controls``; the replay's choice: same outputs, less dispatch)
+        # run (``Estimator.defer_controls``; the replay's and the daemon's choice: same
+        # outputs, less dispatch)
         self.estimator.defer_controls = defer_controls
         # the state frames packed by the estimator's backend when it is compiled (navd.canpack)
         self.encoder = NavdEncoder(config.output, kernels=self.estimator.k)
