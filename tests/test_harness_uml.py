@@ -266,12 +266,16 @@ def test_timeout_kills_uml_and_shows_console(tmp_path, uml):
     assert not (tmp_path / "uml-status").exists()
 
 
-def test_writable_folder_outlives_the_boot_and_hostfs_mtimes_are_whole_seconds(tmp_path, uml):
+def test_writable_folder_outlives_the_boot_and_hostfs_shows_the_host_mtime(tmp_path, uml):
     """A ``writable`` folder keeps what one boot wrote for the next (the numba cache of the e2e
-    boots lives in one); and hostfs shows a host file's modification time truncated to whole
-    seconds, which is why the host's numba cache, keyed on the source's mtime, never matches
-    inside UML."""
+    boots lives in one); and hostfs shows a host file's modification time: Debian 12's UML
+    (6.1) truncates it to whole seconds, which is why the host's numba cache, keyed on the
+    source's mtime, never matches inside it; the 7.x kernel fetched for hosts that 6.1 cannot
+    boot on (``harness.umlfetch``) shows it to the nanosecond."""
     import os
+
+    from harness.uml import uml_kernel
+    from harness.umlfetch import kernel_version
 
     shared = tmp_path / "shared"
     probe = tmp_path / "probe.txt"
@@ -284,7 +288,8 @@ def test_writable_folder_outlives_the_boot_and_hostfs_mtimes_are_whole_seconds(t
                  vcan=(), writable=(shared,)).check()
     assert second.stdout == "boot-1\n"
     assert (shared / "kept").read_text() == "boot-1\n"
-    assert first.stdout.strip() == "1700000000.000000000"
+    truncates = kernel_version(uml_kernel()).startswith("6.1.")
+    assert first.stdout.strip() == ("1700000000.000000000" if truncates else "1700000000.750000000")
     assert os.stat(probe).st_mtime_ns == 1_700_000_000_750_000_000
 
 
@@ -316,3 +321,41 @@ def test_host_cpu_sampler_splits_the_host_between_uml_and_others(tmp_path, uml):
     print(f"busiest guest process over the loop: {busiest}")
     assert busiest is not None and 0.6 < busiest["user"] <= 1.1, busiest
     assert busiest["user"] + busiest["system"] <= h["uml"] + 0.05, (busiest, h)
+
+
+def test_modules_are_taken_beside_an_unpacked_kernel_and_by_its_version(tmp_path, monkeypatch):
+    """``uml_modules``: a kernel unpacked as a Debian package's tree (``harness.umlfetch``) takes
+    the modules of its own tree, the version folder it names; ``NAVD_UML_KERNEL`` picks it."""
+    from harness.uml import uml_kernel, uml_modules
+
+    root = tmp_path / "root"
+    (root / "usr" / "bin").mkdir(parents=True)
+    kernel = root / "usr" / "bin" / "linux.uml"
+    kernel.write_text("#!/bin/sh\necho 7.2.7\n")  # what a real linux.uml --version prints
+    kernel.chmod(0o755)
+    for ver in ("6.9.1", "7.2.7", "7.3.0"):
+        (root / "usr" / "lib" / "uml" / "modules" / ver / "kernel").mkdir(parents=True)
+    monkeypatch.setenv("NAVD_UML_KERNEL", str(kernel))
+    assert uml_kernel() == str(kernel)
+    assert uml_modules() == root / "usr" / "lib" / "uml" / "modules" / "7.2.7" / "kernel"
+    monkeypatch.setenv("NAVD_UML_KERNEL", str(tmp_path / "missing"))
+    assert uml_kernel() is None
+
+
+def test_umlfetch_names_the_line_that_says_why_a_boot_failed():
+    """What ``./dev setup`` prints when Debian 12's UML dies on an AVX-512/AMX host: the ptrace
+    and panic lines of the console, not its stack frames or its harmless complaints."""
+    from harness.umlfetch import _why
+
+    console = """Checking PROT_EXEC mmap in /dev/shm...OK
+mmapper_init - find_iomem failed
+Failed to initialize ubd device 0 :Couldn't determine size of device's file
+Run /tmp/x/uml-init.sh as init process
+userspace - ptrace set fp regs failed, errno = 14
+Kernel panic - not syncing: Attempted to kill init! exitcode=0x0000000b
+ [<606931e5>] panic+0x197/0x376
+"""
+    assert _why(console) == ("userspace - ptrace set fp regs failed, errno = 14; "
+                             "Kernel panic - not syncing: Attempted to kill init! exitcode=0x0000000b")
+    assert _why("a\nmodprobe: module vcan not found\nlast\n") == "modprobe: module vcan not found"
+    assert _why("booting\nhalted\n") == "halted"

@@ -10,6 +10,8 @@ Modules:
 
 - :mod:`harness.uml`: ``run_in_uml(script, outdir=...)`` boots ``linux.uml`` on the host's root
   (read-only), loads the CAN modules, makes ``vcan0``, runs a shell script, returns its status.
+- :mod:`harness.umlfetch`: ``./dev setup``'s check that the UML kernel boots on this host, and
+  the newer kernel it fetches into ``.venv/uml`` where Debian 12's cannot (AVX-512/AMX CPUs).
 - :mod:`harness.systemd_uml`: ``run_systemd_uml(units, enable, test_script, outdir)`` boots a
   real systemd as PID 1 on a copy-on-write root inside UML.
 - :mod:`harness.gpsd`: ``GpsFake`` (a private gpsd fed by gpsfake on a free loopback port) and

@@ -18,7 +18,8 @@ import time
 from pathlib import Path
 
 from . import UmlBootError
-from .uml import UmlResult, _read_float, boot, default_path, render_template
+from .uml import (UmlResult, _read_float, boot, default_path, render_template, uml_kernel, uml_modules,
+                  uml_unavailable_reason)
 
 TEST_UNIT = "navd-harness-test.service"
 
@@ -112,7 +113,12 @@ def run_systemd_uml(units: dict[str, str], enable: list[str], test_script: str, 
     (outdir / "uml-runner.sh").write_text(_runner(outdir))
     (outdir / "uml-script.sh").write_text(test_script)
     q = shlex.quote
+    kernel = uml_kernel()
+    modules = uml_modules(kernel)
+    if kernel is None or modules is None:
+        raise UmlBootError(uml_unavailable_reason() or f"no kernel modules found for {kernel}")
     init_text = render_template("init_systemd.sh.in", {
+        "MODULES": q(str(modules)),
         "OUTDIR": q(str(outdir)),
         "VCAN": " ".join(q(n) for n in vcan),
         "EXTRA_MODULES": " ".join(q(m) for m in extra_modules),
@@ -125,7 +131,7 @@ def run_systemd_uml(units: dict[str, str], enable: list[str], test_script: str, 
     t_host0 = time.time()
     elapsed, console = boot(init, outdir=outdir, timeout=timeout, mem=mem,
                             status_file=outdir / "uml-status",
-                            extra_args=("systemd.journald.forward_to_console=1",))
+                            extra_args=("systemd.journald.forward_to_console=1",), kernel=kernel)
     t_script = _read_float(outdir / "uml-t-script")
     t_end = _read_float(outdir / "uml-t-end")
     status_text = (outdir / "uml-status").read_text().strip()

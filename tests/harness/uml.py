@@ -44,6 +44,9 @@ REPO = HERE.parent.parent
 
 UML_KERNEL = "linux.uml"
 UML_MODULES = Path("/usr/lib/uml/modules")
+#: the kernel ``./dev setup`` chose for this host (``harness.umlfetch``): a file holding the path
+#: of a ``linux.uml``, written when Debian's own does not boot here and a newer one was fetched
+UML_CHOICE = REPO / ".venv" / "uml" / "kernel"
 
 #: the CAN modules every run loads (relative to the modules' ``kernel/`` folder)
 CAN_MODULES = (
@@ -88,11 +91,51 @@ def _tail(text: str, lines: int = 40) -> str:
     return "\n".join(text.splitlines()[-lines:])
 
 
-def uml_kernel() -> str | None:
-    """Path of the UML kernel binary, or None."""
+def system_kernel() -> str | None:
+    """Path of the system's UML kernel (Debian's package), or None."""
     return shutil.which(UML_KERNEL) or (
         "/usr/bin/linux.uml" if os.access("/usr/bin/linux.uml", os.X_OK) else None
     )
+
+
+def uml_kernel() -> str | None:
+    """Path of the UML kernel binary to boot, or None: ``$NAVD_UML_KERNEL``, else the one
+    ``./dev setup`` chose for this host (``UML_CHOICE``), else the system's."""
+    env = os.environ.get("NAVD_UML_KERNEL")
+    if env:
+        return env if os.access(env, os.X_OK) else None
+    try:
+        chosen = UML_CHOICE.read_text().strip()
+    except OSError:
+        chosen = ""
+    if chosen and os.access(chosen, os.X_OK):
+        return chosen
+    return system_kernel()
+
+
+def uml_modules(kernel: str | None = None) -> Path | None:
+    """The ``kernel/`` folder of the modules that go with ``kernel`` (default
+    :func:`uml_kernel`): beside it for a kernel unpacked as a Debian package's tree
+    (``ROOT/usr/bin/linux.uml`` with ``ROOT/usr/lib/uml/modules``), else the system's; the
+    version folder named by ``linux.uml --version`` where there is one, else the only one."""
+    kernel = kernel or uml_kernel()
+    if kernel is None:
+        return None
+    base = UML_MODULES
+    beside = Path(kernel).resolve().parent.parent / "lib" / "uml" / "modules"
+    if beside.is_dir():
+        base = beside
+    if not base.is_dir():
+        return None
+    versions = sorted(d for d in base.iterdir() if (d / "kernel").is_dir())
+    try:
+        ver = subprocess.run([kernel, "--version"], capture_output=True, text=True, timeout=30).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        ver = ""
+    for d in versions:
+        if d.name == ver:
+            return d / "kernel"
+    return versions[0] / "kernel" if len(versions) == 1 else None
 
 
 def uml_unavailable_reason() -> str | None:
@@ -101,12 +144,12 @@ def uml_unavailable_reason() -> str | None:
         return "User-Mode Linux needs a Linux host"
     if uml_kernel() is None:
         return "linux.uml not found (apt-get install user-mode-linux, or run ./dev setup as root)"
-    versions = sorted(UML_MODULES.glob("*/kernel")) if UML_MODULES.is_dir() else []
-    if not versions:
-        return f"no UML kernel modules under {UML_MODULES}"
-    missing = [m for m in CAN_MODULES if not (versions[0] / m).is_file()]
+    modules = uml_modules()
+    if modules is None:
+        return f"no kernel modules found for {uml_kernel()} (beside it, or under {UML_MODULES})"
+    missing = [m for m in CAN_MODULES if not (modules / m).is_file()]
     if missing:
-        return f"UML modules missing under {versions[0]}: {', '.join(missing)}"
+        return f"UML modules missing under {modules}: {', '.join(missing)}"
     if shutil.which("ip") is None and not os.access("/usr/sbin/ip", os.X_OK):
         return "ip (iproute2) not found"
     return None
@@ -183,14 +226,14 @@ def env_lines(env: dict[str, str] | None) -> str:
 
 
 def boot(init: Path, *, outdir: Path, timeout: float, mem: str, status_file: Path,
-         extra_args: tuple[str, ...] = ()) -> tuple[float, str]:
-    """Boot ``linux.uml`` with ``init`` as PID 1 and wait for it to exit.
+         extra_args: tuple[str, ...] = (), kernel: str | None = None) -> tuple[float, str]:
+    """Boot ``kernel`` (default :func:`uml_kernel`) with ``init`` as PID 1 and wait for it to exit.
 
     Returns (elapsed seconds, console text). Raises :class:`UmlTimeout` (after killing the whole
     UML process group) when it runs past ``timeout`` seconds, :class:`UmlBootError` when it
     exits without ``status_file`` having been written.
     """
-    kernel = uml_kernel()
+    kernel = kernel or uml_kernel()
     if kernel is None:
         raise UmlBootError(uml_unavailable_reason() or "linux.uml not found")
     console_path = outdir / "uml-console.log"
@@ -380,7 +423,7 @@ def _read_float(path: Path) -> float | None:
 def run_in_uml(script: str, *, outdir: Path, timeout: float = 300, mem: str = "1G",
                vcan: tuple[str, ...] = ("vcan0",), env: dict[str, str] | None = None,
                cwd: Path | None = None, extra_modules: tuple[str, ...] = (),
-               writable: tuple[Path, ...] = ()) -> UmlResult:
+               writable: tuple[Path, ...] = (), kernel: str | None = None) -> UmlResult:
     """Run ``script`` (POSIX sh) as root inside a fresh UML kernel with real SocketCAN.
 
     ``outdir`` (host folder, created) is writable inside, at the same path (with the folders
@@ -391,7 +434,7 @@ def run_in_uml(script: str, *, outdir: Path, timeout: float = 300, mem: str = "1
     are more ``.ko`` paths relative to the modules' ``kernel/`` folder (e.g.
     ``"net/can/can-gw.ko"``). ``writable`` are more host folders (created) mounted writable at
     their own paths, e.g. a cache that outlives the boot. ``timeout`` is in seconds, host wall
-    clock, boot included.
+    clock, boot included. ``kernel``: the ``linux.uml`` to boot (default :func:`uml_kernel`).
 
     Returns the script's status and output; does not raise on a non-zero status (call
     ``.check()``). Raises UmlTimeout / UmlBootError with the console tail.
@@ -410,7 +453,12 @@ def run_in_uml(script: str, *, outdir: Path, timeout: float = 300, mem: str = "1
         d.mkdir(parents=True, exist_ok=True)  # the root is read-only inside: it must exist here
         shared.append(str(d))
     q = shlex.quote
+    kernel = kernel or uml_kernel()
+    modules = uml_modules(kernel)
+    if kernel is None or modules is None:
+        raise UmlBootError(uml_unavailable_reason() or f"no kernel modules found for {kernel}")
     init_text = render_template("init_plain.sh.in", {
+        "MODULES": q(str(modules)),
         "OUTDIR": q(str(outdir)),
         "WRITABLE": " ".join(q(d) for d in shared),
         "VCAN": " ".join(q(n) for n in vcan),
@@ -425,7 +473,7 @@ def run_in_uml(script: str, *, outdir: Path, timeout: float = 300, mem: str = "1
     (outdir / "uml-script.sh").write_text(script)
     t_host0 = time.time()
     elapsed, console = boot(init, outdir=outdir, timeout=timeout, mem=mem,
-                            status_file=outdir / "uml-status")
+                            status_file=outdir / "uml-status", kernel=kernel)
     t_script = _read_float(outdir / "uml-t-script")
     t_end = _read_float(outdir / "uml-t-end")
     return UmlResult(
@@ -471,9 +519,10 @@ def warm_numba_cache(cache: Path, *, outdir: Path, config: Path = REPO / "config
     """Fill ``cache`` (a host folder, used as ``NUMBA_CACHE_DIR``) with navd's compiled kernels
     as seen from inside UML, so that a later boot's ``navd run`` loads them instead of compiling.
 
-    Why a cache of its own: inside UML the host's files are seen through hostfs, which gives
-    modification times in whole seconds, and numba's cache index is keyed on the source file's
-    modification time, so the host's ``__pycache__`` never matches inside; and the root is
+    Why a cache of its own: inside UML the host's files are seen through hostfs, which in
+    Debian 12's UML (6.1) gives modification times in whole seconds, and numba's cache index is
+    keyed on the source file's modification time, so the host's ``__pycache__`` never matches
+    inside (the 7.x kernel of ``harness.umlfetch`` shows them whole; one cache serves both); and the root is
     read-only, so what navd compiled inside was lost at halt. Every boot's navd compiled all its
     kernels before it opened its socket: 74 and 86 s measured on this project's host, past the
     e2e driver's 90 s on CI's.
