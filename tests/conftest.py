@@ -25,7 +25,9 @@ if str(TESTS) not in sys.path:
 from harness import gpsd as _gpsd  # noqa: E402
 from harness import uml as _uml  # noqa: E402
 
-REAL_PART_MARKERS = ("uml", "gpsd")
+REAL_PART_MARKERS = ("uml", "gpsd", "shared_data")
+#: the real drive that nobody here recorded (``shared_data`` marker and fixture)
+RAV4_DATA = REPO.parent / "shared" / "data" / "comma2k19-rav4"
 
 
 def pytest_sessionstart(session: pytest.Session) -> None:
@@ -56,6 +58,9 @@ def _unavailable(marker: str) -> str | None:
         return _uml.uml_unavailable_reason()
     if marker == "gpsd":
         return _gpsd.gpsfake_unavailable_reason()
+    if marker == "shared_data":
+        missing = [n for n in ("can.log", "gnss_ublox.nmea") if not (RAV4_DATA / n).is_file()]
+        return f"shared data missing: {', '.join(str(RAV4_DATA / n) for n in missing)}" if missing else None
     return None
 
 
@@ -96,7 +101,7 @@ def repo_root() -> Path:
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """``<repo>/../shared/data/comma2k19-rav4``: skipped when absent, except in CI (fails)."""
-    path = REPO.parent / "shared" / "data" / "comma2k19-rav4"
+    path = RAV4_DATA
     if not path.is_dir():
         reason = f"shared data not found at {path}"
         if in_ci():

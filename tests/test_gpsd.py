@@ -16,7 +16,7 @@ from navd.gnss.nmea import parse_file
 
 REPO = Path(__file__).resolve().parents[1]
 RAV4_NMEA = REPO.parent / "shared" / "data" / "comma2k19-rav4" / "gnss_ublox.nmea"
-needs_rav4 = pytest.mark.skipif(not RAV4_NMEA.exists(), reason=f"shared data missing: {RAV4_NMEA}")
+needs_rav4 = pytest.mark.shared_data  # skipped without the data, except in CI (fails)
 
 
 def _gpsfake():

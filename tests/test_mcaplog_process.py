@@ -85,7 +85,7 @@ def test_messages_received_as_can_message_and_fixes(tmp_path):
         assert b.read_bytes() == a.read_bytes(), enc
 
 
-@pytest.mark.skipif(not (RAV4 / "can.log").exists(), reason="the RAV4 drive is in ../shared/data")
+@pytest.mark.shared_data
 def test_the_rav4_replay_with_its_log_in_a_process_is_the_inline_replay(tmp_path):
     """The real drive (135,468 frames, 579 fixes), through ``run_events`` with the log in a
     process and in this one: the same file, byte for byte, from the bulk reader's rows (the

@@ -35,7 +35,7 @@ def rmc(tod="161448.29", status="A", lat="3743.25986,N", lon="12228.33832,W", kn
     return s(f"{talker}RMC,{tod},{status},{lat},{lon},{kn},{trk},{date},,,A")
 
 
-needs_rav4 = pytest.mark.skipif(not RAV4_NMEA.exists(), reason=f"shared data missing: {RAV4_NMEA}")
+needs_rav4 = pytest.mark.shared_data  # skipped without the data, except in CI (fails)
 
 
 @needs_rav4
