@@ -18,7 +18,9 @@ Two buses:
 Each bus runs navd twice, side by side: without its log (``--no-log``) and with its MCAP log, as
 deployed (the daemon sends an output step's frames before it logs the step). The receiver takes
 NAVD_MOTION alone, through a receive filter (see ``measure``); on vcan a third run, with the log,
-has it take every frame, as it did before, to show the receiver's own share. Prints p50/p99
+has it take every frame, as it did before, to show the receiver's own share, and a fourth has
+the receiver in a process of its own instead of a thread beside the sender
+(``measure_rx_process``), to show what sharing the sender's interpreter costs. Prints p50/p99
 (ms) of each; the headline (last line) is the vcan figure with the log, the real kernel path as
 deployed: ``latency_p99_ms: N``. ``--only virtual`` skips UML.
 
@@ -88,8 +90,6 @@ def measure(bus: can.BusABC, frames: list[can.Message], motion_id: int,
 
 
 def _measure(bus: can.BusABC, frames: list[can.Message], motion_id: int) -> tuple[np.ndarray, np.ndarray]:
-    sent: list[float] = []
-    sent_wall: list[float] = []
     got: list[float] = []
     got_wall: list[float] = []
     done = threading.Event()
@@ -103,6 +103,18 @@ def _measure(bus: can.BusABC, frames: list[can.Message], motion_id: int) -> tupl
 
     th = threading.Thread(target=rx, daemon=True)
     th.start()
+    sent, sent_wall = _send_all(bus, frames)
+    time.sleep(0.3)
+    done.set()
+    th.join()
+    return _after(sent, got), _after(sent_wall, got_wall)
+
+
+def _send_all(bus: can.BusABC, frames: list[can.Message]) -> tuple[list[float], list[float]]:
+    """Send ``frames`` at their own spacing; returns the perf_counter and wall times taken just
+    before each send."""
+    sent: list[float] = []
+    sent_wall: list[float] = []
     t_start = time.perf_counter() + 0.1
     t_log0 = frames[0].timestamp
     for m in frames:
@@ -113,10 +125,55 @@ def _measure(bus: can.BusABC, frames: list[can.Message], motion_id: int) -> tupl
         sent.append(time.perf_counter())
         sent_wall.append(time.time())
         bus.send(msg)
-    time.sleep(0.3)
-    done.set()
-    th.join()
-    return _after(sent, got), _after(sent_wall, got_wall)
+    return sent, sent_wall
+
+
+def measure_rx_process(bus: can.BusABC, frames: list[can.Message], motion_id: int, out: Path,
+                       channel: str) -> tuple[np.ndarray, np.ndarray]:
+    """``measure``, with the receiver in a process of its own (``--rx-only``), as a consumer of
+    navd's state would be, instead of a thread that shares this sender's interpreter lock.
+    ``time.perf_counter`` is CLOCK_MONOTONIC, one clock for both processes. This process's
+    socket then takes only frames of id 0, which nobody sends: it reads none of navd's."""
+    rx_json = out / "rx-process.json"
+    ready = rx_json.with_suffix(".ready")
+    ready.unlink(missing_ok=True)
+    seconds = frames[-1].timestamp - frames[0].timestamp + 1.0
+    rx = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--rx-only", str(rx_json),
+                           "--channel", channel, "--motion-id", str(motion_id), "--seconds", str(seconds)])
+    deadline = time.monotonic() + 60
+    while not ready.exists():
+        if rx.poll() is not None or time.monotonic() > deadline:
+            raise SystemExit(f"bench_latency: the receiving process did not start (exit {rx.poll()})")
+        time.sleep(0.05)
+    bus.set_filters([{"can_id": 0, "can_mask": 0x7FF, "extended": False}])
+    try:
+        sent, sent_wall = _send_all(bus, frames)
+    finally:
+        bus.set_filters(None)
+    if rx.wait(timeout=seconds + 60) != 0:
+        raise SystemExit(f"bench_latency: the receiving process exited {rx.returncode}")
+    got = json.loads(rx_json.read_text())
+    return _after(sent, got["rx"]), _after(sent_wall, got["bus"])
+
+
+def rx_only(out_json: Path, channel: str, motion_id: int, seconds: float) -> None:
+    """The receiving process of ``measure_rx_process``: NAVD_MOTION alone (a kernel filter),
+    stamped at ``recv``'s return, for ``seconds`` after it is ready."""
+    bus = can.Bus(interface="socketcan", channel=channel)
+    bus.set_filters([{"can_id": motion_id, "can_mask": 0x7FF, "extended": False}])
+    while bus.recv(timeout=0.05) is not None:
+        pass  # frames from before the run
+    got: list[float] = []
+    got_wall: list[float] = []
+    out_json.with_suffix(".ready").touch()
+    deadline = time.perf_counter() + seconds + 0.5
+    while time.perf_counter() < deadline:
+        m = bus.recv(timeout=0.1)
+        if m is not None and m.arbitration_id == motion_id:
+            got.append(time.perf_counter())
+            got_wall.append(m.timestamp)
+    bus.shutdown()
+    out_json.write_text(json.dumps({"rx": got, "bus": got_wall}))
 
 
 def _after(sent: list[float], got: list[float]) -> np.ndarray:
@@ -168,15 +225,17 @@ def inside_uml(seconds: float, out: Path, profile: bool = False) -> None:
     cfg = load_config(cfg_path)
     bus = can.Bus(interface="socketcan", channel="vcan0")
     res = {}
-    for mode in ("log", "no-log", "log-every-frame"):
+    for mode in ("log", "no-log", "log-every-frame", "log-rx-process"):
         res[mode] = one_navd(cfg_path, cfg, bus, seconds, out, profile and mode == "log",
-                             ["--no-log"] if mode == "no-log" else [], every_frame=mode == "log-every-frame")
+                             ["--no-log"] if mode == "no-log" else [], every_frame=mode == "log-every-frame",
+                             rx_process=mode == "log-rx-process")
     (out / "latency.json").write_text(json.dumps(res))
 
 
 def one_navd(cfg_path, cfg, bus, seconds: float, out: Path, profile: bool, extra: list[str],
-             every_frame: bool = False) -> dict:
-    """Start ``navd run`` (with ``extra`` options), measure, stop it."""
+             every_frame: bool = False, rx_process: bool = False) -> dict:
+    """Start ``navd run`` (with ``extra`` options), measure (``rx_process``: the receiver in a
+    process of its own, ``measure_rx_process``), stop it."""
     while bus.recv(timeout=0.2) is not None:
         pass  # an earlier navd's frames: its status must not pass for this one's
     navd = subprocess.Popen([sys.executable, "-m", "navd", "run", "--config", str(cfg_path), "--quiet", *extra])
@@ -191,7 +250,11 @@ def one_navd(cfg_path, cfg, bus, seconds: float, out: Path, profile: bool, extra
     if profile:
         tracer = subprocess.Popen(["strace", "-c", "-f", "-o", str(out / "strace.txt"), "-p", str(navd.pid)])
         time.sleep(1.0)
-    lat, lat_bus = measure(bus, input_frames(seconds), cfg.output.frame_ids["NAVD_MOTION"], every_frame)
+    motion_id = cfg.output.frame_ids["NAVD_MOTION"]
+    if rx_process:
+        lat, lat_bus = measure_rx_process(bus, input_frames(seconds), motion_id, out, cfg.can.channel)
+    else:
+        lat, lat_bus = measure(bus, input_frames(seconds), motion_id, every_frame)
     if tracer is not None:
         tracer.send_signal(2)  # SIGINT: strace detaches and writes its summary
         tracer.wait(timeout=60)
@@ -235,7 +298,13 @@ def main() -> int:
     ap.add_argument("--only", choices=("virtual", "vcan"))
     ap.add_argument("--profile", action="store_true", help="strace -c navd run inside UML (with its log)")
     ap.add_argument("--in-uml", metavar="OUTDIR", help=argparse.SUPPRESS)
+    ap.add_argument("--rx-only", metavar="JSON", help=argparse.SUPPRESS)
+    ap.add_argument("--channel", default="vcan0", help=argparse.SUPPRESS)
+    ap.add_argument("--motion-id", type=int, help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.rx_only:
+        rx_only(Path(a.rx_only), a.channel, a.motion_id, a.seconds)
+        return 0
     if a.in_uml:
         inside_uml(a.seconds, Path(a.in_uml), a.profile)
         return 0
@@ -250,6 +319,8 @@ def main() -> int:
         report("vcan0 in User-Mode Linux, navd run as a process, no log", res["no-log"])
         report("vcan0 in User-Mode Linux, navd run as a process, with its MCAP log, the receiver "
                "taking every frame (not only NAVD_MOTION)", res["log-every-frame"])
+        report("vcan0 in User-Mode Linux, navd run as a process, with its MCAP log, the receiver "
+               "in a process of its own", res["log-rx-process"])
         report("vcan0 in User-Mode Linux, navd run as a process, with its MCAP log", res["log"])
         headline = res["log"]
     print(f"latency_p99_ms: {np.percentile(headline[0] * 1e3, 99):.3f}")
