@@ -43,6 +43,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -93,21 +94,25 @@ def _measure(bus: can.BusABC, frames: list[can.Message], motion_id: int) -> tupl
     got: list[float] = []
     got_wall: list[float] = []
     done = threading.Event()
-
-    def rx():
-        while not done.is_set():
-            m = bus.recv(timeout=0.1)
-            if m is not None and m.arbitration_id == motion_id:
-                got.append(time.perf_counter())
-                got_wall.append(m.timestamp)
-
-    th = threading.Thread(target=rx, daemon=True)
+    th = threading.Thread(target=_receive, args=(bus, motion_id, got, got_wall, lambda: not done.is_set()),
+                          daemon=True)
     th.start()
     sent, sent_wall = _send_all(bus, frames)
     time.sleep(0.3)
     done.set()
     th.join()
     return _after(sent, got), _after(sent_wall, got_wall)
+
+
+def _receive(bus: can.BusABC, motion_id: int, got: list[float], got_wall: list[float],
+             keep_on: Callable[[], bool]) -> None:
+    """While ``keep_on()``: each NAVD_MOTION's perf_counter at ``recv``'s return into ``got``,
+    its bus time stamp into ``got_wall``."""
+    while keep_on():
+        m = bus.recv(timeout=0.1)
+        if m is not None and m.arbitration_id == motion_id:
+            got.append(time.perf_counter())
+            got_wall.append(m.timestamp)
 
 
 def _send_all(bus: can.BusABC, frames: list[can.Message]) -> tuple[list[float], list[float]]:
@@ -167,11 +172,7 @@ def rx_only(out_json: Path, channel: str, motion_id: int, seconds: float) -> Non
     got_wall: list[float] = []
     out_json.with_suffix(".ready").touch()
     deadline = time.perf_counter() + seconds + 0.5
-    while time.perf_counter() < deadline:
-        m = bus.recv(timeout=0.1)
-        if m is not None and m.arbitration_id == motion_id:
-            got.append(time.perf_counter())
-            got_wall.append(m.timestamp)
+    _receive(bus, motion_id, got, got_wall, lambda: time.perf_counter() < deadline)
     bus.shutdown()
     out_json.write_text(json.dumps({"rx": got, "bus": got_wall}))
 

@@ -274,8 +274,7 @@ def test_writable_folder_outlives_the_boot_and_hostfs_shows_the_host_mtime(tmp_p
     boot on (``harness.umlfetch``) shows it to the nanosecond."""
     import os
 
-    from harness.uml import uml_kernel
-    from harness.umlfetch import kernel_version
+    from harness.uml import kernel_version, uml_kernel
 
     shared = tmp_path / "shared"
     probe = tmp_path / "probe.txt"

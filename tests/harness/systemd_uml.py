@@ -18,8 +18,7 @@ import time
 from pathlib import Path
 
 from . import UmlBootError
-from .uml import (UmlResult, _read_float, boot, default_path, render_template, uml_kernel, uml_modules,
-                  uml_unavailable_reason)
+from .uml import UmlResult, _read_float, boot, default_path, kernel_and_modules, render_template
 
 TEST_UNIT = "navd-harness-test.service"
 
@@ -113,10 +112,7 @@ def run_systemd_uml(units: dict[str, str], enable: list[str], test_script: str, 
     (outdir / "uml-runner.sh").write_text(_runner(outdir))
     (outdir / "uml-script.sh").write_text(test_script)
     q = shlex.quote
-    kernel = uml_kernel()
-    modules = uml_modules(kernel)
-    if kernel is None or modules is None:
-        raise UmlBootError(uml_unavailable_reason() or f"no kernel modules found for {kernel}")
+    kernel, modules = kernel_and_modules()
     init_text = render_template("init_systemd.sh.in", {
         "MODULES": q(str(modules)),
         "OUTDIR": q(str(outdir)),

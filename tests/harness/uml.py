@@ -98,19 +98,33 @@ def system_kernel() -> str | None:
     )
 
 
+def chosen_kernel() -> str | None:
+    """The kernel ``./dev setup`` recorded for this host (``UML_CHOICE``), or None."""
+    try:
+        return UML_CHOICE.read_text().strip() or None
+    except OSError:
+        return None
+
+
 def uml_kernel() -> str | None:
     """Path of the UML kernel binary to boot, or None: ``$NAVD_UML_KERNEL``, else the one
     ``./dev setup`` chose for this host (``UML_CHOICE``), else the system's."""
     env = os.environ.get("NAVD_UML_KERNEL")
     if env:
         return env if os.access(env, os.X_OK) else None
-    try:
-        chosen = UML_CHOICE.read_text().strip()
-    except OSError:
-        chosen = ""
+    chosen = chosen_kernel()
     if chosen and os.access(chosen, os.X_OK):
         return chosen
     return system_kernel()
+
+
+def kernel_version(kernel: str) -> str:
+    """What ``linux.uml --version`` prints (its release, e.g. ``6.1.176``), or "?"."""
+    try:
+        return subprocess.run([kernel, "--version"], capture_output=True, text=True,
+                              timeout=30).stdout.strip() or "?"
+    except (OSError, subprocess.SubprocessError):
+        return "?"
 
 
 def uml_modules(kernel: str | None = None) -> Path | None:
@@ -128,25 +142,24 @@ def uml_modules(kernel: str | None = None) -> Path | None:
     if not base.is_dir():
         return None
     versions = sorted(d for d in base.iterdir() if (d / "kernel").is_dir())
-    try:
-        ver = subprocess.run([kernel, "--version"], capture_output=True, text=True, timeout=30).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        ver = ""
+    ver = kernel_version(kernel)
     for d in versions:
         if d.name == ver:
             return d / "kernel"
     return versions[0] / "kernel" if len(versions) == 1 else None
 
 
-def uml_unavailable_reason() -> str | None:
-    """None when UML with the vcan module can run here, else why not (for a skip message)."""
+def uml_unavailable_reason(kernel: str | None = None) -> str | None:
+    """None when ``kernel`` (default :func:`uml_kernel`) with the vcan module can run here, else
+    why not (for a skip message)."""
     if sys.platform != "linux":
         return "User-Mode Linux needs a Linux host"
-    if uml_kernel() is None:
+    kernel = kernel or uml_kernel()
+    if kernel is None:
         return "linux.uml not found (apt-get install user-mode-linux, or run ./dev setup as root)"
-    modules = uml_modules()
+    modules = uml_modules(kernel)
     if modules is None:
-        return f"no kernel modules found for {uml_kernel()} (beside it, or under {UML_MODULES})"
+        return f"no kernel modules found for {kernel} (beside it, or under {UML_MODULES})"
     missing = [m for m in CAN_MODULES if not (modules / m).is_file()]
     if missing:
         return f"UML modules missing under {modules}: {', '.join(missing)}"
@@ -158,6 +171,16 @@ def uml_unavailable_reason() -> str | None:
 def uml_available() -> bool:
     """True when :func:`run_in_uml` can boot here."""
     return uml_unavailable_reason() is None
+
+
+def kernel_and_modules(kernel: str | None = None) -> tuple[str, Path]:
+    """``kernel`` (default :func:`uml_kernel`) and its modules' ``kernel/`` folder, for an init
+    template's ``@MODULES@``; raises UmlBootError saying why when either is missing."""
+    kernel = kernel or uml_kernel()
+    modules = uml_modules(kernel) if kernel else None
+    if kernel is None or modules is None:
+        raise UmlBootError(uml_unavailable_reason(kernel) or f"no kernel modules found for {kernel}")
+    return kernel, modules
 
 
 def _parse_mem(mem: str) -> int:
@@ -453,10 +476,7 @@ def run_in_uml(script: str, *, outdir: Path, timeout: float = 300, mem: str = "1
         d.mkdir(parents=True, exist_ok=True)  # the root is read-only inside: it must exist here
         shared.append(str(d))
     q = shlex.quote
-    kernel = kernel or uml_kernel()
-    modules = uml_modules(kernel)
-    if kernel is None or modules is None:
-        raise UmlBootError(uml_unavailable_reason() or f"no kernel modules found for {kernel}")
+    kernel, modules = kernel_and_modules(kernel)
     init_text = render_template("init_plain.sh.in", {
         "MODULES": q(str(modules)),
         "OUTDIR": q(str(outdir)),

@@ -38,7 +38,8 @@ import tempfile
 from pathlib import Path
 
 from . import HarnessError, UmlBootError, UmlTimeout
-from .uml import CAN_MODULES, UML_CHOICE, run_in_uml, system_kernel, uml_modules
+from .uml import (UML_CHOICE, chosen_kernel, kernel_version, run_in_uml, system_kernel,
+                  uml_unavailable_reason)
 
 DIR = UML_CHOICE.parent
 ROOT = DIR / "root"
@@ -54,15 +55,6 @@ PROBE = "ip -o link show vcan0 | grep -q ',UP' && cat /proc/version\n"
 
 def say(msg: str) -> None:
     print(f"dev: UML: {msg}", flush=True)
-
-
-def kernel_version(kernel: str) -> str:
-    """What ``linux.uml --version`` prints (its release, e.g. ``6.1.176``)."""
-    try:
-        return subprocess.run([kernel, "--version"], capture_output=True, text=True,
-                              timeout=30).stdout.strip() or "?"
-    except (OSError, subprocess.SubprocessError):
-        return "?"
 
 
 def host_key(system: str) -> str:
@@ -90,12 +82,9 @@ def _why(text: str) -> str:
 
 def probe(kernel: str, outdir: Path) -> str | None:
     """None if ``kernel`` boots here with its CAN modules and raises vcan0; else why not."""
-    modules = uml_modules(kernel)
-    if modules is None:
-        return f"no kernel modules found for {kernel}"
-    missing = [m for m in CAN_MODULES if not (modules / m).is_file()]
+    missing = uml_unavailable_reason(kernel)  # its modules, the CAN ones among them; ip
     if missing:
-        return f"modules missing under {modules}: {', '.join(missing)}"
+        return missing
     try:
         r = run_in_uml(PROBE, outdir=outdir, timeout=180, mem="256M", kernel=kernel)
     except (UmlBootError, UmlTimeout) as e:
@@ -169,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     key = host_key(system)
     if not a.force and STAMP.is_file():
         old_key, _, what = STAMP.read_text().strip().partition(" ")
-        chosen = UML_CHOICE.read_text().strip() if UML_CHOICE.is_file() else system
+        chosen = chosen_kernel() or system
         if old_key == key and os.access(chosen, os.X_OK):
             say(f"{what} (stamp: .venv/uml/stamp)")
             return 0
