@@ -59,8 +59,10 @@ from .pipeline import GNSS_DEAD_RECKONING, GNSS_LOST, GNSS_NONE, GNSS_OK, Pipeli
 log = logging.getLogger("navd.daemon")
 
 LOOP_S = 0.04  # s: the longest the loop blocks (timers, GNSS queue and signals at >= 25 Hz)
-#: s the log records of an output step wait for a quiet bus (see Daemon._emit)
-LOG_IDLE_S = 0.001
+#: log records (calls into the log) that output steps may leave waiting for a frame that sends
+#: nothing, or a quiet bus (see Daemon._emit): a few steps' worth, for a car whose every frame
+#: is an output step
+MAX_DEFERRED_LOG = 64
 SAVE_EVERY_S = 60.0  # s between two saves of the learned parameters
 LINK_CHECK_S = 1.0  # s between two reads of the interface's IFF_UP flag (socketcan)
 LINK_POLL_S = 0.05  # s between two reads of IFF_UP while waiting for a downed link to come back
@@ -160,8 +162,6 @@ class Daemon:
 
         self.bus: can.BusABC | None = None
         self._raw: RawSocketIO | None = None
-        # the last output step sent frames: its log records wait for a quiet bus (_recv)
-        self._log_after_quiet = False
         self.pipeline: Pipeline | None = None
         self.navlog: Any = None
         self.sources: list = []
@@ -587,36 +587,33 @@ class Daemon:
                 self._emit(pipe.on_fix(fix, None, t_now=max(ref if pipe.t_last is None else pipe.t_last, fix.t)))
 
     def _recv(self, pipe: Pipeline) -> can.Message | None:
-        """The next frame, or None after LOOP_S without one. The log records of an output step
-        that sent frames wait here for LOG_IDLE_S of quiet on the bus before they are written
-        (a frame arriving first writes them, before its own: ``Pipeline.on_frame``): the
-        receive blocks first, so that whatever shares navd's CPU or interpreter (a receiver of
-        its frames on one core, its GNSS threads, an in-process bus peer) runs before the
-        log's ~0.2 ms of Python."""
+        """The next frame, or None after LOOP_S without one; then the log records still
+        waiting (``_emit``) are written."""
         raw = self._raw
-        if self._log_after_quiet:
-            self._log_after_quiet = False
-            if pipe.log_pending:
-                if raw is not None:
-                    if not raw.readable(LOG_IDLE_S):
-                        pipe.flush_log()
-                else:
-                    msg = self.bus.recv(LOG_IDLE_S)
-                    if msg is not None:
-                        return msg
-                    pipe.flush_log()
-        return raw.recv() if raw is not None else self.bus.recv(LOOP_S)
+        msg = raw.recv() if raw is not None else self.bus.recv(LOOP_S)
+        if msg is None and pipe.log_pending:
+            pipe.flush_log()
+        return msg
 
     def _emit(self, out) -> None:
         """An output step: its frames on the bus first, then the alert lines for the terminal.
-        Its log records (the pipeline defers them, so the log is not between an input and its
-        state frame) are written when the bus is next quiet (``_recv``), or before whatever is
-        logged next, whichever comes first: the records keep their order."""
+        The log records of a step that sent frames (the pipeline defers them, so that the log
+        is not between an input and its state frame) wait for the next frame that sends
+        nothing, whose handling writes them after its own (``Pipeline.on_frame`` queues its
+        record behind them), or for a receive that times out (``_recv``), or for whatever is
+        logged next, which writes them first: the records keep their order. So the log's
+        ~0.2 ms of Python runs when navd has just handled a frame that sent nothing, never
+        between an input and its state frame nor while a receiver of navd's frames that shares
+        its CPU or interpreter could be running, and costs no wake of its own. More than
+        MAX_DEFERRED_LOG records waiting (a car whose every frame is an output step) are
+        written at once."""
+        pipe = self.pipeline
         if out.frames:
             self._send(out.frames)
-            self._log_after_quiet = True
+            if pipe.log_pending > MAX_DEFERRED_LOG:
+                pipe.flush_log()
         else:
-            self.pipeline.flush_log()
+            pipe.flush_log()
         if out.alert_changes:
             self._alerts_changed(out)
 

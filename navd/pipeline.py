@@ -86,8 +86,9 @@ class Pipeline:
         # defer_log: a frame's and its output step's log records (the received frame, state,
         # alerts, status, sent frames) wait in _pending_log until flush_log(), so that the
         # daemon sends the state frames first and logs after (the log is not on the
-        # input-to-state-frame path). The records keep their order: every entry point flushes
-        # what is pending before it logs anything itself.
+        # input-to-state-frame path). The records keep their order: a received frame's record
+        # joins the queue behind them (``on_frame``), and every other entry point flushes what
+        # is pending before it logs anything itself.
         self.defer_log = defer_log
         self._pending_log: list[tuple[Any, tuple]] = []
         self.decoder = CarDecoder(config.car)
@@ -124,9 +125,10 @@ class Pipeline:
     # ------------------------------------------------------------------ inputs
     def on_frame(self, msg: can.Message) -> Outputs:
         """One received CAN frame (any id): log it, decode it if it is one of the car's inputs,
-        feed the estimator, and return what is due."""
-        if self._pending_log:
-            self.flush_log()
+        feed the estimator, and return what is due. With ``defer_log`` the frame's record queues
+        behind what the last output step deferred: the daemon writes them all after the
+        handling of a frame that sent nothing (``Daemon._emit``), so that no frame waits for
+        the log."""
         self.frames_in += 1
         log = self.log
         if log is not None:
@@ -332,9 +334,10 @@ class Pipeline:
         self._pending_log.append((fn, args))
 
     @property
-    def log_pending(self) -> bool:
-        """Log records deferred by the last outputs wait for ``flush_log()``."""
-        return bool(self._pending_log)
+    def log_pending(self) -> int:
+        """How many log records (calls into the log) deferred by the last outputs wait for
+        ``flush_log()``; 0 when none."""
+        return len(self._pending_log)
 
     def flush_log(self) -> None:
         """Write the log records deferred by the last outputs (``defer_log``), in their order."""

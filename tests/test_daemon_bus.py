@@ -103,11 +103,15 @@ def test_backoff_recovery_and_estimate_kept(tmp_path, frames):
     assert d.final_status is not None and d.final_status["stopping"] is True
 
 
-def test_a_steps_log_waits_for_a_quiet_bus_and_is_never_lost(tmp_path, frames):
-    """After an output step's frames are sent, its log records wait: for LOG_IDLE_S of quiet
-    on the bus (then ``_recv`` writes them before it blocks on), or for the next frame, which
-    writes them before its own record. Either way every record reaches the log, in order."""
-    from navd.daemon import LOG_IDLE_S, LOOP_S
+def test_a_steps_log_waits_for_a_frame_that_sends_nothing_and_is_never_lost(tmp_path, frames, monkeypatch):
+    """After an output step's frames are sent, its log records wait: for the next frame that
+    sends nothing, whose handling writes them (its own record queued behind them), or for a
+    receive that times out (a quiet bus), or not at all once more than MAX_DEFERRED_LOG
+    records wait. Every record reaches the log, in order."""
+    import navd.daemon as daemon_mod
+    from navd.daemon import LOOP_S
+    from navd.mcaplog import read_log
+    from navd.replay import read_mcap_inputs
 
     cfg = load_config(REPO / "config" / "examples" / "reference-car.yaml")
     cfg = dataclasses.replace(cfg, gnss=dataclasses.replace(cfg.gnss, sources=()), state_dir=tmp_path,
@@ -120,46 +124,55 @@ def test_a_steps_log_waits_for_a_quiet_bus_and_is_never_lost(tmp_path, frames):
     assert d._try_open(time.monotonic())
     pipe, log = d.pipeline, d.navlog
     inputs = iter(frames)
+    fed = []
+
+    def step():
+        """The next input through the daemon's path: receive, handle, emit."""
+        m = next(inputs)
+        feeder.send(can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False))
+        got = d._recv(pipe)
+        assert got is not None and got.arbitration_id == m.arbitration_id
+        fed.append(got)
+        out = pipe.on_frame(got)
+        d._emit(out)
+        return out
 
     def until_a_step_sends() -> None:
         while True:
-            m = next(inputs)
-            feeder.send(can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False))
-            got = d._recv(pipe)
-            assert got is not None
-            out = pipe.on_frame(got)
-            d._emit(out)
+            out = step()
             if out.frames and out.state is not None:
                 return
 
     try:
-        # 1. a quiet bus: the records are written once LOG_IDLE_S passed without a frame
+        # 1. the frames that follow: those that send keep the records waiting (theirs join
+        # the queue); the first that sends nothing writes them all
+        until_a_step_sends()
+        waiting = pipe.log_pending
+        assert waiting >= 3  # the frame's record, the state, the sent frames
+        n0 = log.messages
+        while (out := step()).frames:
+            assert pipe.log_pending > waiting and log.messages == n0
+            waiting = pipe.log_pending
+        assert not pipe.log_pending
+        assert log.messages >= n0 + 3  # the state (state, pose) and the step's other records
+        # 2. a quiet bus: the receive times out after LOOP_S, then the records are written
         until_a_step_sends()
         assert pipe.log_pending
-        n0 = log.messages
-        t0 = time.monotonic()
-        assert d._recv(pipe) is None  # then it blocked on for a frame, up to LOOP_S
-        assert time.monotonic() - t0 >= LOOP_S
-        assert not pipe.log_pending
-        assert log.messages > n0 + 3  # the state (state, fix, pose) and the step's other records
-        # 2. a frame comes first: it is returned at once and its handling writes the records
-        until_a_step_sends()
-        pending = len(pipe._pending_log)
-        m = next(inputs)
-        feeder.send(can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False))
-        t0 = time.monotonic()
-        got = d._recv(pipe)
-        assert got is not None and got.arbitration_id == m.arbitration_id
-        assert time.monotonic() - t0 < LOG_IDLE_S + LOOP_S / 2
-        assert pipe.log_pending and len(pipe._pending_log) == pending  # not written yet
         n1 = log.messages
-        d._emit(pipe.on_frame(got))
-        assert log.messages >= n1 + 3
+        t0 = time.monotonic()
+        assert d._recv(pipe) is None
+        assert time.monotonic() - t0 >= 0.9 * LOOP_S
+        assert not pipe.log_pending and log.messages >= n1 + 3
+        # 3. past MAX_DEFERRED_LOG waiting records they are written at once
+        monkeypatch.setattr(daemon_mod, "MAX_DEFERRED_LOG", 0)
+        until_a_step_sends()
+        assert not pipe.log_pending
     finally:
         feeder.shutdown()
         d._shutdown()
-    from navd.mcaplog import read_log
-
     (path,) = sorted((tmp_path / "log").glob("*.mcap"))
     states = [m["t"] for _, _, m in read_log(path, topics=("/nav/state",))]
-    assert len(states) == 2 and states == sorted(states)
+    assert len(states) == 3 and states == sorted(states)
+    rx, _ = read_mcap_inputs(path)
+    assert [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in rx] == \
+        [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in fed]

@@ -177,25 +177,39 @@ def test_bulk_rows_path_is_the_message_path_with_ties_and_progress(drive, tmp_pa
 @pytest.mark.parametrize("kind", ["messages", "rows"])
 def test_deferred_log_is_the_immediate_log_byte_for_byte(drive, tmp_path, monkeypatch, kind):
     """The daemon's pipeline defers an output step's log records until its frames are sent
-    (``defer_log``, then ``flush_log``): while the frames are out and the records not yet
-    written, nothing of the step is in the log; once flushed, the log is the replay's
-    (immediate) log byte for byte."""
+    (``defer_log``), and the daemon writes them after the next call that sends nothing, whose
+    own records queue behind them (``Daemon._emit``): during a call that sends frames nothing
+    reaches the log; in the end the log is the replay's (immediate) log byte for byte."""
+    from navd.daemon import MAX_DEFERRED_LOG
+
     cfg, paths, msgs, fixes = drive
     rows = msgs if kind == "messages" else R.read_can_rows(paths["can"])  # on_frame / on_raw
-    checked = {"states": 0}
+    checked = {"states": 0, "waited_over_a_frame": 0, "most_waiting": 0}
 
     class AsTheDaemon(Pipeline):
         def __init__(self, *a, **kw):
             super().__init__(*a, defer_log=True, **kw)
+            close = self.log.close
 
-        def _sent(self, out):
-            if out.state is not None and self.log is not None:
-                before = self.log.messages
-                assert self._pending_log and out.frames  # the frames first, the records waiting
+            def close_at_end():  # the daemon's shutdown writes what still waits, then closes
                 self.flush_log()
-                assert self.log.messages > before
-                checked["states"] += 1
-            self.flush_log()
+                close()
+
+            self.log.close = close_at_end
+
+        def _sent(self, out, waiting_before=0, written_before=None):
+            if out.frames:  # Daemon._emit: the frames go out, the records wait
+                if out.state is not None and self.log is not None:
+                    assert self._pending_log
+                    checked["states"] += 1
+                if written_before is not None:  # on_frame: it wrote nothing
+                    assert self.log.messages == written_before
+                    checked["waited_over_a_frame"] += waiting_before > 0
+                checked["most_waiting"] = max(checked["most_waiting"], self.log_pending)
+                if self.log_pending > MAX_DEFERRED_LOG:
+                    self.flush_log()
+            else:
+                self.flush_log()
             return out
 
         def on_raw(self, *args):
@@ -211,9 +225,10 @@ def test_deferred_log_is_the_immediate_log_byte_for_byte(drive, tmp_path, monkey
             return self._sent(super().on_ignored_row(k))
 
         def on_frame(self, msg):
-            return self._sent(super().on_frame(msg))
+            waiting, written = self.log_pending, self.log.messages
+            return self._sent(super().on_frame(msg), waiting, written)
 
-        def on_fix(self, fix, raw=None, t_now=None):
+    def on_fix(self, fix, raw=None, t_now=None):
             return self._sent(super().on_fix(fix, raw, t_now))
 
     a, b = tmp_path / "immediate.mcap", tmp_path / "deferred.mcap"
@@ -221,6 +236,9 @@ def test_deferred_log_is_the_immediate_log_byte_for_byte(drive, tmp_path, monkey
     monkeypatch.setattr(R, "Pipeline", AsTheDaemon)
     R.run_events(cfg, rows, fixes, b, log_process=False)  # the daemon's log: in its process
     assert checked["states"] > 1000
+    assert 0 < checked["most_waiting"] <= MAX_DEFERRED_LOG + 8
+    if kind == "messages":  # two output steps in a row: the first's records waited over the second
+        assert checked["waited_over_a_frame"] > 0
     assert a.read_bytes() == b.read_bytes()
 
 

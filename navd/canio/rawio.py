@@ -33,7 +33,6 @@ from __future__ import annotations
 import ctypes
 import errno
 import os
-import select
 import socket
 import struct
 from collections import deque
@@ -211,11 +210,6 @@ class RawSocketIO:
             f = i * CANFD_MTU
             pending.append(_message(bytes(frames[f:f + length]), sec + nsec * 1e-9, flags, self.channel))
         return pending.popleft()
-
-    def readable(self, timeout_s: float) -> bool:
-        """Whether a frame (or an error) is waiting, after at most ``timeout_s`` (one ``select``
-        unless a frame of the last batch is still here)."""
-        return bool(self._pending) or bool(select.select((self.sock,), (), (), timeout_s)[0])
 
     def send(self, msg: can.Message) -> None:
         self.sock.send(build_can_frame(msg), socket.MSG_DONTWAIT)
