@@ -53,6 +53,7 @@ from .canio.rawio import RawSocketIO, send_each
 from .config import Config
 from .errors import BusError, LogError
 from .gnss.clock import GnssClock
+from .loopclock import READ_EVERY, LoopClock
 from .notify import Notifier
 from .pipeline import GNSS_DEAD_RECKONING, GNSS_LOST, GNSS_NONE, GNSS_OK, Pipeline
 
@@ -167,6 +168,9 @@ class Daemon:
         self.sources: list = []
         self.gnss_queue: queue.Queue = queue.Queue(maxsize=1000)
         self.time_scale = float(time_scale)
+        # the loop's monotonic time, mostly from the frames' receive stamps (navd.loopclock);
+        # not when the stamps run on a scaled clock (the demo's): the clock is read each time
+        self.loop_clock = LoopClock(read_every=READ_EVERY if self.time_scale == 1.0 else 0)
         # a fix's time is its validity (the receiver's stamp less stamp_latency_s); it arrives
         # stamp_latency_s + gnss.latency_s after it (as navd.replay.read_nmea has it): an
         # unsynced clock's offset taken with gnss.latency_s alone put every RAV4 fix 0.1 s late
@@ -468,13 +472,14 @@ class Daemon:
         self._next_link_check = t0m + LINK_CHECK_S
         deadline_m = t0m + self.max_seconds if self.max_seconds is not None else math.inf
         status_period = 1.0 / cfg.output.status_hz
+        clock = self.loop_clock
         while self.stop_reason is None:
             self.iterations += 1
             if self._hang:
                 log.warning("SIGUSR2 with NAVD_TEST_HOOKS=1: the main loop hangs now")
                 while True:  # the test hook: no more iterations, no more watchdog pings
                     time.sleep(1.0)
-            now_m = time.monotonic()
+            now_m = clock.now()
             if now_m >= deadline_m:
                 self.request_stop("max-seconds")
                 break
@@ -500,6 +505,7 @@ class Daemon:
                     msg = None
                 if msg is not None:
                     idle = False
+                    clock.frame(msg.timestamp)
                     if msg.is_error_frame:
                         self._error_frame(msg)
                     else:
@@ -511,10 +517,10 @@ class Daemon:
                         self._bus_failed(down)
             # 2. GNSS
             self._drain_gnss(idle)
-            # 3. timers (after a frame the clock read at the top is current: the receive did
+            # 3. timers (after a frame the time taken at the top is current: the receive did
             # not wait; only a receive that timed out waited, up to LOOP_S)
             if idle:
-                now_m = time.monotonic()
+                now_m = clock.read()
             if idle or now_m >= next_tick_m + 1.0:
                 # status goes out even without inputs. While frames flow (the last one less
                 # than idle_gap_s ago) their stamps are the time, so that the schedule never

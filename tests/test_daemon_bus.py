@@ -70,7 +70,13 @@ def test_backoff_recovery_and_estimate_kept(tmp_path, frames):
                     time.sleep(dt)
                 feeder.send(can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False))
 
+        it0, reads0 = d.iterations, d.loop_clock.reads
         feed(frames[:200])
+        it1, reads1 = d.iterations, d.loop_clock.reads
+        # while frames flow the loop's time comes from their stamps (navd.loopclock): a real
+        # read of the clock per READ_EVERY frames or MAX_SPAN_S, plus one after each idle spell
+        assert it1 - it0 >= 190
+        assert reads1 - reads0 <= (it1 - it0) / 8, (reads1 - reads0, it1 - it0)
         time.sleep(0.2)
         est = d.pipeline.estimator
         t_before, x_before = est.t, est.estimate()
@@ -150,7 +156,7 @@ def test_a_steps_log_waits_for_a_frame_that_sends_nothing_and_is_never_lost(tmp_
         waiting = pipe.log_pending
         assert waiting >= 3  # the frame's record, the state, the sent frames
         n0 = log.messages
-        while (out := step()).frames:
+        while step().frames:
             assert pipe.log_pending > waiting and log.messages == n0
             waiting = pipe.log_pending
         assert not pipe.log_pending
