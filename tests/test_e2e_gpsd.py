@@ -28,8 +28,6 @@ differenced from positions) with the complete one rejected as time-backwards.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -169,7 +167,7 @@ def test_gpsd_outage_error(trouble):
 
 
 def test_gpsd_kill_restart(trouble):
-    res, log, cap, t0 = trouble["res"], trouble["log"], trouble["cap"], trouble["t0"]
+    res, log, cap = trouble["res"], trouble["log"], trouble["cap"]
     ev = {e[1]: e for e in res["events"]}
     t_kill, t_start = ev["gpsd_kill"][2], ev["gpsd_start"][2]  # wall = bus clock
     status = C.read_topic(log, "/nav/status")

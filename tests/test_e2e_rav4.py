@@ -19,8 +19,6 @@ stamping latency (every fix 0.1 s late: mean 1.38 m).
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
