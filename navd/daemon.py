@@ -597,7 +597,7 @@ class Daemon:
         waiting (``_emit``) are written."""
         raw = self._raw
         msg = raw.recv() if raw is not None else self.bus.recv(LOOP_S)
-        if msg is None and pipe.log_pending:
+        if msg is None:
             pipe.flush_log()
         return msg
 

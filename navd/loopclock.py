@@ -10,18 +10,20 @@ UML, there about 1 % of a core for the time of day alone.
 A received frame carries the kernel's receive stamp, and when the loop keeps up with the bus
 that stamp is "now" to within the handling of one frame. So between two real reads the time is
 the last frame's stamp plus the offset between the two clocks measured at the last read. The
-estimate is taken only while it is plausible: after the time last given (the loop's time
-never goes back, nor stands still on a stamp that does not move), and not more than ``max_span`` after the last real read; otherwise, after
-``read_every`` estimates, and after every iteration without a frame (a receive that waited),
-the clock is read. So a stepped wall clock or a stamp that does not move (an interface that
-stamps 0) costs reads, not a wrong time; a stamp of another epoch (a CAN adapter's own clock)
-works as well as the system's, the offset being measured. While the loop keeps up, the estimate's error is the
+estimate is taken only while it is plausible: after the time last given (the loop's time never
+goes back, nor stands still on a stamp that does not move), and not more than ``max_span``
+after the last real read; otherwise, after ``read_every`` estimates, and after every iteration
+without a frame (a receive that waited), the clock is read.
+
+So a stepped wall clock or a stamp that does not move (an interface that stamps 0) costs reads,
+not a wrong time; a stamp of another epoch (a CAN adapter's own clock) works as well as the
+system's, the offset being measured. While the loop keeps up, the estimate's error is the
 spread of a frame's wait in the socket, well under a millisecond; a loop that falls behind the
 bus runs its timers on the stamps of the frames it is handling, late by at most what it falls
 behind over ``read_every`` frames; stamps on a clock that runs fast run them early by at most
 ``max_span`` (the daemon reads the clock every time when its frames carry the demo's scaled
-clock: ``read_every=0``). The loop's timers are periods of a second and longer (the
-systemd watchdog: WatchdogSec=5, pinged every 2.5 s).
+clock: ``read_every=0``). The loop's timers are periods of a second and longer (the systemd
+watchdog: WatchdogSec=5, pinged every 2.5 s).
 """
 
 from __future__ import annotations
@@ -40,7 +42,8 @@ class LoopClock:
     """``now()`` once per loop iteration, ``frame(stamp)`` for each frame received; ``read()``
     for a real read (after a receive that waited)."""
 
-    __slots__ = ("_mono", "_read_every", "_max_span", "_offset", "_stamp", "_left", "_read_m", "_last", "reads")
+    __slots__ = ("_mono", "_read_every", "_max_span", "_offset", "_stamp", "_left", "_read_m", "_last",
+                 "reads")
 
     def __init__(self, monotonic: Callable[[], float] = time.monotonic, *, read_every: int = READ_EVERY,
                  max_span: float = MAX_SPAN_S):

@@ -26,28 +26,31 @@ class FakeClock:
 WALL = 1.78e9  # the frames' clock (UTC seconds) at the fake monotonic clock's 1000 s
 
 
-def drive(clock: LoopClock, mono: FakeClock, stamps, waits):
-    """The daemon's loop: ``now()`` at the top, then a frame received (its stamp, ``waits`` s
-    after it: the time it spent in the socket plus its handling) per iteration. Returns the
-    (now, true monotonic time) pairs."""
+def drive(clock: LoopClock, mono: FakeClock, n: int, true_at, stamp_at):
+    """The daemon's loop for ``n`` iterations: ``now()`` at the top, then frame k is in, the
+    true time ``true_at(k)`` (its arrival plus its wait in the socket and its handling) and its
+    stamp ``stamp_at(k)``. Returns the (now, true monotonic time) pairs."""
     got = []
-    for stamp, wait in zip(stamps, waits):
+    for k in range(n):
         got.append((clock.now(), mono.t))
-        mono.t = 1000.0 + (stamp - WALL) + wait  # the frame is in; the loop takes it
-        clock.frame(stamp)
+        mono.t = true_at(k)
+        clock.frame(stamp_at(k))
     return got
+
+
+def never_back(got) -> bool:
+    return all(b[0] >= a[0] for a, b in zip(got, got[1:]))
 
 
 def test_while_frames_flow_few_reads_and_the_time_within_a_frames_wait():
     mono = FakeClock()
     clock = LoopClock(mono)
     n = 2000  # 10 s of two 100 Hz inputs
-    stamps = [WALL + 0.005 * k for k in range(n)]
     waits = [0.0002 + 0.0003 * ((k * 7919) % 11) / 10 for k in range(n)]  # 0.2-0.5 ms, spread
-    got = drive(clock, mono, stamps, waits)
+    got = drive(clock, mono, n, lambda k: 1000.0 + 0.005 * k + waits[k], lambda k: WALL + 0.005 * k)
     errors = [abs(now - true) for now, true in got]
     assert max(errors) <= 0.0005  # the spread of the waits, at most
-    assert all(b[0] >= a[0] for a, b in zip(got, got[1:]))  # never back
+    assert never_back(got)
     # one read per READ_EVERY estimates (and the first), not one per iteration
     assert mono.reads == clock.reads <= n / (READ_EVERY + 1) + 2
     assert clock.reads >= n / (READ_EVERY + 1) - 1
@@ -56,7 +59,7 @@ def test_while_frames_flow_few_reads_and_the_time_within_a_frames_wait():
 def test_an_iteration_without_a_frame_reads_the_clock():
     mono = FakeClock()
     clock = LoopClock(mono)
-    drive(clock, mono, [WALL + 0.005 * k for k in range(5)], [0.0003] * 5)
+    drive(clock, mono, 5, lambda k: 1000.0 + 0.005 * k + 0.0003, lambda k: WALL + 0.005 * k)
     before = clock.reads
     mono.t += 0.04  # a receive that timed out
     assert clock.read() == mono.t and clock.reads == before + 1
@@ -72,13 +75,8 @@ def test_a_stepped_wall_clock_costs_a_read_not_a_wrong_time(step_s):
     last read), so the clock is read; the loop's time stays true and never goes back."""
     mono = FakeClock()
     clock = LoopClock(mono)
-    n = 400
-    stamps = [WALL + 0.005 * k + (step_s if k >= 200 else 0.0) for k in range(n)]
-    got = []
-    for k, stamp in enumerate(stamps):
-        got.append((clock.now(), mono.t))
-        mono.t = 1000.0 + 0.005 * k + 0.0003  # the true time does not jump
-        clock.frame(stamp)
+    got = drive(clock, mono, 400, lambda k: 1000.0 + 0.005 * k + 0.0003,  # the true time does not jump
+                lambda k: WALL + 0.005 * k + (step_s if k >= 200 else 0.0))
     errors = [abs(now - true) for now, true in got]
     if step_s < 0 and step_s > -MAX_SPAN_S:
         # a small step back: estimates that would go back are refused; one behind by less than
@@ -86,7 +84,7 @@ def test_a_stepped_wall_clock_costs_a_read_not_a_wrong_time(step_s):
         assert max(errors) <= abs(step_s) + 0.0005
     else:
         assert max(errors) <= 0.0005
-    assert all(b[0] >= a[0] for a, b in zip(got, got[1:]))
+    assert never_back(got)
 
 
 def test_stamps_of_another_epoch_serve_as_well_and_stamps_that_do_not_move_cost_reads():
@@ -96,11 +94,7 @@ def test_stamps_of_another_epoch_serve_as_well_and_stamps_that_do_not_move_cost_
     for stamp_of, exact in ((lambda k: 5.0 + 0.005 * k, False), (lambda k: 0.0, True)):
         mono = FakeClock()
         clock = LoopClock(mono)
-        got = []
-        for k in range(200):
-            got.append((clock.now(), mono.t))
-            mono.t = 1000.0 + 0.005 * k + 0.0003
-            clock.frame(stamp_of(k))
+        got = drive(clock, mono, 200, lambda k: 1000.0 + 0.005 * k + 0.0003, stamp_of)
         if exact:
             assert all(now == true for now, true in got) and clock.reads == 200
         else:
@@ -113,16 +107,11 @@ def test_a_loop_behind_the_bus_is_late_by_what_it_falls_behind_over_read_every_f
     (READ_EVERY frames), and catches up at each read."""
     mono = FakeClock()
     clock = LoopClock(mono)
-    n = 500
-    got = []
-    for k in range(n):
-        got.append((clock.now(), mono.t))
-        mono.t = 1000.0 + 0.010 * k + 0.0003
-        clock.frame(WALL + 0.005 * k)
+    got = drive(clock, mono, 500, lambda k: 1000.0 + 0.010 * k + 0.0003, lambda k: WALL + 0.005 * k)
     lag = [true - now for now, true in got]
     assert min(lag) >= 0.0  # the estimate is behind, never ahead
     assert max(lag) <= (READ_EVERY + 1) * 0.005 + 0.001
-    assert all(b[0] >= a[0] for a, b in zip(got, got[1:]))
+    assert never_back(got)
 
 
 def test_an_estimate_never_runs_past_max_span_after_a_read():
@@ -150,13 +139,9 @@ def test_stamps_on_a_fast_clock_run_ahead_by_at_most_max_span_and_read_every_0_r
     for read_every in (READ_EVERY, 0):
         mono = FakeClock()
         clock = LoopClock(mono, read_every=read_every)
-        got = []
-        for k in range(2000):
-            got.append((clock.now(), mono.t))
-            mono.t = 1000.0 + 0.00025 * k + 0.0001
-            clock.frame(WALL + 0.005 * k)
+        got = drive(clock, mono, 2000, lambda k: 1000.0 + 0.00025 * k + 0.0001, lambda k: WALL + 0.005 * k)
         ahead = [now - true for now, true in got]
         assert max(ahead) <= MAX_SPAN_S + 1e-9
-        assert all(b[0] >= a[0] for a, b in zip(got, got[1:]))
+        assert never_back(got)
         if read_every == 0:
             assert clock.reads == 2000 and max(ahead) == 0.0
