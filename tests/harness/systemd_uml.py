@@ -17,8 +17,7 @@ import shlex
 import time
 from pathlib import Path
 
-from . import UmlBootError
-from .uml import UmlResult, _read_float, boot, default_path, kernel_and_modules, render_template
+from .uml import UmlResult, boot, default_path, kernel_and_modules, render_template
 
 TEST_UNIT = "navd-harness-test.service"
 
@@ -128,18 +127,4 @@ def run_systemd_uml(units: dict[str, str], enable: list[str], test_script: str, 
     elapsed, console = boot(init, outdir=outdir, timeout=timeout, mem=mem,
                             status_file=outdir / "uml-status",
                             extra_args=("systemd.journald.forward_to_console=1",), kernel=kernel)
-    t_script = _read_float(outdir / "uml-t-script")
-    t_end = _read_float(outdir / "uml-t-end")
-    status_text = (outdir / "uml-status").read_text().strip()
-    if not status_text.lstrip("-").isdigit():
-        raise UmlBootError(f"{outdir}/uml-status holds {status_text!r}, not a status")
-    return UmlResult(
-        status=int(status_text),
-        stdout=(outdir / "uml-stdout.txt").read_text(errors="replace"),
-        stderr=(outdir / "uml-stderr.txt").read_text(errors="replace"),
-        console=console,
-        outdir=outdir,
-        boot_s=(t_script - t_host0) if t_script else float("nan"),
-        script_s=(t_end - t_script) if (t_script and t_end) else float("nan"),
-        elapsed_s=elapsed,
-    )
+    return UmlResult.from_outdir(outdir, console=console, t_host0=t_host0, elapsed=elapsed)

@@ -86,6 +86,27 @@ class UmlResult:
             )
         return self
 
+    @classmethod
+    def from_outdir(cls, outdir: Path, *, console: str, t_host0: float, elapsed: float) -> "UmlResult":
+        """The result of a boot that wrote ``outdir/uml-status`` (``boot`` saw to that): the
+        script's status, output and the times its init stamped (``uml-t-script``, ``uml-t-end``).
+        Raises UmlBootError when the status file holds no number."""
+        t_script = _read_float(outdir / "uml-t-script")
+        t_end = _read_float(outdir / "uml-t-end")
+        status_text = (outdir / "uml-status").read_text().strip()
+        if not status_text.lstrip("-").isdigit():
+            raise UmlBootError(f"{outdir}/uml-status holds {status_text!r}, not a status")
+        return cls(
+            status=int(status_text),
+            stdout=(outdir / "uml-stdout.txt").read_text(errors="replace"),
+            stderr=(outdir / "uml-stderr.txt").read_text(errors="replace"),
+            console=console,
+            outdir=outdir,
+            boot_s=(t_script - t_host0) if t_script else float("nan"),
+            script_s=(t_end - t_script) if (t_script and t_end) else float("nan"),
+            elapsed_s=elapsed,
+        )
+
 
 def _tail(text: str, lines: int = 40) -> str:
     return "\n".join(text.splitlines()[-lines:])
@@ -494,18 +515,7 @@ def run_in_uml(script: str, *, outdir: Path, timeout: float = 300, mem: str = "1
     t_host0 = time.time()
     elapsed, console = boot(init, outdir=outdir, timeout=timeout, mem=mem,
                             status_file=outdir / "uml-status", kernel=kernel)
-    t_script = _read_float(outdir / "uml-t-script")
-    t_end = _read_float(outdir / "uml-t-end")
-    return UmlResult(
-        status=int((outdir / "uml-status").read_text().strip()),
-        stdout=(outdir / "uml-stdout.txt").read_text(errors="replace"),
-        stderr=(outdir / "uml-stderr.txt").read_text(errors="replace"),
-        console=console,
-        outdir=outdir,
-        boot_s=(t_script - t_host0) if t_script else float("nan"),
-        script_s=(t_end - t_script) if (t_script and t_end) else float("nan"),
-        elapsed_s=elapsed,
-    )
+    return UmlResult.from_outdir(outdir, console=console, t_host0=t_host0, elapsed=elapsed)
 
 
 #: what the warm-up boot runs, twice, in fresh processes: the daemon's own warm-up (every kernel
