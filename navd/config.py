@@ -67,6 +67,14 @@ def _positive(obj: Any, *names: str, strict: bool = True) -> None:
             raise ConfigError(f"must be {'>' if strict else '>='} 0, got {v!r}", key=name)
 
 
+def _not_below(obj: Any, name: str, floor: str) -> None:
+    """``obj.name`` must be at least ``obj.floor``: a back-off's longest wait and its shortest, a
+    retention and one file's size."""
+    v, lo = getattr(obj, name), getattr(obj, floor)
+    if v < lo:
+        raise ConfigError(f"must be >= {floor} ({lo}), got {v}", key=name)
+
+
 # ---------------------------------------------------------------------------------------------
 # The car profile
 # ---------------------------------------------------------------------------------------------
@@ -321,11 +329,7 @@ class CanConfig:
 
     def validate(self) -> None:
         _positive(self, "bitrate", "reconnect_min_s", "reconnect_max_s")
-        if self.reconnect_max_s < self.reconnect_min_s:
-            raise ConfigError(
-                f"must be >= reconnect_min_s ({self.reconnect_min_s}), got {self.reconnect_max_s}",
-                key="reconnect_max_s",
-            )
+        _not_below(self, "reconnect_max_s", "reconnect_min_s")
 
 
 @dataclass(frozen=True)
@@ -427,11 +431,7 @@ class LogConfig:
 
     def validate(self) -> None:
         _positive(self, "max_file_mb", "max_file_s", "retention_mb")
-        if self.retention_mb < self.max_file_mb:
-            raise ConfigError(
-                f"must be >= max_file_mb ({self.max_file_mb}), got {self.retention_mb}",
-                key="retention_mb",
-            )
+        _not_below(self, "retention_mb", "max_file_mb")
 
 
 def _lazy_type(module: str, name: str) -> Optional[type]:

@@ -103,6 +103,8 @@ CASES = [
     (lambda d: d.update(output={"base_id": 0x24}), "output.base_id", "0x25 of NAVD_POS_LAT"),
     (lambda d: d.update(output={"ids": {"NAVD_STATE": 0x700}}), "output.ids.NAVD_STATE", "did you mean"),
     (lambda d: d.update(log={"compression": "gzip"}), "log.compression", "got 'gzip'"),
+    (lambda d: d.update(can={"reconnect_min_s": 2, "reconnect_max_s": 1.5}), "can.reconnect_max_s", "must be >= reconnect_min_s (2.0), got 1.5"),
+    (lambda d: d.update(log={"max_file_mb": 512, "retention_mb": 100}), "log.retention_mb", "must be >= max_file_mb (512.0), got 100.0"),
     (lambda d: d.update(gnss={"sources": [{"type": "nmea"}]}), "gnss.sources[0].device", "needs a device or a path"),
     (lambda d: d.update(filter={"relax": 2.0}), "filter.relax", "(0, 1]"),
     (lambda d: d.update(alerts={"slip_degg": 2.0}), "alerts.slip_degg", "did you mean 'slip_deg'"),
