@@ -228,7 +228,7 @@ def test_deferred_log_is_the_immediate_log_byte_for_byte(drive, tmp_path, monkey
             waiting, written = self.log_pending, self.log.messages
             return self._sent(super().on_frame(msg), waiting, written)
 
-    def on_fix(self, fix, raw=None, t_now=None):
+        def on_fix(self, fix, raw=None, t_now=None):
             return self._sent(super().on_fix(fix, raw, t_now))
 
     a, b = tmp_path / "immediate.mcap", tmp_path / "deferred.mcap"
