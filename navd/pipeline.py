@@ -335,12 +335,12 @@ class Pipeline:
 
     @property
     def log_pending(self) -> int:
-        """How many log records (calls into the log) deferred by the last outputs wait for
-        ``flush_log()``; 0 when none."""
+        """How many log records (calls into the log) deferred since the last ``flush_log()``
+        wait for it (one or more output steps' and frames' worth); 0 when none."""
         return len(self._pending_log)
 
     def flush_log(self) -> None:
-        """Write the log records deferred by the last outputs (``defer_log``), in their order."""
+        """Write the log records deferred since the last call (``defer_log``), in their order."""
         if not self._pending_log:
             return
         calls, self._pending_log = self._pending_log, []
