@@ -4,7 +4,8 @@ x/y of the state and the logs stay comparable from one run to the next."""
 
 from __future__ import annotations
 
-import json
+import logging
+import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -12,6 +13,9 @@ from typing import Any
 
 from ..errors import ConfigError
 from ..geo import LocalFrame
+from ..persist import read_state_json, write_state_json
+
+log = logging.getLogger("navd.gnss.origin")
 
 ORIGIN_FILE = "gnss_origin.json"
 
@@ -23,29 +27,27 @@ def _get(cfg: Any, key: str, default: Any = None) -> Any:
 
 
 def load_origin(state_dir: str | os.PathLike) -> LocalFrame | None:
-    """The persisted origin, or None when there is none or it is unreadable (then a new one
-    is taken from the next good fix: a corrupt file must not stop navd)."""
+    """The persisted origin, or None when there is none or it is unusable (then a warning says
+    why, and a new one is taken from the next good fix: a corrupt file must not stop navd)."""
     p = Path(state_dir) / ORIGIN_FILE
+    d = read_state_json(p, "GNSS origin")
+    if d is None:
+        return None
+    vals = [d.get(k, 0.0 if k == "alt0" else None) for k in ("lat0", "lon0", "alt0")] if isinstance(d, dict) else None
+    if vals is None or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                               for v in vals):
+        log.warning("%s: GNSS origin ignored (not an object of finite lat0, lon0, alt0); starting fresh", p)
+        return None
     try:
-        d = json.loads(p.read_text())
-        return LocalFrame(float(d["lat0"]), float(d["lon0"]), float(d.get("alt0", 0.0)))
-    except (OSError, ValueError, KeyError, TypeError):
+        return LocalFrame(*vals)
+    except (ValueError, OverflowError) as exc:
+        log.warning("%s: GNSS origin ignored (%s); starting fresh", p, exc)
         return None
 
 
 def save_origin(state_dir: str | os.PathLike, frame: LocalFrame) -> Path:
-    """Write the origin atomically (temporary file, fsync, rename)."""
-    d = Path(state_dir)
-    d.mkdir(parents=True, exist_ok=True)
-    p = d / ORIGIN_FILE
-    tmp = p.with_suffix(".json.tmp")
-    with open(tmp, "w") as fh:
-        json.dump(frame.to_dict(), fh)
-        fh.write("\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, p)
-    return p
+    """Write the origin atomically (``navd.persist.write_state_json``)."""
+    return write_state_json(Path(state_dir) / ORIGIN_FILE, frame.to_dict())
 
 
 def resolve_origin(config_origin: Any, state_dir: str | os.PathLike | None) -> LocalFrame | None:
