@@ -9,6 +9,7 @@
      +-- GnssSourceError           a GNSS source failed (gpsd gone, serial device gone)
      +-- LogError                  an MCAP log cannot be written or read
      +-- EstimatorError            the filter was used wrongly (shapes, order, unknown kind)
+     +-- InstanceError             another navd holds the state or log directory (exit 75)
 
 The CLI turns any NavdError into ``error: <message>`` and an exit status (``exit_code``);
 the traceback is printed only with ``--debug``.
@@ -65,3 +66,9 @@ class LogError(NavdError):
 
 class EstimatorError(NavdError):
     exit_code = getattr(os, "EX_SOFTWARE", 70)
+
+
+class InstanceError(NavdError):
+    """Another navd process holds a directory this one needs (``navd.lock``): try later."""
+
+    exit_code = getattr(os, "EX_TEMPFAIL", 75)
