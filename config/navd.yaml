@@ -23,6 +23,8 @@ gnss:
       # device: /dev/ttyACM0   # nmea: serial device; default null
       # baudrate: 9600         # nmea: bit/s; default 9600
       # path: null             # nmea: read this file instead of a device; default null
+      min_std_m: 0.5           # m per axis, the best horizontal std this receiver may claim: a smaller
+                               # GST std or HDOP figure is raised to it; 0.5 standalone, ~0.02 RTK; default 0.5
   latency_s: 0.1               # s, delay from a fix's time of validity to its arrival; default 0.1
                                # (how late the receiver stamps: car.gnss_antenna.stamp_latency_s)
   uere_m: 3.0                  # m, position std = uere_m x HDOP when no accuracy is given; default 3.0

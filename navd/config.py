@@ -340,11 +340,16 @@ class GnssSourceConfig:
     device: Optional[str] = None  # nmea: serial device
     baudrate: int = 9600  # nmea, bit/s
     path: Optional[Path] = None  # nmea: a file to read instead of a device (replay, tests)
+    #: m per axis: the best horizontal 1-sigma this receiver may claim; a smaller GST std or
+    #: HDOP figure is raised to it (navd.gnss.sanity). 0.5: standalone; RTK fixed: ~0.02
+    min_std_m: float = 0.5
 
     def validate(self) -> None:
         if not 0 < self.port < 65536:
             raise ConfigError(f"must be in 1..65535, got {self.port}", key="port")
         _positive(self, "baudrate")
+        if not (math.isfinite(self.min_std_m) and 0.001 <= self.min_std_m <= 100.0):
+            raise ConfigError(f"must be in [0.001, 100] m, got {self.min_std_m}", key="min_std_m")
         if self.type == "nmea" and self.device is None and self.path is None:
             raise ConfigError("an nmea source needs a device or a path", key="device")
 

@@ -267,6 +267,7 @@ class Pipeline:
             self.flush_log()
         if self.log is not None:
             self.log.gnss_fix(fix, raw)
+        fix = self.sanity.floor(fix)  # logged as the receiver gave it, used as it can be
         reason = self.sanity.check(fix)
         if reason is not None:
             self.fixes_rejected += 1

@@ -1,7 +1,14 @@
-"""Hard sanity checks on GNSS fixes, before the filter's chi-square gate.
+"""Hard sanity checks on GNSS fixes, before the filter's chi-square gate, and the floor of the
+accuracy a receiver may claim.
 
 A fix failing one of these is impossible rather than merely unlikely, so it never reaches the
 filter (where a few of them in a row could still pass a gate widened by a long outage).
+
+A fix claiming to be better than its receiver can be (a GST std of 1e-300, an HDOP of 0.0001)
+is not impossible, only dishonest: ``FixSanity.floor`` raises its std to the source's
+``min_std_m`` (``gnss.sources[]``), once, for every fix whatever its source, before the checks
+(``navd.pipeline``). Believed as given, two seconds of such fixes collapse the position
+covariance and the correlations with it, so the filter then gates the honest fixes that follow.
 """
 
 from __future__ import annotations
@@ -9,6 +16,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from collections.abc import Mapping
+from dataclasses import replace
 from typing import Any
 
 from ..inputs import GnssFix
@@ -21,7 +29,12 @@ DEFAULTS: dict[str, float] = {
     "max_std_m": 100.0,  # m: a larger 1-sigma horizontal accuracy is no fix worth having
     "max_age_s": 2.0,  # s: arrival minus time of validity; older fixes are stale
     "min_mode": 2,  # 2D fixes are kept (the filter is planar)
+    "sources": (),  # navd's gnss.sources: each source's min_std_m
 }
+
+#: m, per axis: the best horizontal 1-sigma a standalone (code-phase, no RTK) receiver may
+#: claim, for a source whose configuration does not say (``GnssSourceConfig.min_std_m``)
+DEFAULT_MIN_STD_M = 0.5
 
 
 def _get(config: Any, key: str) -> Any:
@@ -37,8 +50,10 @@ class FixSanity:
 
     config: a mapping or an object (navd's ``gnss`` config section) with any of
     ``max_speed`` (m/s, 100), ``max_std_m`` (m, 100), ``max_age_s`` (s, 2; ``stale`` needs
-    ``fix.extra["t_arrival"]`` on the same clock as ``fix.t``), ``min_mode`` (2).
-    Counters: ``counts`` (rejections by reason), ``accepted``.
+    ``fix.extra["t_arrival"]`` on the same clock as ``fix.t``), ``min_mode`` (2), ``sources``
+    (each with ``type`` and ``min_std_m``, for ``floor``).
+    Counters: ``counts`` (rejections by reason), ``accepted``, ``floored`` (fixes whose claimed
+    accuracy ``floor`` raised).
     """
 
     #: consecutive implied-speed rejections after which the reference fix is dropped: if the
@@ -53,8 +68,19 @@ class FixSanity:
         for key in ("max_speed", "max_std_m", "max_age_s"):
             if not getattr(self, key) > 0:
                 raise ValueError(f"FixSanity: gnss.{key} must be > 0, got {getattr(self, key)!r}")
+        # the floor per source type (a fix's source is "TYPE" or "TYPE:detail"); two sources of
+        # one type share the lower floor; a fix of no configured type gets the lowest of all
+        self.min_std: dict[str, float] = {}
+        for src in _get(config, "sources") or ():
+            kind = str(_get_of(src, "type", ""))
+            lo = float(_get_of(src, "min_std_m", DEFAULT_MIN_STD_M))
+            if not (math.isfinite(lo) and lo > 0):
+                raise ValueError(f"FixSanity: gnss.sources[].min_std_m must be > 0, got {lo!r}")
+            self.min_std[kind] = min(lo, self.min_std.get(kind, math.inf))
+        self.min_std_other = min(self.min_std.values(), default=DEFAULT_MIN_STD_M)
         self.counts: Counter[str] = Counter()
         self.accepted = 0
+        self.floored = 0
         self._last: GnssFix | None = None
         self._jump_rejects = 0
 
@@ -62,6 +88,18 @@ class FixSanity:
         """Forget the last fix (after a filter reset or a source restart)."""
         self._last = None
         self._jump_rejects = 0
+
+    def floor(self, fix: GnssFix) -> GnssFix:
+        """The fix with its horizontal std raised to its source's ``min_std_m`` where it claims
+        less (the same object when it does not). Only a claim in (0, floor) is raised: a zero,
+        negative or missing std is the checks' ``accuracy`` rejection."""
+        kind = fix.source.partition(":")[0]
+        lo = self.min_std.get(kind, self.min_std_other)
+        e, n = fix.std_east, fix.std_north
+        if not (0.0 < e < lo or 0.0 < n < lo):
+            return fix
+        self.floored += 1
+        return replace(fix, std_east=lo if 0.0 < e < lo else e, std_north=lo if 0.0 < n < lo else n)
 
     def check(self, fix: GnssFix) -> str | None:
         reason = self._reason(fix)
@@ -106,6 +144,12 @@ class FixSanity:
         if t_arr is not None and math.isfinite(t_arr) and t_arr - fix.t > self.max_age_s:
             return "stale"
         return None
+
+
+def _get_of(src: Any, key: str, default: Any) -> Any:
+    if isinstance(src, Mapping):
+        return src.get(key, default)
+    return getattr(src, key, default)
 
 
 def _distance_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
