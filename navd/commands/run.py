@@ -2,7 +2,8 @@
 
 Exit status: 0 after SIGTERM/SIGINT or ``--max-seconds`` (ordered shutdown); 78 on a
 configuration error; 69 when the bus cannot be opened at start and ``--exit-on-bus-error``
-is given (without it navd keeps retrying with back-off and says so in its status).
+is given (without it navd keeps retrying with back-off and says so in its status); 75 when
+another navd holds the state or the log directory (``navd.lock``).
 """
 
 from __future__ import annotations
@@ -24,15 +25,21 @@ def _positive(text: str) -> float:
 def _run(args: argparse.Namespace) -> int:
     from ..config import load_config
     from ..daemon import Daemon, apply_overrides
+    from ..lock import lock_dirs
 
     config = load_config(args.config)
     config = apply_overrides(config, interface=args.interface, channel=args.channel,
                              log_dir=args.log_dir, state_dir=args.state_dir)
-    daemon = Daemon(config, logging_enabled=not args.no_log, status_every=args.status_every,
-                    quiet=args.quiet, max_seconds=args.max_seconds,
-                    exit_on_bus_error=args.exit_on_bus_error, out=sys.stdout)
-    daemon.install_signal_handlers()
-    return daemon.run()
+    # before anything reads the state or repairs a log: those of another navd are not ours
+    dirs = {"state directory": config.state_dir}
+    if not args.no_log:
+        dirs["log directory"] = config.log.dir
+    with lock_dirs(dirs):
+        daemon = Daemon(config, logging_enabled=not args.no_log, status_every=args.status_every,
+                        quiet=args.quiet, max_seconds=args.max_seconds,
+                        exit_on_bus_error=args.exit_on_bus_error, out=sys.stdout)
+        daemon.install_signal_handlers()
+        return daemon.run()
 
 
 def add_subparser(subparsers) -> None:
@@ -42,7 +49,8 @@ def add_subparser(subparsers) -> None:
                     "write navd's state, alerts and status on the bus (dbc/navd.dbc), with an MCAP "
                     "log. The flags override the config file.",
         epilog="exit status: 0 after SIGTERM/SIGINT (ordered shutdown), 78 config error, 69 bus "
-               "not available at start with --exit-on-bus-error. Under systemd (Type=notify) it "
+               "not available at start with --exit-on-bus-error, 75 another navd holds the state or "
+               "log directory. Under systemd (Type=notify) it "
                "sends READY=1, STATUS= and WATCHDOG=1.")
     p.add_argument("--config", required=True, metavar="FILE", help="navd configuration (YAML)")
     p.add_argument("--interface", metavar="NAME", help="python-can interface (overrides can.interface)")
