@@ -10,6 +10,7 @@
      +-- LogError                  an MCAP log cannot be written or read
      +-- EstimatorError            the filter was used wrongly (shapes, order, unknown kind)
      +-- InstanceError             another navd holds the state or log directory (exit 75)
+     +-- UsageError                a command line that asks for harm (an output over an input; exit 64)
 
 The CLI turns any NavdError into ``error: <message>`` and an exit status (``exit_code``);
 the traceback is printed only with ``--debug``.
@@ -72,3 +73,10 @@ class InstanceError(NavdError):
     """Another navd process holds a directory this one needs (``navd.lock``): try later."""
 
     exit_code = getattr(os, "EX_TEMPFAIL", 75)
+
+
+class UsageError(NavdError):
+    """A command line navd refuses to carry out as given (an output path that is one of its
+    inputs): nothing was read or written."""
+
+    exit_code = getattr(os, "EX_USAGE", 64)
