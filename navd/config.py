@@ -27,6 +27,9 @@ import hashlib
 import importlib
 import json
 import math
+import os
+import reprlib
+import stat
 import types
 import typing
 from dataclasses import dataclass, field
@@ -36,6 +39,7 @@ from typing import Any, Literal, Mapping, Optional, Union
 import yaml
 
 from .errors import ConfigError
+from .textsafe import printable
 
 #: navd's own output messages, as named in ``dbc/navd.dbc``; frame id = ``output.base_id`` +
 #: index here, unless ``output.ids`` overrides it
@@ -223,12 +227,12 @@ class CarConfig:
 def _check_checksum_pair(cfg: Any) -> None:
     if cfg.checksum is None and cfg.checksum_algorithm != "none":
         raise ConfigError(
-            f"checksum_algorithm is {cfg.checksum_algorithm!r} but no checksum signal is named",
+            f"checksum_algorithm is {_show(cfg.checksum_algorithm)} but no checksum signal is named",
             key="checksum",
         )
     if cfg.checksum is not None and cfg.checksum_algorithm == "none":
         raise ConfigError(
-            f"checksum signal {cfg.checksum!r} named but checksum_algorithm is 'none'",
+            f"checksum signal {_show(cfg.checksum)} named but checksum_algorithm is 'none'",
             key="checksum_algorithm",
         )
 
@@ -246,11 +250,14 @@ def load_dbc(path: Path) -> Any:
     try:
         st = path.stat()
     except OSError as exc:
-        raise ConfigError(f"DBC file not found: {path} ({exc.strerror})", key="dbc") from None
+        raise ConfigError(f"DBC file not found: {printable(str(path))} ({exc.strerror})", key="dbc") from None
+    if not stat.S_ISREG(st.st_mode) or st.st_size > MAX_DBC_BYTES:
+        why = "not a regular file" if not stat.S_ISREG(st.st_mode) else f"more than {MAX_DBC_BYTES} bytes"
+        raise ConfigError(f"cannot load DBC {printable(str(path))}: {why}", key="dbc")
     try:
         return _load_dbc_cached(str(path), st.st_mtime_ns)
     except Exception as exc:  # cantools raises several unrelated types on a bad file
-        raise ConfigError(f"cannot load DBC {path}: {exc}", key="dbc") from None
+        raise ConfigError(f"cannot load DBC {printable(str(path))}: {printable(str(exc), 300)}", key="dbc") from None
 
 
 def find_message(db: Any, ref: Union[str, int]) -> Any:
@@ -542,19 +549,22 @@ def _check_output_dbc(out: OutputConfig) -> None:
 class _Ctx:
     """Where we are: the file (for messages) and the directory relative paths resolve against."""
 
-    def __init__(self, file: Optional[Path], base: Path):
+    def __init__(self, file: Optional[Path], base: Path, read: Optional[dict] = None):
         self.file = file
         self.base = base
+        #: path -> the bytes read from it (shared with the contexts of included files)
+        self.read: dict[Path, bytes] = {} if read is None else read
 
     def error(self, key: str, reason: str) -> ConfigError:
-        return ConfigError(reason, file=str(self.file) if self.file else None, key=key or None)
+        return ConfigError(reason, file=printable(str(self.file)) if self.file else None,
+                           key=printable(key) if key else None)
 
 
 def _unknown(what: str, name: Any, known: typing.Iterable[str]) -> str:
     known = list(known)
     close = difflib.get_close_matches(str(name), known, n=1, cutoff=0.6)
     hint = f"; did you mean {close[0]!r}?" if close else f"; known: {', '.join(map(str, known))}"
-    return f"unknown {what} {name!r}{hint}"
+    return f"unknown {what} {_show(name)}{hint}"
 
 
 def _tname(tp: Any) -> str:
@@ -573,6 +583,17 @@ def _tname(tp: Any) -> str:
     if origin is dict:
         return f"mapping of {_tname(typing.get_args(tp)[1])}"
     return str(tp)
+
+
+#: a value from a file, shown in a message: a few items and characters of it, never the whole
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxtuple, _REPR.maxdict, _REPR.maxstring, _REPR.maxother = 2, 4, 4, 4, 60, 60
+
+
+def _show(v: Any) -> str:
+    """``repr(v)`` bounded (reprlib stops at a few items, so a huge value costs nothing) and with
+    control characters escaped."""
+    return printable(_REPR.repr(v))
 
 
 def _yname(v: Any) -> str:
@@ -603,12 +624,12 @@ def _build(tp: Any, value: Any, key: str, ctx: _Ctx) -> Any:
                 errors.append(exc)
         if len(errors) == 1:
             raise errors[0]
-        raise ctx.error(key, f"must be {_tname(tp)}, got {_yname(value)} {value!r}")
+        raise ctx.error(key, f"must be {_tname(tp)}, got {_yname(value)} {_show(value)}")
     if origin is Literal:
         allowed = typing.get_args(tp)
         # bool is an int in Python: never let True stand for 1
         if isinstance(value, bool) or value not in allowed:
-            raise ctx.error(key, f"must be one of {', '.join(repr(a) for a in allowed)}, got {value!r}")
+            raise ctx.error(key, f"must be one of {', '.join(repr(a) for a in allowed)}, got {_show(value)}")
         return value
     if origin in (list, tuple):
         args = typing.get_args(tp)
@@ -616,14 +637,14 @@ def _build(tp: Any, value: Any, key: str, ctx: _Ctx) -> Any:
         if origin is tuple and len(args) == 2 and args[1] is not Ellipsis:
             raise TypeError(f"unsupported config type {tp} at {key}")
         if not isinstance(value, list):
-            raise ctx.error(key, f"must be a list, got {_yname(value)} {value!r}")
+            raise ctx.error(key, f"must be a list, got {_yname(value)} {_show(value)}")
         items = [_build(item, v, f"{key}[{i}]", ctx) for i, v in enumerate(value)]
         return tuple(items) if origin is tuple else items
     if origin is dict or tp is dict:
         args = typing.get_args(tp)
         vt = args[1] if args else Any
         if not isinstance(value, dict):
-            raise ctx.error(key, f"must be a mapping, got {_yname(value)} {value!r}")
+            raise ctx.error(key, f"must be a mapping, got {_yname(value)} {_show(value)}")
         out = {}
         for k, v in value.items():
             if not isinstance(k, str):
@@ -632,26 +653,26 @@ def _build(tp: Any, value: Any, key: str, ctx: _Ctx) -> Any:
         return out
     if tp is bool:
         if not isinstance(value, bool):
-            raise ctx.error(key, f"must be a boolean, got {_yname(value)} {value!r}")
+            raise ctx.error(key, f"must be a boolean, got {_yname(value)} {_show(value)}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ctx.error(key, f"must be an integer, got {_yname(value)} {value!r}")
+            raise ctx.error(key, f"must be an integer, got {_yname(value)} {_show(value)}")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ctx.error(key, f"must be a number, got {_yname(value)} {value!r}")
+            raise ctx.error(key, f"must be a number, got {_yname(value)} {_show(value)}")
         v = float(value)
         if math.isnan(v):
             raise ctx.error(key, "must be a number, got NaN")
         return v
     if tp is str:
         if not isinstance(value, str):
-            raise ctx.error(key, f"must be a string, got {_yname(value)} {value!r}")
+            raise ctx.error(key, f"must be a string, got {_yname(value)} {_show(value)}")
         return value
     if tp is Path:
         if not isinstance(value, str) or not value:
-            raise ctx.error(key, f"must be a path (string), got {_yname(value)} {value!r}")
+            raise ctx.error(key, f"must be a path (string), got {_yname(value)} {_show(value)}")
         p = Path(value).expanduser()
         return p if p.is_absolute() else (ctx.base / p).resolve()
     raise TypeError(f"unsupported config type {tp!r} at {key}")
@@ -663,7 +684,7 @@ def _build_dataclass(cls: type, value: Any, key: str, ctx: _Ctx) -> Any:
     if value is None:
         value = {}
     if not isinstance(value, dict):
-        raise ctx.error(key, f"must be a mapping, got {_yname(value)} {value!r}")
+        raise ctx.error(key, f"must be a mapping, got {_yname(value)} {_show(value)}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.metadata.get("yaml", True)}
     prefix = f"{key}." if key else ""
@@ -712,7 +733,7 @@ def _build_car(value: Any, key: str, ctx: _Ctx) -> CarConfig:
         path = Path(value).expanduser()
         path = path if path.is_absolute() else (ctx.base / path).resolve()
         raw = _read_yaml(path, ctx, key)
-        cctx = _Ctx(path, path.parent)
+        cctx = _Ctx(path, path.parent, ctx.read)
         if not isinstance(raw, dict) or "car" not in raw:
             raise cctx.error("car", "a car file must have a top-level 'car:' mapping")
         for k in raw:
@@ -730,7 +751,7 @@ def _build_lazy(module: str, name: str) -> Any:
             if value is None:
                 return {}
             if not isinstance(value, dict):
-                raise ctx.error(key, f"must be a mapping, got {_yname(value)} {value!r}")
+                raise ctx.error(key, f"must be a mapping, got {_yname(value)} {_show(value)}")
             return dict(value)
         return _build_dataclass(cls, value, key, ctx)
 
@@ -744,8 +765,66 @@ _SPECIAL = {
 }
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """SafeLoader that rejects a key given twice in one mapping (PyYAML keeps the last)."""
+#: bytes: the largest config or car file navd reads (config/navd.yaml is 9 KB, a car profile 2 KB)
+MAX_YAML_BYTES = 256 * 1024
+#: the most a YAML document may expand to, counting one per node plus the characters of each
+#: scalar, an alias at every place it is used. YAML's aliases share one node, but navd's hash,
+#: its error messages and the replay's rewrite of a log's config expand them: a 1.2 KB "billion
+#: laughs" file reached 3.4 GB. A document without aliases stays below 2 x its size, so
+#: aliases keep working as a shorthand (``period: &p 0.01`` ... ``*p``) and only a blow-up is
+#: refused.
+MAX_YAML_EXPANDED = 2 * MAX_YAML_BYTES
+#: nesting levels: PyYAML composes recursively, "[" x 100000 would end in a RecursionError
+MAX_YAML_DEPTH = 64
+#: bytes: the largest DBC navd reads (opendbc's largest is about 1 MB)
+MAX_DBC_BYTES = 16 * 1024 * 1024
+
+
+class _SafeLoader(yaml.SafeLoader):
+    """SafeLoader that rejects a key given twice in one mapping (PyYAML keeps the last), limits
+    the nesting depth and the expanded size (see MAX_YAML_EXPANDED), and refuses an alias to a
+    collection that contains it (a cycle, which nothing could expand)."""
+
+    def __init__(self, stream: Any):
+        super().__init__(stream)
+        self._depth = 0
+        self._expanded = 0
+        self._open: set[str] = set()  # anchors of the collections being composed
+        self._size: dict[int, int] = {}  # id(node) -> its expanded size
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        event = self.peek_event()
+        if isinstance(event, yaml.AliasEvent):
+            if event.anchor in self._open:
+                raise yaml.composer.ComposerError(None, None, f"alias *{printable(event.anchor, 40)} refers to a "
+                                                  "collection that contains it", event.start_mark)
+            node = super().compose_node(parent, index)
+            self._grow(self._size.get(id(node), 1), event)
+            return node
+        if self._depth >= MAX_YAML_DEPTH:
+            raise yaml.composer.ComposerError(None, None, f"nested deeper than {MAX_YAML_DEPTH} levels",
+                                              event.start_mark)
+        anchor = getattr(event, "anchor", None)
+        if anchor is not None:
+            self._open.add(anchor)
+        self._depth += 1
+        before = self._expanded
+        try:
+            node = super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+            self._open.discard(anchor)
+        own = 1 + (len(node.value) if isinstance(node, yaml.ScalarNode) else 0)
+        self._grow(own, event)
+        self._size[id(node)] = self._expanded - before
+        return node
+
+    def _grow(self, n: int, event: Any) -> None:
+        self._expanded += n
+        if self._expanded > MAX_YAML_EXPANDED:
+            raise yaml.composer.ComposerError(
+                None, None, f"expands to more than {MAX_YAML_EXPANDED} nodes and characters "
+                "(aliases counted at each use)", event.start_mark)
 
 
 def _construct_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode) -> dict:
@@ -754,24 +833,66 @@ def _construct_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode) -> dict:
         k = loader.construct_object(knode)
         if k in seen:
             raise yaml.constructor.ConstructorError(
-                None, None, f"duplicate key {k!r}", knode.start_mark
+                None, None, f"duplicate key {_show(k)}", knode.start_mark
             )
         seen.add(k)
     return loader.construct_mapping(node)
 
 
-_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+_SafeLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def read_limited(path: Path, limit: int) -> bytes:
+    """The bytes of ``path``, which must be a regular file (a symlink to one is fine) of at most
+    ``limit`` bytes. Opened without blocking, so a FIFO or a device is refused, not waited on
+    or read forever; OSError (with ``strerror`` saying why) otherwise."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | getattr(os, "O_CLOEXEC", 0))
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            kind = ("a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode)
+                    else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else "a socket"
+                    if stat.S_ISSOCK(st.st_mode) else "not a regular file")
+            raise OSError(0, f"{kind}, not a regular file")
+        if st.st_size > limit:
+            raise OSError(0, f"{st.st_size} bytes, more than the {limit} a config file may have")
+        chunks, n = [], 0
+        while n <= limit:  # at most limit + 1 bytes, whatever st_size said
+            b = os.read(fd, limit + 1 - n)
+            if not b:
+                break
+            chunks.append(b)
+            n += len(b)
+        if n > limit:
+            raise OSError(0, f"more than the {limit} bytes a config file may have")
+        return b"".join(chunks)
+    finally:
+        os.close(fd)
+
+
+def parse_yaml(data: bytes, source: str) -> Any:
+    """The YAML document in ``data``, read with navd's limits (MAX_YAML_BYTES, MAX_YAML_EXPANDED,
+    MAX_YAML_DEPTH, no duplicate keys). ``source`` names it in the ConfigError: a config file or
+    a log's attachment, which are read by this one function."""
+    src = printable(source)
+    if len(data) > MAX_YAML_BYTES:
+        raise ConfigError(f"{len(data)} bytes, more than the {MAX_YAML_BYTES} a config file may have", file=src)
+    loader = _SafeLoader(data)
+    try:
+        return loader.get_single_data()
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"invalid YAML: {printable(str(exc).replace(chr(10), chr(32)), 400)}", file=src) from None
+    finally:
+        loader.dispose()
 
 
 def _read_yaml(path: Path, ctx: _Ctx, key: str) -> Any:
     try:
-        text = path.read_bytes()
+        text = read_limited(path, MAX_YAML_BYTES)
     except OSError as exc:
-        raise ctx.error(key, f"cannot read {path}: {exc.strerror}") from None
-    try:
-        return yaml.load(text, Loader=_UniqueKeyLoader)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"invalid YAML: {exc}".replace("\n", " "), file=str(path)) from None
+        raise ctx.error(key, f"cannot read {printable(str(path))}: {exc.strerror}") from None
+    ctx.read[path] = text
+    return parse_yaml(text, str(path))
 
 
 def _to_plain(obj: Any) -> Any:
@@ -788,8 +909,15 @@ def _to_plain(obj: Any) -> Any:
     return obj
 
 
-def _load_raw(raw: Any, file: Optional[Path], base: Path) -> Config:
-    ctx = _Ctx(file, base)
+def _read_dbc_bytes(path: Path, key: str, ctx: _Ctx) -> bytes:
+    try:
+        return read_limited(path, MAX_DBC_BYTES)
+    except OSError as exc:  # it loaded a moment ago: changed under us
+        raise ctx.error(key, f"cannot read {printable(str(path))}: {exc.strerror}") from None
+
+
+def _load_raw(raw: Any, file: Optional[Path], base: Path, read: Optional[dict] = None) -> Config:
+    ctx = _Ctx(file, base, read)
     if raw is None:
         raw = {}
     if not isinstance(raw, dict):
@@ -799,12 +927,12 @@ def _load_raw(raw: Any, file: Optional[Path], base: Path) -> Config:
     cfg = _build_dataclass(Config, raw, "", ctx)
     sources: dict[str, bytes] = {}
     if file is not None:
-        sources["config"] = file.read_bytes()
+        sources["config"] = ctx.read[file] if file in ctx.read else read_limited(file, MAX_YAML_BYTES)
     car_file = getattr(ctx, "car_file", None)
     if car_file is not None:
-        sources["car"] = car_file.read_bytes()
-    sources["car_dbc"] = cfg.car.dbc.read_bytes()
-    sources["output_dbc"] = cfg.output.dbc_path.read_bytes()
+        sources["car"] = ctx.read[car_file]
+    sources["car_dbc"] = _read_dbc_bytes(cfg.car.dbc, "car.dbc", ctx)
+    sources["output_dbc"] = _read_dbc_bytes(cfg.output.dbc_path, "output.dbc", ctx)
     return dataclasses.replace(cfg, file=file, sources=sources)
 
 
@@ -813,4 +941,4 @@ def load_config(path: str | Path) -> Config:
     path = Path(path).expanduser().resolve()
     ctx = _Ctx(path, path.parent)
     raw = _read_yaml(path, ctx, "")
-    return _load_raw(raw, path, path.parent)
+    return _load_raw(raw, path, path.parent, ctx.read)

@@ -44,7 +44,7 @@ import numpy as np
 import yaml
 
 from .candump import CanRows, bus_name, regular_rows
-from .config import Config, load_config
+from .config import Config, load_config, parse_yaml
 from .errors import ConfigError, LogError, NavdError
 from .gnss.nmea import NmeaParser
 from .inputs import GnssFix
@@ -180,10 +180,7 @@ def config_from_attachments(atts: Mapping[str, bytes], workdir: str | os.PathLik
 
 
 def _yaml(data: bytes, name: str) -> dict:
-    try:
-        raw = yaml.safe_load(data)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"invalid YAML: {exc}".replace("\n", " "), key=name) from None
+    raw = parse_yaml(data, name)  # navd's one YAML loader: size, alias expansion and depth bounded
     if not isinstance(raw, dict):
         raise ConfigError("the top level must be a mapping", key=name)
     return raw
@@ -191,8 +188,8 @@ def _yaml(data: bytes, name: str) -> dict:
 
 def _is_car_file(data: bytes) -> bool:
     try:
-        raw = yaml.safe_load(data)
-    except yaml.YAMLError:
+        raw = parse_yaml(data, "")
+    except ConfigError:
         return False
     return isinstance(raw, dict) and set(raw) == {"car"} and isinstance(raw["car"], dict)
 

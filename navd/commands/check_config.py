@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 
 from ..config import Config, load_config
+from ..textsafe import printable
 
 
 def summary(cfg: Config) -> str:
@@ -26,8 +27,10 @@ def summary(cfg: Config) -> str:
         else f"nmea {s.device or s.path}" if s.type == "nmea" else "can"
         for s in cfg.gnss.sources
     ) or "none"
+    sources = printable(sources)
     return (
-        f"{cfg.file}: valid (sha256 {cfg.hash[:12]}). Car {car.name!r}, DBC {car.dbc.name}: "
+        f"{printable(str(cfg.file))}: valid (sha256 {cfg.hash[:12]}). Car {printable(repr(car.name), 80)}, "
+        f"DBC {printable(car.dbc.name)}: "
         f"steering {steer.name} 0x{steer.frame_id:X} (ratio {car.steering.ratio:g}), "
         f"wheel speeds {wheels.name} 0x{wheels.frame_id:X} ({car.wheel_speeds.unit}, "
         f"nominal radius {car.wheel_speeds.nominal_radius:g} m). "
