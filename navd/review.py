@@ -43,6 +43,7 @@ from . import __version__
 from .alerts import ALERT_NAMES, AlertConfig
 from .errors import LogError
 from .mcaplog.reader import RecordScan, scan_records
+from .textsafe import printable
 
 #: a gap between received GNSS fixes longer than this (s) counts as an outage
 OUTAGE_GAP_S = 1.0
@@ -56,6 +57,171 @@ _STATE_KEYS = ("t", "x", "y", "lat", "lon", "speed", "heading", "course", "R", "
                "alpha_f", "alpha_r", "std_x", "std_y", "std_speed", "wheel_locked")
 _FIX_KEYS = ("t", "lat", "lon", "std_east", "std_north", "speed", "course", "mode")
 _CAN_N = re.compile(rb'^\{"n":(\d+)')
+
+
+# ------------------------------------------------------------------ what the review reads
+# A log may come from anywhere: every message of a topic the review reads is checked against
+# what the review needs of it (the fields it reads, their JSON types as in navd/schemas/, and
+# bounds) before any of it is used. One that does not fit is skipped and counted, by topic and
+# reason (``LogData.skipped``), never a traceback and never a number that distorts the facts.
+
+#: log times and ``t`` fields (UTC epoch s) the review takes: 0 to the year 2286
+MAX_TIME_S = 1e10
+#: most components of one innovation (navd's kinds have 1 or 2)
+MAX_INNOVATION_DIM = 16
+#: most frames one /can/* batch may say it holds (navd's writer batches a few hundred)
+MAX_BATCH_FRAMES = 1_000_000
+
+
+@dataclass(frozen=True)
+class _Field:
+    """What the review takes in one field: ``kind`` (see ``_CHECKS``), whether it must be
+    there (and not null), and for numbers the largest magnitude: a value beyond it is a corrupt
+    record, not a drive (one speed of 1e308 makes the distance inf and flattens every plot)."""
+
+    kind: str
+    required: bool = False
+    bound: float = math.inf
+
+
+def _is_num(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_num(v: Any, bound: float) -> str | None:
+    if not _is_num(v):
+        return f"a {type(v).__name__}, not a number"
+    if v != v:  # NaN (json reads the NaN literal): not given, as null
+        return None
+    if not abs(v) <= bound:
+        return f"beyond {bound:g}" if math.isfinite(v) else "not finite"
+    return None
+
+
+def _check_time(v: Any, bound: float) -> str | None:
+    if not _is_num(v):
+        return f"a {type(v).__name__}, not a time"
+    if not 0.0 <= v <= MAX_TIME_S:  # NaN too
+        return f"not a time in 0..{MAX_TIME_S:g} s"
+    return None
+
+
+def _check_int(v: Any, bound: float) -> str | None:
+    if not isinstance(v, int) or isinstance(v, bool):
+        return f"a {type(v).__name__}, not an integer"
+    return None if abs(v) <= bound else f"beyond {bound:g}"
+
+
+def _check_str(v: Any, bound: float) -> str | None:
+    return None if isinstance(v, str) else f"a {type(v).__name__}, not a string"
+
+
+def _check_name(v: Any, bound: float) -> str | None:
+    return "empty" if v == "" else _check_str(v, bound)
+
+
+def _check_bool(v: Any, bound: float) -> str | None:
+    return None if isinstance(v, bool) else f"a {type(v).__name__}, not a boolean"
+
+
+def _check_level(v: Any, bound: float) -> str | None:
+    if isinstance(v, str) or (isinstance(v, int) and not isinstance(v, bool) and abs(v) <= bound):
+        return None
+    return f"a {type(v).__name__}, not a level name or number" if not _is_num(v) else f"beyond {bound:g}"
+
+
+def _check_nums(v: Any, bound: float) -> str | None:
+    if not isinstance(v, list):
+        return f"a {type(v).__name__}, not a list"
+    if not 0 < len(v) <= MAX_INNOVATION_DIM:
+        return "empty" if not v else f"more than {MAX_INNOVATION_DIM} components"
+    for x in v:
+        if x is not None and (why := _check_num(x, bound)):
+            return f"a component is {why}"
+    return None
+
+
+def _check_stamp(v: Any, bound: float) -> str | None:
+    if not isinstance(v, dict):
+        return f"a {type(v).__name__}, not a {{sec, nsec}} object"
+    sec, nsec = v.get("sec"), v.get("nsec")
+    if _check_int(sec, MAX_TIME_S) or sec < 0 or _check_int(nsec, 999_999_999) or nsec < 0:
+        return "sec or nsec missing or out of range"
+    return None
+
+
+def _check_flags(v: Any, bound: float) -> str | None:
+    if not isinstance(v, dict) or not all(isinstance(x, bool) for x in v.values()):
+        return "not an object of booleans"
+    return None
+
+
+def _check_counts(v: Any, bound: float) -> str | None:
+    if not isinstance(v, dict) or not all(
+            isinstance(c, dict) and all(isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= bound
+                                        for n in c.values()) for c in v.values()):
+        return "not an object of {verdict: count} objects"
+    return None
+
+
+_CHECKS = {"num": _check_num, "time": _check_time, "int": _check_int, "str": _check_str, "name": _check_name,
+           "bool": _check_bool, "level": _check_level, "nums": _check_nums, "stamp": _check_stamp,
+           "flags": _check_flags, "counts": _check_counts}
+
+_T = _Field("time", required=True)
+_M = 1e8  # metres: ENU offsets and std, more than the Earth's circumference
+_RAD = 1e6  # angles (an unwrapped heading may run past 2 pi; 1e6 rad is 160,000 turns)
+_COUNT = 1e15
+#: topic -> the fields the review reads of its messages (the types are navd/schemas/' own)
+SPECS: dict[str, dict[str, _Field]] = {
+    "/nav/state": {  # navd.State
+        "t": _T, "x": _Field("num", bound=_M), "y": _Field("num", bound=_M), "lat": _Field("num", bound=90.0),
+        "lon": _Field("num", bound=180.0), "speed": _Field("num", bound=1e3), "heading": _Field("num", bound=_RAD),
+        "course": _Field("num", bound=_RAD), "R": _Field("num", bound=1e3), "R_rel": _Field("num", bound=1e3),
+        "C_af": _Field("num", bound=1e9), "C_ar": _Field("num", bound=1e9), "alpha_f": _Field("num", bound=_RAD),
+        "alpha_r": _Field("num", bound=_RAD), "std_x": _Field("num", bound=_M), "std_y": _Field("num", bound=_M),
+        "std_speed": _Field("num", bound=_M), "wheel_locked": _Field("bool")},
+    "/gnss/input": {  # navd.GnssFix
+        "t": _T, "lat": _Field("num", bound=90.0), "lon": _Field("num", bound=180.0),
+        "std_east": _Field("num", bound=_M), "std_north": _Field("num", bound=_M),
+        "speed": _Field("num", bound=1e3), "course": _Field("num", bound=_RAD), "mode": _Field("int", bound=255)},
+    "/nav/alerts": {  # navd.Alert
+        "t": _T, "name": _Field("name", required=True), "active": _Field("bool", required=True),
+        "level": _Field("level", bound=_COUNT), "text": _Field("str")},
+    "/nav/events": {  # foxglove.Log
+        "timestamp": _Field("stamp", required=True), "level": _Field("int", bound=255), "message": _Field("str")},
+    "/nav/status": {  # navd.Status
+        "t": _T, "inputs": _Field("flags"), "rejected_by_message": _Field("counts", bound=_COUNT),
+        **{k: _Field("num", bound=_COUNT) for k in ("rejected_frames", "ignored_frames", "fixes_rejected",
+                                                   "gate_rejections", "resets", "reinits", "late_dropped",
+                                                   "log_dropped")}},
+    "/nav/diagnostics": {"t": _T, "kind": _Field("str")},  # navd.Diagnostics
+}
+#: what a diagnostics message must hold besides SPECS' by what it is: a fix the sanity checks
+#: refused, or a measurement update (one with an innovation)
+DIAGNOSTICS_SPECS: dict[str, dict[str, _Field]] = {
+    "gnss_rejected": {"reason": _Field("str")},
+    "update": {"kind": _Field("name", required=True), "innovation": _Field("nums", required=True, bound=1e9),
+               "innovation_std": _Field("nums", bound=1e9), "verdict": _Field("str"),
+               "nis": _Field("num", bound=_COUNT)},
+}
+
+
+def problem(msg: Any, spec: dict[str, _Field]) -> str | None:
+    """Why the message ``msg`` (decoded JSON) cannot be used as ``spec`` says (``"FIELD:
+    reason"``), or None when it can."""
+    if not isinstance(msg, dict):
+        return f"a JSON {type(msg).__name__}, not an object"
+    for key, rule in spec.items():
+        v = msg.get(key)
+        if v is None:
+            if rule.required:
+                return f"{key}: {'null' if key in msg else 'missing'}"
+            continue
+        why = _CHECKS[rule.kind](v, rule.bound)
+        if why is not None:
+            return f"{key}: {why}"
+    return None
 
 
 class ReviewError(LogError):
@@ -104,6 +270,8 @@ class LogData:
     status_t: np.ndarray
     status_inputs: dict[str, np.ndarray]
     last_status: dict | None
+    #: messages skipped as unusable (see SPECS): topic -> reason -> count
+    skipped: dict[str, dict[str, int]] = field(default_factory=dict)
 
 
 def _col(rows: list[dict], key: str) -> np.ndarray:
@@ -115,7 +283,8 @@ def _col(rows: list[dict], key: str) -> np.ndarray:
 
 def load(path: str | os.PathLike) -> LogData:
     """Read ``path`` once. A file cut short (kill, power loss) is read up to its last whole chunk
-    (``LogData.complete`` False, ``error`` says why reading stopped)."""
+    (``LogData.complete`` False, ``error`` says why reading stopped). A message the review
+    cannot use (``SPECS``) is skipped and counted in ``LogData.skipped``, by topic and reason."""
     path = Path(path)
     scan = RecordScan()
     counts: dict[str, int] = {}
@@ -133,52 +302,80 @@ def load(path: str | os.PathLike) -> LogData:
 
     from mcap.records import Message
 
-    try:
-        for rec in scan_records(path, scan):
-            if not isinstance(rec, Message):
+    skipped: dict[str, dict[str, int]] = {}
+
+    def skip(topic: str, why: str) -> None:
+        by = skipped.setdefault(topic, {})
+        by[why] = by.get(why, 0) + 1
+
+    def used(topic: str, log_time: int) -> None:
+        # the times of the messages the review uses (a skipped one's would stretch the drive)
+        nonlocal t_first, t_last
+        if log_time > 0:
+            t = log_time * 1e-9
+            t_first = t if t_first is None else min(t_first, t)
+            t_last = t if t_last is None else max(t_last, t)
+            a, b = spans.get(topic, (t, t))
+            spans[topic] = (min(a, t), max(b, t))
+
+    for rec in scan_records(path, scan):
+        if not isinstance(rec, Message):
+            continue
+        ch = scan.channels.get(rec.channel_id)
+        if ch is None:
+            skip("(no channel)", f"channel id {rec.channel_id} not defined before its message")
+            continue
+        topic = ch.topic
+        counts[topic] = counts.get(topic, 0) + 1
+        if topic.startswith("/can/"):
+            # a batch starts with its frame count: read that, not the whole columns
+            m = _CAN_N.match(rec.data)
+            n = int(m.group(1)) if m else 1
+            if n > MAX_BATCH_FRAMES:
+                skip(topic, f"n: beyond {MAX_BATCH_FRAMES} frames")
                 continue
-            ch = scan.channels.get(rec.channel_id)
-            if ch is None:
-                raise ReviewError(f"{path}: message on unknown channel {rec.channel_id}")
-            topic = ch.topic
-            counts[topic] = counts.get(topic, 0) + 1
-            t = rec.log_time * 1e-9
-            if rec.log_time > 0:
-                t_first = t if t_first is None else min(t_first, t)
-                t_last = t if t_last is None else max(t_last, t)
-                a, b = spans.get(topic, (t, t))
-                spans[topic] = (min(a, t), max(b, t))
-            if topic.startswith("/can/"):
-                # a batch starts with its frame count: read that, not the whole columns
-                m = _CAN_N.match(rec.data)
-                can_frames[topic] = can_frames.get(topic, 0) + (int(m.group(1)) if m else 1)
-                continue
-            if topic not in ("/nav/state", "/gnss/input", "/nav/diagnostics", "/nav/alerts", "/nav/events",
-                             "/nav/status"):
-                continue
+            can_frames[topic] = can_frames.get(topic, 0) + n
+            used(topic, rec.log_time)
+            continue
+        spec = SPECS.get(topic)
+        if spec is None:
+            used(topic, rec.log_time)
+            continue
+        try:
             msg = json.loads(rec.data)
-            if topic == "/nav/state":
-                states.append(msg)
-            elif topic == "/gnss/input":
-                fixes.append(msg)
-            elif topic == "/nav/diagnostics":
-                kind = msg.get("kind")
-                if kind == "gnss_rejected":
-                    rejections.append((float(msg["t"]), str(msg.get("reason", ""))))
-                elif kind and "innovation" in msg:
-                    diag.setdefault(kind, []).append(msg)
-            elif topic == "/nav/alerts":
-                alerts.append((float(msg["t"]), msg["name"], bool(msg["active"]), msg.get("level"),
-                               msg.get("text", "")))
-            elif topic == "/nav/events":
-                ts = msg["timestamp"]
-                events.append((ts["sec"] + ts["nsec"] * 1e-9, int(msg.get("level", 0)), msg.get("message", "")))
-            else:
-                statuses.append(msg)
-    except ValueError as exc:  # json of a message: the writer never writes that, a foreign file might
-        raise ReviewError(f"{path}: a message is not JSON: {exc}") from exc
+        except (ValueError, RecursionError):  # a foreign or damaged file: the writer never writes that
+            skip(topic, "not JSON")
+            continue
+        why = problem(msg, spec)
+        if why is None and topic == "/nav/diagnostics":
+            kind = msg.get("kind")
+            sub = "gnss_rejected" if kind == "gnss_rejected" else "update" if "innovation" in msg else None
+            if sub is not None:
+                why = problem(msg, DIAGNOSTICS_SPECS[sub])
+        if why is not None:
+            skip(topic, why)
+            continue
+        used(topic, rec.log_time)
+        if topic == "/nav/state":
+            states.append(msg)
+        elif topic == "/gnss/input":
+            fixes.append(msg)
+        elif topic == "/nav/diagnostics":
+            kind = msg.get("kind")
+            if kind == "gnss_rejected":
+                rejections.append((float(msg["t"]), msg.get("reason") or ""))
+            elif kind and "innovation" in msg:
+                diag.setdefault(kind, []).append(msg)
+        elif topic == "/nav/alerts":
+            alerts.append((float(msg["t"]), msg["name"], msg["active"], msg.get("level"), msg.get("text") or ""))
+        elif topic == "/nav/events":
+            ts = msg["timestamp"]
+            events.append((ts["sec"] + ts["nsec"] * 1e-9, msg.get("level") or 0, msg.get("message") or ""))
+        else:
+            statuses.append(msg)
     if scan.header is None:
-        raise ReviewError(f"{path}: not an MCAP file (no header record): {scan.error or 'empty'}")
+        raise ReviewError(f"{printable(path)}: not an MCAP file (no header record): "
+                          f"{printable(scan.error or 'empty')}")
 
     state = {k: _col(states, k) for k in _STATE_KEYS}
     fx = {k: _col(fixes, k) for k in _FIX_KEYS}
@@ -211,7 +408,7 @@ def load(path: str | os.PathLike) -> LogData:
         innovations=innovations, alert_changes=alerts, events=events,
         status_t=np.array([s["t"] for s in statuses], dtype=float),
         status_inputs={k: np.array(v) for k, v in inputs.items() if len(v) == len(statuses)},
-        last_status=statuses[-1] if statuses else None)
+        last_status=statuses[-1] if statuses else None, skipped=skipped)
 
 
 # ---------------------------------------------------------------------------------- facts
@@ -262,10 +459,16 @@ class DriveFacts:
     #: per input (steering, wheel_speeds...): % of status reports in which it was valid
     inputs_valid_pct: dict[str, float]
     status: dict[str, Any] = field(default_factory=dict)
+    #: messages skipped as unusable: topic -> reason -> count (``LogData.skipped``)
+    skipped: dict[str, dict[str, int]] = field(default_factory=dict)
 
     @property
     def outage_total_s(self) -> float:
         return sum(b - a for a, b in self.outages)
+
+    @property
+    def skipped_total(self) -> int:
+        return sum(n for by in self.skipped.values() for n in by.values())
 
 
 def alert_intervals(changes: Iterable[tuple[float, str, bool, Any, str]], t0: float, t_end: float) -> list[AlertInterval]:
@@ -402,7 +605,8 @@ def summarize_drive(data: LogData) -> DriveFacts:
         fix_std_max_m=float(np.max(std)) if len(std) else math.nan,
         outages=_outages(tf, t0, t_end), fixes_rejected=len(data.fix_rejections), fixes_gated=gated,
         innovations={k: _innovation_stats(inn) for k, inn in sorted(data.innovations.items())},
-        validity=validity, inputs_valid_pct=inputs_pct, status=status)
+        validity=validity, inputs_valid_pct=inputs_pct, status=status,
+        skipped={k: dict(v) for k, v in sorted(data.skipped.items())})
 
 
 def _fmt(v: Any, unit: str = "", nd: int = 2) -> str:
@@ -430,14 +634,18 @@ def fact_rows(f: DriveFacts) -> list[tuple[str, str]]:
         ("GNSS fixes rejected/gated", f"{f.fixes_rejected} / {f.fixes_gated}"),
     ]
     rows += [(f"messages {k}", str(n)) for k, n in f.counts.items()]
+    rows.append(("messages skipped", str(f.skipped_total)))
     rows += [(f"CAN frames {k}", str(n)) for k, n in f.can_frames.items()]
     return rows
 
 
 def summary_text(f: DriveFacts) -> str:
-    """The facts as aligned text, one fact a line (``key  value``), sections headed by ``[name]``."""
+    """The facts as aligned text, one fact a line (``key  value``), sections headed by ``[name]``.
+    Every string from the log (names, levels, topics, metadata) is printed through
+    ``textsafe.printable``: a log's escape sequences never reach the terminal."""
+    p = printable
     lines = ["[drive]"]
-    rows = fact_rows(f)
+    rows = [(p(k), p(v)) for k, v in fact_rows(f)]
     w = max(len(k) for k, _ in rows) + 2
     lines += [f"{k:<{w}}{v}" for k, v in rows]
     lines.append("")
@@ -446,7 +654,7 @@ def summary_text(f: DriveFacts) -> str:
         lines.append("none")
     for a in f.alerts:
         off = "active" if a.t_off is None else f"{a.t_off:.2f}"
-        lines.append(f"{a.name:<22}{a.t_on:9.2f} {off:>9} {a.duration(f.duration_s):8.2f}  {a.level}")
+        lines.append(f"{p(a.name, 60):<22}{a.t_on:9.2f} {off:>9} {a.duration(f.duration_s):8.2f}  {p(a.level, 60)}")
     lines.append("")
     lines.append("[gnss outages]  from (s), to (s), length (s)")
     if not f.outages:
@@ -458,17 +666,25 @@ def summary_text(f: DriveFacts) -> str:
     if not f.innovations:
         lines.append("none")
     for k, s in f.innovations.items():
-        lines.append(f"{k:<12}{s['n']:7d} {s['gated']:6d} {s['outside_2sigma_pct']:7.1f} {_fmt(s['nis_mean'], nd=3):>8}")
+        lines.append(f"{p(k, 60):<12}{s['n']:7d} {s['gated']:6d} {s['outside_2sigma_pct']:7.1f} "
+                     f"{_fmt(s['nis_mean'], nd=3):>8}")
     lines.append("")
     lines.append("[input validity]  counts by verdict (last status)")
     if not f.validity and not f.status:
         lines.append("none")
     for msg, c in f.validity.items():
-        lines.append(f"{msg:<22}" + "  ".join(f"{k} {n}" for k, n in c.items()))
+        lines.append(f"{p(msg, 60):<22}" + "  ".join(f"{p(k, 60)} {n}" for k, n in c.items()))
     for name, pct in f.inputs_valid_pct.items():
-        lines.append(f"{'input ' + name:<22}valid {pct:.1f} % of status reports")
+        lines.append(f"{'input ' + p(name, 60):<22}valid {pct:.1f} % of status reports")
     for k, n in f.status.items():
         lines.append(f"{k:<22}{n}")
+    lines.append("")
+    lines.append("[skipped messages]  topic, messages, why (the review cannot use them)")
+    if not f.skipped:
+        lines.append("none")
+    for topic, by in f.skipped.items():
+        for why, n in sorted(by.items(), key=lambda kv: (-kv[1], kv[0])):
+            lines.append(f"{p(topic, 60):<22}{n:7d}  {p(why)}")
     return "\n".join(lines) + "\n"
 
 
@@ -544,7 +760,7 @@ class _Plots:
             y = names.index(a.name)
             ax.broken_barh([(a.t_on, a.duration(self.f.duration_s))], (y - 0.35, 0.7),
                            color=_ALERT_COLOURS.get(a.name, "C0"))
-        ax.set_yticks(range(len(names)), names)
+        ax.set_yticks(range(len(names)), [printable(n, 40) for n in names])  # a log's names: no control bytes
         ax.set_ylim(len(names) - 0.5, -0.5)
         ax.set_title("Alerts: raised (bar) to cleared" + ("" if self.f.alerts else " (none raised)"))
         return self._finish(fig, [ax], legend=False)
@@ -593,7 +809,7 @@ class _Plots:
             if a.name in named:  # one label per alert name: repeated labels pile up unreadably
                 continue
             named.add(a.name)
-            ax.annotate(a.name, (st["x"][i], st["y"][i]), xytext=(6, 6), textcoords="offset points", fontsize=8,
+            ax.annotate(printable(a.name, 40), (st["x"][i], st["y"][i]), xytext=(6, 6), textcoords="offset points", fontsize=8,
                         color=_ALERT_COLOURS.get(a.name, "k"))
         ax.plot(st["x"][0], st["y"][0], "k^", ms=8, label="start")
         ax.set_aspect("equal", adjustable="datalim")
@@ -694,7 +910,7 @@ class _Plots:
                 eg = np.clip(e[g], -0.93 * lim, 0.93 * lim) if lim > 0 else e[g]
                 ax.plot(t[g], eg, "x", ms=7, mew=1.5, color="r", label="gated", zorder=4)
             name = comp.get(k, ())[j] if j < len(comp.get(k, ())) else (str(j) if inn.innovation.shape[1] > 1 else "")
-            ax.set_ylabel(f"{k} {name}\n({units.get(k, '')})".replace("  ", " "), fontsize=9)
+            ax.set_ylabel(f"{printable(k, 40)} {name}\n({units.get(k, '')})".replace("  ", " "), fontsize=9)
         axs[0].set_title("Innovations against +-2 sigma (innovation_std); gated ones in red (clipped)")
         return self._finish(fig, axs)
 
@@ -775,7 +991,13 @@ def render_html(data: LogData, facts: DriveFacts | None = None) -> str:
     half = (len(rows) + 1) // 2
     out.append("<section id='facts'><h2>Facts</h2><div class='grid'>"
                + _table(["", ""], [list(r) for r in rows[:half]], "facts")
-               + _table(["", ""], [list(r) for r in rows[half:]], "facts") + "</div></section>")
+               + _table(["", ""], [list(r) for r in rows[half:]], "facts") + "</div>")
+    if f.skipped:
+        out.append(f"<p class='warn'>{f.skipped_total} messages of this log were skipped: the review cannot "
+                   "use them (the facts and plots leave them out).</p>"
+                   + _table(["topic", "messages", "why"], [[topic, n, why] for topic, by in f.skipped.items()
+                                                            for why, n in sorted(by.items(), key=lambda kv: (-kv[1], kv[0]))]))
+    out.append("</section>")
     for sid, title, method in SECTIONS:
         out.append(f"<section id='{sid}'><h2>{html.escape(title)}</h2>")
         if method is not None:

@@ -237,7 +237,9 @@ def paper(tmp_path_factory):
 def test_paper_drive_facts_against_the_simulator(paper):
     path, sim = paper
     tr = sim.truth
-    f = summarize_drive(load(path))
+    d = load(path)
+    assert d.skipped == {}  # every message the real pipeline writes is one the review can use
+    f = summarize_drive(d)
     assert f.duration_s == pytest.approx(tr["t"][-1] - tr["t"][0], abs=0.1)
     true_dist = float(np.trapezoid(tr["speed"], tr["t"]))
     assert f.distance_m == pytest.approx(true_dist, rel=0.01)

@@ -8,22 +8,41 @@ as aligned text. See ``navd.review``.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
+
+from ..errors import UsageError
+from ..textsafe import printable
+
+
+def _is_same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Whether ``a`` and ``b`` are one file (device and inode: through a symlink, a hard link
+    or another spelling of the path); False when either does not exist."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
 
 
 def _run(args: argparse.Namespace) -> int:
     from ..review import load, summarize_drive, summary_text, write_report
 
     t = time.monotonic()
+    if args.out:
+        out: Path | None = Path(args.out)
+    else:  # --summary alone writes no report
+        out = None if args.summary else Path(args.log).with_suffix(".html")
+    if out is not None and _is_same_file(out, args.log):
+        raise UsageError(f"{printable(out)}: the report would overwrite the log it reads ({printable(args.log)}): "
+                         "give --out another file")
     data = load(args.log)
     facts = summarize_drive(data)
     if args.summary:
         sys.stdout.write(summary_text(facts))
-        if args.out is None:
-            return 0
-    out = Path(args.out) if args.out else Path(args.log).with_suffix(".html")
+    if out is None:
+        return 0
     path = write_report(data, out, facts)
     print(f"wrote {path} in {time.monotonic() - t:.1f} s", file=sys.stderr)
     print(path)
