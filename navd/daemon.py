@@ -10,8 +10,12 @@ shape: no python-can Notifier, whose thread can die silently or spin on a failed
         pipeline.tick(now)           status even without inputs
         timers                       human status line, sd_notify STATUS/WATCHDOG, learned params
 
-Time: navd's clock is the CAN receive timestamp (system UTC). ``clock`` (default
-``time.time``) is the same clock for what has no frame: ticks and GNSS arrivals.
+Time: navd's clock is monotonic (``navd.loopclock.TimeBase``: the monotonic clock in UTC
+seconds as of the start), for the frames, the ticks, the GNSS arrivals and the log. The
+kernel stamps received frames with the wall clock: the stamps are mapped onto navd's clock,
+and a step of the wall clock (NTP, chrony, ``date -s``) is seen as a jump of its offset from
+the monotonic clock: logged (an event ``navd.clock`` in the MCAP log) and shown in the status
+line, but nothing of the estimate, the output or the log's times moves with it.
 
 Bus failures (measured in tests/test_harness_uml.py on a real vcan0): link down -> recv raises
 ``CanOperationError`` (errno ENETDOWN) once, then only times out, send raises every time;
@@ -29,7 +33,9 @@ the GNSS sources, send a final NAVD_STATUS, save the learned parameters, close t
 the systemd watchdog test); otherwise SIGUSR2 is ignored.
 
 systemd (``navd.notify``): READY=1 once the bus is open and the pipeline built; STATUS= every
-status period; WATCHDOG=1 from this loop only, so a hung loop stops feeding the watchdog.
+status period; WATCHDOG=1 from this loop only, so a hung loop stops feeding the watchdog, and
+only while it can produce states: not when the car's inputs decode but no state went out for
+STALL_S (the estimator cannot use them).
 """
 
 from __future__ import annotations
@@ -53,7 +59,7 @@ from .canio.rawio import RawSocketIO, send_each
 from .config import Config
 from .errors import BusError, LogError
 from .gnss.clock import GnssClock
-from .loopclock import READ_EVERY, LoopClock
+from .loopclock import READ_EVERY, LoopClock, TimeBase
 from .notify import Notifier
 from .pipeline import GNSS_DEAD_RECKONING, GNSS_LOST, GNSS_NONE, GNSS_OK, Pipeline
 
@@ -69,6 +75,9 @@ LINK_CHECK_S = 1.0  # s between two reads of the interface's IFF_UP flag (socket
 LINK_POLL_S = 0.05  # s between two reads of IFF_UP while waiting for a downed link to come back
 IDLE_GAP_S = 0.5  # s on navd's clock without a frame before ticks run on the clock, not the frames
 MAX_PENDING_FIXES = 1000  # fixes held back while the loop catches up with the bus (100 s at 10 Hz)
+#: s without a state while the car's inputs decode: the loop cannot produce states; the
+#: watchdog is not fed (systemd restarts navd after WatchdogSec) and the status says so
+STALL_S = 2.0
 
 # linux/can/error.h: error class bits in the id of an error frame, controller state in data[1]
 CAN_ERR_BUSOFF = 0x00000040
@@ -129,8 +138,10 @@ class Daemon:
     status_every: s between human status lines (None: 1 s on a TTY, else 10 s); quiet: no
     lines on ``out``; max_seconds: ordered shutdown after this long (s, None = never);
     exit_on_bus_error: raise BusError (exit 69) when the bus cannot be opened at start;
-    clock: navd's clock for ticks and GNSS arrivals (default ``time.time``; the demo runs a
-    faster one); bus_kwargs: extra ``can.Bus`` arguments; bus_factory: ``() -> can.BusABC``
+    clock: navd's clock for ticks and GNSS arrivals, on which the frames are stamped (the
+    demo runs a faster one); default (None) ``timebase``'s monotonic clock, the frames' wall
+    clock stamps mapped onto it; timebase: that ``TimeBase`` (default: of the system's
+    clocks); bus_kwargs: extra ``can.Bus`` arguments; bus_factory: ``() -> can.BusABC``
     instead of ``can.Bus(...)`` (tests); notifier: a ``navd.notify.Notifier`` (default: from
     the environment); test_hooks: enable SIGUSR2 (default: ``NAVD_TEST_HOOKS=1``);
     time_scale: how much faster than the wall clock ``clock`` runs (the demo's ``--speed``):
@@ -141,10 +152,10 @@ class Daemon:
 
     def __init__(self, config: Config, *, logging_enabled: bool = True, status_every: float | None = None,
                  quiet: bool = False, max_seconds: float | None = None, exit_on_bus_error: bool = False,
-                 out: TextIO | None = None, clock: Callable[[], float] = time.time,
+                 out: TextIO | None = None, clock: Callable[[], float] | None = None,
                  bus_kwargs: dict | None = None, bus_factory: Callable[[], can.BusABC] | None = None,
                  notifier: Notifier | None = None, test_hooks: bool | None = None,
-                 time_scale: float = 1.0, warm_up: bool = True):
+                 time_scale: float = 1.0, warm_up: bool = True, timebase: TimeBase | None = None):
         self.config = config
         self.warm_up = warm_up
         self.logging_enabled = logging_enabled
@@ -155,7 +166,12 @@ class Daemon:
         self.quiet = quiet
         self.max_seconds = max_seconds
         self.exit_on_bus_error = exit_on_bus_error
-        self.clock = clock
+        #: the wall clock's stamps mapped onto a monotonic clock (None: ``clock`` stamps them)
+        self.timebase = (timebase or TimeBase()) if clock is None else None
+        self.clock = self.timebase.now if clock is None else clock
+        self._steps_seen = 0
+        self._last_state_m = -math.inf  # loop time of the last output state
+        self._stalled = False
         self.bus_kwargs = dict(bus_kwargs or {})
         self.bus_factory = bus_factory
         self.notifier = notifier if notifier is not None else Notifier()
@@ -170,7 +186,8 @@ class Daemon:
         self.time_scale = float(time_scale)
         # the loop's monotonic time, mostly from the frames' receive stamps (navd.loopclock);
         # not when the stamps run on a scaled clock (the demo's): the clock is read each time
-        self.loop_clock = LoopClock(read_every=READ_EVERY if self.time_scale == 1.0 else 0)
+        self.loop_clock = LoopClock(self.timebase.sample if self.timebase is not None else time.monotonic,
+                                    read_every=READ_EVERY if self.time_scale == 1.0 else 0)
         # a fix's time is its validity (the receiver's stamp less stamp_latency_s); it arrives
         # stamp_latency_s + gnss.latency_s after it (as navd.replay.read_nmea has it): an
         # unsynced clock's offset taken with gnss.latency_s alone put every RAV4 fix 0.1 s late
@@ -196,6 +213,7 @@ class Daemon:
         self._wait_link = False
         self._next_link_poll = 0.0
         self._origin_saved = False
+        self._now_m = -math.inf  # the loop's time in this iteration
         self._alert_lines: list[str] = []
         self.final_status: dict | None = None
 
@@ -473,13 +491,14 @@ class Daemon:
         deadline_m = t0m + self.max_seconds if self.max_seconds is not None else math.inf
         status_period = 1.0 / cfg.output.status_hz
         clock = self.loop_clock
+        tb = self.timebase
         while self.stop_reason is None:
             self.iterations += 1
             if self._hang:
                 log.warning("SIGUSR2 with NAVD_TEST_HOOKS=1: the main loop hangs now")
                 while True:  # the test hook: no more iterations, no more watchdog pings
                     time.sleep(1.0)
-            now_m = clock.now()
+            now_m = self._now_m = clock.now()
             if now_m >= deadline_m:
                 self.request_stop("max-seconds")
                 break
@@ -505,6 +524,8 @@ class Daemon:
                     msg = None
                 if msg is not None:
                     idle = False
+                    if tb is not None:
+                        msg.timestamp = tb.map(msg.timestamp)
                     clock.frame(msg.timestamp)
                     if msg.is_error_frame:
                         self._error_frame(msg)
@@ -515,6 +536,8 @@ class Daemon:
                     down = self._link_down_reason()
                     if down is not None:
                         self._bus_failed(down)
+            if tb is not None and len(tb.steps) != self._steps_seen:
+                self._clock_stepped()
             # 2. GNSS
             self._drain_gnss(idle)
             # 3. timers (after a frame the time taken at the top is current: the receive did
@@ -544,13 +567,49 @@ class Daemon:
                 self.notifier.status(self.notify_text())
                 self._maybe_save_origin()
             if wd is not None and now_m >= next_wd_m:
-                # only here, in the loop: a hung loop must stop feeding the watchdog
+                # only here, in the loop: a hung loop must stop feeding the watchdog, and so
+                # must one that cannot produce states
                 next_wd_m = now_m + wd
-                self.notifier.watchdog()
-                self.counters["watchdog_pings"] += 1
+                if self._check_stall(now_m):
+                    self.counters["watchdog_withheld"] += 1
+                else:
+                    self.notifier.watchdog()
+                    self.counters["watchdog_pings"] += 1
             if now_m >= next_save_m:
                 next_save_m = now_m + SAVE_EVERY_S
                 self._save_learned()
+
+    def _clock_stepped(self) -> None:
+        """The wall clock stepped (``TimeBase.steps``): say it, in the log and on the terminal;
+        navd's own clock did not move."""
+        tb = self.timebase
+        for t, delta in tb.steps[self._steps_seen:]:
+            self.counters["clock_steps"] += 1
+            text = (f"system clock stepped by {delta:+.3f} s; navd's clock is monotonic and did not: "
+                    f"the wall clock is now {tb.wall_minus_navd():+.3f} s from it")
+            log.warning("%s", text)
+            self._alert_lines.append(f"{_hms(t)} CLOCK {text}")
+            if self.navlog is not None:
+                self.pipeline.flush_log()
+                self.navlog.event(t, "warning", text, name="navd.clock")
+        self._steps_seen = len(tb.steps)
+
+    def _check_stall(self, now_m: float) -> bool:
+        """True while the loop cannot produce states: the car's inputs decode (steering and
+        wheel speeds valid), a state went out before, and none for STALL_S."""
+        pipe = self.pipeline
+        stalled = False
+        if pipe.last_state is not None and now_m - self._last_state_m > STALL_S:
+            valid = pipe.decoder.status(pipe.t_last if pipe.t_last is not None else self.clock()).valid
+            stalled = bool(valid.get("steering") and valid.get("wheel_speeds"))
+        if stalled != self._stalled:
+            self._stalled = stalled
+            if stalled:
+                log.error("no state for %.1f s while the inputs decode: the watchdog is not fed",
+                          now_m - self._last_state_m)
+            else:
+                log.warning("states again: the watchdog is fed")
+        return stalled
 
     def _on_bus_open(self) -> None:
         if not self.ready_sent:
@@ -614,6 +673,8 @@ class Daemon:
         MAX_DEFERRED_LOG records waiting (a car whose every frame is an output step) are
         written at once."""
         pipe = self.pipeline
+        if out.state is not None:
+            self._last_state_m = self._now_m
         if out.frames:
             self._send(out.frames)
             if pipe.log_pending > MAX_DEFERRED_LOG:
@@ -727,6 +788,7 @@ class Daemon:
             parts.append("no estimate yet")
         active = [n for n, (on, _) in pipe.estimator.alerts.state().items() if on] if pipe else []
         parts.append("alerts: " + (", ".join(active) if active else "none"))
+        parts.extend(self._trouble())
         if self.navlog is not None:
             fl = self.navlog.flags()
             if fl["log_disk_full"] or fl["log_dropped"]:
@@ -743,7 +805,17 @@ class Daemon:
         active = [n for n, (on, _) in pipe.estimator.alerts.state().items() if on]
         speed = f"{s['speed']:.1f} m/s" if s is not None else "no estimate"
         return " | ".join([self._bus_text(), self._gnss_text(), speed,
-                           "alerts: " + (", ".join(active) if active else "none")])
+                           "alerts: " + (", ".join(active) if active else "none"), *self._trouble()])
+
+    def _trouble(self) -> list[str]:
+        """The status's words for a stalled estimator and a stepped wall clock."""
+        out = []
+        if self._stalled:
+            out.append("STALLED: no state while the inputs decode")
+        tb = self.timebase
+        if tb is not None and tb.steps:
+            out.append(f"clock: stepped {len(tb.steps)}x, wall {tb.wall_minus_navd():+.3f} s from navd's")
+        return out
 
     def _print(self, line: str) -> None:
         if self.quiet:

@@ -84,3 +84,145 @@ class LoopClock:
                 self._last = est
                 return est
         return self.read()
+
+
+#: s: a change of the wall clock's offset from the monotonic clock beyond this is a step (on
+#: Linux the two clocks tick at one rate, NTP's slewing included: only clock_settime, a
+#: leap second or adjtimex's ADJ_SETOFFSET move the offset; a pair of reads is good to far
+#: better than this)
+STEP_S = 0.01
+#: s: a step up to this size applies to the frames at once (frames still queued from before it
+#: are that much off at most); a larger one waits for the first frame stamped after it
+STEP_AT_ONCE_S = 0.05
+#: s: a frame stamp mapped this far past the last read of the clocks is checked with a new read
+#: (the loop reads them at least every MAX_SPAN_S while frames flow)
+AHEAD_S = 0.3
+#: s: how far a frame may map before the frame before it (stamps from one socket do not go
+#: back; python-can's virtual bus stamps in its senders' threads)
+BACK_S = 0.01
+#: s: how long before the time read a frame's stamp may map (a frame waits in the socket
+#: for as long as the loop is behind the bus: seconds, when a starved machine catches up)
+BEHIND_S = 60.0
+#: s: how far past the time read a frame's stamp may map (it was stamped before the read)
+FUTURE_S = 0.005
+#: s: the most two monotonic reads may be apart around the wall clock's read for the pair to
+#: measure the offset (a thread descheduled between them measures nothing)
+PAIR_S = 0.002
+
+
+class TimeBase:
+    """navd's clock: the monotonic clock, counted in UTC seconds from the wall clock's reading
+    at start (``zero``: navd's time = monotonic + zero), and the map of wall-clock stamps (the
+    kernel's SocketCAN receive stamps) onto it.
+
+    A stamp s of the wall clock whose offset from the monotonic clock is ``off`` maps to
+    ``s - off + zero``. The offset is measured by ``sample()`` (a monotonic, wall, monotonic
+    read) and a change beyond ``step_s`` is a step: recorded in ``steps`` as (navd time,
+    size in s). The frames queued in the socket from before the step still carry stamps of
+    the old offset, so the map keeps that one until a frame's stamp no longer fits it: a
+    mapped time before the frame before it (a step back) or past the time read (a step
+    forward); the new offset must then fit. A stamp that fits neither (a clock of another
+    epoch, a stamp of 0) is given the time read, counted in ``unmapped``.
+
+    So the estimator never sees a step: not a gap, not a reversal. Its cost where nothing
+    steps: an add and two compares per frame, and a read of the wall clock beside each read
+    of the monotonic clock the loop makes anyway (``LoopClock`` calls ``sample``).
+    """
+
+    __slots__ = ("_mono", "_wall", "step_s", "zero", "offset", "_frame_off", "_k", "_last", "_read_t",
+                 "_hi", "_seen_t", "steps", "unmapped", "reads")
+
+    def __init__(self, monotonic: Callable[[], float] = time.monotonic, wall: Callable[[], float] = time.time,
+                 *, step_s: float = STEP_S):
+        self._mono = monotonic
+        self._wall = wall
+        self.step_s = float(step_s)
+        self.reads = 0
+        m, off = self._pair()
+        while not math.isfinite(off):
+            m, off = self._pair()
+        #: navd's time minus the monotonic clock (s)
+        self.zero = off
+        #: the wall clock minus the monotonic clock at the last read (s)
+        self.offset = off
+        self._frame_off = off  # the offset the frames' stamps are mapped with
+        self._k = 0.0  # zero - _frame_off: navd's time minus a frame's stamp
+        self._last = -math.inf  # the last frame time given
+        self._read_t = m + off  # navd's time at the last read
+        self._hi = self._read_t + AHEAD_S  # the latest time a frame maps to unchecked (-inf: check all)
+        self._seen_t = math.inf  # navd's time at the read that saw a step the frames wait for
+        #: (navd time, s) of every step seen
+        self.steps: list[tuple[float, float]] = []
+        #: frames whose stamp fitted no offset (given the time read)
+        self.unmapped = 0
+
+    def _pair(self) -> tuple[float, float]:
+        """(monotonic, wall - monotonic); the offset NaN when the reads were too far apart."""
+        m0 = self._mono()
+        w = self._wall()
+        m1 = self._mono()
+        self.reads += 1
+        return m1, (w - 0.5 * (m0 + m1) if m1 - m0 <= PAIR_S else math.nan)
+
+    def now(self) -> float:
+        """navd's time (s): monotonic, in UTC seconds as of the start."""
+        return self._mono() + self.zero
+
+    def wall_minus_navd(self) -> float:
+        """How far the wall clock is from navd's time (s): the sum of the steps since the start."""
+        return self.offset - self.zero
+
+    def sample(self) -> float:
+        """Read the clocks: the monotonic time (s) for the loop, and the wall clock's offset,
+        a step recorded when it moved by more than ``step_s``."""
+        m, off = self._pair()
+        self._read_t = m + self.zero
+        self._hi = self._read_t + AHEAD_S if self._frame_off == self.offset else -math.inf
+        if off == off and abs(off - self.offset) > self.step_s:
+            self.steps.append((self._read_t, off - self.offset))
+            self.offset = off
+            if abs(off - self._frame_off) <= STEP_AT_ONCE_S:
+                self._switch(off)
+            else:
+                self._hi = -math.inf  # every frame checked until one is stamped after the step
+                if self._seen_t == math.inf:
+                    self._seen_t = self._read_t
+        return m
+
+    def _switch(self, off: float) -> None:
+        self._frame_off = off
+        self._k = self.zero - off
+        self._seen_t = math.inf
+        self._hi = self._read_t + AHEAD_S
+
+    def map(self, stamp: float) -> float:
+        """navd's time of a frame stamped ``stamp`` on the wall clock (frames in the order
+        received)."""
+        t = stamp + self._k
+        if self._last - BACK_S <= t <= self._hi and t >= self._read_t - BEHIND_S:
+            self._last = t
+            return t
+        return self._map_checked(stamp)
+
+    def _map_checked(self, stamp: float) -> float:
+        m = self.sample()
+        now = m + self.zero
+        old, new = self._frame_off, self.offset
+        floor = now - BEHIND_S
+        t = stamp + self.zero - old
+        # a frame stamped before a step was received before the read that saw it
+        if max(self._last - BACK_S, floor) <= t <= min(now, self._seen_t) + FUTURE_S:
+            self._last = max(self._last, t)
+            return t  # the frames' offset still (a frame queued from before a step)
+        if new != old:
+            t = stamp + self.zero - new
+            # frames mapped with the old offset between the step and its read were off by up
+            # to the step: the order check allows for that much
+            if max(self._last - BACK_S - abs(new - old), floor) <= t <= now + FUTURE_S:
+                self._switch(new)
+                self._last = max(self._last, t)
+                return t
+        self.unmapped += 1
+        t = max(now, self._last)
+        self._last = t
+        return t
