@@ -302,3 +302,26 @@ def test_no_watchdog_ping_while_the_inputs_decode_but_no_state_goes_out(tmp_path
     assert "WATCHDOG=1" not in phases["stalled"], phases["stalled"]
     assert d.counters["watchdog_withheld"] >= 5
     assert "STALLED" in line and "STALLED" in [s for s in phases["stalled"] if s.startswith("STATUS=")][-1]
+
+
+def test_log_file_names_keep_the_order_they_were_written_in_on_a_clock_behind(tmp_path):
+    """A log directory holding a file named for tomorrow (the last run's clock was ahead, or a
+    stepped one named it): the next files sort after it, and after each other, while their own
+    times stay what the clock said."""
+    from navd.mcaplog import NavLog, read_log
+
+    d = tmp_path / "log"
+    d.mkdir()
+    (d / "navd-20261223T080000Z-0007.mcap").write_bytes(b"")  # tomorrow's, from a run before
+    t0 = 1797897600.0  # 2026-12-22T00:00:00Z
+    log = NavLog(d, max_file_s=5.0)
+    for k in range(30):  # 30 s of status at 1 Hz, in files of 5 s; the clock steps back at 12 s
+        t = t0 + k - (3600.0 if k >= 12 else 0.0)
+        log.status(t, {"t": t, "k": k})
+    log.close()
+    names = [p.name for p in log.files]
+    assert len(names) >= 4
+    assert names == sorted(names) and names[0] > "navd-20261223T080000Z-0007.mcap", names
+    # what the files hold is the clock's time, not the name's
+    first = next(m for _, _, m in read_log(log.files[0], topics=("/nav/status",)))
+    assert first["t"] == t0

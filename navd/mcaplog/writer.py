@@ -806,6 +806,13 @@ class NavLog:
         if self._single is not None:
             return self._single
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(t_ns // 1_000_000_000))
+        # the names sort in the order the files were written (retention removes the first in
+        # that order): never before the newest log there, even on a clock behind it (stepped
+        # back, or a restart on a clock behind the last run's); the file's own times stay true
+        newest = max((p.name for p in self.directory.glob("navd-*.mcap")), default="")
+        if len(newest) == 31 and newest[21] == "-" and newest[22:26].isdigit() and "navd-" + stamp <= newest[:21]:
+            stamp = newest[5:21]
+            self._seq = max(self._seq, int(newest[22:26]))
         while True:
             self._seq += 1
             p = self.directory / f"navd-{stamp}-{self._seq:04d}.mcap"
