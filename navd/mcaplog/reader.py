@@ -3,7 +3,9 @@
 Messages are read in file order (the order navd wrote them, which is the order it processed its
 inputs: what a replay wants), with mcap's stream reader, so a file without its summary (killed,
 power lost) reads up to its last complete chunk; CRCs of chunks are checked, so a torn chunk at
-the end is dropped, never half-read.
+the end is dropped, never half-read. Chunks are opened here, not in mcap's reader, to bound them:
+a chunk that says it holds more than ``MAX_CHUNK_BYTES``, or that decompresses to more than it
+says, is refused before the memory is taken (a 68 KB file can hold a 2 GB zstd chunk).
 
     for topic, log_time_ns, msg in read_log(path): ...
     for frame in iter_can_frames(path): ...          # one dict per CAN frame, batches expanded
@@ -22,10 +24,11 @@ from pathlib import Path
 from typing import Any
 
 from mcap.exceptions import McapError
-from mcap.records import Attachment, Channel, Footer, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
 
 from ..errors import LogError
+from ..textsafe import printable
 from .writer import CAN_KEYS
 
 try:  # zstd errors are not McapError
@@ -33,7 +36,17 @@ try:  # zstd errors are not McapError
 
     _DECODE_ERRORS: tuple[type[BaseException], ...] = (zstandard.ZstdError,)
 except ImportError:  # pragma: no cover
+    zstandard = None
     _DECODE_ERRORS = ()
+try:
+    import lz4.frame as lz4_frame  # type: ignore[import-untyped]
+except ImportError:  # pragma: no cover - lz4 is optional
+    lz4_frame = None
+
+#: the most one chunk may hold uncompressed (bytes). navd ends a chunk at 512 KiB (the daemon)
+#: or 4 MiB (a replay) of messages, plus the one message that crossed the line: 64 MiB leaves a
+#: foreign writer sixteen times a replay's, and keeps a hostile file from taking gigabytes
+MAX_CHUNK_BYTES = 64 * 1024 * 1024
 
 #: what a torn tail raises inside mcap's stream reader
 TRUNCATION_ERRORS = (McapError, EOFError, struct.error, ValueError, RuntimeError) + _DECODE_ERRORS
@@ -60,31 +73,74 @@ def scan_records(path: str | os.PathLike, scan: RecordScan | None = None) -> Ite
     try:
         f = open(path, "rb")
     except OSError as exc:
-        raise LogError(f"{path}: cannot open the log: {exc}") from exc
+        raise LogError(f"{printable(os.fspath(path))}: cannot open the log: {exc}") from exc
     with f:
-        records = StreamReader(f, validate_crcs=True).records
+        records = StreamReader(f, validate_crcs=True, emit_chunks=True).records
         while True:
+            offset = f.tell()  # where the next record starts
             try:
                 rec = next(records)
+                inner = _open_chunk(path, rec, offset) if isinstance(rec, Chunk) else (rec,)
             except StopIteration:
                 scan.complete = True
                 return
             except TRUNCATION_ERRORS as exc:
                 scan.error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
                 return
-            if isinstance(rec, Schema):
-                scan.schemas[rec.id] = rec
-            elif isinstance(rec, Channel):
-                scan.channels[rec.id] = rec
-            elif isinstance(rec, Attachment):
-                scan.attachments.append(rec)
-            elif isinstance(rec, Metadata):
-                scan.metadata.append(rec)
-            elif isinstance(rec, Header):
-                scan.header = rec
-            elif isinstance(rec, Footer):
-                pass
-            yield rec
+            for rec in inner:
+                if isinstance(rec, Schema):
+                    scan.schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    scan.channels[rec.id] = rec
+                elif isinstance(rec, Attachment):
+                    scan.attachments.append(rec)
+                elif isinstance(rec, Metadata):
+                    scan.metadata.append(rec)
+                elif isinstance(rec, Header):
+                    scan.header = rec
+                elif isinstance(rec, Footer):
+                    pass
+                yield rec
+
+
+def _open_chunk(path: str | os.PathLike, chunk: Chunk, offset: int) -> list[Any]:
+    """The records of ``chunk`` (CRC checked), decompressed to at most the size it declares,
+    which must be at most ``MAX_CHUNK_BYTES``: else a LogError naming the file and the chunk's
+    offset. A torn or corrupt chunk raises one of TRUNCATION_ERRORS, as mcap's reader would."""
+    declared = chunk.uncompressed_size
+    where = f"{printable(os.fspath(path))}: the chunk at byte {offset}"
+    if declared > MAX_CHUNK_BYTES:
+        raise LogError(f"{where} says it holds {declared} bytes uncompressed, more than the "
+                       f"{MAX_CHUNK_BYTES} a log's chunk may: refused, not decompressed")
+    if chunk.compression == "zstd" and zstandard is not None:
+        # a frame that states its size is decompressed into that much (as mcap's reader does):
+        # check the size first; one that does not is read as a stream, one byte past the cap
+        size = zstandard.frame_content_size(chunk.data)
+        if size > declared:
+            raise LogError(f"{where} decompresses to {size} bytes, more than the {declared} it declares")
+        if size >= 0:
+            data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=declared)
+        else:
+            parts, n = [], 0
+            with zstandard.ZstdDecompressor().stream_reader(chunk.data, read_across_frames=True) as r:
+                while n <= declared and (part := r.read(declared + 1 - n)):
+                    parts.append(part)
+                    n += len(part)
+            if n > declared:
+                raise LogError(f"{where} decompresses to more than the {declared} bytes it declares")
+            data = b"".join(parts)
+    elif chunk.compression == "lz4" and lz4_frame is not None:
+        data = lz4_frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=declared + 1)
+        if len(data) > declared:
+            raise LogError(f"{where} decompresses to more than the {declared} bytes it declares")
+    else:  # no compression (or one mcap's reader refuses as unsupported)
+        if chunk.compression:
+            return breakup_chunk(chunk, validate_crc=True)
+        data = chunk.data
+    plain = Chunk(compression="", data=data, message_start_time=chunk.message_start_time,
+                  message_end_time=chunk.message_end_time, uncompressed_crc=chunk.uncompressed_crc,
+                  uncompressed_size=len(data))
+    return breakup_chunk(plain, validate_crc=True)
 
 
 def read_log(path: str | os.PathLike, topics: Iterable[str] | None = None,
@@ -99,11 +155,12 @@ def read_log(path: str | os.PathLike, topics: Iterable[str] | None = None,
         if isinstance(rec, Message):
             ch = scan.channels.get(rec.channel_id)
             if ch is None:
-                raise LogError(f"{path}: message on unknown channel {rec.channel_id}")
+                raise LogError(f"{printable(os.fspath(path))}: message on unknown channel {rec.channel_id}")
             if want is not None and ch.topic not in want:
                 continue
             if ch.message_encoding != "json":
-                raise LogError(f"{path}: channel {ch.topic}: encoding {ch.message_encoding!r}, not json")
+                raise LogError(f"{printable(os.fspath(path))}: channel {printable(ch.topic)}: "
+                               f"encoding {printable(repr(ch.message_encoding))}, not json")
             yield ch.topic, rec.log_time, json.loads(rec.data)
 
 
