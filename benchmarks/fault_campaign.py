@@ -1064,9 +1064,12 @@ def run_mcap(case: dict, env: "Env") -> str:
 # =============================================================================================
 
 
+PROBES = ("result", "clear-error", "traceback", "hang", "over-memory", "exit-no-error", "cli-traceback",
+          "cli-clear", "crash", "cli-hang")
+
+
 def gen_probe(seed: int, index: int) -> dict:
-    return {"do": ("result", "clear-error", "traceback", "hang", "over-memory", "exit-no-error",
-                   "cli-traceback", "cli-clear")[index % 8]}
+    return {"do": PROBES[index % len(PROBES)], "what": PROBES[index % len(PROBES)]}
 
 
 def run_probe(case: dict, env: "Env") -> str:
@@ -1084,9 +1087,12 @@ def run_probe(case: dict, env: "Env") -> str:
             time.sleep(0.05)
     if do == "over-memory":
         return str(len(bytearray(MEM_LIMIT * 2)))  # past the worker's address-space limit
-    code = ("import sys; sys.exit(3)" if do == "exit-no-error" else
-            "raise ValueError('probe')" if do == "cli-traceback" else
-            "import sys; print('error: probe: bad', file=sys.stderr); sys.exit(78)")
+    if do == "crash":  # the worker itself dies (a segfault in compiled code would)
+        os.kill(os.getpid(), signal.SIGSEGV)
+    code = {"exit-no-error": "import sys; sys.exit(3)",
+            "cli-traceback": "raise ValueError('probe')",
+            "cli-clear": "import sys; print('error: probe: bad', file=sys.stderr); sys.exit(78)",
+            "cli-hang": "import time; time.sleep(3600)"}[do]
     rc, err = _subprocess([sys.executable, "-c", code], env)
     v = _verdict("probe", rc, err)
     if v[0] == "result":
@@ -1097,6 +1103,10 @@ def run_probe(case: dict, env: "Env") -> str:
 # =============================================================================================
 # Classification
 # =============================================================================================
+
+
+#: the traceback of the last case that ended with one in this process (``--case`` prints it)
+LAST_TRACEBACK = ""
 
 
 class Verdict(Exception):
@@ -1129,6 +1139,8 @@ def _cli(argv: list[str]) -> tuple[str, str]:
         except MemoryError:
             return "over-memory", f"{argv[0]}: MemoryError"
         except Exception as exc:  # noqa: BLE001 - what navd.cli.main let through: a traceback
+            global LAST_TRACEBACK
+            LAST_TRACEBACK = traceback.format_exc()
             return "traceback", f"{argv[0]}: {type(exc).__name__}: {printable(str(exc), 160)} [{_where(exc)}]"
     return _verdict(argv[0], rc, err.getvalue())
 
@@ -1162,8 +1174,8 @@ def _subprocess(argv: list[str], env: "Env") -> tuple[int, str]:
                            stderr=subprocess.PIPE, timeout=env.timeout * 0.8, preexec_fn=limits,
                            env={**os.environ, "PYTHONPATH": str(REPO)}, start_new_session=True)
     except subprocess.TimeoutExpired as exc:
-        raise Verdict("hang", f"{Path(argv[2] if argv[1] == '-m' else argv[0]).name} {' '.join(argv[3:4])}: "
-                              f"over {exc.timeout:.0f} s") from None
+        name = f"navd {argv[3]}" if argv[1:3] == ["-m", "navd"] else f"{Path(argv[0]).name} {argv[1]}"
+        raise Verdict("hang", f"{name}: over {exc.timeout:.0f} s (a subprocess)") from None
     return p.returncode, p.stderr.decode("utf-8", "replace")
 
 
@@ -1193,6 +1205,8 @@ def classify(run, case, env) -> tuple[str, str]:
     except NavdError as exc:
         return "clear-error", f"{type(exc).__name__}: {printable(str(exc), 160)}"
     except Exception as exc:  # noqa: BLE001 - the point: anything else is a traceback
+        global LAST_TRACEBACK
+        LAST_TRACEBACK = traceback.format_exc()
         return "traceback", f"{type(exc).__name__}: {printable(str(exc), 160)} [{_where(exc)}]"
 
 
@@ -1297,7 +1311,7 @@ class Campaign:
             self.counts[kind] = Counter()
             self.notes[kind] = Counter()
             self.totals[kind] = n
-            size = batch.get(kind) or max(1, {"can": 100, "nmea": 500, "config": 100, "mcap": 25, "probe": 8}[kind])
+            size = batch.get(kind) or max(1, {"can": 100, "nmea": 500, "config": 100, "mcap": 25, "probe": len(PROBES)}[kind])
             work += [Batch(kind, a, min(n, a + size)) for a in range(0, n, size)]
         # the slow kinds first, so that the pool ends together
         order = {"mcap": 0, "config": 1, "can": 2, "nmea": 3, "probe": 4}
@@ -1491,7 +1505,7 @@ def _distinct(detail: str) -> str:
 
 
 def plan_for(scale: float, kinds: list[str]) -> dict[str, int]:
-    return {k: max(1, int(round(KINDS[k]["cases"] * scale))) if k in KINDS else 8 for k in kinds}
+    return {k: max(1, int(round(KINDS[k]["cases"] * scale))) if k in KINDS else len(PROBES) for k in kinds}
 
 
 def run_one(kind: str, seed: int, index: int, base: Path | None, save: Path | None) -> int:
@@ -1511,10 +1525,10 @@ def run_one(kind: str, seed: int, index: int, base: Path | None, save: Path | No
     if any(f[2] == "traceback" for f in c.failures) and kind != "probe":
         with tempfile.TemporaryDirectory(prefix="navd-fault-") as tmp:
             env = Env(Path(tmp), KINDS[kind]["timeout"], base)
-            try:
-                RUN[kind](make_case(kind, seed, index, base), env)
-            except Exception:  # noqa: BLE001
-                traceback.print_exc()
+            with _quiet():
+                classify(RUN[kind], make_case(kind, seed, index, base), env)
+            print(LAST_TRACEBACK or "(the traceback was in a subprocess: run the saved input with navd --debug)",
+                  end="")
     return 1 if c.failures else 0
 
 

@@ -37,18 +37,24 @@ SLICE = F.plan_for(0.01, ["can", "nmea", "config", "mcap"])
 
 def test_the_classifier_sees_a_traceback_a_hang_and_an_over_memory():
     """The probe kind's cases do, one each: a clean result, a NavdError, an uncaught KeyError, a
-    sleep forever, an allocation past the address-space limit, and three CLI subprocesses (an
-    exit without an ``error:`` line, a traceback, ``error:`` with 78)."""
+    sleep forever, an allocation past the address-space limit, four CLI subprocesses (an exit
+    without an ``error:`` line, a traceback, ``error:`` with 78, a sleep forever) and a worker
+    killed by SIGSEGV."""
+    assert F.PROBES == ("result", "clear-error", "traceback", "hang", "over-memory", "exit-no-error",
+                        "cli-traceback", "cli-clear", "crash", "cli-hang")
     c = F.Campaign(SEED, 2, None, None, progress=False, timeouts={"probe": 4.0})
-    c.run({"probe": 8})
+    c.run({"probe": 10})
     got = {i: outcome for _, i, outcome, _, _ in c.failures}
-    assert got == {2: "traceback", 3: "hang", 4: "over-memory", 5: "traceback", 6: "traceback"}
-    assert c.counts["probe"] == {"result": 1, "clear-error": 2, "traceback": 3, "hang": 1, "over-memory": 1}
-    assert c.n_failures == 5
+    assert got == {2: "traceback", 3: "hang", 4: "over-memory", 5: "traceback", 6: "traceback",
+                   8: "traceback", 9: "hang"}
+    assert c.counts["probe"] == {"result": 1, "clear-error": 2, "traceback": 4, "hang": 2, "over-memory": 1}
+    assert c.n_failures == 7
     detail = {i: d for _, i, _, d, _ in c.failures}
     assert detail[2].startswith("KeyError: 'no such key'")
     assert "without an error: line" in detail[5]
     assert "ValueError: probe" in detail[6]
+    assert "exit -11" in detail[8]
+    assert "a subprocess" in detail[9]
 
 
 def test_the_campaign_exits_1_and_says_the_failures_when_there_are_any():
@@ -56,9 +62,9 @@ def test_the_campaign_exits_1_and_says_the_failures_when_there_are_any():
                        capture_output=True, text=True, timeout=300, cwd=REPO)
     assert p.returncode == 1, p.stderr[-2000:]
     lines = p.stdout.strip().splitlines()
-    assert lines[-1] == "fault_campaign_failures: 5"
+    assert lines[-1] == "fault_campaign_failures: 7"
     row = next(ln.split() for ln in lines if ln.startswith("probe "))
-    assert row[1:] == ["8", "8", "1", "2", "3", "1", "1"]  # cases, inputs, then OUTCOMES
+    assert row[1:] == ["10", "10", "1", "2", "4", "2", "1"]  # cases, inputs, then OUTCOMES
     assert "--case probe:3" in p.stderr  # each failure with its reproducer
 
 
