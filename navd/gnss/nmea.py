@@ -11,6 +11,9 @@ last timed sentence before them. An epoch is emitted when it is complete, i.e.
 
 Bad input never raises: a line that is not ASCII, not a sentence, truncated, with a wrong
 checksum, an unknown talker or unparsable fields is counted in ``counts[reason]`` and dropped.
+Lines end with CR, LF or CR LF (``split_lines``; receivers send all three). An input without a
+single valid sentence is said in a warning: after ``WARN_AFTER_LINES`` lines of a stream, or at
+its end (``flush``).
 
 Times: the fix's time of validity is the sentence's UTC minus ``stamp_latency_s`` (how much
 after its true time of validity the receiver stamps its fix; the comma2k19 RAV4 u-blox is
@@ -28,13 +31,18 @@ RMS error sqrt(s_e^2 + s_n^2) to the user range error (UERE), so each axis gets
 from __future__ import annotations
 
 import calendar
+import logging
 import math
+import re
 from collections import Counter
 from dataclasses import dataclass, field
 
 from ..checksums import nmea_checksum
 from ..geo import enu_course
 from ..inputs import GnssFix
+from ..textsafe import printable
+
+log = logging.getLogger("navd.gnss.nmea")
 
 KNOT = 1852.0 / 3600.0  # m/s per knot
 
@@ -46,6 +54,29 @@ _TIMED = frozenset({"GGA", "RMC", "GST"})
 _HEX = frozenset("0123456789ABCDEFabcdef")
 LEARN_EPOCHS = 5  # epochs whose sentence types make the learned expected set
 MAX_LINE = 200  # NMEA says 82; u-blox proprietary lines run longer, real ones never this long
+#: lines without one valid sentence after which a stream is said (once) not to be NMEA
+WARN_AFTER_LINES = 50
+#: a line's end: CR LF, CR alone or LF alone
+_EOL = re.compile(rb"\r\n?|\n")
+_EOL_STR = re.compile("\r\n?|\n")
+
+
+def split_lines(buf: bytes) -> tuple[list[bytes], bytes]:
+    """The whole lines of ``buf`` (ended by CR, LF or CR LF; empty ones left out) and the rest,
+    not yet ended: for a stream read in pieces, ``lines, buf = split_lines(buf + piece)``. A CR LF
+    cut between two pieces gives an empty line, left out."""
+    *lines, rest = _EOL.split(buf)
+    return [ln for ln in lines if ln], rest
+
+
+def iter_lines(fh, size: int = 1 << 16):
+    """The lines of the binary file ``fh`` (CR, LF or CR LF), read ``size`` bytes at a time."""
+    buf = b""
+    while piece := fh.read(size):
+        lines, buf = split_lines(buf + piece)
+        yield from lines
+    if buf:
+        yield buf
 
 
 class _Malformed(Exception):
@@ -179,6 +210,13 @@ class NmeaParser:
         self._n_epochs = 0
         self._date_s: float | None = None  # midnight of the last RMC date
         self._last_t: float | None = None  # UTC of the last emitted epoch (for rollover)
+        self.lines = 0  # lines that were not blank
+        self.sentences = 0  # of them, sentences (framing, checksum, talker right)
+        #: what a warning calls the input (a file's path; None: the source label)
+        self.name: str | None = None
+        #: a stream warns after this many lines without a sentence (None: only at its end)
+        self.warn_after: int | None = WARN_AFTER_LINES
+        self._warned = False
 
     # -- input ------------------------------------------------------------------------------
 
@@ -192,7 +230,10 @@ class NmeaParser:
         rarely 2). ``t_arrival``: the caller's clock (UTC epoch s) when the line came in."""
         parsed = self._split(line)
         if parsed is None:
+            if self.lines == self.warn_after and not self.sentences:
+                self.warn_if_no_sentence()
             return []
+        self.sentences += 1
         talker_type, fields, text = parsed
         stype = talker_type[2:]
         if stype not in SUPPORTED:
@@ -230,15 +271,38 @@ class NmeaParser:
         return out
 
     def feed_lines(self, lines, t_arrival: float = math.nan) -> list[GnssFix]:
-        """Convenience: feed many lines with one arrival time; flushes at the end."""
+        """Convenience: feed many lines with one arrival time; flushes at the end. An item may
+        hold several lines (a file iterated by LF whose lines end in CR alone)."""
+        name = getattr(lines, "name", None)  # an open file says its path
+        if self.name is None and isinstance(name, str):
+            self.name = name
+        self.warn_after = None  # the whole input is here: say it at its end, with every line counted
         out: list[GnssFix] = []
-        for ln in lines:
-            out += self.feed_line(ln, t_arrival)
+        for item in lines:
+            eol = _EOL if isinstance(item, (bytes, bytearray)) else _EOL_STR
+            for ln in eol.split(item):
+                out += self.feed_line(ln, t_arrival)
+        self.warn_if_no_sentence()
         return out + self.flush()
 
     def flush(self) -> list[GnssFix]:
-        """Emit the open epoch, if any (end of a file, or a source going quiet)."""
+        """Emit the open epoch, if any (end of a file, or a source going quiet); warns if no
+        line so far was a sentence."""
+        if self.lines:
+            self.warn_if_no_sentence()
         return self._close() if self._cur is not None else []
+
+    def warn_if_no_sentence(self) -> bool:
+        """Warn (once) that the input has not held one valid sentence, with the count of its
+        lines by reason; True if it warned."""
+        if self.sentences or self._warned:
+            return False
+        self._warned = True
+        why = ", ".join(f"{k} {n}" for k, n in sorted(self.counts.items()))
+        log.warning("%s: no valid NMEA sentence in %s: 0 fixes (the receiver's baud rate, or not NMEA?)",
+                    printable(self.name or self.source),
+                    f"{self.lines} lines ({why})" if self.lines else "it: empty")
+        return True
 
     # -- lines ------------------------------------------------------------------------------
 
@@ -247,14 +311,17 @@ class NmeaParser:
             try:
                 line = bytes(line).decode("ascii")
             except UnicodeDecodeError:
+                self.lines += 1
                 self.counts["non-ascii"] += 1
                 return None
         elif not line.isascii():
+            self.lines += 1
             self.counts["non-ascii"] += 1
             return None
         text = line.strip()
         if not text:
             return None  # blank lines are not sentences and not errors
+        self.lines += 1
         if len(text) > MAX_LINE or text[0] != "$" or not text.isprintable():
             self.counts["garbage"] += 1
             return None
@@ -499,7 +566,7 @@ def parse_file(path, t_arrival: float = math.nan, **kwargs) -> tuple[list[GnssFi
     A file has no arrival times: ``t_arrival`` (nan by default, so that no "stale" check
     fires on a replay) is only needed to date a file of GGA without any RMC."""
     parser = NmeaParser(**kwargs)
-    t = t_arrival
+    parser.name = str(path)
     with open(path, "rb") as fh:
-        fixes = parser.feed_lines(fh, t)
+        fixes = parser.feed_lines(iter_lines(fh), t_arrival)
     return fixes, parser
