@@ -21,7 +21,7 @@ import select
 import stat
 import threading
 
-from .nmea import NmeaParser, _tod
+from .nmea import NmeaParser, _tod, split_lines
 from .sources import POLL_S, ThreadSource
 
 MAX_LINE = 4096  # bytes without a newline: line noise, not NMEA
@@ -171,7 +171,7 @@ class NmeaStreamSource(ThreadSource):
                 self.last_error = f"{self.path}: end of stream"
                 return False
             buf += chunk
-            *lines, buf = buf.split(b"\n")
+            lines, buf = split_lines(buf)  # CR, LF or CR LF: receivers send all three
             if len(buf) > MAX_LINE:
                 self.counters["overlong"] += 1
                 buf = b""
