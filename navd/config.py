@@ -39,6 +39,7 @@ from typing import Any, Literal, Mapping, Optional, Union
 import yaml
 
 from .errors import ConfigError
+from .ranges import out_of_range, ranged
 from .textsafe import printable
 
 #: navd's own output messages, as named in ``dbc/navd.dbc``; frame id = ``output.base_id`` +
@@ -60,15 +61,6 @@ DBC_DIR = Path(__file__).resolve().parent.parent / "dbc"
 
 CHECKSUM_ALGORITHMS = ("none", "crc8_sae_j1850", "toyota")
 WHEELS = ("fl", "fr", "rl", "rr")
-
-
-def _positive(obj: Any, *names: str, strict: bool = True) -> None:
-    for name in names:
-        v = getattr(obj, name)
-        if v is None:
-            continue
-        if not math.isfinite(v) or (v <= 0 if strict else v < 0):
-            raise ConfigError(f"must be {'>' if strict else '>='} 0, got {v!r}", key=name)
 
 
 def _not_below(obj: Any, name: str, floor: str) -> None:
@@ -104,22 +96,19 @@ class SteeringConfig(_CanInput):
 
     message: Union[str, int]  # DBC message name or frame id
     signal: str
-    ratio: float  # steering-wheel angle / road-wheel angle (dimensionless)
+    ratio: float = ranged(lo=5, hi=40, unit="")  # steering-wheel angle / road-wheel angle (dimensionless)
     extra_signals: tuple[str, ...] = ()
     unit: Literal["deg", "rad"] = "deg"
-    offset: float = 0.0  # in `unit`
+    offset: float = ranged(0.0, -1000, 1000, "(steering.unit)")  # in `unit`
     sign: Literal[1, -1] = 1
     counter: Optional[str] = None
     checksum: Optional[str] = None
     checksum_algorithm: Literal["none", "crc8_sae_j1850", "toyota"] = "none"
     fault_signals: tuple[str, ...] = ()
-    period: float = 0.01  # s, nominal
-    timeout: Optional[float] = None  # s; None = 10 x period
+    period: float = ranged(0.01, 0.001, 10, "s")  # s, nominal
+    timeout: Optional[float] = ranged(None, 0.001, 60, "s")  # s; None = 10 x period
 
     def validate(self) -> None:
-        _positive(self, "ratio", "period", "timeout")
-        if not math.isfinite(self.offset):
-            raise ConfigError(f"must be finite, got {self.offset!r}", key="offset")
         _check_checksum_pair(self)
 
     @property
@@ -133,14 +122,14 @@ class WheelSpeedsConfig(_CanInput):
 
     message: Union[str, int]
     signals: dict[str, str]  # wheel (fl, fr, rl, rr) -> signal name
-    nominal_radius: float  # m
+    nominal_radius: float = ranged(lo=0.1, hi=2, unit="m")  # m
     unit: Literal["km/h", "mph", "m/s"] = "km/h"
     counter: Optional[str] = None
     checksum: Optional[str] = None
     checksum_algorithm: Literal["none", "crc8_sae_j1850", "toyota"] = "none"
     fault_signals: tuple[str, ...] = ()
-    period: float = 0.01  # s
-    timeout: Optional[float] = None  # s; None = 10 x period
+    period: float = ranged(0.01, 0.001, 10, "s")  # s
+    timeout: Optional[float] = ranged(None, 0.001, 60, "s")  # s; None = 10 x period
 
     def validate(self) -> None:
         for wheel in self.signals:
@@ -149,7 +138,6 @@ class WheelSpeedsConfig(_CanInput):
         for wheel in ("fl", "fr"):
             if wheel not in self.signals:
                 raise ConfigError("the front wheels fl and fr are required", key="signals")
-        _positive(self, "nominal_radius", "period", "timeout")
         _check_checksum_pair(self)
 
     @property
@@ -161,13 +149,10 @@ class WheelSpeedsConfig(_CanInput):
 class GeometryConfig:
     """Vehicle geometry: a, b (m) from the centre of mass G to the front and rear axles."""
 
-    a: float  # m
-    b: float  # m
-    mass: float  # kg
-    track: float = 1.55  # m
-
-    def validate(self) -> None:
-        _positive(self, "a", "b", "mass", "track")
+    a: float = ranged(lo=0.1, hi=10, unit="m")  # m
+    b: float = ranged(lo=0.1, hi=10, unit="m")  # m
+    mass: float = ranged(lo=100, hi=100000, unit="kg")  # kg
+    track: float = ranged(1.55, 0.5, 3, "m")  # m
 
     @property
     def wheelbase(self) -> float:
@@ -178,15 +163,11 @@ class GeometryConfig:
 class AntennaConfig:
     """GNSS antenna position relative to G in the body frame (m, x forward, y left)."""
 
-    forward: float = 0.0
-    left: float = 0.0
+    forward: float = ranged(0.0, -20, 20, "m")
+    left: float = ranged(0.0, -5, 5, "m")
     #: s, how much later than its true time of validity this receiver stamps its fixes (the
     #: RAV4's u-blox: 0.1); taken off the fix times once, where they are parsed
-    stamp_latency_s: float = 0.0
-
-    def validate(self) -> None:
-        if not 0.0 <= self.stamp_latency_s < 2.0:
-            raise ConfigError(f"must be in [0, 2) s, got {self.stamp_latency_s}", key="stamp_latency_s")
+    stamp_latency_s: float = ranged(0.0, 0, 1, "s")
 
 
 @dataclass(frozen=True)
@@ -197,11 +178,8 @@ class GnssCanConfig(_CanInput):
     lat: str
     lon: str
     accuracy: Optional[str] = None
-    period: float = 0.1  # s
-    timeout: Optional[float] = None  # s; None = 10 x period
-
-    def validate(self) -> None:
-        _positive(self, "period", "timeout")
+    period: float = ranged(0.1, 0.01, 10, "s")  # s
+    timeout: Optional[float] = ranged(None, 0.01, 60, "s")  # s; None = 10 x period
 
     @property
     def signals_used(self) -> tuple[str, ...]:
@@ -329,13 +307,12 @@ class CanConfig:
 
     interface: str = "socketcan"
     channel: str = "can0"
-    bitrate: Optional[int] = None  # bit/s; None = leave the interface as configured
+    bitrate: Optional[int] = ranged(None, 5000, 1000000, "bit/s")  # bit/s; None = leave the interface as configured
     receive_own_messages: bool = False
-    reconnect_min_s: float = 0.1
-    reconnect_max_s: float = 5.0
+    reconnect_min_s: float = ranged(0.1, 0.01, 60, "s")
+    reconnect_max_s: float = ranged(5.0, 0.01, 3600, "s")
 
     def validate(self) -> None:
-        _positive(self, "bitrate", "reconnect_min_s", "reconnect_max_s")
         _not_below(self, "reconnect_max_s", "reconnect_min_s")
 
 
@@ -343,18 +320,15 @@ class CanConfig:
 class GnssSourceConfig:
     type: Literal["gpsd", "nmea", "can"]
     host: str = "127.0.0.1"  # gpsd
-    port: int = 2947  # gpsd
+    port: int = ranged(2947, 1, 65535, "")  # gpsd
     device: Optional[str] = None  # nmea: serial device
-    baudrate: int = 9600  # nmea, bit/s
+    baudrate: int = ranged(9600, 300, 4000000, "bit/s")  # nmea, bit/s
     path: Optional[Path] = None  # nmea: a file to read instead of a device (replay, tests)
     #: m per axis: the best horizontal 1-sigma this receiver may claim; a smaller GST std or
     #: HDOP figure is raised to it (navd.gnss.sanity). 0.5: standalone; RTK fixed: ~0.02
-    min_std_m: float = 0.5
+    min_std_m: float = ranged(0.5, 0.001, 100, "m")
 
     def validate(self) -> None:
-        if not 0 < self.port < 65536:
-            raise ConfigError(f"must be in 1..65535, got {self.port}", key="port")
-        _positive(self, "baudrate")
         if not (math.isfinite(self.min_std_m) and 0.001 <= self.min_std_m <= 100.0):
             raise ConfigError(f"must be in [0.001, 100] m, got {self.min_std_m}", key="min_std_m")
         if self.type == "nmea" and self.device is None and self.path is None:
@@ -365,30 +339,20 @@ class GnssSourceConfig:
 class OriginConfig:
     """Origin of the local ENU plane (deg, deg, m); None = the first good fix."""
 
-    lat: float
-    lon: float
-    alt: float = 0.0
-
-    def validate(self) -> None:
-        if not -90.0 <= self.lat <= 90.0:
-            raise ConfigError(f"must be in [-90, 90] deg, got {self.lat}", key="lat")
-        if not -180.0 <= self.lon <= 180.0:
-            raise ConfigError(f"must be in [-180, 180] deg, got {self.lon}", key="lon")
+    lat: float = ranged(lo=-90, hi=90, unit="deg")
+    lon: float = ranged(lo=-180, hi=180, unit="deg")
+    alt: float = ranged(0.0, -1000, 10000, "m")
 
 
 @dataclass(frozen=True)
 class GnssConfig:
     sources: tuple[GnssSourceConfig, ...] = (GnssSourceConfig(type="gpsd"),)
-    latency_s: float = 0.1  # s, expected delay from a fix's time of validity to its arrival at navd
-    uere_m: float = 3.0  # m, user equivalent range error: std = uere * HDOP
-    default_std_m: float = 2.5  # m, std when the receiver gives neither accuracy nor HDOP
+    latency_s: float = ranged(0.1, 0, 2, "s")  # s, expected delay from a fix's time of validity to its arrival at navd
+    uere_m: float = ranged(3.0, 0.01, 100, "m")  # m, user equivalent range error: std = uere * HDOP
+    default_std_m: float = ranged(2.5, 0.01, 1000, "m")  # m, std when the receiver gives neither accuracy nor HDOP
     origin: Optional[OriginConfig] = None
-    max_speed: float = 100.0  # m/s, faster fixes are rejected
-    lost_after_s: float = 2.0  # s without a fix -> GNSS lost
-
-    def validate(self) -> None:
-        _positive(self, "latency_s", strict=False)
-        _positive(self, "uere_m", "default_std_m", "max_speed", "lost_after_s")
+    max_speed: float = ranged(100.0, 1, 200, "m/s")  # m/s, faster fixes are rejected
+    lost_after_s: float = ranged(2.0, 0.1, 60, "s")  # s without a fix -> GNSS lost
 
 
 @dataclass(frozen=True)
@@ -397,15 +361,14 @@ class OutputConfig:
 
     enabled: bool = True
     dbc: Optional[Path] = None  # None = navd's dbc/navd.dbc
-    base_id: int = 0x6A0  # id of the first message in OUTPUT_MESSAGES, the others follow
-    ids: dict[str, int] = field(default_factory=dict)  # per-message override
+    base_id: int = ranged(0x6A0, 0, 0x1FFFFFFF, "")  # id of the first message in OUTPUT_MESSAGES, the others follow
+    ids: dict[str, int] = ranged(lo=0, hi=0x1FFFFFFF, unit="", default_factory=dict)  # per-message override
     extended: bool = False  # 29-bit identifiers
-    state_hz: float = 50.0
-    alerts_hz: float = 10.0  # alerts are also sent at once on a change
-    status_hz: float = 1.0
+    state_hz: float = ranged(50.0, 0.1, 200, "Hz")
+    alerts_hz: float = ranged(10.0, 0.1, 200, "Hz")  # alerts are also sent at once on a change
+    status_hz: float = ranged(1.0, 0.1, 100, "Hz")
 
     def validate(self) -> None:
-        _positive(self, "state_hz", "alerts_hz", "status_hz")
         for name in self.ids:
             if name not in OUTPUT_MESSAGES:
                 raise ConfigError(_unknown("output message", name, OUTPUT_MESSAGES), key=f"ids.{name}")
@@ -436,13 +399,12 @@ class LogConfig:
     """MCAP logs."""
 
     dir: Path = Path("/var/log/navd")
-    max_file_mb: float = 256.0  # MB, a new file beyond
-    max_file_s: float = 3600.0  # s, a new file beyond
-    retention_mb: float = 4096.0  # MB, oldest files deleted beyond
+    max_file_mb: float = ranged(256.0, 0.1, 1000000, "MB")  # MB, a new file beyond
+    max_file_s: float = ranged(3600.0, 1, 604800, "s")  # s, a new file beyond
+    retention_mb: float = ranged(4096.0, 0.1, 100000000, "MB")  # MB, oldest files deleted beyond
     compression: Literal["zstd", "lz4", "none"] = "zstd"
 
     def validate(self) -> None:
-        _positive(self, "max_file_mb", "max_file_s", "retention_mb")
         _not_below(self, "retention_mb", "max_file_mb")
 
 
@@ -699,6 +661,7 @@ def _build_dataclass(cls: type, value: Any, key: str, ctx: _Ctx) -> Any:
                 kwargs[name] = _SPECIAL[name](value[name], sub, ctx)
             else:
                 kwargs[name] = _build(hints[name], value[name], sub, ctx)
+            _check_range(f, kwargs[name], sub, ctx)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ctx.error(sub, "required key missing")
     try:
@@ -707,6 +670,18 @@ def _build_dataclass(cls: type, value: Any, key: str, ctx: _Ctx) -> Any:
         raise ctx.error(key, str(exc)) from None
     _validate(obj, key, ctx)
     return obj
+
+
+def _check_range(f: dataclasses.Field, value: Any, key: str, ctx: _Ctx) -> None:
+    """``value`` of field ``f`` inside the field's range (navd.ranges), each value of a mapping
+    (``output.ids``) too."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _check_range(f, v, f"{key}.{k}", ctx)
+        return
+    reason = out_of_range(f, value)
+    if reason is not None:
+        raise ctx.error(key, reason)
 
 
 def _validate(obj: Any, key: str, ctx: _Ctx) -> None:

@@ -87,9 +87,9 @@ CASES = [
     # (mutation of the document, key in the message, words of the reason)
     (lambda d: d["car"]["steering"].update(ration=15), "car.steering.ration", "did you mean 'ratio'"),
     (lambda d: d.update(outptu={}), "outptu", "did you mean 'output'"),
-    (lambda d: d["car"]["steering"].update(ratio=-15.5), "car.steering.ratio", "must be > 0, got -15.5"),
-    (lambda d: d["car"]["geometry"].update(a=-1.18), "car.geometry.a", "must be > 0"),
-    (lambda d: d["car"]["wheel_speeds"].update(nominal_radius=0), "car.wheel_speeds.nominal_radius", "must be > 0, got 0.0"),
+    (lambda d: d["car"]["steering"].update(ratio=-15.5), "car.steering.ratio", "must be in [5, 40], got -15.5"),
+    (lambda d: d["car"]["geometry"].update(a=-1.18), "car.geometry.a", "must be in [0.1, 10] m, got -1.18"),
+    (lambda d: d["car"]["wheel_speeds"].update(nominal_radius=0), "car.wheel_speeds.nominal_radius", "must be in [0.1, 2] m, got 0"),
     (lambda d: d["car"]["wheel_speeds"].update(unit="kph"), "car.wheel_speeds.unit", "must be one of 'km/h', 'mph', 'm/s', got 'kph'"),
     (lambda d: d["car"]["steering"].update(ratio="fast"), "car.steering.ratio", "must be a number, got string 'fast'"),
     (lambda d: d.update(can={"receive_own_messages": 1}), "can.receive_own_messages", "must be a boolean, got integer 1"),
@@ -106,7 +106,7 @@ CASES = [
     (lambda d: d.update(can={"reconnect_min_s": 2, "reconnect_max_s": 1.5}), "can.reconnect_max_s", "must be >= reconnect_min_s (2.0), got 1.5"),
     (lambda d: d.update(log={"max_file_mb": 512, "retention_mb": 100}), "log.retention_mb", "must be >= max_file_mb (512.0), got 100.0"),
     (lambda d: d.update(gnss={"sources": [{"type": "nmea"}]}), "gnss.sources[0].device", "needs a device or a path"),
-    (lambda d: d.update(filter={"relax": 2.0}), "filter.relax", "(0, 1]"),
+    (lambda d: d.update(filter={"relax": 2.0}), "filter.relax", "must be in [0.01, 1], got 2"),
     (lambda d: d.update(alerts={"slip_degg": 2.0}), "alerts.slip_degg", "did you mean 'slip_deg'"),
 ]
 

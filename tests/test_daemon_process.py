@@ -146,4 +146,4 @@ def test_config_error_exits_78(tmp_path):
     r = subprocess.run([sys.executable, "-m", "navd", "run", "--config", str(bad), "--no-log"], cwd=REPO,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 78
-    assert "car.steering.ratio: must be > 0" in r.stderr
+    assert "car.steering.ratio: must be in [5, 40], got -15.3" in r.stderr

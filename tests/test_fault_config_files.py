@@ -60,7 +60,7 @@ def navd(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
 def test_billion_laughs_under_mass_is_refused_by_check_config(tmp_path):
     path = tmp_path / "laughs.yaml"
     path.write_text(with_mass(laughs()))
-    assert path.stat().st_size < 2500
+    assert len(laughs()) < 500  # the bomb; the rest is the reference car
     r = navd("check-config", str(path))
     assert r.returncode == 78, r.stderr[-2000:]
     assert "Traceback" not in r.stderr and "MemoryError" not in r.stderr
@@ -72,8 +72,8 @@ def test_aliases_that_do_not_blow_up_still_work(tmp_path):
     """Anchors as a shorthand are kept: the same config as written out in full."""
     plain = tmp_path / "plain.yaml"
     plain.write_text(car_text())
-    text = car_text().replace("    period: 0.01                   # s", "    period: &p 0.01", 1)
-    text = text.replace("    fault_signals: []\n    period: 0.01", "    fault_signals: []\n    period: *p", 1)
+    text = car_text().replace("    period: 0.01 ", "    period: &p 0.01 ", 1)
+    text = text.replace("    fault_signals: []\n    period: 0.01 ", "    fault_signals: []\n    period: *p ", 1)
     assert "*p" in text and "&p" in text
     short = tmp_path / "alias.yaml"
     short.write_text(text)

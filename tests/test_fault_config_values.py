@@ -1,0 +1,182 @@
+"""Values that are numbers but break a run (issue 24, section 4): every numeric config key has
+a physical range (navd.ranges, beside the field), and a value outside it, infinite or absurdly
+small, stops ``navd check-config`` and navd itself with exit status 78 and
+``error: FILE: KEY: must be in [lo, hi] UNIT, got V``.
+
+Before, these four passed check-config; replaying the simulated paper drive (42 s) with each:
+``filter.q_pos: .inf`` gave null stds and a 537 m position error, ``steering.ratio: 1e-300``
+266 m, ``output.state_hz: 1e-300`` one state for the drive, ``filter.max_step_s: 1e-12`` did
+not end (killed after 60 s)."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import typing
+from pathlib import Path
+
+import pytest
+import yaml
+
+from navd import cli
+from navd.config import load_config
+from navd.errors import ConfigError
+from navd.ranges import RANGE, UNIT, describe, fmt
+
+from test_config_documented import _strip, config_classes, numeric_fields
+
+REPO = Path(__file__).resolve().parents[1]
+REF_CAR = REPO / "config" / "examples" / "reference-car.yaml"
+
+
+def base_doc() -> dict:
+    car = yaml.safe_load(REF_CAR.read_text())["car"]
+    car["dbc"] = str(REPO / "dbc" / "reference_car.dbc")
+    return {"car": car}
+
+
+def write(tmp_path: Path, doc: dict) -> Path:
+    p = tmp_path / "navd.yaml"
+    p.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return p
+
+
+@pytest.mark.parametrize("section,key,value,message", [
+    ("filter", "q_pos", math.inf, "filter.q_pos: must be in [0, 10] m/sqrt(s), got inf"),
+    ("car.steering", "ratio", 1e-300, "car.steering.ratio: must be in [5, 40], got 1e-300"),
+    ("output", "state_hz", 1e-300, "output.state_hz: must be in [0.1, 200] Hz, got 1e-300"),
+    ("filter", "max_step_s", 1e-12, "filter.max_step_s: must be in [0.001, 0.5] s, got 1e-12"),
+], ids=["q_pos-inf", "ratio-1e-300", "state_hz-1e-300", "max_step_s-1e-12"])
+def test_the_issues_four_values_exit_78_naming_key_and_range(tmp_path, section, key, value, message, capsys):
+    doc = base_doc()
+    node = doc
+    for part in section.split("."):
+        node = node.setdefault(part, {})
+    node[key] = value
+    path = write(tmp_path, doc)
+    assert cli.main(["check-config", str(path)]) == 78
+    out = capsys.readouterr()
+    assert out.out == "" and out.err == f"error: {path}: {message}\n"
+    # navd run reads the config the same way, before it opens anything
+    assert cli.main(["run", "--config", str(path), "--no-log", "--max-seconds", "1"]) == 78
+    assert capsys.readouterr().err.endswith(f"error: {path}: {message}\n")
+
+
+# --- every numeric key ---------------------------------------------------------------------------
+
+
+def _where(path: str, name: str) -> tuple[list, str]:
+    """Where in a config document field ``name`` of the class at ``path`` goes: the keys down to
+    its mapping, and the dotted key the error names."""
+    parts = path.split(".") if path else []
+    keys: list = []
+    shown: list[str] = []
+    for p in parts:
+        keys.append(p)
+        shown.append(p)
+        if p == "sources":  # a list: its first item
+            keys.append(0)
+            shown[-1] = "sources[0]"
+    return keys, ".".join(shown + [name])
+
+
+def _cases() -> list[tuple[str, str, dataclasses.Field]]:
+    out = []
+    for path, cls in config_classes():
+        for f in numeric_fields(cls):
+            out.append((path, cls, f))
+    return out
+
+
+CASES = _cases()
+
+
+def _set(doc: dict, keys: list, name: str, value) -> None:
+    node = doc
+    for k in keys:
+        if isinstance(k, int):
+            while len(node) <= k:
+                node.append({"type": "gpsd"})
+            node = node[k]
+        else:
+            if node.get(k) is None:
+                node[k] = [] if k == "sources" else {}
+            node = node[k]
+    if keys and keys[-1] == "origin":  # lat and lon are required together
+        node.setdefault("lat", 51.75)
+        node.setdefault("lon", -1.25)
+    if keys and keys[-1] == "gnss_can":
+        node.setdefault("message", "STEERING")
+        node.setdefault("lat", "STEER_ANGLE")
+        node.setdefault("lon", "STEER_ANGLE")
+    if name == "ids":
+        node[name] = {"NAVD_STATUS": value}
+    else:
+        node[name] = value
+
+
+def _outside(cls: type, f: dataclasses.Field) -> list:
+    """Values just outside the range, far outside it and (for floats) infinite."""
+    lo, hi = f.metadata[RANGE]
+    if _strip(typing.get_type_hints(cls)[f.name]) is int:
+        return [lo - 1, hi + 1, -(2 ** 63), 2 ** 63]
+    step = max(abs(lo), abs(hi), 1.0) * 1e-6
+    return [math.inf, -math.inf, 1e308, -1e308, lo - step, hi + step]
+
+
+@pytest.mark.parametrize("path,cls,f", CASES, ids=[f"{p}.{f.name}" if p else f.name for p, _, f in CASES])
+def test_every_numeric_key_refuses_values_outside_its_range_and_takes_its_bounds(tmp_path, path, cls, f):
+    keys, shown = _where(path, f.name)
+    if f.name == "ids":
+        shown += ".NAVD_STATUS"
+    lo, hi = f.metadata[RANGE]
+    for value in _outside(cls, f):
+        doc = base_doc()
+        _set(doc, keys, f.name, value)
+        p = write(tmp_path, doc)
+        with pytest.raises(ConfigError) as exc:
+            load_config(p)
+        assert exc.value.key == shown, (value, str(exc.value))
+        assert exc.value.reason == f"must be in {describe(f)}, got {fmt(value)}", (value, str(exc.value))
+    for value in (lo, hi):
+        doc = base_doc()
+        _set(doc, keys, f.name, value)
+        try:
+            cfg = load_config(write(tmp_path, doc))
+        except ConfigError as exc:
+            # a bound may still break a relation to another key (c_min below c_max, ...): that
+            # is another message; the range itself takes its bounds
+            assert not exc.reason.startswith("must be in ["), (value, str(exc))
+        else:
+            obj = cfg
+            for k in keys:
+                obj = obj[k] if isinstance(k, int) else getattr(obj, k)
+            got = getattr(obj, f.name)
+            assert (got["NAVD_STATUS"] if f.name == "ids" else got) == value
+
+
+def test_integers_refuse_infinity_by_type(tmp_path):
+    doc = base_doc()
+    doc["filter"] = {"reinit_after_gated": math.inf}
+    with pytest.raises(ConfigError, match=r"filter.reinit_after_gated: must be an integer, got number inf"):
+        load_config(write(tmp_path, doc))
+
+
+def test_units_in_messages_are_the_fields_own(tmp_path):
+    """One place: the message's range and unit are the field's metadata (checked against the
+    text for a few keys, so a change of metadata format cannot pass unseen)."""
+    by_name = {(p, f.name): f for p, _, f in CASES}
+    f = by_name[("car.geometry", "mass")]
+    assert (f.metadata[RANGE], f.metadata[UNIT]) == ((100, 100000), "kg")
+    assert describe(f) == "[100, 100000] kg"
+    doc = base_doc()
+    doc["car"]["geometry"]["mass"] = 150000
+    with pytest.raises(ConfigError) as exc:
+        load_config(write(tmp_path, doc))
+    assert str(exc.value).endswith("car.geometry.mass: must be in [100, 100000] kg, got 150000")
+    doc = copy.deepcopy(base_doc())
+    doc["output"] = {"ids": {"NAVD_STATUS": -1}}
+    with pytest.raises(ConfigError) as exc:
+        load_config(write(tmp_path, doc))
+    assert str(exc.value).endswith("output.ids.NAVD_STATUS: must be in [0, 536870911], got -1")
