@@ -374,7 +374,7 @@ def load(path: str | os.PathLike) -> LogData:
         else:
             statuses.append(msg)
     if scan.header is None:
-        raise ReviewError(f"{printable(path)}: not an MCAP file (no header record): "
+        raise ReviewError(f"{printable(str(path))}: not an MCAP file (no header record): "
                           f"{printable(scan.error or 'empty')}")
 
     state = {k: _col(states, k) for k in _STATE_KEYS}
@@ -1049,7 +1049,7 @@ def write_report(data: LogData, out: str | os.PathLike, facts: DriveFacts | None
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(text, encoding="utf-8")
     except OSError as exc:
-        raise ReviewError(f"{out}: cannot write the report: {exc}") from exc
+        raise ReviewError(f"{printable(str(out))}: cannot write the report: {exc}") from exc
     return out
 
 

@@ -219,9 +219,9 @@ def test_a_logs_escape_sequences_never_reach_the_terminal(tmp_path, capsys):
     assert "&lt;script&gt;alert(1)&lt;/script&gt;" in doc and "<script" not in doc
 
 
-@pytest.mark.parametrize("how", ["same path", "symlink", "hard link", "relative path"])
+@pytest.mark.parametrize("how", ["same path", "symlink", "hard link", "relative path", "default of a .html log"])
 def test_review_refuses_to_write_its_report_over_the_log(clean, tmp_path, capsys, how):
-    log = tmp_path / "drive.mcap"
+    log = tmp_path / ("drive.html" if how.startswith("default") else "drive.mcap")
     log.write_bytes(clean.read_bytes())
     before = log.read_bytes()
     if how == "same path":
@@ -232,11 +232,13 @@ def test_review_refuses_to_write_its_report_over_the_log(clean, tmp_path, capsys
     elif how == "hard link":
         os.link(log, tmp_path / "hard.mcap")
         out = str(tmp_path / "hard.mcap")
-    else:
+    elif how == "relative path":
         out = os.path.relpath(log)
-    assert main(["review", str(log), "--out", out]) == 64  # EX_USAGE
+    else:  # no --out: the log's name with .html, which is the log's own
+        out = str(log)
+    assert main(["review", str(log)] + ([] if how.startswith("default") else ["--out", out])) == 64  # EX_USAGE
     err = capsys.readouterr().err
-    assert err.startswith("error: ") and "would overwrite the log it reads" in err and "drive.mcap" in err
+    assert err == f"error: {out}: the report would overwrite the log it reads ({log}): give --out another file\n"
     assert log.read_bytes() == before
 
 

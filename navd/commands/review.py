@@ -35,7 +35,7 @@ def _run(args: argparse.Namespace) -> int:
     else:  # --summary alone writes no report
         out = None if args.summary else Path(args.log).with_suffix(".html")
     if out is not None and _is_same_file(out, args.log):
-        raise UsageError(f"{printable(out)}: the report would overwrite the log it reads ({printable(args.log)}): "
+        raise UsageError(f"{printable(str(out))}: the report would overwrite the log it reads ({printable(args.log)}): "
                          "give --out another file")
     data = load(args.log)
     facts = summarize_drive(data)
@@ -44,8 +44,8 @@ def _run(args: argparse.Namespace) -> int:
     if out is None:
         return 0
     path = write_report(data, out, facts)
-    print(f"wrote {path} in {time.monotonic() - t:.1f} s", file=sys.stderr)
-    print(path)
+    print(f"wrote {printable(str(path))} in {time.monotonic() - t:.1f} s", file=sys.stderr)
+    print(printable(str(path)))
     return 0
 
 
