@@ -30,6 +30,13 @@ B: float = A * (1.0 - F)
 E2: float = F * (2.0 - F)
 #: second eccentricity squared
 EP2: float = E2 / (1.0 - E2)
+#: how far (m) the car may be from the local plane's origin before the estimator moves the
+#: origin under it (``LocalFrame.near``, ``Estimator``): the plane is the ground's tangent at
+#: the origin, and the state's output through ``latlon_of_enu`` (the point on the plane) is
+#: d^3 / 2R^2 off at a distance d: 1.5 mm at 5 km (12 m at 100 km, 12 km at 1,000 km). The
+#: plane's north also turns from the ground's by the meridian convergence, 0.05 deg at 5 km.
+#: Past any scenario's extent (the RAV4 drive goes 1.0 km from its first fix, the paper's 1.2 km)
+REORIGIN_M: float = 5000.0
 
 
 def _out(x):
@@ -234,6 +241,55 @@ class LocalFrame:
     @classmethod
     def from_dict(cls, d: dict) -> "LocalFrame":
         return cls(d["lat0"], d["lon0"], d.get("alt0", 0.0))
+
+    def near(self, e: float, n: float, u: float) -> bool:
+        """True while the surface point at (e, n, u) of this frame (``to_enu(lat, lon, 0.0)``
+        of a fix) is within ``REORIGIN_M`` of the origin's surface point (a chord: an antipodal
+        point, whose e and n are small, is far)."""
+        h = u + self.alt0
+        return e * e + n * n + h * h <= REORIGIN_M * REORIGIN_M
+
+    def surface_latlon(self, e: float, n: float) -> tuple[float, float]:
+        """The (lat, lon) degrees of the point at height 0 whose east and north in this frame
+        are (e, n): the exact inverse of ``to_enu(lat, lon, 0.0)``'s (e, n), on the origin's
+        side of the earth; NaN where no point of the ellipsoid has them (beyond its rim).
+
+        ``to_wgs84(e, n)`` is the point at up 0, on the plane: d^2 / 2R above the ground at a
+        distance d from the origin, which puts it d^3 / 2R^2 off horizontally (12 m at 100 km).
+        Here the point is found on the line through (e, n) along the frame's up: the nearer
+        root of x^2/A^2 + y^2/A^2 + z^2/B^2 = 1, in the form that keeps its digits when the
+        point is near the ground (the small root as 2c / (-b - sqrt(b^2 - 4ac)))."""
+        e, n = float(e), float(n)
+        ox, oy, oz = self._os
+        (r00, r01, _), (r10, r11, r12), (r20, r21, r22) = self._rs
+        qx, qy, qz = ox + r00 * e + r10 * n, oy + r01 * e + r11 * n, oz + r12 * n
+        ia, ib = 1.0 / (A * A), 1.0 / (B * B)
+        qa = (r20 * r20 + r21 * r21) * ia + r22 * r22 * ib
+        qb = 2.0 * ((qx * r20 + qy * r21) * ia + qz * r22 * ib)
+        qc = (qx * qx + qy * qy) * ia + qz * qz * ib - 1.0
+        disc = qb * qb - 4.0 * qa * qc
+        if not (disc >= 0.0 and math.isfinite(disc)):
+            return math.nan, math.nan
+        t = -2.0 * qc / (qb + math.sqrt(disc)) if qb > 0.0 else (-qb + math.sqrt(disc)) / (2.0 * qa)
+        lat, lon, _ = _ecef_to_geodetic_s(qx + t * r20, qy + t * r21, qz + t * r22)
+        return lat, lon
+
+    def moved_to(self, e: float, n: float) -> tuple["LocalFrame", np.ndarray]:
+        """A frame whose origin is the ground point at (e, n) of this one (same ``alt0``), and
+        the 2x2 Jacobian J of the new frame's (east, north) by this one's there: a point near
+        it at p in this frame is at J (p - (e, n)) in the new one, to within ~s^2 d / R^2 for
+        a point s from it, d from this origin (a nanometre for s = 30 m, d = 5 km).
+
+        Why J: at the new origin its plane is the ground's tangent, so a ground step
+        (a, b) along the new east and north is (E1 . (a E2 + b N2), N1 . (a E2 + b N2)) in this
+        frame: M = [[E1.E2, E1.N2], [N1.E2, N1.N2]] and J = M^-1 (a rotation by the meridian
+        convergence, squeezed by cos(d / R) along the direction to the old origin)."""
+        lat, lon = self.surface_latlon(e, n)
+        if not (math.isfinite(lat) and math.isfinite(lon)):
+            raise ValueError(f"LocalFrame.moved_to: ({e!r}, {n!r}) m is beyond the ellipsoid's rim")
+        new = LocalFrame(lat, lon, self.alt0)
+        m = self._r[:2] @ new._r[:2].T
+        return new, np.linalg.inv(m)
 
 
 def wrap_angle(a):

@@ -212,3 +212,63 @@ def test_latlon_kernel_non_finite_points_are_nan():
     geo.latlon_of_enu(f.consts.tolist(), [math.nan, 0.0, 10.0, 20.0, math.inf, 1.0], out)
     assert math.isnan(out[0]) and math.isnan(out[1]) and math.isnan(out[4]) and math.isnan(out[5])
     assert out[2:4] == list(f.to_wgs84(10.0, 20.0, 0.0)[:2])
+
+
+def _ground(lat1, lon1, lat2, lon2) -> float:
+    return math.dist(geo.geodetic_to_ecef(lat1, lon1, 0.0), geo.geodetic_to_ecef(lat2, lon2, 0.0))
+
+
+@settings(max_examples=400, deadline=None)
+@given(lat0=st.floats(-89.0, 89.0), lon0=st.floats(-180.0, 180.0), alt0=st.floats(-400.0, 5000.0),
+       ang=st.floats(0.0, 1.25), az=st.floats(0.0, 2 * math.pi))
+def test_surface_latlon_is_the_exact_inverse_of_a_fixs_east_north_at_any_distance(lat0, lon0, alt0, ang, az):
+    """Up to 8,000 km (1.25 rad) from the origin: the ground point whose (e, n) these are is
+    found within 1e-7 m; ``to_wgs84(e, n)`` (the plane's point) is d^3 / 2R^2 off (12 m at
+    100 km)."""
+    la, lo = math.radians(lat0), math.radians(lon0)
+    lat = math.asin(math.sin(la) * math.cos(ang) + math.cos(la) * math.sin(ang) * math.cos(az))
+    lon = lo + math.atan2(math.sin(az) * math.sin(ang) * math.cos(la), math.cos(ang) - math.sin(la) * math.sin(lat))
+    lat, lon = math.degrees(lat), (math.degrees(lon) + 180.0) % 360.0 - 180.0
+    f = LocalFrame(lat0, lon0, alt0)
+    e, n, u = f.to_enu(lat, lon, 0.0)
+    assert _ground(*f.surface_latlon(e, n), lat, lon) < 1e-7
+    assert f.near(e, n, u) == (_ground(lat0, lon0, lat, lon) <= geo.REORIGIN_M)
+
+
+def test_the_plane_point_drifts_off_the_ground_and_surface_latlon_does_not():
+    """The measured size of the error the local origin's move bounds (issue 24, section 3)."""
+    f = LocalFrame(47.0, 11.0)
+    for d, plane_err in ((5e3, 0.0015), (1e5, 12.3), (1e6, 12100.0)):
+        lat, lon, _ = LocalFrame(47.0, 11.0).to_wgs84(0.0, d)  # roughly d north (the plane's point)
+        e, n, _ = f.to_enu(lat, lon, 0.0)
+        plat, plon, _ = f.to_wgs84(e, n)
+        assert _ground(plat, plon, lat, lon) == pytest.approx(plane_err, rel=0.1)
+        assert _ground(*f.surface_latlon(e, n), lat, lon) < 1e-7
+
+
+def test_antipode_is_far_and_beyond_the_rim_is_nan():
+    f = LocalFrame(48.0, 11.0, 500.0)
+    e, n, u = f.to_enu(-48.0, -169.0, 0.0)
+    # e, n of 43 km (the ellipsoid's normal at 48 N misses the centre), the point 12,700 km away
+    assert math.hypot(e, n) < 5.0e4 and not f.near(e, n, u)
+    assert f.near(*f.to_enu(48.0, 11.0, 0.0))  # the ground under the origin (u = -alt0)
+    assert all(math.isnan(v) for v in f.surface_latlon(7.0e6, 0.0))
+    assert all(math.isnan(v) for v in f.surface_latlon(math.nan, 0.0))
+    with pytest.raises(ValueError, match="rim"):
+        f.moved_to(7.0e6, 0.0)
+
+
+def test_moved_to_maps_nearby_points_through_its_jacobian():
+    """Points within 30 m of the new origin: J (p - p_car) is their exact position in the new
+    plane, 5 km and 1,000 km from the old origin, to within s^2 d / R^2 (moved_to's docstring:
+    a nanometre and 22 um)."""
+    f = LocalFrame(48.0, 11.0, 300.0)
+    rng = np.random.default_rng(3)
+    for car in ((3000.0, 4000.0), (-6.0e5, 8.0e5)):
+        g, J = f.moved_to(*car)
+        assert g.alt0 == 300.0
+        assert g.to_enu(*f.surface_latlon(*car), 0.0)[:2] == pytest.approx((0.0, 0.0), abs=1e-6)
+        for _ in range(50):
+            p = np.array(car) + rng.uniform(-30.0, 30.0, 2)
+            exact = g.to_enu(*f.surface_latlon(*p), 0.0)[:2]
+            assert np.abs(J @ (p - car) - exact).max() < 30.0**2 * math.hypot(*car) / 6.37e6**2
