@@ -179,6 +179,7 @@ class CoreCounters:
     late_dropped: int = 0
     nonfinite_inputs: int = 0
     reinits: int = 0
+    reorigins: int = 0  # the local plane's origin moved under the car (Estimator._reoriginate)
     lock_events: int = 0
     spin_events: int = 0
     gnss_fixes: int = 0
@@ -607,6 +608,48 @@ class Estimator:
         Rm = self._noise(obs.std_xy**2, obs.std_xy**2, obs.std_psi**2)
         self._update("pose", obs.t, z, hx, H, Rm, angles=(2,), gate=self.cfg.gate_pose)
 
+    def _reoriginate(self, fix: GnssFix, e: float, n: float) -> tuple[float, float]:
+        """Move the local plane's origin under the car: a fix at (e, n) (m, this plane) is more
+        than ``geo.REORIGIN_M`` from the origin. Returns the fix's (e, n) in the plane now used.
+
+        The plane is the ground's tangent at its origin; away from it the state's lat/lon (the
+        point of the plane, ``latlon_of_enu``) drift off the ground (d^3 / 2R^2: 12 km at
+        1,000 km) and the plane's north turns from the fixes' course reference. Before the
+        position is initialised (a persisted origin far away) the fix simply becomes the
+        origin. After, the origin moves to the ground point under the estimate, when the
+        estimate itself is far (a far fix alone, a spoof, moves nothing): position and course
+        of the state and of every history row (a late input rewinds to them) go through the
+        map between the two planes there (``LocalFrame.moved_to``: x' = J (x - x_car), the
+        course turned by J), and P through its Jacobian T (J on the position block,
+        d nu' / d nu = det J / |J (cos nu, sin nu)|^2 on the course; the course's dependence on
+        the position, under 1e-9 rad/m in tests/test_fault_origin.py, is left out)."""
+        from .geo import REORIGIN_M, LocalFrame
+
+        frame = self.frame
+        c = self.ctl
+        if not c.pos_init:
+            self.frame = LocalFrame(fix.lat, fix.lon, frame.alt0 if not math.isfinite(fix.alt) else fix.alt)
+        else:
+            x = self.ekf.x
+            x_car, y_car = float(x[L.X]), float(x[L.Y])
+            if x_car * x_car + y_car * y_car <= REORIGIN_M * REORIGIN_M:
+                return e, n
+            self.frame, J = frame.moved_to(x_car, y_car)
+            det = float(J[0, 0] * J[1, 1] - J[0, 1] * J[1, 0])
+            T = np.eye(L.N_STATE)
+            T[L.POS, L.POS] = J
+            h = self.history
+            for xr, Pr in [(x, self.ekf.P)] + [(h.x[i], h.P[i]) for i in range(h.lo, h.hi)]:
+                xr[L.POS] = J @ (xr[L.POS] - (x_car, y_car))
+                nu = float(xr[L.NU])
+                w = J @ (math.cos(nu), math.sin(nu))
+                xr[L.NU] = nu + wrap_angle(math.atan2(w[1], w[0]) - nu)
+                T[L.NU, L.NU] = det / float(w @ w)
+                Pr[:] = T @ Pr @ T.T
+        self.counters.reorigins += 1
+        e, n, _ = self.frame.to_enu(fix.lat, fix.lon, 0.0)
+        return e, n
+
     def _gnss(self, fix: GnssFix) -> None:
         c = self.ctl
         if not (math.isfinite(fix.lat) and math.isfinite(fix.lon)) or fix.mode < 2:
@@ -617,7 +660,9 @@ class Estimator:
             from .geo import LocalFrame
 
             self.frame = LocalFrame(fix.lat, fix.lon, 0.0 if not math.isfinite(fix.alt) else fix.alt)
-        e, n, _ = self.frame.to_enu(fix.lat, fix.lon, 0.0)
+        e, n, u = self.frame.to_enu(fix.lat, fix.lon, 0.0)
+        if not self.frame.near(e, n, u):
+            e, n = self._reoriginate(fix, e, n)
         std_e = fix.std_east if math.isfinite(fix.std_east) and fix.std_east > 0 else 2.5
         std_n = fix.std_north if math.isfinite(fix.std_north) and fix.std_north > 0 else std_e
         cfg = self.cfg

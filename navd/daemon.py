@@ -287,7 +287,7 @@ class Daemon:
             self._open_log()
         learned = load_learned(cfg.state_dir, cfg)
         frame = resolve_origin(cfg.gnss.origin, cfg.state_dir)
-        self._origin_saved = frame is not None
+        self._origin_saved = frame  # the origin on disk (or configured): saved again once it moves
         # defer_controls: the input frames that make no output only go into the history, and
         # the next output step applies them in one compiled call; the same numbers, and on the
         # reference car's drive 7 % fewer instructions a frame (callgrind; see the commit)
@@ -692,16 +692,17 @@ class Daemon:
                                      + _alert_detail(name, out.state if active else None))
 
     def _maybe_save_origin(self) -> None:
-        if self._origin_saved or self.pipeline.estimator.frame is None:
+        frame = self.pipeline.estimator.frame  # a new one after the first fix, and when it moves
+        if frame is None or frame is self._origin_saved:
             return
         from .gnss.origin import save_origin
 
         try:
-            save_origin(self.config.state_dir, self.pipeline.estimator.frame)
+            save_origin(self.config.state_dir, frame)
             log.info("GNSS origin saved in %s", self.config.state_dir)
         except OSError as exc:
             log.warning("%s: cannot save the GNSS origin: %s", self.config.state_dir, exc)
-        self._origin_saved = True
+        self._origin_saved = frame
 
     def _save_learned(self) -> None:
         from .persist import save_learned
