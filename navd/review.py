@@ -17,6 +17,11 @@ GNSS outages are gaps between received fixes longer than ``OUTAGE_GAP_S`` (and a
 at all); a rejected fix is one the sanity checks refused (``gnss_rejected``) or the filter gated
 (``gnss_pos`` with a verdict other than ``accepted``).
 
+Hostile or damaged logs: every message of a topic the review reads is checked against ``SPECS``
+(the fields it reads, their types as in navd/schemas/, and bounds) before any of it is used; one
+that does not fit is skipped and counted by topic and reason, and the page and the summary say so.
+Strings from the log reach the terminal only through ``textsafe.printable``.
+
 Large logs: every series is decimated to at most ``MAX_POINTS`` points before plotting (the facts
 use every sample). The plots need matplotlib (the ``review`` extra), imported only by
 ``write_report``.
@@ -84,13 +89,22 @@ class _Field:
     bound: float = math.inf
 
 
+_JSON_TYPES = {bool: "a boolean", int: "an integer", float: "a number", str: "a string", list: "a list",
+               dict: "an object", type(None): "null"}
+
+
+def _json_type(v: Any) -> str:
+    """What a decoded JSON value is, in JSON's words (for a skip reason)."""
+    return _JSON_TYPES.get(type(v), type(v).__name__)
+
+
 def _is_num(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 def _check_num(v: Any, bound: float) -> str | None:
     if not _is_num(v):
-        return f"a {type(v).__name__}, not a number"
+        return f"{_json_type(v)}, not a number"
     if v != v:  # NaN (json reads the NaN literal): not given, as null
         return None
     if not abs(v) <= bound:
@@ -100,7 +114,7 @@ def _check_num(v: Any, bound: float) -> str | None:
 
 def _check_time(v: Any, bound: float) -> str | None:
     if not _is_num(v):
-        return f"a {type(v).__name__}, not a time"
+        return f"{_json_type(v)}, not a time"
     if not 0.0 <= v <= MAX_TIME_S:  # NaN too
         return f"not a time in 0..{MAX_TIME_S:g} s"
     return None
@@ -108,12 +122,12 @@ def _check_time(v: Any, bound: float) -> str | None:
 
 def _check_int(v: Any, bound: float) -> str | None:
     if not isinstance(v, int) or isinstance(v, bool):
-        return f"a {type(v).__name__}, not an integer"
+        return f"{_json_type(v)}, not an integer"
     return None if abs(v) <= bound else f"beyond {bound:g}"
 
 
 def _check_str(v: Any, bound: float) -> str | None:
-    return None if isinstance(v, str) else f"a {type(v).__name__}, not a string"
+    return None if isinstance(v, str) else f"{_json_type(v)}, not a string"
 
 
 def _check_name(v: Any, bound: float) -> str | None:
@@ -121,18 +135,18 @@ def _check_name(v: Any, bound: float) -> str | None:
 
 
 def _check_bool(v: Any, bound: float) -> str | None:
-    return None if isinstance(v, bool) else f"a {type(v).__name__}, not a boolean"
+    return None if isinstance(v, bool) else f"{_json_type(v)}, not a boolean"
 
 
 def _check_level(v: Any, bound: float) -> str | None:
     if isinstance(v, str) or (isinstance(v, int) and not isinstance(v, bool) and abs(v) <= bound):
         return None
-    return f"a {type(v).__name__}, not a level name or number" if not _is_num(v) else f"beyond {bound:g}"
+    return f"{_json_type(v)}, not a level name or number" if not _is_num(v) else f"beyond {bound:g}"
 
 
 def _check_nums(v: Any, bound: float) -> str | None:
     if not isinstance(v, list):
-        return f"a {type(v).__name__}, not a list"
+        return f"{_json_type(v)}, not a list"
     if not 0 < len(v) <= MAX_INNOVATION_DIM:
         return "empty" if not v else f"more than {MAX_INNOVATION_DIM} components"
     for x in v:
@@ -143,7 +157,7 @@ def _check_nums(v: Any, bound: float) -> str | None:
 
 def _check_stamp(v: Any, bound: float) -> str | None:
     if not isinstance(v, dict):
-        return f"a {type(v).__name__}, not a {{sec, nsec}} object"
+        return f"{_json_type(v)}, not a {{sec, nsec}} object"
     sec, nsec = v.get("sec"), v.get("nsec")
     if _check_int(sec, MAX_TIME_S) or sec < 0 or _check_int(nsec, 999_999_999) or nsec < 0:
         return "sec or nsec missing or out of range"
@@ -211,7 +225,7 @@ def problem(msg: Any, spec: dict[str, _Field]) -> str | None:
     """Why the message ``msg`` (decoded JSON) cannot be used as ``spec`` says (``"FIELD:
     reason"``), or None when it can."""
     if not isinstance(msg, dict):
-        return f"a JSON {type(msg).__name__}, not an object"
+        return f"{_json_type(msg)}, not an object"
     for key, rule in spec.items():
         v = msg.get(key)
         if v is None:
