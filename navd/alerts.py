@@ -29,15 +29,16 @@ GNSS_LOST
     ESTIMATE_DEGRADED when they go on.
 ESTIMATE_DEGRADED
     Position standard deviation above ``degraded_std_m``, ``degraded_gated`` consecutive gate
-    rejections of GNSS positions, or a filter reset in the last ``degraded_reset_hold_s``.
+    rejections of GNSS positions, a filter reset in the last ``degraded_reset_hold_s``, or a
+    GNSS jump the car's motion rules out (a suspected spoof: the core holds the estimate on
+    dead reckoning, ``Estimator._jump_plausible``), which raises it at level 3. Which of these
+    hold: ``AlertEngine.degraded_reasons`` (names from ``DEGRADED_REASONS``).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-
-from .ranges import ranged
 
 ALERT_NAMES = (
     "SKID",
@@ -49,41 +50,44 @@ ALERT_NAMES = (
     "ESTIMATE_DEGRADED",
 )
 
+#: why ESTIMATE_DEGRADED is raised (``AlertEngine.degraded_reasons``), in the order tested
+DEGRADED_REASONS = ("position std", "gnss gated", "filter reset", "gnss jump suspected")
+
 
 @dataclass(frozen=True)
 class AlertConfig:
     """Thresholds of the alerts (the ``alerts`` configuration section). Times in s."""
 
     #: minimum speed (m/s) for the slip and traction alerts
-    min_speed: float = ranged(3.0, 0.1, 50, "m/s")
+    min_speed: float = 3.0
     #: SKID: R / nominal above this (the paper's signature) ...
-    skid_r_rel: float = ranged(1.3, 1.01, 10, "")
+    skid_r_rel: float = 1.3
     #: ... or R / nominal rising faster than this (1/s)
-    skid_r_rate: float = ranged(1.0, 0.01, 100, "1/s")
-    skid_min_on_s: float = ranged(0.02, 0, 10, "s")
-    skid_min_off_s: float = ranged(0.5, 0, 60, "s")
+    skid_r_rate: float = 1.0
+    skid_min_on_s: float = 0.02
+    skid_min_off_s: float = 0.5
     #: SLIP_*: |slip angle| threshold (deg), cleared below slip_deg - slip_hysteresis_deg
-    slip_deg: float = ranged(4.0, 0.1, 45, "deg")
-    slip_hysteresis_deg: float = ranged(0.5, 0, 10, "deg")
-    slip_min_on_s: float = ranged(0.2, 0, 10, "s")
-    slip_min_off_s: float = ranged(0.5, 0, 60, "s")
+    slip_deg: float = 4.0
+    slip_hysteresis_deg: float = 0.5
+    slip_min_on_s: float = 0.2
+    slip_min_off_s: float = 0.5
     #: ... of the slip angle a dual-antenna fix measured while it is at most this old (s), else
     #: of the estimate's
-    slip_gnss_max_age_s: float = ranged(0.3, 0, 5, "s")
+    slip_gnss_max_age_s: float = 0.3
     #: TRACTION_RISK_*: stiffness below this fraction of its learned value ...
-    traction_ratio: float = ranged(0.5, 0.01, 0.99, "")
+    traction_ratio: float = 0.5
     #: ... while the lateral acceleration (m/s^2) is above this
-    traction_min_lat_acc: float = ranged(2.0, 0.1, 20, "m/s^2")
-    traction_min_on_s: float = ranged(0.5, 0, 10, "s")
-    traction_min_off_s: float = ranged(1.0, 0, 60, "s")
+    traction_min_lat_acc: float = 2.0
+    traction_min_on_s: float = 0.5
+    traction_min_off_s: float = 1.0
     #: time constant (s) of the learned stiffness average
-    traction_learn_tau_s: float = ranged(30.0, 1, 3600, "s")
+    traction_learn_tau_s: float = 30.0
     #: GNSS_LOST: no fix for this long (s)
-    gnss_lost_s: float = ranged(2.0, 0.1, 60, "s")
+    gnss_lost_s: float = 2.0
     #: ESTIMATE_DEGRADED thresholds
-    degraded_std_m: float = ranged(5.0, 0.1, 1000, "m")
-    degraded_gated: int = ranged(5, 1, 1000, "")
-    degraded_reset_hold_s: float = ranged(5.0, 0, 600, "s")
+    degraded_std_m: float = 5.0
+    degraded_gated: int = 5
+    degraded_reset_hold_s: float = 5.0
 
     def validate(self) -> list[tuple[str, str]]:
         """Problems as (key, reason); empty when valid."""
@@ -158,6 +162,8 @@ class AlertEngine:
         self.learned_c = [c_af0, c_ar0]
         self._prev: tuple[float, float] | None = None  # (t, R_rel) for the R rate
         self._r_rate = 0.0
+        #: the DEGRADED_REASONS that hold at the last update (empty while none does)
+        self.degraded_reasons: tuple[str, ...] = ()
         self._state = self._snapshot()
 
     def _snapshot(self) -> dict[str, tuple[bool, int]]:
@@ -233,9 +239,12 @@ class AlertEngine:
             std_pos > c.degraded_std_m,
             h.get("gnss_gated_run", 0) >= c.degraded_gated,
             t - h.get("last_reset_t", -math.inf) < c.degraded_reset_hold_s,
+            h.get("gnss_jump_suspect", False),
         )
-        deg = self.latches["ESTIMATE_DEGRADED"].update(t, any(reasons))
-        self.levels["ESTIMATE_DEGRADED"] = (3 if std_pos > 2 * c.degraded_std_m else 2) if deg else 0
+        degraded = any(reasons)
+        self.degraded_reasons = tuple(n for n, on in zip(DEGRADED_REASONS, reasons) if on) if degraded else ()
+        deg = self.latches["ESTIMATE_DEGRADED"].update(t, degraded)
+        self.levels["ESTIMATE_DEGRADED"] = (3 if std_pos > 2 * c.degraded_std_m or reasons[3] else 2) if deg else 0
 
         if tuple(self.levels.values()) == levels_before and all(
                 self.latches[n].active == before[n][0] for n in ALERT_NAMES):

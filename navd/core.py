@@ -47,7 +47,6 @@ from .errors import EstimatorError
 from .inputs import GnssFix, PoseObservation, SteerAngle, WheelSpeeds
 from .control import ACC_LOCK, ACC_NONFINITE, ACC_RESET_T, ACC_RESETS, ACC_SPIN, N_ACC, STEER, WHEELS
 from .model import DERIVED, VehicleParams
-from .ranges import ranged
 
 
 @dataclass(frozen=True)
@@ -61,67 +60,76 @@ class FilterConfig:
     #: "auto" (numba when installed), "numba" or "numpy"
     backend: str = "auto"
     #: relaxation gain lambda of the tyre-force update (0 < lambda <= 1)
-    relax: float = ranged(0.5, 0.01, 1, "")
+    relax: float = 0.5
     #: how far back (s) a late measurement may still be applied at its own time
-    history_s: float = ranged(1.0, 0.05, 10, "s")
+    history_s: float = 1.0
     #: the longest single prediction step (s); longer gaps are split
-    max_step_s: float = ranged(0.05, 0.001, 0.5, "s")
+    max_step_s: float = 0.05
     #: initial cornering stiffnesses (N/rad, per axle)
-    c_af: float = ranged(100000.0, 1000, 5e6, "N/rad")
-    c_ar: float = ranged(110000.0, 1000, 5e6, "N/rad")
+    c_af: float = 100000.0
+    c_ar: float = 110000.0
     #: initial standard deviations
-    init_std_pos: float = ranged(10.0, 0.01, 10000, "m")
-    init_std_nu: float = ranged(0.5, 0.001, 3.2, "rad")
-    init_std_r_rel: float = ranged(0.02, 0.001, 0.5, "")
-    init_std_force: float = ranged(500.0, 1, 100000, "N")
-    init_std_c_rel: float = ranged(0.15, 0.001, 1, "")
+    init_std_pos: float = 10.0
+    init_std_nu: float = 0.5
+    init_std_r_rel: float = 0.02
+    init_std_force: float = 500.0
+    init_std_c_rel: float = 0.15
     #: process noise (std per sqrt(s))
-    q_pos: float = ranged(0.05, 0, 10, "m/sqrt(s)")
-    q_nu: float = ranged(0.02, 0, 1, "rad/sqrt(s)")
-    q_r: float = ranged(0.003, 0, 0.1, "m/sqrt(s)")
-    q_force: float = ranged(3000.0, 0, 100000, "N/sqrt(s)")
-    q_c: float = ranged(1000.0, 0, 100000, "(N/rad)/sqrt(s)")
+    q_pos: float = 0.05
+    q_nu: float = 0.02
+    q_r: float = 0.003
+    q_force: float = 3000.0
+    q_c: float = 1000.0
     #: R's process noise during a lock-up with no rolling wheel to tell the speed (m per sqrt(s))
-    q_r_lock: float = ranged(0.3, 0, 1, "m/sqrt(s)")
+    q_r_lock: float = 0.3
     #: detect wheel lock and spin and drive the model with the wheels still rolling (off: trust
     #: the front wheels whatever they say, as the paper's filter does)
     slip_handling: bool = True
     #: wheel lock: front wheel speed below this fraction of the reference speed ...
-    lock_ratio: float = ranged(0.5, 0.05, 0.95, "")
+    lock_ratio: float = 0.5
     #: ... with the reference above this speed (m/s)
-    lock_min_speed: float = ranged(2.0, 0.1, 20, "m/s")
+    lock_min_speed: float = 2.0
     #: the fastest plausible deceleration of a sliding car (m/s^2), for the reference speed
-    lock_max_decel: float = ranged(10.0, 1, 30, "m/s^2")
+    lock_max_decel: float = 10.0
     #: wheel spin: front wheel speed above spin_ratio x rear + spin_margin (m/s)
-    spin_ratio: float = ranged(1.15, 1.01, 3, "")
-    spin_margin: float = ranged(0.5, 0, 10, "m/s")
+    spin_ratio: float = 1.15
+    spin_margin: float = 0.5
     #: gate probabilities (chi-square) per observation kind; 1.0 disables a gate
-    gate_gnss_pos: float = ranged(0.9999, 0.5, 1, "")
-    gate_course: float = ranged(0.999, 0.5, 1, "")
-    gate_speed: float = ranged(0.999, 0.5, 1, "")
-    gate_heading: float = ranged(0.999, 0.5, 1, "")
-    gate_pose: float = ranged(0.99999, 0.5, 1, "")
+    gate_gnss_pos: float = 0.9999
+    gate_course: float = 0.999
+    gate_speed: float = 0.999
+    gate_heading: float = 0.999
+    gate_pose: float = 0.99999
     #: course over ground is used only above this speed (m/s)
-    min_speed_for_course: float = ranged(3.0, 0, 30, "m/s")
+    min_speed_for_course: float = 3.0
     #: GNSS speed is used as an observation only above this speed (m/s) (Doppler speed at a
     #: standstill is noise and would teach R nonsense)
-    min_speed_for_speed: float = ranged(1.0, 0, 30, "m/s")
+    min_speed_for_speed: float = 1.0
     #: default 1-sigma of GNSS course (rad) and speed (m/s) when the receiver gives none
-    gnss_std_course: float = ranged(0.02, 0.001, 3.2, "rad")
-    gnss_std_speed: float = ranged(0.2, 0.01, 10, "m/s")
+    gnss_std_course: float = 0.02
+    gnss_std_speed: float = 0.2
     #: re-initialise the position after this many consecutive gated GNSS positions spanning
     #: at least reinit_after_s (a persistent disagreement, e.g. after a long tunnel). Shorter
     #: spells of gated fixes are multipath, which the gate is there to reject: jumps of a few
     #: seconds must not move the estimate.
-    reinit_after_gated: int = ranged(10, 1, 10000, "")
-    reinit_after_s: float = ranged(10.0, 0.1, 600, "s")
+    reinit_after_gated: int = 10
+    reinit_after_s: float = 10.0
+    #: ... unless the car's own motion rules the jump out: a re-initialisation moving the
+    #: estimate by more than reinit_max_jump_m + reinit_max_jump_frac x the path the wheels
+    #: drove since the last accepted fix (+ 5 sigma of the position) is a suspected spoof. The
+    #: estimate then dead-reckons on (ESTIMATE_DEGRADED) and jumps only once the fixes have
+    #: kept one offset from it (the car's motion and theirs agreeing) for reinit_confirm_s
+    #: and reinit_after_gated fixes: a relocation the wheels did not see (a ferry, a tow).
+    reinit_max_jump_m: float = 100.0
+    reinit_max_jump_frac: float = 0.2
+    reinit_confirm_s: float = 30.0
     #: bounds the estimate is held within (stiffness N/rad; R relative to nominal)
-    c_min: float = ranged(15000.0, 1000, 5e6, "N/rad")
-    c_max: float = ranged(1.0e6, 1000, 5e6, "N/rad")
+    c_min: float = 15000.0
+    c_max: float = 1.0e6
     #: the largest slip angle (rad) the linear-tyre state may express: |F_y| <= C * max_slip
-    max_slip: float = ranged(0.3, 0.01, 1.5, "rad")
-    r_rel_min: float = ranged(0.5, 0.1, 1, "")
-    r_rel_max: float = ranged(5.0, 1, 10, "")
+    max_slip: float = 0.3
+    r_rel_min: float = 0.5
+    r_rel_max: float = 5.0
 
     def validate(self) -> list[tuple[str, str]]:
         out = []
@@ -131,10 +139,12 @@ class FilterConfig:
             out.append(("relax", "must be in (0, 1]"))
         for key in ("history_s", "max_step_s", "c_af", "c_ar", "init_std_pos", "init_std_nu", "init_std_r_rel",
                     "init_std_force", "init_std_c_rel", "lock_min_speed", "lock_max_decel", "spin_ratio", "gnss_std_course",
-                    "gnss_std_speed", "c_min", "c_max", "r_rel_min", "r_rel_max", "reinit_after_s", "max_slip"):
+                    "gnss_std_speed", "c_min", "c_max", "r_rel_min", "r_rel_max", "reinit_after_s", "max_slip",
+                    "reinit_max_jump_m", "reinit_confirm_s"):
             if not getattr(self, key) > 0:
                 out.append((key, "must be > 0"))
-        for key in ("q_pos", "q_nu", "q_r", "q_force", "q_c", "q_r_lock", "min_speed_for_course", "min_speed_for_speed"):
+        for key in ("q_pos", "q_nu", "q_r", "q_force", "q_c", "q_r_lock", "min_speed_for_course", "min_speed_for_speed",
+                    "reinit_max_jump_frac"):
             if getattr(self, key) < 0:
                 out.append((key, "must be >= 0"))
         for key in ("gate_gnss_pos", "gate_course", "gate_speed", "gate_heading", "gate_pose"):
@@ -179,11 +189,12 @@ class CoreCounters:
     late_dropped: int = 0
     nonfinite_inputs: int = 0
     reinits: int = 0
-    reorigins: int = 0  # the local plane's origin moved under the car (Estimator._reoriginate)
     lock_events: int = 0
     spin_events: int = 0
     gnss_fixes: int = 0
     gnss_gated: int = 0
+    gnss_jumps_suspected: int = 0  # re-initialisations the car's motion ruled out (spoof?)
+    gnss_relocations: int = 0  # ... adopted after all, the fixes agreeing for reinit_confirm_s
 
 
 def _initial_held() -> list[float]:
@@ -215,6 +226,18 @@ class _Ctl:
     alpha_f_gnss: float = math.nan
     alpha_r_gnss: float = math.nan
     slip_gnss_t: float = -math.inf
+    # the path (m) the wheels drove since the last accepted position, and their speed at the
+    # last fix (``Estimator._jump_plausible``)
+    odo_since_gnss: float = 0.0
+    odo_speed: float = 0.0
+    # a suspected spoof: the offset (m, east, north) of the fixes from the estimate, since
+    # when and over how many fixes it held, and odo_since_gnss when it began
+    jump_suspect: bool = False
+    jump_e: float = math.nan
+    jump_n: float = math.nan
+    jump_since: float = math.nan
+    jump_fixes: int = 0
+    jump_odo: float = 0.0
 
     def copy(self) -> "_Ctl":
         c = _Ctl.__new__(_Ctl)
@@ -608,48 +631,6 @@ class Estimator:
         Rm = self._noise(obs.std_xy**2, obs.std_xy**2, obs.std_psi**2)
         self._update("pose", obs.t, z, hx, H, Rm, angles=(2,), gate=self.cfg.gate_pose)
 
-    def _reoriginate(self, fix: GnssFix, e: float, n: float) -> tuple[float, float]:
-        """Move the local plane's origin under the car: a fix at (e, n) (m, this plane) is more
-        than ``geo.REORIGIN_M`` from the origin. Returns the fix's (e, n) in the plane now used.
-
-        The plane is the ground's tangent at its origin; away from it the state's lat/lon (the
-        point of the plane, ``latlon_of_enu``) drift off the ground (d^3 / 2R^2: 12 km at
-        1,000 km) and the plane's north turns from the fixes' course reference. Before the
-        position is initialised (a persisted origin far away) the fix simply becomes the
-        origin. After, the origin moves to the ground point under the estimate, when the
-        estimate itself is far (a far fix alone, a spoof, moves nothing): position and course
-        of the state and of every history row (a late input rewinds to them) go through the
-        map between the two planes there (``LocalFrame.moved_to``: x' = J (x - x_car), the
-        course turned by J), and P through its Jacobian T (J on the position block,
-        d nu' / d nu = det J / |J (cos nu, sin nu)|^2 on the course; the course's dependence on
-        the position, under 1e-9 rad/m in tests/test_fault_origin.py, is left out)."""
-        from .geo import REORIGIN_M, LocalFrame
-
-        frame = self.frame
-        c = self.ctl
-        if not c.pos_init:
-            self.frame = LocalFrame(fix.lat, fix.lon, frame.alt0 if not math.isfinite(fix.alt) else fix.alt)
-        else:
-            x = self.ekf.x
-            x_car, y_car = float(x[L.X]), float(x[L.Y])
-            if x_car * x_car + y_car * y_car <= REORIGIN_M * REORIGIN_M:
-                return e, n
-            self.frame, J = frame.moved_to(x_car, y_car)
-            det = float(J[0, 0] * J[1, 1] - J[0, 1] * J[1, 0])
-            T = np.eye(L.N_STATE)
-            T[L.POS, L.POS] = J
-            h = self.history
-            for xr, Pr in [(x, self.ekf.P)] + [(h.x[i], h.P[i]) for i in range(h.lo, h.hi)]:
-                xr[L.POS] = J @ (xr[L.POS] - (x_car, y_car))
-                nu = float(xr[L.NU])
-                w = J @ (math.cos(nu), math.sin(nu))
-                xr[L.NU] = nu + wrap_angle(math.atan2(w[1], w[0]) - nu)
-                T[L.NU, L.NU] = det / float(w @ w)
-                Pr[:] = T @ Pr @ T.T
-        self.counters.reorigins += 1
-        e, n, _ = self.frame.to_enu(fix.lat, fix.lon, 0.0)
-        return e, n
-
     def _gnss(self, fix: GnssFix) -> None:
         c = self.ctl
         if not (math.isfinite(fix.lat) and math.isfinite(fix.lon)) or fix.mode < 2:
@@ -660,9 +641,7 @@ class Estimator:
             from .geo import LocalFrame
 
             self.frame = LocalFrame(fix.lat, fix.lon, 0.0 if not math.isfinite(fix.alt) else fix.alt)
-        e, n, u = self.frame.to_enu(fix.lat, fix.lon, 0.0)
-        if not self.frame.near(e, n, u):
-            e, n = self._reoriginate(fix, e, n)
+        e, n, _ = self.frame.to_enu(fix.lat, fix.lon, 0.0)
         std_e = fix.std_east if math.isfinite(fix.std_east) and fix.std_east > 0 else 2.5
         std_n = fix.std_north if math.isfinite(fix.std_north) and fix.std_north > 0 else std_e
         cfg = self.cfg
@@ -670,6 +649,13 @@ class Estimator:
             self.held[L.H_GNSS_SPEED] = fix.speed
             self.held[L.H_GNSS_SPEED_T] = fix.t
         c.gnss_seen = True
+        # the path the wheels drove since the last fix: the trapezoid of their speed at the two fixes
+        u = self._controls()
+        v = abs(float(u[L.OMEGA]) * float(self.ekf.x[L.R]))
+        v = v if math.isfinite(v) else 0.0
+        if fix.t - c.last_fix_t > 0.0:
+            c.odo_since_gnss += 0.5 * (v + c.odo_speed) * (fix.t - c.last_fix_t)
+        c.odo_speed = v
         c.last_fix_t = fix.t
         if not c.pos_init:
             lever = math.hypot(self.car.antenna_forward, self.car.antenna_left)
@@ -682,7 +668,6 @@ class Estimator:
         z = np.array([e, n])
         hx = np.empty(2)
         H = self._H[2]
-        u = self._controls()
         self.k.h_gnss_position(self.ekf.x, u, self._p, self._lever, hx, H)
         Rm = self._noise(std_e**2, std_n**2)
         res = self._update("gnss_pos", fix.t, z, hx, H, Rm, gate=cfg.gate_gnss_pos)
@@ -690,12 +675,15 @@ class Estimator:
             c.last_gnss_t = fix.t
             c.gnss_gated_run = 0
             c.gnss_gated_since = math.nan
+            c.odo_since_gnss = 0.0
+            c.jump_suspect = False
         elif res.verdict == "gated":
             self.counters.gnss_gated += 1
             if c.gnss_gated_run == 0:
                 c.gnss_gated_since = fix.t
             c.gnss_gated_run += 1
-            if c.gnss_gated_run >= cfg.reinit_after_gated and fix.t - c.gnss_gated_since >= cfg.reinit_after_s:
+            if (c.gnss_gated_run >= cfg.reinit_after_gated and fix.t - c.gnss_gated_since >= cfg.reinit_after_s
+                    and self._jump_plausible(e - float(hx[0]), n - float(hx[1]), max(std_e, std_n), fix.t)):
                 # a persistent disagreement: trust the receiver again rather than never recovering
                 self.counters.reinits += 1
                 lever = math.hypot(self.car.antenna_forward, self.car.antenna_left)
@@ -733,6 +721,39 @@ class Estimator:
             self.k.h_heading(self.ekf.x, u, self._p, hx1, H1)
             self._update("heading", fix.t, np.array([fix.heading]), hx1, H1, self._noise(std**2), angles=(0,),
                          gate=cfg.gate_heading)
+
+    def _jump_plausible(self, de: float, dn: float, std: float, t: float) -> bool:
+        """Whether a due re-initialisation, moving the antenna by (de, dn) m to the fix, may
+        jump now. Yes when the car's own motion allows it: within reinit_max_jump_m +
+        reinit_max_jump_frac x the wheels' path since the last accepted fix + 5 sigma of the
+        position (a dead-reckoned estimate drifts with the path, and no faster). Else it is a
+        suspected spoof (counted; ESTIMATE_DEGRADED through ``health``): the estimate stays
+        on dead reckoning, and jumps only when the fixes have kept that offset from it, within
+        5 of their std + the same fraction of the path since, for reinit_after_gated fixes and
+        reinit_confirm_s: the car moving as its wheels say, only elsewhere (carried on a ferry
+        or a tow truck, or the estimate wrong after an outage). A spoof that keeps an offset
+        that long is adopted too; a shorter one never is."""
+        c = self.ctl
+        cfg = self.cfg
+        P = self.ekf.P
+        sigma = math.sqrt(max(float(P[L.X, L.X]), float(P[L.Y, L.Y]), 0.0))
+        if math.hypot(de, dn) <= cfg.reinit_max_jump_m + cfg.reinit_max_jump_frac * c.odo_since_gnss + 5.0 * sigma:
+            c.jump_suspect = False
+            return True
+        if c.jump_suspect and math.hypot(de - c.jump_e, dn - c.jump_n) <= (
+                5.0 * std + cfg.reinit_max_jump_frac * (c.odo_since_gnss - c.jump_odo) + 5.0 * sigma):
+            c.jump_fixes += 1
+            if c.jump_fixes >= cfg.reinit_after_gated and t - c.jump_since >= cfg.reinit_confirm_s:
+                c.jump_suspect = False
+                self.counters.gnss_relocations += 1
+                return True
+            return False
+        if not c.jump_suspect:
+            self.counters.gnss_jumps_suspected += 1
+        # a new offset (or the first): the fixes must hold it from here
+        c.jump_suspect = True
+        c.jump_e, c.jump_n, c.jump_since, c.jump_fixes, c.jump_odo = de, dn, t, 1, c.odo_since_gnss
+        return False
 
     def _measured_slip(self, fix: GnssFix) -> None:
         """The slip angles of both axles straight from a dual-antenna fix, with no tyre model:
@@ -791,6 +812,8 @@ class Estimator:
         P[:, L.POS] = 0.0
         P[L.X, L.X] = P[L.Y, L.Y] = std * std
         self.ctl.pos_init = True
+        self.ctl.odo_since_gnss = 0.0  # the wheels' path since a position the estimate took
+        self.ctl.jump_suspect = False
 
     def _init_heading(self, nu: float, std: float) -> None:
         x = self.ekf.x
@@ -890,6 +913,9 @@ class Estimator:
             "late_dropped": self.counters.late_dropped,
             "late_applied": self.counters.late_applied,
             "reinits": self.counters.reinits,
+            "gnss_jump_suspect": c.jump_suspect,
+            "gnss_jumps_suspected": self.counters.gnss_jumps_suspected,
+            "gnss_relocations": self.counters.gnss_relocations,
         }
 
     def evaluate_alerts(self, est: dict | None = None) -> list[tuple[str, bool, int]]:
