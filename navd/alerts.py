@@ -40,6 +40,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from .ranges import ranged
+
 ALERT_NAMES = (
     "SKID",
     "SLIP_FRONT",
@@ -59,35 +61,35 @@ class AlertConfig:
     """Thresholds of the alerts (the ``alerts`` configuration section). Times in s."""
 
     #: minimum speed (m/s) for the slip and traction alerts
-    min_speed: float = 3.0
+    min_speed: float = ranged(3.0, 0.1, 50, "m/s")
     #: SKID: R / nominal above this (the paper's signature) ...
-    skid_r_rel: float = 1.3
+    skid_r_rel: float = ranged(1.3, 1.01, 10, "")
     #: ... or R / nominal rising faster than this (1/s)
-    skid_r_rate: float = 1.0
-    skid_min_on_s: float = 0.02
-    skid_min_off_s: float = 0.5
+    skid_r_rate: float = ranged(1.0, 0.01, 100, "1/s")
+    skid_min_on_s: float = ranged(0.02, 0, 10, "s")
+    skid_min_off_s: float = ranged(0.5, 0, 60, "s")
     #: SLIP_*: |slip angle| threshold (deg), cleared below slip_deg - slip_hysteresis_deg
-    slip_deg: float = 4.0
-    slip_hysteresis_deg: float = 0.5
-    slip_min_on_s: float = 0.2
-    slip_min_off_s: float = 0.5
+    slip_deg: float = ranged(4.0, 0.1, 45, "deg")
+    slip_hysteresis_deg: float = ranged(0.5, 0, 10, "deg")
+    slip_min_on_s: float = ranged(0.2, 0, 10, "s")
+    slip_min_off_s: float = ranged(0.5, 0, 60, "s")
     #: ... of the slip angle a dual-antenna fix measured while it is at most this old (s), else
     #: of the estimate's
-    slip_gnss_max_age_s: float = 0.3
+    slip_gnss_max_age_s: float = ranged(0.3, 0, 5, "s")
     #: TRACTION_RISK_*: stiffness below this fraction of its learned value ...
-    traction_ratio: float = 0.5
+    traction_ratio: float = ranged(0.5, 0.01, 0.99, "")
     #: ... while the lateral acceleration (m/s^2) is above this
-    traction_min_lat_acc: float = 2.0
-    traction_min_on_s: float = 0.5
-    traction_min_off_s: float = 1.0
+    traction_min_lat_acc: float = ranged(2.0, 0.1, 20, "m/s^2")
+    traction_min_on_s: float = ranged(0.5, 0, 10, "s")
+    traction_min_off_s: float = ranged(1.0, 0, 60, "s")
     #: time constant (s) of the learned stiffness average
-    traction_learn_tau_s: float = 30.0
+    traction_learn_tau_s: float = ranged(30.0, 1, 3600, "s")
     #: GNSS_LOST: no fix for this long (s)
-    gnss_lost_s: float = 2.0
+    gnss_lost_s: float = ranged(2.0, 0.1, 60, "s")
     #: ESTIMATE_DEGRADED thresholds
-    degraded_std_m: float = 5.0
-    degraded_gated: int = 5
-    degraded_reset_hold_s: float = 5.0
+    degraded_std_m: float = ranged(5.0, 0.1, 1000, "m")
+    degraded_gated: int = ranged(5, 1, 1000, "")
+    degraded_reset_hold_s: float = ranged(5.0, 0, 600, "s")
 
     def validate(self) -> list[tuple[str, str]]:
         """Problems as (key, reason); empty when valid."""

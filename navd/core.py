@@ -47,6 +47,7 @@ from .errors import EstimatorError
 from .inputs import GnssFix, PoseObservation, SteerAngle, WheelSpeeds
 from .control import ACC_LOCK, ACC_NONFINITE, ACC_RESET_T, ACC_RESETS, ACC_SPIN, N_ACC, STEER, WHEELS
 from .model import DERIVED, VehicleParams
+from .ranges import ranged
 
 
 @dataclass(frozen=True)
@@ -60,76 +61,76 @@ class FilterConfig:
     #: "auto" (numba when installed), "numba" or "numpy"
     backend: str = "auto"
     #: relaxation gain lambda of the tyre-force update (0 < lambda <= 1)
-    relax: float = 0.5
+    relax: float = ranged(0.5, 0.01, 1, "")
     #: how far back (s) a late measurement may still be applied at its own time
-    history_s: float = 1.0
+    history_s: float = ranged(1.0, 0.05, 10, "s")
     #: the longest single prediction step (s); longer gaps are split
-    max_step_s: float = 0.05
+    max_step_s: float = ranged(0.05, 0.001, 0.5, "s")
     #: initial cornering stiffnesses (N/rad, per axle)
-    c_af: float = 100000.0
-    c_ar: float = 110000.0
+    c_af: float = ranged(100000.0, 1000, 5e6, "N/rad")
+    c_ar: float = ranged(110000.0, 1000, 5e6, "N/rad")
     #: initial standard deviations
-    init_std_pos: float = 10.0
-    init_std_nu: float = 0.5
-    init_std_r_rel: float = 0.02
-    init_std_force: float = 500.0
-    init_std_c_rel: float = 0.15
+    init_std_pos: float = ranged(10.0, 0.01, 10000, "m")
+    init_std_nu: float = ranged(0.5, 0.001, 3.2, "rad")
+    init_std_r_rel: float = ranged(0.02, 0.001, 0.5, "")
+    init_std_force: float = ranged(500.0, 1, 100000, "N")
+    init_std_c_rel: float = ranged(0.15, 0.001, 1, "")
     #: process noise (std per sqrt(s))
-    q_pos: float = 0.05
-    q_nu: float = 0.02
-    q_r: float = 0.003
-    q_force: float = 3000.0
-    q_c: float = 1000.0
+    q_pos: float = ranged(0.05, 0, 10, "m/sqrt(s)")
+    q_nu: float = ranged(0.02, 0, 1, "rad/sqrt(s)")
+    q_r: float = ranged(0.003, 0, 0.1, "m/sqrt(s)")
+    q_force: float = ranged(3000.0, 0, 100000, "N/sqrt(s)")
+    q_c: float = ranged(1000.0, 0, 100000, "(N/rad)/sqrt(s)")
     #: R's process noise during a lock-up with no rolling wheel to tell the speed (m per sqrt(s))
-    q_r_lock: float = 0.3
+    q_r_lock: float = ranged(0.3, 0, 1, "m/sqrt(s)")
     #: detect wheel lock and spin and drive the model with the wheels still rolling (off: trust
     #: the front wheels whatever they say, as the paper's filter does)
     slip_handling: bool = True
     #: wheel lock: front wheel speed below this fraction of the reference speed ...
-    lock_ratio: float = 0.5
+    lock_ratio: float = ranged(0.5, 0.05, 0.95, "")
     #: ... with the reference above this speed (m/s)
-    lock_min_speed: float = 2.0
+    lock_min_speed: float = ranged(2.0, 0.1, 20, "m/s")
     #: the fastest plausible deceleration of a sliding car (m/s^2), for the reference speed
-    lock_max_decel: float = 10.0
+    lock_max_decel: float = ranged(10.0, 1, 30, "m/s^2")
     #: wheel spin: front wheel speed above spin_ratio x rear + spin_margin (m/s)
-    spin_ratio: float = 1.15
-    spin_margin: float = 0.5
+    spin_ratio: float = ranged(1.15, 1.01, 3, "")
+    spin_margin: float = ranged(0.5, 0, 10, "m/s")
     #: gate probabilities (chi-square) per observation kind; 1.0 disables a gate
-    gate_gnss_pos: float = 0.9999
-    gate_course: float = 0.999
-    gate_speed: float = 0.999
-    gate_heading: float = 0.999
-    gate_pose: float = 0.99999
+    gate_gnss_pos: float = ranged(0.9999, 0.5, 1, "")
+    gate_course: float = ranged(0.999, 0.5, 1, "")
+    gate_speed: float = ranged(0.999, 0.5, 1, "")
+    gate_heading: float = ranged(0.999, 0.5, 1, "")
+    gate_pose: float = ranged(0.99999, 0.5, 1, "")
     #: course over ground is used only above this speed (m/s)
-    min_speed_for_course: float = 3.0
+    min_speed_for_course: float = ranged(3.0, 0, 30, "m/s")
     #: GNSS speed is used as an observation only above this speed (m/s) (Doppler speed at a
     #: standstill is noise and would teach R nonsense)
-    min_speed_for_speed: float = 1.0
+    min_speed_for_speed: float = ranged(1.0, 0, 30, "m/s")
     #: default 1-sigma of GNSS course (rad) and speed (m/s) when the receiver gives none
-    gnss_std_course: float = 0.02
-    gnss_std_speed: float = 0.2
+    gnss_std_course: float = ranged(0.02, 0.001, 3.2, "rad")
+    gnss_std_speed: float = ranged(0.2, 0.01, 10, "m/s")
     #: re-initialise the position after this many consecutive gated GNSS positions spanning
     #: at least reinit_after_s (a persistent disagreement, e.g. after a long tunnel). Shorter
     #: spells of gated fixes are multipath, which the gate is there to reject: jumps of a few
     #: seconds must not move the estimate.
-    reinit_after_gated: int = 10
-    reinit_after_s: float = 10.0
+    reinit_after_gated: int = ranged(10, 1, 10000, "")
+    reinit_after_s: float = ranged(10.0, 0.1, 600, "s")
     #: ... unless the car's own motion rules the jump out: a re-initialisation moving the
     #: estimate by more than reinit_max_jump_m + reinit_max_jump_frac x the path the wheels
     #: drove since the last accepted fix (+ 5 sigma of the position) is a suspected spoof. The
     #: estimate then dead-reckons on (ESTIMATE_DEGRADED) and jumps only once the fixes have
     #: kept one offset from it (the car's motion and theirs agreeing) for reinit_confirm_s
     #: and reinit_after_gated fixes: a relocation the wheels did not see (a ferry, a tow).
-    reinit_max_jump_m: float = 100.0
-    reinit_max_jump_frac: float = 0.2
-    reinit_confirm_s: float = 30.0
+    reinit_max_jump_m: float = ranged(100.0, 1, 10000, "m")
+    reinit_max_jump_frac: float = ranged(0.2, 0, 10, "")
+    reinit_confirm_s: float = ranged(30.0, 1, 3600, "s")
     #: bounds the estimate is held within (stiffness N/rad; R relative to nominal)
-    c_min: float = 15000.0
-    c_max: float = 1.0e6
+    c_min: float = ranged(15000.0, 1000, 5e6, "N/rad")
+    c_max: float = ranged(1.0e6, 1000, 5e6, "N/rad")
     #: the largest slip angle (rad) the linear-tyre state may express: |F_y| <= C * max_slip
-    max_slip: float = 0.3
-    r_rel_min: float = 0.5
-    r_rel_max: float = 5.0
+    max_slip: float = ranged(0.3, 0.01, 1.5, "rad")
+    r_rel_min: float = ranged(0.5, 0.1, 1, "")
+    r_rel_max: float = ranged(5.0, 1, 10, "")
 
     def validate(self) -> list[tuple[str, str]]:
         out = []
@@ -189,6 +190,7 @@ class CoreCounters:
     late_dropped: int = 0
     nonfinite_inputs: int = 0
     reinits: int = 0
+    reorigins: int = 0  # the local plane's origin moved under the car (Estimator._reoriginate)
     lock_events: int = 0
     spin_events: int = 0
     gnss_fixes: int = 0
@@ -631,6 +633,48 @@ class Estimator:
         Rm = self._noise(obs.std_xy**2, obs.std_xy**2, obs.std_psi**2)
         self._update("pose", obs.t, z, hx, H, Rm, angles=(2,), gate=self.cfg.gate_pose)
 
+    def _reoriginate(self, fix: GnssFix, e: float, n: float) -> tuple[float, float]:
+        """Move the local plane's origin under the car: a fix at (e, n) (m, this plane) is more
+        than ``geo.REORIGIN_M`` from the origin. Returns the fix's (e, n) in the plane now used.
+
+        The plane is the ground's tangent at its origin; away from it the state's lat/lon (the
+        point of the plane, ``latlon_of_enu``) drift off the ground (d^3 / 2R^2: 12 km at
+        1,000 km) and the plane's north turns from the fixes' course reference. Before the
+        position is initialised (a persisted origin far away) the fix simply becomes the
+        origin. After, the origin moves to the ground point under the estimate, when the
+        estimate itself is far (a far fix alone, a spoof, moves nothing): position and course
+        of the state and of every history row (a late input rewinds to them) go through the
+        map between the two planes there (``LocalFrame.moved_to``: x' = J (x - x_car), the
+        course turned by J), and P through its Jacobian T (J on the position block,
+        d nu' / d nu = det J / |J (cos nu, sin nu)|^2 on the course; the course's dependence on
+        the position, under 1e-9 rad/m in tests/test_fault_origin.py, is left out)."""
+        from .geo import REORIGIN_M, LocalFrame
+
+        frame = self.frame
+        c = self.ctl
+        if not c.pos_init:
+            self.frame = LocalFrame(fix.lat, fix.lon, frame.alt0 if not math.isfinite(fix.alt) else fix.alt)
+        else:
+            x = self.ekf.x
+            x_car, y_car = float(x[L.X]), float(x[L.Y])
+            if x_car * x_car + y_car * y_car <= REORIGIN_M * REORIGIN_M:
+                return e, n
+            self.frame, J = frame.moved_to(x_car, y_car)
+            det = float(J[0, 0] * J[1, 1] - J[0, 1] * J[1, 0])
+            T = np.eye(L.N_STATE)
+            T[L.POS, L.POS] = J
+            h = self.history
+            for xr, Pr in [(x, self.ekf.P)] + [(h.x[i], h.P[i]) for i in range(h.lo, h.hi)]:
+                xr[L.POS] = J @ (xr[L.POS] - (x_car, y_car))
+                nu = float(xr[L.NU])
+                w = J @ (math.cos(nu), math.sin(nu))
+                xr[L.NU] = nu + wrap_angle(math.atan2(w[1], w[0]) - nu)
+                T[L.NU, L.NU] = det / float(w @ w)
+                Pr[:] = T @ Pr @ T.T
+        self.counters.reorigins += 1
+        e, n, _ = self.frame.to_enu(fix.lat, fix.lon, 0.0)
+        return e, n
+
     def _gnss(self, fix: GnssFix) -> None:
         c = self.ctl
         if not (math.isfinite(fix.lat) and math.isfinite(fix.lon)) or fix.mode < 2:
@@ -641,7 +685,9 @@ class Estimator:
             from .geo import LocalFrame
 
             self.frame = LocalFrame(fix.lat, fix.lon, 0.0 if not math.isfinite(fix.alt) else fix.alt)
-        e, n, _ = self.frame.to_enu(fix.lat, fix.lon, 0.0)
+        e, n, u = self.frame.to_enu(fix.lat, fix.lon, 0.0)
+        if not self.frame.near(e, n, u):
+            e, n = self._reoriginate(fix, e, n)
         std_e = fix.std_east if math.isfinite(fix.std_east) and fix.std_east > 0 else 2.5
         std_n = fix.std_north if math.isfinite(fix.std_north) and fix.std_north > 0 else std_e
         cfg = self.cfg
