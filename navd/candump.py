@@ -224,10 +224,14 @@ class CanRows(Sequence):
         self._text: str | None = None
         self._chan, self._buses = chan, buses
 
+    def time_array(self) -> np.ndarray:
+        """The times as a float64 array (the parsed one where there is one: turning the 135,468
+        floats of the list into one cost the replay 5 ms)."""
+        return self._t if self._t is not None else np.asarray(self.times, dtype=np.float64)
+
     def in_time_order(self) -> bool:
-        """Whether the times never decrease (on the parsed array where there is one: turning
-        the 135,468 floats of the list into one cost the replay 5 ms)."""
-        t = self._t if self._t is not None else np.asarray(self.times, dtype=np.float64)
+        """Whether the times never decrease."""
+        t = self.time_array()
         return bool(np.all(t[1:] >= t[:-1]))
 
     def _payloads(self, lo: int, hi: int) -> list[str]:

@@ -29,8 +29,11 @@ does a replay of that file.
 from __future__ import annotations
 
 import bisect
+import io
+import json
 import math
 import os
+import re
 import sys
 import tempfile
 import time
@@ -40,15 +43,18 @@ from pathlib import Path
 from typing import Any
 
 import can
+import can.io.canutils
 import numpy as np
 import yaml
 
 from .candump import CanRows, bus_name, regular_rows
 from .config import Config, load_config, parse_yaml
-from .errors import ConfigError, LogError, NavdError
+from .errors import ConfigError, InputError, LogError, NavdError
 from .gnss.nmea import NmeaParser
 from .inputs import GnssFix
 from .pipeline import NO_OUTPUTS, Outputs, Pipeline
+from .textsafe import printable
+from .timescreen import ABSURD, JUMP_S, KEPT, NON_FINITE, TimeScreen, screen
 
 #: roles of ``Config.sources`` and the attachment directory each is stored under
 ROLES = ("config", "car", "car_dbc", "output_dbc")
@@ -199,54 +205,78 @@ def _is_car_file(data: bytes) -> bool:
 # ---------------------------------------------------------------------------------------------
 
 
-def read_can_log(path: str | os.PathLike) -> list[can.Message]:
+def read_can_log(path: str | os.PathLike, skipped: list[tuple[int, str]] | None = None) -> list[can.Message]:
     """Every frame of a python-can log file (any format ``can.LogReader`` knows), in file
-    order. Raises LogError naming the file.
+    order. Raises LogError naming the file when it cannot be read.
 
-    A candump ``-L`` file (``.log``) of classic data frames is read by ``_read_candump``, which
-    gives the same messages as python-can's reader in a fifth of the time (1.0 s -> 0.2 s on
-    the 135,468-frame RAV4 log: at 100x real time the whole budget is 0.6 s); any other line
-    (CAN FD, remote, error frames, direction markers) sends the file to python-can's reader."""
+    A candump ``-L`` file (``.log``) is read by ``_read_candump``: its classic data frames
+    directly, which gives the same messages as python-can's reader in a fifth of the time (1.0 s
+    -> 0.2 s on the 135,468-frame RAV4 log: at 100x real time the whole budget is 0.6 s); any
+    other frame line (CAN FD, remote, error frames, direction markers) by python-can's reader,
+    one line at a time. A line that is no candump frame is appended to ``skipped`` as (line
+    number, text); without ``skipped`` it raises InputError naming the file and the line."""
     try:
         if str(path).lower().endswith(".log"):
-            fast = _read_candump(path)
-            if fast is not None:
-                return fast
+            return _read_candump(path, skipped)
         return list(can.LogReader(str(path)))
     except (OSError, ValueError, NotImplementedError) as exc:
-        raise LogError(f"{path}: cannot read the CAN log: {exc}") from exc
+        raise LogError(f"{path}: cannot read the CAN log: {printable(exc)}") from exc
 
 
-_HEXDIGITS = frozenset("0123456789abcdefABCDEF")
+#: a candump -L line python-can's reader takes as a frame: (time) bus id#payload, the payload
+#: hex bytes, ``#F`` and hex bytes (FD, F the flags), or ``R`` and a length (remote), and an
+#: optional direction; python-can's reader itself takes any first and last character as the
+#: parentheses and any odd digit count, which would give a wrong time or payload, not an error
+_CANDUMP_LINE = re.compile(r"\(([^()\s]+)\)\s+\S+\s+[0-9A-Fa-f]{1,8}#(?:(?:#[0-9A-Fa-f])?(?:[0-9A-Fa-f]{2})*|[Rr]\d*)"
+                           r"(?:\s+[RrTt])?\s*")
 
 
-def _read_candump(path: str | os.PathLike) -> list[can.Message] | None:
+def _python_can_line(line: str) -> list[can.Message] | None:
+    """python-can's reading of one candump line, or None when it is no frame."""
+    m = _CANDUMP_LINE.fullmatch(line)
+    if m is None:
+        return None
+    try:
+        float(m.group(1))
+        return list(can.io.canutils.CanutilsLogReader(io.StringIO(line)))
+    except (ValueError, IndexError):
+        return None
+
+
+def _read_candump(path: str | os.PathLike, skipped: list[tuple[int, str]] | None) -> list[can.Message]:
     """candump -L lines ``(t) chan ID#HEX`` -> messages as python-can builds them (is_rx, channel
-    a str unless all digits, extended for ids of more than 3 digits); None at any other line."""
+    a str unless all digits, extended for ids of more than 3 digits); any other line by
+    ``_python_can_line``; a line that is no frame skipped into ``skipped`` (see ``read_can_log``)."""
     Message = can.Message
     out: list[can.Message] = []
     append = out.append
     with open(path, encoding="ascii", errors="replace") as fh:
-        for line in fh:
+        for lineno, line in enumerate(fh, 1):
             parts = line.split()
             if not parts:
                 continue
-            if len(parts) != 3:
-                return None
-            ts, chan, frame = parts
-            cid, sep, data = frame.partition("#")
-            if not sep or len(data) % 2 or (data and data[0] in "#Rr") or not ts.startswith("("):
-                return None
-            can_id = int(cid, 16)
-            if can_id & 0x20000000:  # CAN_ERR_FLAG: python-can's own handling
-                return None
-            try:
-                payload = bytearray.fromhex(data)
-            except ValueError:
-                return None
-            append(Message(timestamp=float(ts[1:-1]), arbitration_id=can_id, is_extended_id=len(cid) > 3,
-                           dlc=len(payload), data=payload, channel=bus_name(chan),
-                           check=False))
+            if len(parts) == 3:
+                ts, chan, frame = parts
+                cid, sep, data = frame.partition("#")
+                if (sep and not len(data) % 2 and not (data and data[0] in "#Rr") and ts.startswith("(")
+                        and ts.endswith(")")):
+                    try:
+                        can_id = int(cid, 16)
+                        payload = bytearray.fromhex(data)
+                        t = float(ts[1:-1])
+                    except ValueError:
+                        can_id = -1
+                    if 0 <= can_id < 0x20000000 and len(cid) <= 8:  # CAN_ERR_FLAG: python-can's own handling
+                        append(Message(timestamp=t, arbitration_id=can_id, is_extended_id=len(cid) > 3,
+                                       dlc=len(payload), data=payload, channel=bus_name(chan), check=False))
+                        continue
+            msgs = _python_can_line(line)
+            if msgs is None:
+                if skipped is None:
+                    raise InputError(f"{path}: line {lineno}: not a candump frame: {printable(line.rstrip())}")
+                skipped.append((lineno, line.rstrip()))
+                continue
+            out.extend(msgs)
     return out
 
 
@@ -330,40 +360,133 @@ def _num(v: Any) -> float:
 
 
 def fix_from_log(d: Mapping[str, Any]) -> GnssFix:
-    """A GnssFix back from its ``/gnss/input`` message (null -> NaN)."""
-    kw = {k: _num(d.get(k)) for k in _FIX_FLOATS}
-    return GnssFix(**kw, mode=int(d.get("mode") or 0), source=str(d.get("source") or "gnss"),
-                   extra=dict(d.get("extra") or {}))
+    """A GnssFix back from its ``/gnss/input`` message (null -> NaN). Raises ValueError (or
+    TypeError) for a message that is no fix: a field of the wrong type."""
+    if not isinstance(d, Mapping):
+        raise ValueError(f"not an object but {type(d).__name__}")
+    kw = {}
+    for k in _FIX_FLOATS:
+        v = d.get(k)
+        if not (v is None or (isinstance(v, (int, float)) and not isinstance(v, bool))):
+            raise ValueError(f"{k}: {printable(v, 40)} is not a number")
+        kw[k] = _num(v)
+    extra = d.get("extra") or {}
+    mode = d.get("mode") or 0
+    if not isinstance(extra, Mapping) or not isinstance(mode, int):
+        raise ValueError("extra: not an object" if not isinstance(extra, Mapping)
+                         else f"mode: {printable(mode, 40)} is not an integer")
+    return GnssFix(**kw, mode=int(mode), source=str(d.get("source") or "gnss"), extra=dict(extra))
 
 
 def frame_from_log(f: Mapping[str, Any]) -> can.Message:
-    """A can.Message back from one ``/can/rx`` frame dict (``iter_can_frames``)."""
-    return can.Message(timestamp=float(f["t"]), arbitration_id=int(f["id"]),
-                       is_extended_id=bool(f["extended"]), dlc=int(f["dlc"]),
-                       data=bytes.fromhex(f["data"]), channel=f.get("channel"),
-                       is_error_frame=bool(f.get("error")), is_remote_frame=bool(f.get("remote")),
+    """A can.Message back from one ``/can/rx`` frame dict (``iter_can_frames``; a null time is
+    NaN). Raises ValueError (or TypeError, KeyError) for a dict that is no frame."""
+    return _frame(f["t"], f["id"], f["extended"], f["dlc"], f["data"], f.get("channel"), f.get("error"),
+                  f.get("remote"))
+
+
+def _frame(t: Any, can_id: Any, ext: Any, dlc: Any, data: Any, channel: Any, error: Any, remote: Any) -> can.Message:
+    if t is None:
+        t = math.nan
+    elif not isinstance(t, (int, float)) or isinstance(t, bool):
+        raise ValueError(f"t: {printable(t, 40)} is not a number")
+    if not isinstance(can_id, int) or not 0 <= can_id < 1 << 29:
+        raise ValueError(f"id: {printable(can_id, 40)} is not a CAN id")
+    if not isinstance(dlc, int) or not 0 <= dlc <= 64:
+        raise ValueError(f"dlc: {printable(dlc, 40)} is not a length")
+    if not isinstance(data, str):
+        raise ValueError(f"data: {printable(data, 40)} is not hex")
+    try:
+        payload = bytes.fromhex(data)
+    except ValueError:
+        raise ValueError(f"data: {printable(data, 40)} is not hex") from None
+    if not (channel is None or isinstance(channel, (str, int))):
+        raise ValueError(f"channel: {printable(channel, 40)} is not a bus name")
+    return can.Message(timestamp=float(t), arbitration_id=can_id, is_extended_id=bool(ext), dlc=dlc,
+                       data=payload, channel=channel, is_error_frame=bool(error), is_remote_frame=bool(remote),
                        check=False)
 
 
-def read_mcap_inputs(path: str | os.PathLike) -> tuple[list[can.Message], list[tuple[float, GnssFix, str | None]]]:
+def _frames_of_rx(msg: Any) -> list[can.Message]:
+    """The frames of one ``/can/rx`` message (navd.CanFrameBatch: columns ``CAN_KEYS`` of ``n``
+    values each, or one navd.CanFrame). Raises ValueError for a message that is neither."""
+    from .mcaplog.writer import CAN_KEYS
+
+    if not isinstance(msg, Mapping):
+        raise ValueError(f"not an object but {type(msg).__name__}")
+    if "n" not in msg:
+        try:
+            return [frame_from_log(msg)]
+        except KeyError as exc:
+            raise ValueError(f"no {printable(exc.args[0], 40)} field") from None
+    n = msg["n"]
+    if not isinstance(n, int) or n < 0:
+        raise ValueError(f"n: {printable(n, 40)} is not a count")
+    cols = []
+    for k in CAN_KEYS:
+        c = msg.get(k)
+        if not isinstance(c, list) or len(c) != n:
+            raise ValueError(f"column {k!r} " + ("missing" if c is None else "not a list" if not isinstance(c, list)
+                                                 else f"of {len(c)} values, n is {n}"))
+        cols.append(c)
+    return [_frame(*row) for row in zip(*cols)]
+
+
+def _log_time(ns: int) -> str:
+    """An MCAP log time (ns since the UTC epoch) as UTC and ns, for an error message."""
+    import datetime as dt
+
+    try:
+        utc = dt.datetime.fromtimestamp(ns / 1e9, dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+    except (OverflowError, OSError, ValueError):
+        return f"{ns} ns"
+    return f"{utc} ({ns} ns)"
+
+
+def read_mcap_inputs(path: str | os.PathLike, *, sort: bool = True
+                     ) -> tuple[list[can.Message], list[tuple[float, GnssFix, str | None]]]:
     """The raw inputs of a navd log: /can/rx frames sorted by receive time (stable), and the
-    /gnss/input fixes not from CAN as (arrival, fix, raw)."""
-    from .mcaplog.reader import expand_can, read_log
+    /gnss/input fixes not from CAN as (arrival, fix, raw), sorted by arrival (``sort`` False:
+    both in log order, as the replay screens their times, ``screen_inputs``). A message that
+    is not what navd writes (not JSON, a batch with a column missing or of another length, a
+    payload that is not hex, a fix field of the wrong type) raises InputError naming the
+    topic and its log time."""
+    from mcap.records import Message
+
+    from .mcaplog.reader import RecordScan, scan_records
 
     frames: list[can.Message] = []
     fixes: list[tuple[float, GnssFix, str | None]] = []
-    for topic, _, msg in read_log(path, topics=("/can/rx", "/gnss/input")):
-        if topic == "/can/rx":
-            frames.extend(frame_from_log(f) for f in expand_can(msg))
-        else:
-            fix = fix_from_log(msg)
-            if fix.source.startswith("can:"):
+    scan = RecordScan()
+    for rec in scan_records(path, scan):
+        if not isinstance(rec, Message):
+            continue
+        ch = scan.channels.get(rec.channel_id)
+        if ch is None:
+            raise LogError(f"{path}: message on unknown channel {rec.channel_id}")
+        topic = ch.topic
+        if topic != "/can/rx" and topic != "/gnss/input":
+            continue
+        try:
+            if ch.message_encoding != "json":
+                raise ValueError(f"encoding {printable(ch.message_encoding, 40)}, not json")
+            msg = json.loads(rec.data)
+            if topic == "/can/rx":
+                frames.extend(_frames_of_rx(msg))
                 continue
-            t_arr = fix.extra.get("t_arrival")
-            t_arr = float(t_arr) if isinstance(t_arr, (int, float)) and math.isfinite(t_arr) else fix.t
-            fixes.append((t_arr, fix, msg.get("raw")))
-    frames.sort(key=lambda m: m.timestamp)
-    fixes.sort(key=lambda e: e[0])
+            fix = fix_from_log(msg)
+            raw = msg.get("raw")
+        except (ValueError, TypeError, RecursionError) as exc:
+            raise InputError(f"{path}: {topic} at log time {_log_time(rec.log_time)}: {printable(str(exc))}"
+                             ) from None
+        if fix.source.startswith("can:"):
+            continue
+        t_arr = fix.extra.get("t_arrival")
+        t_arr = float(t_arr) if isinstance(t_arr, (int, float)) and math.isfinite(t_arr) else fix.t
+        fixes.append((t_arr, fix, raw))
+    if sort:
+        frames.sort(key=lambda m: m.timestamp)
+        fixes.sort(key=lambda e: e[0])
     return frames, fixes
 
 
@@ -416,6 +539,26 @@ class ReplayResult:
     log_cpu_s: float = 0.0
     error: str | None = None
     alert_changes: list = field(default_factory=list)  # (t, name, active)
+    #: what the screen of the input times found, per stream ("can", "gnss"; ``screen_inputs``)
+    times: dict[str, TimeScreen] = field(default_factory=dict)
+    #: lines of the CAN log that are no frame, skipped, and the first of them (number, text)
+    lines_skipped: int = 0
+    first_skipped: tuple[int, str] | None = None
+
+    def notes(self) -> list[str]:
+        """What the summary says beyond the counts: inputs dropped, skipped or out of order
+        (empty for clean inputs)."""
+        out = []
+        if self.lines_skipped:
+            ln, text = self.first_skipped or (0, "")
+            out.append(f"can: {self.lines_skipped} line{'s' if self.lines_skipped > 1 else ''} that are no "
+                       f"candump frame skipped, the first line {ln}: {printable(text, 80)}")
+        for kind, unit in (("can", "frames"), ("gnss", "fixes")):
+            sc = self.times.get(kind)
+            text = sc.describe(unit) if sc is not None else None
+            if text is not None:
+                out.append(text)
+        return out
 
     @property
     def duration_s(self) -> float:
@@ -427,20 +570,75 @@ class ReplayResult:
         return self.duration_s / self.wall_s if self.wall_s > 0 else math.nan
 
 
+#: s: a CAN log and a GNSS file whose times are further apart than this, without overlapping,
+#: are not of one drive (the estimator would integrate the gap between them)
+MAX_STREAMS_APART_S = 60.0
+
+
+def _frame_time_array(frames: Sequence[can.Message] | Sequence[CanRow]) -> np.ndarray:
+    if isinstance(frames, CanRows):
+        return frames.time_array()
+    if frames and isinstance(frames[0], tuple):
+        return np.array([r[0] for r in frames], dtype=np.float64)
+    return np.array([m.timestamp for m in frames], dtype=np.float64)
+
+
+def screen_inputs(frames: Sequence[can.Message] | Sequence[CanRow], fixes: list[tuple[float, GnssFix, Any]],
+                  source: str = "") -> tuple[Sequence[Any], list[tuple[float, GnssFix, Any]], dict[str, TimeScreen]]:
+    """The frames and fixes without the ones whose time is NaN, infinite or an absurd jump
+    away from their stream's neighbours (``navd.timescreen``: frames by receive time, fixes by
+    arrival, each in the order given; a fix also when it is valid more than
+    ``JUMP_S["gnss"]`` after its arrival), and what was found per stream.
+    Raises InputError when what is left of the two streams is more than
+    ``MAX_STREAMS_APART_S`` apart (a CAN log and an NMEA file of different drives)."""
+    t_can = _frame_time_array(frames)
+    keep, can_screen = screen("can", t_can)
+    if keep is not None:
+        frames = [frames[k] for k in keep.tolist()]
+        t_can = t_can[keep]
+    gnss_screen = TimeScreen(kind="gnss")
+    t_fix = np.zeros(0)
+    if fixes:
+        t_fix = np.array([f[0] for f in fixes], dtype=np.float64)
+        # a fix valid long after it arrived is from no clock of this drive (a stale one is
+        # the sanity check's: rejected and counted as stale)
+        t_valid = np.array([f[1].t for f in fixes], dtype=np.float64)
+        with np.errstate(invalid="ignore"):
+            flags = np.where(~np.isfinite(t_valid), NON_FINITE,
+                             np.where(t_valid - t_fix > JUMP_S["gnss"], ABSURD, KEPT)).astype(np.int8)
+        keep, gnss_screen = screen("gnss", t_fix, flags)
+        if keep is not None:
+            fixes = [fixes[k] for k in keep.tolist()]
+            t_fix = t_fix[keep]
+    if len(t_can) and len(t_fix):
+        c0, c1, g0, g1 = t_can.min(), t_can.max(), t_fix.min(), t_fix.max()
+        apart = max(g0 - c1, c0 - g1)
+        if apart > MAX_STREAMS_APART_S:
+            raise InputError(f"{source or 'replay'}: the CAN frames ({c0:.3f} .. {c1:.3f} s) and the GNSS fixes "
+                             f"({g0:.3f} .. {g1:.3f} s, UTC epoch) are {apart:.6g} s apart: not of one drive")
+    return frames, fixes, {"can": can_screen, "gnss": gnss_screen}
+
+
 def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow], fixes: list[tuple[float, GnssFix, Any]],
                out: str | os.PathLike | None = None, *, attachments: Mapping[str, bytes] | None = None,
                metadata: Mapping[str, Any] | None = None, progress: Progress | None = None,
                on_state: Callable[[dict], None] | None = None, source: str = "",
-               log_process: bool = True) -> ReplayResult:
+               log_process: bool = True, screened: Mapping[str, TimeScreen] | None = None) -> ReplayResult:
     """Feed frames (``can.Message`` objects, or ``CanRow`` tuples from ``read_can_rows``: the
     same outputs and log) and fixes through a ``Pipeline`` in arrival order, logging to
     ``out`` (an ``.mcap`` path, or None for no log). ``on_state`` sees every state output;
     ``progress(done, total)`` is called every few thousand events. ``log_process``: the log
     is written by a process of its own where one can run (``navd.mcaplog.LogProcess``: the
-    same file, on another core); False keeps it in this one."""
+    same file, on another core); False keeps it in this one. The inputs' times are screened
+    first (``screen_inputs``) unless ``screened`` says what a screen already found. The local
+    plane's origin is the configuration's ``gnss.origin`` where there is one, as in the daemon
+    (not the origin persisted in a state directory: a replay depends on its inputs only)."""
+    from .gnss.origin import resolve_origin
     from .mcaplog import LogProcess, NavLog
 
-    res = ReplayResult(source=source, out=str(out) if out is not None else None)
+    if screened is None:
+        frames, fixes, screened = screen_inputs(frames, fixes, source)
+    res = ReplayResult(source=source, out=str(out) if out is not None else None, times=dict(screened))
     log = None
     if out is not None:
         md = {"car": config.car.name, **(metadata or {})}
@@ -454,7 +652,8 @@ def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow],
     rows = bool(frames) and isinstance(frames[0], tuple)
     cols = isinstance(frames, CanRows)
     times = frames.times if cols else [r[0] for r in frames] if rows else []  # type: ignore[union-attr]
-    pipe = Pipeline(config, log=log, gnss_expected=bool(fixes) or None, defer_controls=True)
+    pipe = Pipeline(config, log=log, frame=resolve_origin(config.gnss.origin, None), gnss_expected=bool(fixes) or None,
+                    defer_controls=True)
     if log is not None and log_process:
         # the child inherits the rows and the pipeline's encoder, and makes the output frames
         log = pipe.log = LogProcess.start(log, inherit=(frames, times), encoder=pipe.encoder) or log
@@ -590,17 +789,35 @@ def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow],
     return res
 
 
+#: the largest share of a candump file's lines that may be no frame (skipped, counted): a
+#: torn last line, a line garbled in transfer; more and the file is refused
+MAX_SKIPPED_FRACTION = 0.1
+
+
 def replay_files(config: Config | str | os.PathLike, can_log: str | os.PathLike,
                  nmea: str | os.PathLike | None = None, out: str | os.PathLike | None = None,
                  **kw: Any) -> ReplayResult:
     """Replay a CAN log file and an NMEA file (optional) with ``config`` (a Config or a
-    path); see ``run_events`` for the keywords."""
+    path); see ``run_events`` for the keywords. Lines of a candump file that are no frame are
+    skipped and counted (``ReplayResult.lines_skipped``) where they are at most
+    ``MAX_SKIPPED_FRACTION`` of its lines; more raise InputError naming the file and the
+    first of them."""
     cfg = config if isinstance(config, Config) else load_config(config)
     frames = read_can_rows(can_log) if str(can_log).lower().endswith(".log") else None
+    skipped: list[tuple[int, str]] = []
     if frames is None:
-        frames = read_can_log(can_log)
+        frames = read_can_log(can_log, skipped)
+    if skipped:
+        total = len(frames) + len(skipped)
+        if not frames or len(skipped) > MAX_SKIPPED_FRACTION * total:
+            ln, text = skipped[0]
+            raise InputError(f"{can_log}: line {ln}: not a candump frame: {printable(text, 80)} "
+                             f"({len(skipped)} of {total} lines are not: not a candump -L file?)")
     fixes = read_nmea(nmea, cfg) if nmea is not None else []
-    return run_events(cfg, frames, fixes, out, source=str(can_log), **kw)
+    res = run_events(cfg, frames, fixes, out, source=str(can_log), **kw)
+    res.lines_skipped = len(skipped)
+    res.first_skipped = skipped[0] if skipped else None
+    return res
 
 
 def replay_mcap(log_path: str | os.PathLike, out: str | os.PathLike | None = None,
@@ -614,7 +831,13 @@ def replay_mcap(log_path: str | os.PathLike, out: str | os.PathLike | None = Non
     atts = read_atts(log_path)
     md = read_md(log_path).get("navd", {})
     extra = {k: v for k, v in md.items() if k not in _NAVLOG_KEYS}
-    frames, fixes = read_mcap_inputs(log_path)
+    # the times are screened in log order (an absurd batch is told by its neighbours there),
+    # then the inputs sorted as read_mcap_inputs sorts them
+    frames, fixes = read_mcap_inputs(log_path, sort=False)
+    frames, fixes, screened = screen_inputs(frames, fixes, str(log_path))
+    frames.sort(key=lambda m: m.timestamp)  # type: ignore[union-attr]
+    fixes.sort(key=lambda e: e[0])
+    kw["screened"] = screened
     if config is not None:
         cfg = config if isinstance(config, Config) else load_config(config)
         extra.pop("car", None)
@@ -622,7 +845,12 @@ def replay_mcap(log_path: str | os.PathLike, out: str | os.PathLike | None = Non
         return run_events(cfg, frames, fixes, out, source=str(log_path), **kw)
     # the DBCs are opened again by the decoder and encoder: keep the directory for the run
     with tempfile.TemporaryDirectory(prefix="navd-replay-") as tmp:
-        cfg = config_from_attachments(atts, tmp, md.get("config_name"))
+        try:
+            cfg = config_from_attachments(atts, tmp, md.get("config_name"))
+        except ConfigError as exc:
+            # the configuration rebuilt in tmp is the log's: say so, not where tmp was
+            text = str(exc).replace(str(Path(tmp) / "config.yaml"), "its attached configuration")
+            raise ConfigError(printable(text.replace(str(tmp), "(attachments)"), 400), file=str(log_path)) from None
         kw.setdefault("attachments", atts)
         kw.setdefault("metadata", extra)
         return run_events(cfg, frames, fixes, out, source=str(log_path), **kw)
@@ -671,7 +899,7 @@ def _one(args: tuple[str, str, str | None]) -> ReplayResult:
     try:
         return replay_mcap(path, out, config)
     except (NavdError, OSError, ValueError, KeyError) as exc:
-        return ReplayResult(source=path, out=out, error=f"{type(exc).__name__}: {exc}")
+        return ReplayResult(source=path, out=out, error=f"{type(exc).__name__}: {printable(str(exc), 300)}")
 
 
 def replay_dir(directory: str | os.PathLike, outdir: str | os.PathLike, *, jobs: int = 1,

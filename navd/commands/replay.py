@@ -13,10 +13,21 @@ import os
 import sys
 from pathlib import Path
 
-from ..errors import ConfigError
+from ..errors import ConfigError, NavdError
+from ..textsafe import printable
 
 
 def _run(args: argparse.Namespace) -> int:
+    try:
+        return _replay(args)
+    except NavdError as exc:
+        # the message may carry a log's strings (attachment names, payloads): no control
+        # characters to the terminal
+        exc.args = (printable(str(exc), 1000),)
+        raise
+
+
+def _replay(args: argparse.Namespace) -> int:
     from .. import replay as R
 
     progress = None if args.no_progress else R.tty_progress(sys.stderr)
@@ -43,6 +54,8 @@ def _run(args: argparse.Namespace) -> int:
     print(f"{res.frames} frames, {res.fixes} fixes, {res.states} states, {res.alerts_raised} alerts raised, "
           f"{res.duration_s:.1f} s of drive in {res.wall_s:.2f} s ({res.speed_x:.0f}x real time)"
           + (f" -> {res.out}" if res.out else ""), file=sys.stderr)
+    for note in res.notes():
+        print(f"warning: {note}", file=sys.stderr)
     return 0
 
 
