@@ -42,11 +42,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from . import __version__
 from .alerts import ALERT_NAMES, AlertConfig
-from .errors import LogError
+from .config import parse_yaml
+from .errors import ConfigError, LogError
 from .mcaplog.reader import RecordScan, scan_records
 from .textsafe import printable
 
@@ -555,8 +555,8 @@ def slip_threshold_deg(data: LogData) -> float:
     name = _config_attachment(data)
     if name is not None:
         try:
-            raw = yaml.safe_load(data.attachments[name])
-        except yaml.YAMLError:
+            raw = parse_yaml(data.attachments[name], name)  # bounded: depth, size, aliases
+        except ConfigError:
             raw = None
         alerts = raw.get("alerts") if isinstance(raw, dict) else None
         v = alerts.get("slip_deg") if isinstance(alerts, dict) else None

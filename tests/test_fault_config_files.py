@@ -283,3 +283,17 @@ def test_hostile_config_attachment_is_a_config_error(tmp_path, data, words):
             R.config_from_attachments({name: data}, tmp_path / "w")
         if name.startswith("config/"):
             assert words in str(exc.value) and str(exc.value).startswith(f"{name}: ")
+
+
+def test_review_reads_a_hostile_config_attachment_with_the_same_loader(log, tmp_path):
+    """navd review takes alerts.slip_deg from the log's config: a nesting bomb there ended the
+    review in a RecursionError traceback; now the attachment is skipped (navd's default line)
+    and a sound one is still read."""
+    from navd import review
+
+    deep = tmp_path / "deep.mcap"
+    with_config_attachment(log, deep, b"car: " + b"[" * 100_000 + b"]" * 100_000)
+    assert review.slip_threshold_deg(review.load(deep)) == review.SLIP_LINE_DEG
+    six = tmp_path / "six.mcap"
+    with_config_attachment(log, six, (car_text() + "alerts: {slip_deg: 6.0}\n").encode())
+    assert review.slip_threshold_deg(review.load(six)) == 6.0 != review.SLIP_LINE_DEG
