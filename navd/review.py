@@ -221,18 +221,30 @@ DIAGNOSTICS_SPECS: dict[str, dict[str, _Field]] = {
 }
 
 
+def _plan(spec: dict[str, _Field]) -> tuple:
+    """``spec`` as the tuple ``problem`` walks: (key, required, bound, check, is a plain number)."""
+    return tuple((k, r.required, r.bound, _CHECKS[r.kind], r.kind == "num") for k, r in spec.items())
+
+
+#: the plans of SPECS and DIAGNOSTICS_SPECS, made once (a 60 s drive has 3,000 states to check)
+_PLANS = {id(s): _plan(s) for s in (*SPECS.values(), *DIAGNOSTICS_SPECS.values())}
+
+
 def problem(msg: Any, spec: dict[str, _Field]) -> str | None:
     """Why the message ``msg`` (decoded JSON) cannot be used as ``spec`` says (``"FIELD:
     reason"``), or None when it can."""
     if not isinstance(msg, dict):
         return f"{_json_type(msg)}, not an object"
-    for key, rule in spec.items():
-        v = msg.get(key)
+    get = msg.get
+    for key, required, bound, check, plain in _PLANS.get(id(spec)) or _plan(spec):
+        v = get(key)
         if v is None:
-            if rule.required:
+            if required:
                 return f"{key}: {'null' if key in msg else 'missing'}"
             continue
-        why = _CHECKS[rule.kind](v, rule.bound)
+        if plain and type(v) is float and -bound <= v <= bound:  # the common case, without a call
+            continue
+        why = check(v, bound)
         if why is not None:
             return f"{key}: {why}"
     return None
