@@ -89,7 +89,8 @@ def _lock_one(d: Path, what: str) -> int | None:
         raise
     except OSError as exc:
         os.close(fd)
-        log.warning("%s: cannot lock (%s); a second navd on this %s would not be detected", p, exc.strerror or exc, what)
+        log.warning("%s: cannot lock (%s); a second navd on this %s would not be detected",
+                    p, exc.strerror or exc, what)
         return None
     return fd
 

@@ -80,8 +80,7 @@ def test_second_daemon_on_the_same_directories_exits_75_and_leaves_the_first_alo
         a.kill()
     assert a.returncode == 0, err[-2000:]
     assert is_finalised(first) and first.stat().st_ino == ino
-    meta = {m for _, m in _metadata_names(first)}
-    assert "navd.repair" not in meta
+    assert "navd.repair" not in _metadata_names(first)  # nobody rewrote it
     # the first one's log covers its whole run: from its start to its SIGTERM, not 5 s of it
     status = [(t, m) for t, _, m in read_log(first, topics=("/nav/status",))]
     assert status[-1][1]["stopping"] is True
@@ -90,12 +89,11 @@ def test_second_daemon_on_the_same_directories_exits_75_and_leaves_the_first_alo
     assert facts.duration_s >= (t_a_stopped - t_a_started) - 1.0
 
 
-def _metadata_names(path):
+def _metadata_names(path) -> set[str]:
     from mcap.reader import make_reader
 
     with open(path, "rb") as f:
-        for m in make_reader(f).iter_metadata():
-            yield None, m.name
+        return {m.name for m in make_reader(f).iter_metadata()}
 
 
 def test_a_killed_daemon_leaves_no_lock_behind(tmp_path):
