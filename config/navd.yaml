@@ -2,6 +2,11 @@
 # may be left out. Relative paths are relative to the file that contains them. An unknown key,
 # a wrong type or an impossible value stops navd with `error: FILE: KEY: reason`, exit status 78;
 # `navd check-config FILE` checks a file and does nothing else.
+# Every number has a physical range, written beside it as `range [lo, hi] unit` (both included):
+# a value outside it, or infinite, is refused the same way. A config or car file must be a
+# regular file of at most 256 KiB (a FIFO or a device is refused, not waited on); YAML anchors
+# and aliases may be used, but a document may not expand beyond 2 x 256 Ki nodes and scalar
+# characters (aliases counted at each use) nor nest deeper than 64 levels.
 
 # The car profile: a mapping (schema in config/examples/reference-car.yaml) or the path of a
 # YAML file whose top-level `car:` mapping is used. No default.
