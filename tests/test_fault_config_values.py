@@ -180,3 +180,65 @@ def test_units_in_messages_are_the_fields_own(tmp_path):
     with pytest.raises(ConfigError) as exc:
         load_config(write(tmp_path, doc))
     assert str(exc.value).endswith("output.ids.NAVD_STATUS: must be in [0, 536870911], got -1")
+
+
+def _walk_values(obj, path=""):
+    """(dotted key, field, value) of every numeric field of a loaded config."""
+    if not dataclasses.is_dataclass(obj):
+        return
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        key = f"{path}.{f.name}" if path else f.name
+        if dataclasses.is_dataclass(v):
+            yield from _walk_values(v, key)
+        elif isinstance(v, tuple) and v and dataclasses.is_dataclass(v[0]):
+            for i, item in enumerate(v):
+                yield from _walk_values(item, f"{key}[{i}]")
+        elif RANGE in f.metadata:
+            yield key, f, v
+
+
+def test_seeded_fuzz_accepted_configs_hold_every_range_and_the_rest_is_a_config_error(tmp_path):
+    """300 configs with one to three numeric keys set to random numbers (tiny, huge, infinite,
+    NaN, negative, near the bounds) or to values of the wrong type: each either loads with every
+    numeric key inside its range, or is a ConfigError naming the file with a short message;
+    nothing else escapes."""
+    import random
+
+    rng = random.Random(24)
+    cases = CASES
+    accepted = refused = 0
+    for _ in range(300):
+        doc = base_doc()
+        for _ in range(rng.randint(1, 3)):
+            path, cls, f = rng.choice(cases)
+            keys, _ = _where(path, f.name)
+            lo, hi = f.metadata[RANGE]
+            kind = rng.random()
+            if kind < 0.4:
+                value = rng.uniform(lo, hi)
+                if _strip(typing.get_type_hints(cls)[f.name]) is int:
+                    value = int(value)
+            elif kind < 0.7:
+                value = rng.choice([-1, 1]) * 10.0 ** rng.uniform(-320, 308)
+            elif kind < 0.85:
+                value = rng.choice([math.inf, -math.inf, math.nan, 2 ** 70, -(2 ** 70), 0, -0.0])
+            else:
+                value = rng.choice(["1e3", True, [1.0], {"v": 1}, None, "\x1b[31m" * 50])
+            _set(doc, keys, f.name, value)
+        p = write(tmp_path, doc)
+        try:
+            cfg = load_config(p)
+        except ConfigError as exc:
+            refused += 1
+            assert exc.file == str(p) and exc.reason and len(str(exc)) < 600, str(exc)[:600]
+            assert "\x1b" not in str(exc)
+            continue
+        accepted += 1
+        for key, f, v in _walk_values(cfg):
+            if v is None:
+                continue
+            lo, hi = f.metadata[RANGE]
+            for x in (v.values() if isinstance(v, dict) else [v]):
+                assert lo <= x <= hi and math.isfinite(x), (key, x)
+    assert accepted > 50 and refused > 100, (accepted, refused)
