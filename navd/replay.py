@@ -794,6 +794,19 @@ def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow],
 MAX_SKIPPED_FRACTION = 0.1
 
 
+def _read_can_log_skipping(path: str | os.PathLike) -> tuple[list[can.Message], list[tuple[int, str]]]:
+    """``read_can_log`` with the lines that are no frame skipped, and those lines; InputError
+    naming the file and the first of them when they are over ``MAX_SKIPPED_FRACTION``."""
+    skipped: list[tuple[int, str]] = []
+    frames = read_can_log(path, skipped)
+    total = len(frames) + len(skipped)
+    if skipped and (not frames or len(skipped) > MAX_SKIPPED_FRACTION * total):
+        ln, text = skipped[0]
+        raise InputError(f"{path}: line {ln}: not a candump frame: {printable(text, 80)} "
+                         f"({len(skipped)} of {total} lines are not: not a candump -L file?)")
+    return frames, skipped
+
+
 def replay_files(config: Config | str | os.PathLike, can_log: str | os.PathLike,
                  nmea: str | os.PathLike | None = None, out: str | os.PathLike | None = None,
                  **kw: Any) -> ReplayResult:
@@ -806,13 +819,7 @@ def replay_files(config: Config | str | os.PathLike, can_log: str | os.PathLike,
     frames = read_can_rows(can_log) if str(can_log).lower().endswith(".log") else None
     skipped: list[tuple[int, str]] = []
     if frames is None:
-        frames = read_can_log(can_log, skipped)
-    if skipped:
-        total = len(frames) + len(skipped)
-        if not frames or len(skipped) > MAX_SKIPPED_FRACTION * total:
-            ln, text = skipped[0]
-            raise InputError(f"{can_log}: line {ln}: not a candump frame: {printable(text, 80)} "
-                             f"({len(skipped)} of {total} lines are not: not a candump -L file?)")
+        frames, skipped = _read_can_log_skipping(can_log)
     fixes = read_nmea(nmea, cfg) if nmea is not None else []
     res = run_events(cfg, frames, fixes, out, source=str(can_log), **kw)
     res.lines_skipped = len(skipped)
@@ -882,11 +889,25 @@ def play_to_bus(frames: Iterable[can.Message], bus: can.BusABC, *, realtime: boo
     return n
 
 
-def frames_of(path: str | os.PathLike) -> list[can.Message]:
-    """The received frames of a navd MCAP log, or of any python-can log file, in time order."""
-    if str(path).endswith(".mcap"):
-        return read_mcap_inputs(path)[0]
-    return read_can_log(path)
+def frames_of(path: str | os.PathLike, notes: list[str] | None = None) -> list[can.Message]:
+    """The received frames of a navd MCAP log (in time order), or of any python-can log file
+    (in file order), without those of a NaN, infinite or absurd time (``screen_inputs``) and
+    a candump file's lines that are no frame (``replay_files``' rule); ``notes`` gets what
+    was dropped or found, as ``ReplayResult.notes`` says it."""
+    mcap = str(path).endswith(".mcap")
+    res = ReplayResult(source=str(path))
+    if mcap:
+        frames: Sequence[can.Message] = read_mcap_inputs(path, sort=False)[0]
+    else:
+        frames, skipped = _read_can_log_skipping(path)
+        res.lines_skipped, res.first_skipped = len(skipped), (skipped[0] if skipped else None)
+    frames, _, res.times = screen_inputs(frames, [], str(path))
+    out = list(frames)
+    if mcap:
+        out.sort(key=lambda m: m.timestamp)
+    if notes is not None:
+        notes.extend(res.notes())
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -958,7 +979,7 @@ def tty_progress(stream: Any = None) -> Progress | None:
 
 
 __all__ = [
-    "ReplayResult", "run_events", "replay_files", "replay_mcap", "replay_dir", "summary_table",
+    "ReplayResult", "run_events", "screen_inputs", "replay_files", "replay_mcap", "replay_dir", "summary_table",
     "read_can_log", "read_can_rows", "CanRow", "read_nmea", "read_mcap_inputs", "merge", "fix_from_log", "frame_from_log",
     "log_attachments", "config_from_attachments", "play_to_bus", "frames_of", "tty_progress",
 ]

@@ -428,3 +428,41 @@ def test_replay_honours_the_configured_gnss_origin(clip, tmp_path):
     gap = [LocalFrame(c["lat"], c["lon"]).to_enu(s["lat"], s["lon"], 0.0) for s in states
            for c in (clean.get(s["t"]),) if c is not None]
     assert len(gap) > 150 and max(math.hypot(e, n) for e, n, _ in gap) < 0.5
+
+
+# ---------------------------------------------------------------------------------------------
+# --to-bus and directories
+# ---------------------------------------------------------------------------------------------
+
+
+def test_to_bus_realtime_does_not_wait_for_an_absurd_time(clip, tmp_path):
+    """A line +1e8 s would have made --realtime sleep 1e8 s before its frame: frames_of drops
+    it and says so; the pacing then sleeps the clip's own 10 s."""
+    import can
+
+    lines = list(clip["can"])
+    lines[500] = _shift(lines[500], 1e8)
+    notes: list[str] = []
+    frames = R.frames_of(_write(tmp_path / "can.log", lines), notes)
+    assert len(frames) == len(lines) - 1 and len(notes) == 1 and "1 with an absurd time dropped" in notes[0]
+    slept, now = [], [0.0]
+
+    def sleep(s):  # a clock that advances only when slept
+        slept.append(s)
+        now[0] += s
+
+    with can.Bus(interface="virtual", channel="fault-rt") as tx:
+        R.play_to_bus(frames, tx, realtime=True, sleep=sleep, clock=lambda: now[0])
+    assert sum(slept) == pytest.approx(frames[-1].timestamp - frames[0].timestamp, abs=1e-6) and sum(slept) < CLIP_S
+
+
+def test_a_directory_replay_says_what_each_file_dropped(clip, tmp_path, capsys):
+    src = tmp_path / "in"
+    src.mkdir()
+    (src / "a.mcap").write_bytes(clip["mcap"].read_bytes())
+    _rewrite(clip["mcap"], src / "b.mcap", _on("/can/rx", 30, lambda m: dict(m, t=[x + 1e8 for x in m["t"]])))
+    rc = cli.main(["replay", str(src), "--out", str(tmp_path / "out"), "--jobs", "1"])
+    err = capsys.readouterr().err
+    assert rc == 0
+    warned = [ln for ln in err.splitlines() if ln.startswith("warning: ")]
+    assert len(warned) == 1 and warned[0].startswith("warning: b.mcap: can: ") and "with an absurd time dropped" in warned[0]

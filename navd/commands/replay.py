@@ -41,6 +41,9 @@ def _replay(args: argparse.Namespace) -> int:
             raise ConfigError("a directory needs --out OUTDIR", key="replay")
         results = R.replay_dir(args.log, args.out, jobs=args.jobs, config=args.config)
         print(R.summary_table(results))
+        for r in results:
+            for note in r.notes():
+                print(f"warning: {printable(Path(r.source).name)}: {note}", file=sys.stderr)
         return 1 if any(r.error for r in results) else 0
     if args.log is not None:
         if args.can or args.gnss:
@@ -64,7 +67,10 @@ def _to_bus(R, src: str, args: argparse.Namespace) -> int:
 
     from ..errors import BusError
 
-    frames = R.frames_of(src)
+    notes: list[str] = []
+    frames = R.frames_of(src, notes)
+    for note in notes:
+        print(f"warning: {note}", file=sys.stderr)
     try:
         bus = can.Bus(channel=args.to_bus, interface=args.interface)
     except (can.CanError, OSError, ValueError) as exc:
