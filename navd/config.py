@@ -805,6 +805,8 @@ class _SafeLoader(yaml.SafeLoader):
 def _construct_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode) -> dict:
     seen = set()
     for knode, _ in node.value:
+        if knode.tag == "tag:yaml.org,2002:merge":  # ``<<: *base``: its keys may be overridden
+            continue
         k = loader.construct_object(knode)
         if k in seen:
             raise yaml.constructor.ConstructorError(

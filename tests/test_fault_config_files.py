@@ -80,6 +80,15 @@ def test_aliases_that_do_not_blow_up_still_work(tmp_path):
     a, b = load_config(plain), load_config(short)
     assert a.car.steering.period == b.car.steering.period == b.car.wheel_speeds.period == 0.01
     assert a.car == b.car
+    # a merge key, one key overridden (before: "could not determine a constructor for the tag
+    # 'tag:yaml.org,2002:merge'")
+    merged = tmp_path / "merge.yaml"
+    merged.write_text(car_text() + "gnss:\n  sources:\n    - &g {type: gpsd, host: 10.0.0.2, port: 2947}\n"
+                                   "    - {<<: *g, port: 2948}\n")
+    cfg = load_config(merged)
+    assert [(s.host, s.port) for s in cfg.gnss.sources] == [("10.0.0.2", 2947), ("10.0.0.2", 2948)]
+    with pytest.raises(ConfigError, match="duplicate key 'port'"):
+        parse_yaml(b"a: &g {port: 1}\nb: {<<: *g, port: 2, port: 3}\n", "dup.yaml")
 
 
 def test_expansion_is_counted_at_each_use_of_an_alias():
