@@ -85,6 +85,10 @@ filter:                        # the estimator (navd.core.FilterConfig)
   max_slip: 0.3                # rad, largest slip angle the state may express (|F| <= C max_slip); range [0.01, 1.5] rad; default 0.3
   r_rel_min: 0.5               # lower bound of R / nominal radius; range [0.1, 1]; default 0.5
   r_rel_max: 5.0               # upper bound of R / nominal radius; range [1, 10]; default 5.0
+  max_gap_s: 5.0               # s, a gap between inputs longer than this is not predicted across: the filter re-initialises (position and heading from the next fixes, R and stiffnesses kept); one input this far from the others' time is dropped, two are a step of the time; range [0.5, 60] s; default 5.0
+  control_stale_s: 0.5         # s, a steer angle or wheel speeds older than this no longer drives the model (ESTIMATE_DEGRADED: can inputs stale); range [0.02, 10] s; default 0.5
+  q_acc_stale: 1.0             # m/s^2/sqrt(s), the speed's random walk while the wheel speeds are stale and no GNSS speed is fresh; range [0, 20] m/s^2/sqrt(s); default 1.0
+  q_force_stale: 3000.0        # N/sqrt(s), the tyre forces' random walk while the steer angle is stale; range [0, 100000] N/sqrt(s); default 3000
 
 alerts:                        # alert thresholds (navd.alerts.AlertConfig); times in s
   min_speed: 3.0               # m/s, slip and traction alerts judged only above; range [0.1, 50] m/s; default 3.0

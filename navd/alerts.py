@@ -53,7 +53,7 @@ ALERT_NAMES = (
 )
 
 #: why ESTIMATE_DEGRADED is raised (``AlertEngine.degraded_reasons``), in the order tested
-DEGRADED_REASONS = ("position std", "gnss gated", "filter reset", "gnss jump suspected")
+DEGRADED_REASONS = ("position std", "gnss gated", "filter reset", "gnss jump suspected", "can inputs stale")
 
 
 @dataclass(frozen=True)
@@ -242,6 +242,7 @@ class AlertEngine:
             h.get("gnss_gated_run", 0) >= c.degraded_gated,
             t - h.get("last_reset_t", -math.inf) < c.degraded_reset_hold_s,
             h.get("gnss_jump_suspect", False),
+            bool(h.get("inputs_stale")),  # a steer or wheel input no longer drives the model
         )
         degraded = any(reasons)
         self.degraded_reasons = tuple(n for n, on in zip(DEGRADED_REASONS, reasons) if on) if degraded else ()

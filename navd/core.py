@@ -45,7 +45,8 @@ from .alerts import AlertConfig, AlertEngine
 from .ekf import ExtendedKalmanFilter, UpdateResult, wrap_angle
 from .errors import EstimatorError
 from .inputs import GnssFix, PoseObservation, SteerAngle, WheelSpeeds
-from .control import ACC_LOCK, ACC_NONFINITE, ACC_RESET_T, ACC_RESETS, ACC_SPIN, N_ACC, STEER, WHEELS
+from .control import (ACC_GAP_T, ACC_GAPS, ACC_LOCK, ACC_NONFINITE, ACC_RESET_T, ACC_RESETS, ACC_SPIN, FLAG_GAP,
+                      N_ACC, RESETS_SHIFT, STALE_STEER, STALE_WHEELS, STEER, WHEELS)
 from .model import DERIVED, VehicleParams
 from .ranges import ranged
 
@@ -131,6 +132,19 @@ class FilterConfig:
     max_slip: float = ranged(0.3, 0.01, 1.5, "rad")
     r_rel_min: float = ranged(0.5, 0.1, 1, "")
     r_rel_max: float = ranged(5.0, 1, 10, "")
+    #: a gap (s) between two inputs longer than this is not predicted across: the filter
+    #: re-initialises as after a long outage (position and heading unknown until the next
+    #: fixes, the learned R and stiffnesses kept). An input this far from the time of the
+    #: others is held until the next input says the time really stepped; else dropped
+    max_gap_s: float = ranged(5.0, 0.5, 60, "s")
+    #: a steer angle or wheel speeds input older than this (s) no longer drives the model
+    #: (``navd.control``'s stale inputs): ESTIMATE_DEGRADED says "can inputs stale"
+    control_stale_s: float = ranged(0.5, 0.02, 10, "s")
+    #: while the wheel speeds are stale and no GNSS speed is fresh: the speed's random walk
+    #: (m/s^2 per sqrt(s), a plausible acceleration)
+    q_acc_stale: float = ranged(1.0, 0, 20, "m/s^2/sqrt(s)")
+    #: while the steer angle is stale: the tyre forces' random walk (N per sqrt(s))
+    q_force_stale: float = ranged(3000.0, 0, 100000, "N/sqrt(s)")
 
     def validate(self) -> list[tuple[str, str]]:
         out = []
@@ -155,6 +169,8 @@ class FilterConfig:
             out.append(("lock_ratio", "must be between 0 and 1"))
         if self.c_min >= self.c_max:
             out.append(("c_min", "must be below c_max"))
+        if not self.max_gap_s > max(self.history_s, self.max_step_s):
+            out.append(("max_gap_s", "must be above history_s and max_step_s"))
         if self.reinit_after_gated < 1:
             out.append(("reinit_after_gated", "must be >= 1"))
         return out
@@ -197,6 +213,9 @@ class CoreCounters:
     gnss_gated: int = 0
     gnss_jumps_suspected: int = 0  # re-initialisations the car's motion ruled out (spoof?)
     gnss_relocations: int = 0  # ... adopted after all, the fixes agreeing for reinit_confirm_s
+    gap_resets: int = 0  # gaps longer than max_gap_s, not predicted across: re-initialised
+    time_outliers: int = 0  # inputs max_gap_s or more from the others' time, dropped
+    time_steps: int = 0  # ... where the next input agreed: the time stepped (a gap reset)
 
 
 def _initial_held() -> list[float]:
@@ -207,6 +226,11 @@ def _initial_held() -> list[float]:
     h[L.H_R_SAVED] = h[L.H_RVAR_SAVED] = math.nan
     h[L.H_GNSS_SPEED] = math.nan
     h[L.H_GNSS_SPEED_T] = -math.inf
+    h[L.H_WHEEL_T] = h[L.H_STEER_T] = math.nan  # set at the first input: from then on, stale is judged
+    h[L.H_STALE_R] = h[L.H_STALE_RVAR] = math.nan
+    h[L.H_STALE_CAF] = h[L.H_STALE_CAFVAR] = h[L.H_STALE_CAR] = h[L.H_STALE_CARVAR] = math.nan
+    h[L.H_GNSS_PREV] = math.nan
+    h[L.H_GNSS_PREV_T] = -math.inf
     return h
 
 
@@ -425,6 +449,12 @@ class Estimator:
         k[L.K_R_REL_MIN] = cfg.r_rel_min
         k[L.K_R_REL_MAX] = cfg.r_rel_max
         k[L.K_RESET_INFLATION] = self.ekf.reset_inflation
+        k[L.K_MAX_GAP] = cfg.max_gap_s
+        k[L.K_STALE_S] = cfg.control_stale_s
+        k[L.K_Q_ACC] = cfg.q_acc_stale
+        k[L.K_Q_FORCE_STALE] = cfg.q_force_stale
+        k[L.K_GAP_VAR_POS] = cfg.init_std_pos**2
+        k[L.K_GAP_VAR_FORCE] = cfg.init_std_force**2
         self._k = self.k.vector([float(v) for v in k])
         self.counters = CoreCounters()
         self.last_reset_t = -math.inf
@@ -461,6 +491,13 @@ class Estimator:
         self.defer_controls = False
         self._deferred = 0  # rows at the history's end pushed but not applied
         self._deferred_t = -math.inf  # the last one's time
+        # the time of the latest in-order input (NaN before the first): an input more than
+        # max_gap_s from it is held in _jump, (t, input, _t_in then), until the next says
+        # whether the time stepped (``_time_jump``)
+        self._t_in = math.nan
+        self._max_gap = cfg.max_gap_s
+        self._jump: tuple | None = None
+        self._gap_t = -math.inf  # the time of the last gap reset
 
     # ------------------------------------------------------------------ inputs
     def process(self, inp) -> None:
@@ -470,6 +507,12 @@ class Estimator:
             self.counters.nonfinite_inputs += 1
             return
         self.counters.inputs += 1
+        t_in = self._t_in
+        if t > t_in + self._max_gap or t < t_in - self._max_gap:  # False before the first input
+            if not self._time_jump(inp, t):
+                return
+        elif not t < t_in:
+            self._t_in = t
         if self._deferred:
             if t >= self._deferred_t and type(inp) in _CONTROL_TYPES:
                 self._defer(inp, t)
@@ -490,10 +533,66 @@ class Estimator:
         self.counters.late_applied += 1
         self._rewind_and_apply(inp)
 
+    def _time_jump(self, inp, t: float) -> bool:
+        """An input more than max_gap_s from the latest in-order one's time: an absurd stamp (one
+        digit changed), or the first on a time that stepped. Held until the next input: if that
+        one agrees (within max_gap_s of it, with no more than max_gap_s of inputs between), the
+        time stepped: the held input is applied and the filter re-initialised across the gap
+        (forwards by the prediction's gap reset, backwards by ``_gap``), and True says to
+        apply this one too. Else the held one is dropped (``time_outliers``) and this one held.
+        O(1): nothing is predicted across the gap."""
+        held = self._jump
+        gap = self._max_gap
+        if held is None or abs(t - held[0]) > gap or abs(self._t_in - held[2]) > gap:
+            self._jump = (t, inp, self._t_in)
+            self.counters.time_outliers += 1
+            return False
+        self._jump = None
+        self.counters.time_outliers -= 1  # the held one is applied after all
+        self.counters.time_steps += 1
+        t_held = held[0]
+        self.flush()
+        if self.t is not None and t_held < self.t:
+            self._gap(t_held)  # backwards: the history and the state's time are of the old clock
+        self._t_in = t_held
+        self.counters.inputs -= 1  # counted when it came
+        self.process(held[1])
+        if not t < self._t_in:
+            self._t_in = t
+        return True
+
+    def _gap(self, t: float) -> None:
+        """Re-initialise as after a gap (``navd.control.gap_reset``) at time t: the next fixes
+        set the position and heading again."""
+        self.k.gap_reset(self.ekf.x, self.ekf.P, self.held, self._k)
+        if t < self.t:  # the time stepped back: nothing of the history is on the new clock
+            h = self.history
+            for r in range(h.lo, h.hi):
+                h.inp[r] = h.ctl[r] = None
+            h.lo = h.hi = 0
+            self.t = t
+            held = self.held
+            held[L.H_WHEEL_T] = held[L.H_STEER_T] = t
+            held[L.H_GNSS_SPEED_T] = held[L.H_GOOD_T] = -math.inf
+        self._gap_taken(1, t)
+
+    def _gap_taken(self, n: int, t: float) -> None:
+        """n gap resets, the last at time t: counted, and the position and heading to be set
+        again by the next fixes; ESTIMATE_DEGRADED for degraded_reset_hold_s. A late input
+        rewinds to before the gap's first input and predicts across the gap once more: that is
+        the same gap, not counted again (a new one ends max_gap_s or more from it)."""
+        if abs(t - self._gap_t) > self._max_gap:
+            self.counters.gap_resets += n
+        self._gap_t = t
+        self.ctl.pos_init = self.ctl.nu_init = False
+        self._ctl_snap = None
+        self.last_reset_t = t
+
     def _defer(self, inp, t: float) -> None:
         """An in-order control input into the history, to be applied by ``flush``."""
         if self.t is None:
             self.t = t
+            self.held[L.H_WHEEL_T] = self.held[L.H_STEER_T] = t
         self.history.push(inp, *_row_of(inp), t)
         self._deferred += 1
         self._deferred_t = t
@@ -512,6 +611,7 @@ class Estimator:
         t = float(inp.t)
         if self.t is None:
             self.t = t
+            self.held[L.H_WHEEL_T] = self.held[L.H_STEER_T] = t
         self._apply_rows(self.history.push(inp, *_row_of(inp), t))
 
     def _rewind_and_apply(self, inp) -> None:
@@ -570,6 +670,8 @@ class Estimator:
         resets = int(acc[ACC_RESETS])
         if resets:
             self._count_resets(resets, float(acc[ACC_RESET_T]))
+        if acc[ACC_GAPS]:
+            self._gap_taken(int(acc[ACC_GAPS]), float(acc[ACC_GAP_T]))
         for n in range(N_ACC):
             acc[n] = 0.0
 
@@ -606,10 +708,13 @@ class Estimator:
     def _predict_to(self, t: float) -> None:
         """Predict to t with the held controls (``navd.control.predict_to``)."""
         ekf = self.ekf
-        resets = self.k.predict_to(ekf.x, ekf.P, self.held, self.t, t, self._p, self._qdiag, self._qdiag_lock,
-                                   self._k, self._u, self._F, ekf._x_tmp, ekf._P_tmp)
-        if resets:
-            self._count_resets(resets, t)
+        code = self.k.predict_to(ekf.x, ekf.P, self.held, self.t, t, self._p, self._qdiag, self._qdiag_lock,
+                                 self._k, self._u, self._F, ekf._x_tmp, ekf._P_tmp)
+        if code:
+            if code >> RESETS_SHIFT:
+                self._count_resets(code >> RESETS_SHIFT, t)
+            if code & FLAG_GAP:
+                self._gap_taken(1, t)
         if t > self.t:
             self.t = t
 
@@ -901,8 +1006,8 @@ class Estimator:
             "yaw_rate": yaw,
             "curvature": rho,
             "beta": beta,
-            "R": xs[L.R],
-            "R_rel": xs[L.R] / rn,
+            "R": xs[L.R] if not self.held[L.H_STALE] else self._learned_values()[0],
+            "R_rel": (xs[L.R] if not self.held[L.H_STALE] else self._learned_values()[0]) / rn,
             "C_af": xs[L.CAF],
             "C_ar": xs[L.CAR],
             "F_yf": xs[L.FYF],
@@ -962,7 +1067,17 @@ class Estimator:
             "gnss_jump_suspect": c.jump_suspect,
             "gnss_jumps_suspected": self.counters.gnss_jumps_suspected,
             "gnss_relocations": self.counters.gnss_relocations,
+            "gap_resets": self.counters.gap_resets,
+            "time_outliers": self.counters.time_outliers,
+            "time_steps": self.counters.time_steps,
+            "inputs_stale": self._stale_inputs(),
         }
+
+    def _stale_inputs(self) -> str:
+        """Which control inputs no longer drive the model (``navd.control``'s stale inputs):
+        "" when none, else "steer", "wheels" or "steer, wheels"."""
+        st = int(self.held[L.H_STALE])
+        return ", ".join(n for n, bit in (("steer", STALE_STEER), ("wheels", STALE_WHEELS)) if st & bit)
 
     def evaluate_alerts(self, est: dict | None = None) -> list[tuple[str, bool, int]]:
         """Update the alerts from an estimate (``estimate()`` if None); returns the changes."""
@@ -974,4 +1089,15 @@ class Estimator:
         """The parameters worth keeping across restarts."""
         self.flush()
         x = self.ekf.x
-        return {"R": float(x[L.R]), "C_af": float(x[L.CAF]), "C_ar": float(x[L.CAR])}
+        r, caf, car = self._learned_values()
+        return {"R": r, "C_af": caf, "C_ar": car}
+
+    def _learned_values(self) -> tuple[float, float, float]:
+        """R, C_af, C_ar as learned: while an input is stale, the values put aside when it went
+        stale (``navd.control``: R then carries the speed between GNSS speeds)."""
+        x, h = self.ekf.x, self.held
+        st = int(h[L.H_STALE])
+        r = float(h[L.H_STALE_R]) if st & STALE_WHEELS else float(x[L.R])
+        if st & STALE_STEER:
+            return r, float(h[L.H_STALE_CAF]), float(h[L.H_STALE_CAR])
+        return r, float(x[L.CAF]), float(x[L.CAR])

@@ -64,7 +64,21 @@ H_R_SAVED: Final = 8  # m, R when the slip began (restored when it ends)
 H_RVAR_SAVED: Final = 9  # m^2, its variance
 H_GNSS_SPEED: Final = 10  # m/s, the last GNSS speed (NaN: none)
 H_GNSS_SPEED_T: Final = 11  # s, its time of validity
-N_HELD: Final = 12
+# the staleness of the control inputs (``navd.control.predict_stale``): a steer angle or wheel
+# speeds older than K_STALE_S no longer drive the model
+H_WHEEL_T: Final = 12  # s, the last valid wheel speeds (NaN: no time base yet, never stale)
+H_STEER_T: Final = 13  # s, the last valid steer angle (NaN: as H_WHEEL_T)
+H_STALE: Final = 14  # STALE_WHEELS + STALE_STEER bits of what is stale now
+H_STALE_R: Final = 15  # m, R when the wheels went stale (restored when they are back)
+H_STALE_RVAR: Final = 16  # m^2, its variance
+H_STALE_CAF: Final = 17  # N/rad, C_af when the steer went stale (restored when it is back)
+H_STALE_CAFVAR: Final = 18
+H_STALE_CAR: Final = 19  # N/rad, C_ar likewise
+H_STALE_CARVAR: Final = 20
+H_GNSS_ACC: Final = 21  # m/s^2, the GNSS speed's rate between its last two values (stale wheels)
+H_GNSS_PREV: Final = 22  # m/s, the GNSS speed before the last, and its time (s)
+H_GNSS_PREV_T: Final = 23
+N_HELD: Final = 24
 
 # The constants of the control step (``navd.control``), from the car and the filter config,
 # packed once into a float vector (``Estimator._k``): one argument for the compiled step.
@@ -82,7 +96,13 @@ K_MAX_SLIP: Final = 10  # rad
 K_R_REL_MIN: Final = 11
 K_R_REL_MAX: Final = 12
 K_RESET_INFLATION: Final = 13
-N_K: Final = 14
+K_MAX_GAP: Final = 14  # s, a longer gap is not predicted across: the filter re-initialises
+K_STALE_S: Final = 15  # s, a control input older than this is stale
+K_Q_ACC: Final = 16  # m/s^2 per sqrt(s), the speed's random walk while no input tells it
+K_Q_FORCE_STALE: Final = 17  # N per sqrt(s), the tyre forces' random walk while the steer is stale
+K_GAP_VAR_POS: Final = 18  # m^2, the position variance after a gap (as at the start)
+K_GAP_VAR_FORCE: Final = 19  # N^2, the tyre forces' variance after a gap
+N_K: Final = 20
 
 
 def check_state(x: np.ndarray, name: str = "x") -> np.ndarray:

@@ -205,7 +205,7 @@ def test_apply_entries_records_applies_counts_and_stops_at_other_inputs(backend)
         np.testing.assert_array_equal(h.P[n], P)
         np.testing.assert_array_equal(np.array(h.held[n], dtype=float), held)
         assert h.t_before[n] == t_before
-    assert list(acc) == [1.0, 1.0, 0.0, 0.0, 0.0]  # NONFINITE, LOCK, SPIN, RESETS, RESET_T
+    assert list(acc) == [1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # NONFINITE, LOCK, SPIN, RESETS, RESET_T, GAPS, GAP_T
     # from the OTHER row on, nothing is done
     assert e.k.apply_entries(e.ekf.x, e.ekf.P, e.held, e.t, h.kind, h.t, h.a, h.b, 5, h.hi, h.x, h.P, h.held,
                              h.t_before, acc, *step_args(e)) == (5, e.t, False)
