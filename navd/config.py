@@ -525,7 +525,11 @@ class _Ctx:
 def _unknown(what: str, name: Any, known: typing.Iterable[str]) -> str:
     known = list(known)
     close = difflib.get_close_matches(str(name), known, n=1, cutoff=0.6)
-    hint = f"; did you mean {close[0]!r}?" if close else f"; known: {', '.join(map(str, known))}"
+    if close:
+        hint = f"; did you mean {close[0]!r}?"
+    else:  # a DBC may have hundreds of messages: a dozen, and how many there are
+        shown = ", ".join(printable(str(k), 60) for k in known[:12])
+        hint = f"; known: {shown}" + (f", ... ({len(known)} in all)" if len(known) > 12 else "")
     return f"unknown {what} {_show(name)}{hint}"
 
 

@@ -306,3 +306,20 @@ def test_review_reads_a_hostile_config_attachment_with_the_same_loader(log, tmp_
     six = tmp_path / "six.mcap"
     with_config_attachment(log, six, (car_text() + "alerts: {slip_deg: 6.0}\n").encode())
     assert review.slip_threshold_deg(review.load(six)) == 6.0 != review.SLIP_LINE_DEG
+
+
+def test_unknown_message_lists_a_dozen_of_the_dbcs_names_and_their_count(tmp_path, capsys):
+    import cantools
+
+    dbc = REPO / "dbc" / "toyota_nodsu_pt_generated.dbc"
+    n = len(cantools.database.load_file(str(dbc), strict=False).messages)
+    assert n > 12
+    car = yaml.safe_load((REPO / "config" / "examples" / "toyota-rav4.yaml").read_text())["car"]
+    car["dbc"] = str(dbc)
+    car["steering"]["message"] = "ZZZZZZZZZZZZQ"  # close to no name: the known ones are listed
+    path = tmp_path / "navd.yaml"
+    path.write_text(yaml.safe_dump({"car": car}))
+    assert cli.main(["check-config", str(path)]) == 78
+    err = capsys.readouterr().err
+    listed = err.split("; known: ")[1].split(", ... (")[0].split(", ")
+    assert len(listed) == 12 and err.endswith(f", ... ({n} in all)\n")
