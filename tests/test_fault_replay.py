@@ -333,7 +333,10 @@ def test_a_state_of_1e308_in_the_log_does_not_matter_to_the_replay(clip, tmp_pat
 
 
 class _AnsiConfigName:
-    """An edit that renames the config attachment with an ANSI escape and breaks its YAML."""
+    """An edit that renames the config attachment with an ANSI escape and gives it ``text``."""
+
+    def __init__(self, text: bytes):
+        self.text = text
 
     def __call__(self, t, i, m):
         return None
@@ -342,11 +345,13 @@ class _AnsiConfigName:
         return n.replace("config/", "config/\x1b[2J\x1b[31m") if n.startswith("config/") else n
 
     def data(self, n, d):
-        return b"car: [unclosed\n" if n.startswith("config/") else d
+        return self.text if n.startswith("config/") else d
 
 
-def test_ansi_escapes_in_attachment_names_do_not_reach_the_terminal(clip, tmp_path, capsys):
-    src = _rewrite(clip["mcap"], tmp_path / "ansi.mcap", _AnsiConfigName())
+@pytest.mark.parametrize("text", [b"car: 5\n", b"car: [unclosed\n"])
+def test_ansi_escapes_in_attachment_names_do_not_reach_the_terminal(clip, tmp_path, capsys, text):
+    """``car: 5`` under such a name printed the escape as it was."""
+    src = _rewrite(clip["mcap"], tmp_path / "ansi.mcap", _AnsiConfigName(text))
     rc, err = _cli(capsys, str(src), "--out", str(tmp_path / "o.mcap"))
     assert rc == 78 and err.startswith(f"error: {src}: ")
     assert "\x1b" not in err and "\\x1b[2J" in err
