@@ -248,3 +248,40 @@ def test_daemon_saves_the_origin_again_when_it_moves(tmp_path):
     d._maybe_save_origin()
     saved = load_origin(tmp_path)
     assert (saved.lat0, saved.lon0, saved.alt0) == (48.0, 11.0, 500.0)
+
+
+@pytest.mark.parametrize("origin", [(39.0, 11.0), (-48.0, -169.0)], ids=["1000km", "antipodal"])
+def test_the_bus_says_where_the_fix_is_with_a_far_persisted_origin(tmp_path, origin):
+    """The daemon's path minus its sockets: the origin persisted in the state directory 1,000 km
+    away (or at the antipode), fixes through ``Pipeline.on_fix``, and the NAVD_POS_LAT / LON
+    frames it sends, decoded with navd's DBC: the ground point of the state's G to the signals'
+    1e-7 deg, and the state's antenna (where the fix is; G is the lever arm from it) within
+    1 cm of the fix (before: 12.1 km off, and the other hemisphere)."""
+    from pathlib import Path
+
+    from navd.canio.encoder import NavdDecoder
+    from navd.config import load_config
+    from navd.daemon import apply_overrides
+    from navd.gnss.origin import resolve_origin, save_origin
+    from navd.pipeline import Pipeline
+
+    repo = Path(__file__).resolve().parents[1]
+    cfg = apply_overrides(load_config(repo / "config" / "examples" / "reference-car.yaml"), state_dir=tmp_path)
+    save_origin(tmp_path, LocalFrame(*origin, 0.0))
+    pipe = Pipeline(cfg, log=None, frame=resolve_origin(cfg.gnss.origin, cfg.state_dir))
+    dec = NavdDecoder(cfg.output)
+    lat, lon = 48.1234567, 11.7654321
+    got, state = {}, None
+    for k in range(30):
+        t = T0 + 0.1 * k
+        out = pipe.on_fix(GnssFix(t, lat, lon, alt=520.0, std_east=0.5, std_north=0.5), t_now=t)
+        for f in out.frames:
+            g = dec.decode(f)
+            if g is not None and g.name in ("NAVD_POS_LAT", "NAVD_POS_LON"):
+                got[g.name] = g.values
+                state = pipe.last_state
+    assert ground_m(state["antenna_lat"], state["antenna_lon"], lat, lon) < 0.01
+    g_lat, g_lon = pipe.estimator.frame.surface_latlon(state["x"], state["y"])
+    assert abs(got["NAVD_POS_LAT"]["LAT"] - g_lat) <= 0.5e-7 + 1e-12
+    assert abs(got["NAVD_POS_LON"]["LON"] - g_lon) <= 0.5e-7 + 1e-12
+    assert ground_m(g_lat, g_lon, lat, lon) < 2.0  # G: the lever arm from the antenna
