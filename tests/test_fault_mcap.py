@@ -146,3 +146,38 @@ def test_a_corrupt_chunk_is_still_the_end_of_a_torn_file_not_an_error(tmp_path):
     scan = RecordScan()
     assert list(scan_records(path, scan))[0].library == "test_fault_mcap"
     assert not scan.complete and "crc validation failed" in scan.error
+
+
+def test_a_chunk_of_zeros_within_the_bound_is_refused_at_its_first_record(tmp_path):
+    """64 MiB of zeros (CRC right) in 2 KB: to mcap's reader 7.5 million empty records of an
+    unknown type, skipped one by one (10 s of CPU, and the log said to be fine); a chunk holds
+    only schemas, channels and messages."""
+    path = tmp_path / "zeros.mcap"
+    n = MAX_CHUNK_BYTES
+    offset = write_chunk_file(path, "zstd", zstd_zeros(n), n, crc=zlib.crc32(bytes(n)))
+    assert path.stat().st_size < 4096
+    assert _refused(path) == (f"{path}: the chunk at byte {offset} holds a record of opcode 0x00 and 0 bytes at "
+                              "byte 0 of its data: a chunk holds only schemas, channels and messages")
+
+
+def test_a_chunk_holding_another_record_or_a_cut_one_is_refused(tmp_path):
+    from mcap.records import Attachment
+
+    rb = RecordBuilder()
+    Attachment(create_time=0, log_time=0, name="a", media_type="", data=b"x").write(rb)
+    raw = rb.end()
+    path = tmp_path / "att.mcap"
+    offset = write_chunk_file(path, "", raw, len(raw), crc=zlib.crc32(raw))
+    assert _refused(path) == (f"{path}: the chunk at byte {offset} holds a record of opcode 0x09 and "
+                              f"{len(raw) - 9} bytes at byte 0 of its data: a chunk holds only schemas, channels "
+                              "and messages")
+    cut = raw[:-1]
+    offset = write_chunk_file(path, "", cut, len(cut), crc=zlib.crc32(cut))
+    assert _refused(path) == f"{path}: the chunk at byte {offset}: the record at byte 0 of its data runs past the chunk's end"
+
+
+def test_a_chunk_in_an_unknown_compression_is_refused(tmp_path):
+    path = tmp_path / "brotli.mcap"
+    offset = write_chunk_file(path, "brotli", b"\x1b\x00", 100)
+    assert _refused(path) == (f"{path}: the chunk at byte {offset} is compressed with 'brotli', which this navd "
+                              "cannot read (zstd, lz4 or none)")

@@ -15,17 +15,21 @@ says, is refused before the memory is taken (a 68 KB file can hold a 2 GB zstd c
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import struct
+import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from mcap.exceptions import McapError
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.stream_reader import CRCValidationError, StreamReader
 
 from ..errors import LogError
 from ..textsafe import printable
@@ -47,6 +51,11 @@ except ImportError:  # pragma: no cover - lz4 is optional
 #: or 4 MiB (a replay) of messages, plus the one message that crossed the line: 64 MiB leaves a
 #: foreign writer sixteen times a replay's, and keeps a hostile file from taking gigabytes
 MAX_CHUNK_BYTES = 64 * 1024 * 1024
+
+#: a record's head (opcode, length) and a message's fields before its data (channel id,
+#: sequence, log time, publish time), as the MCAP specification lays them out
+_RECORD_HEAD = struct.Struct("<BQ")
+_MESSAGE_FIELDS = struct.Struct("<HIQQ")
 
 #: what a torn tail raises inside mcap's stream reader
 TRUNCATION_ERRORS = (McapError, EOFError, struct.error, ValueError, RuntimeError) + _DECODE_ERRORS
@@ -133,14 +142,47 @@ def _open_chunk(path: str | os.PathLike, chunk: Chunk, offset: int) -> list[Any]
         data = lz4_frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=declared + 1)
         if len(data) > declared:
             raise LogError(f"{where} decompresses to more than the {declared} bytes it declares")
-    else:  # no compression (or one mcap's reader refuses as unsupported)
-        if chunk.compression:
-            return breakup_chunk(chunk, validate_crc=True)
+    elif chunk.compression == "":
         data = chunk.data
-    plain = Chunk(compression="", data=data, message_start_time=chunk.message_start_time,
-                  message_end_time=chunk.message_end_time, uncompressed_crc=chunk.uncompressed_crc,
-                  uncompressed_size=len(data))
-    return breakup_chunk(plain, validate_crc=True)
+    else:
+        raise LogError(f"{where} is compressed with {printable(repr(chunk.compression), 40)}, which this navd "
+                       "cannot read (zstd, lz4 or none)")
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise CRCValidationError(chunk.uncompressed_crc, zlib.crc32(data), chunk)  # torn, as before
+    return _chunk_records(where, data)
+
+
+def _chunk_records(where: str, data: bytes) -> list[Any]:
+    """The records of a chunk's data. A chunk holds schemas, channels and messages only (the
+    MCAP specification): any other record is a LogError, as is a record that runs past the end
+    (its CRC was right: the chunk was written so). mcap's reader would skip an unknown record
+    and go on, which a chunk of 64 MiB of zeros turns into 7 million records and 10 s."""
+    out: list[Any] = []
+    i, n = 0, len(data)
+    head, fields = _RECORD_HEAD, _MESSAGE_FIELDS
+    while i < n:
+        if n - i < head.size:
+            raise LogError(f"{where}: a record at byte {i} of its data is cut off")
+        op, length = head.unpack_from(data, i)
+        start, end = i + head.size, i + head.size + length
+        if end > n:
+            raise LogError(f"{where}: the record at byte {i} of its data runs past the chunk's end")
+        if op == Opcode.MESSAGE:
+            if length < fields.size:
+                raise LogError(f"{where}: the message at byte {i} of its data is {length} bytes, shorter than "
+                               "its fields")
+            channel_id, sequence, log_time, publish_time = fields.unpack_from(data, start)
+            out.append(Message(channel_id=channel_id, sequence=sequence, log_time=log_time,
+                               publish_time=publish_time, data=data[start + fields.size:end]))
+        elif op == Opcode.SCHEMA:
+            out.append(Schema.read(ReadDataStream(io.BytesIO(data[start:end]))))
+        elif op == Opcode.CHANNEL:
+            out.append(Channel.read(ReadDataStream(io.BytesIO(data[start:end]))))
+        else:
+            raise LogError(f"{where} holds a record of opcode {op:#04x} and {length} bytes at byte {i} of its "
+                           "data: a chunk holds only schemas, channels and messages")
+        i = end
+    return out
 
 
 def read_log(path: str | os.PathLike, topics: Iterable[str] | None = None,
