@@ -12,7 +12,7 @@ Kinds and the entry point each drives (full scale; ``--scale 0.01`` runs a hundr
             checksums right and wrong, counters, extreme and NaN-prone values, fault bits,
             29-bit/remote/error flags and, in three drives in a hundred, receive stamps (NaN, inf,
             jumps of 1e5..1e12 s, steps back).
-    nmea    10,000 sentences (2,000 streams of 8 epochs, 5 sentences of each mutated): mutated
+    nmea    10,000 sentences (1,000 streams of 12 epochs, 10 sentences of each mutated): mutated
             GGA/RMC/GST/HDT/VTG among valid ones, through
             ``NmeaParser.feed_line`` and its fixes into ``Pipeline.on_fix`` (a live source, even
             cases) or through the replay's ``read_nmea`` and ``run_events`` (odd cases).
@@ -72,7 +72,7 @@ CLEAR_EXITS = frozenset({65, 69, 70, 74, 75, 78})
 #: 2-core machine; the limits leave the machine's load room
 KINDS = {
     "can": {"cases": 1000, "inputs": 1000, "timeout": 15.0},
-    "nmea": {"cases": 2000, "inputs": 5, "timeout": 10.0},
+    "nmea": {"cases": 1000, "inputs": 10, "timeout": 10.0},
     "config": {"cases": 500, "inputs": 1, "timeout": 15.0},
     "mcap": {"cases": 200, "inputs": 1, "timeout": 20.0},
 }
@@ -410,7 +410,8 @@ def _mutate_sentence(rng: random.Random, s: str) -> tuple[bytes, str]:
     elif op == 4:  # time of day or date absurd: a year ahead, hour 25, leap second, far past
         if fields[0][2:] in ("GGA", "RMC", "GST"):
             if fields[0][2:] == "RMC" and rng.random() < 0.5:
-                fields[9] = rng.choice(("010127", "311299", "290223", "000000", "320126", "010180"))
+                fields[9] = rng.choice(("010127", "020126", "311225", "311299", "290223", "000000", "320126",
+                                        "010180", "010136"))
             else:
                 fields[1] = rng.choice(("250000.00", "235960.00", "000000.00", "120000", "1", "12345.6",
                                         "235959.999999", "-10000.00"))
@@ -472,8 +473,8 @@ def _mutate_sentence(rng: random.Random, s: str) -> tuple[bytes, str]:
 
 
 #: hostile sentences in one NMEA case (in a stream of NMEA_EPOCHS epochs of 5 sentences)
-NMEA_PER_CASE = 5
-NMEA_EPOCHS = 8
+NMEA_PER_CASE = 10
+NMEA_EPOCHS = 12
 
 
 def gen_nmea(seed: int, index: int) -> dict:
@@ -499,7 +500,7 @@ def gen_nmea(seed: int, index: int) -> dict:
             else:
                 lines.append((s + "\r\n").encode())
     path = "live" if index % 2 == 0 else "replay"
-    return {"lines": lines, "what": f"{path}: " + "; ".join(whats), "path": path}
+    return {"lines": lines, "what": f"{path}: " + "; ".join(whats), "path": path, "speed": v}
 
 
 def save_nmea(case: dict, path: Path) -> list[Path]:
@@ -509,18 +510,28 @@ def save_nmea(case: dict, path: Path) -> list[Path]:
 
 
 def run_nmea(case: dict, env: "Env") -> str:
+    import can
+
     cfg = env.config
     if case["path"] == "live":
         from navd.gnss.nmea import NmeaParser
         from navd.pipeline import Pipeline
 
         parser = NmeaParser(uere_m=cfg.gnss.uere_m, default_std_m=cfg.gnss.default_std_m, source="nmea")
-        pipe = Pipeline(cfg, gnss_expected=True)
+        pipe = Pipeline(cfg, gnss_expected=True, defer_controls=True)
         n = 0
-        # a serial port hands over what it read: lines split at LF, as the source reads them
+        frames = iter(_nmea_frames(case["speed"]))
+        nxt = next(frames)
+        # a serial port hands over what it read: lines split at LF, as the source reads them;
+        # the car's frames between them
         blob = b"".join(case["lines"])
         for k, line in enumerate(blob.split(b"\n")):
-            for fix in parser.feed_line(line, T0 + 0.2 * k):
+            t_arr = T0 + 0.2 * k
+            while nxt is not None and nxt[0] < t_arr:
+                pipe.on_frame(can.Message(timestamp=nxt[0], arbitration_id=nxt[1], is_extended_id=False,
+                                          data=nxt[2], check=False))
+                nxt = next(frames, None)
+            for fix in parser.feed_line(line, t_arr):
                 pipe.on_fix(fix, fix.extra.get("raw"))
                 n += 1
         for fix in parser.flush():
@@ -532,8 +543,19 @@ def run_nmea(case: dict, env: "Env") -> str:
     p = env.tmp / "case.nmea"
     p.write_bytes(b"".join(case["lines"]))
     fixes = read_nmea(p, cfg)
-    res = run_events(cfg, [], fixes, None, log_process=False)
+    rows = [(t, cid, False, 8, data.hex(), "vcan0", False, False) for t, cid, data in _nmea_frames(case["speed"])]
+    res = run_events(cfg, rows, fixes, None, log_process=False)
     return f"{res.fixes} fixes, {res.states} states"
+
+
+def _nmea_frames(speed: float) -> list[tuple[float, int, bytes]]:
+    """The car's steer and wheel frames at 10 Hz beside an NMEA case: straight on at ``speed``."""
+    out = []
+    for k in range(NMEA_EPOCHS * 10):
+        t = T0 + 0.1 * k
+        out.append((t + 0.001, STEER_ID, bytes(steer_frame(k, STEER_OFFSET_DEG))))
+        out.append((t + 0.002, WHEELS_ID, bytes(wheels_frame(k, [speed * 3.6] * 4))))
+    return out
 
 
 # =============================================================================================
@@ -1311,7 +1333,7 @@ class Campaign:
             self.counts[kind] = Counter()
             self.notes[kind] = Counter()
             self.totals[kind] = n
-            size = batch.get(kind) or max(1, {"can": 100, "nmea": 500, "config": 100, "mcap": 25, "probe": len(PROBES)}[kind])
+            size = batch.get(kind) or max(1, {"can": 100, "nmea": 250, "config": 100, "mcap": 25, "probe": len(PROBES)}[kind])
             work += [Batch(kind, a, min(n, a + size)) for a in range(0, n, size)]
         # the slow kinds first, so that the pool ends together
         order = {"mcap": 0, "config": 1, "can": 2, "nmea": 3, "probe": 4}

@@ -3,7 +3,7 @@ outcome, its clean inputs are what navd reads, and a small slice of it ends with
 hang or over-memory.
 
 The slice is the campaign's first cases of each kind at seed 0 (scale 0.01: 10 CAN drives of
-1,000 frames, 20 NMEA streams of 5 hostile sentences, 5 configs, 2 logs), run once by worker
+1,000 frames, 10 NMEA streams of 10 hostile sentences, 5 configs, 2 logs), run once by worker
 subprocesses under the campaign's wall-time and memory limits; each case is a test of its own.
 A case that fails on today's code is marked ``xfail(strict=True)`` naming the failure: when it is
 fixed the test turns red, and the mark must go.
@@ -197,4 +197,4 @@ def test_the_slice_ran_every_case(slice_results):
     _, c = slice_results
     for kind, n in SLICE.items():
         assert sum(c.counts[kind].values()) == n
-    assert SLICE == {"can": 10, "nmea": 20, "config": 5, "mcap": 2}
+    assert SLICE == {"can": 10, "nmea": 10, "config": 5, "mcap": 2}
