@@ -92,24 +92,11 @@ class AlertConfig:
     degraded_reset_hold_s: float = ranged(5.0, 0, 600, "s")
 
     def validate(self) -> list[tuple[str, str]]:
-        """Problems as (key, reason); empty when valid."""
+        """Problems as (key, reason); empty when valid. The relations between keys: each key's
+        own range is its field's (navd.ranges), which the config loader checks first."""
         out = []
-        for key in ("min_speed", "slip_deg", "traction_min_lat_acc", "gnss_lost_s", "degraded_std_m", "traction_learn_tau_s"):
-            if not getattr(self, key) > 0:
-                out.append((key, "must be > 0"))
-        if not 0 < self.traction_ratio < 1:
-            out.append(("traction_ratio", "must be between 0 and 1"))
-        if not 0 <= self.slip_hysteresis_deg < self.slip_deg:
-            out.append(("slip_hysteresis_deg", "must be >= 0 and below slip_deg"))
-        if not self.skid_r_rel > 1:
-            out.append(("skid_r_rel", "must be > 1 (R relative to nominal)"))
-        for key in ("skid_min_on_s", "skid_min_off_s", "slip_min_on_s", "slip_min_off_s", "slip_gnss_max_age_s",
-                    "traction_min_on_s",
-                    "traction_min_off_s", "degraded_reset_hold_s"):
-            if getattr(self, key) < 0:
-                out.append((key, "must be >= 0"))
-        if self.degraded_gated < 1:
-            out.append(("degraded_gated", "must be >= 1"))
+        if not self.slip_hysteresis_deg < self.slip_deg:
+            out.append(("slip_hysteresis_deg", "must be below slip_deg"))
         return out
 
 

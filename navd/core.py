@@ -147,32 +147,15 @@ class FilterConfig:
     q_force_stale: float = ranged(3000.0, 0, 100000, "N/sqrt(s)")
 
     def validate(self) -> list[tuple[str, str]]:
+        """Problems as (key, reason): the relations between keys (each key's own range is its
+        field's, navd.ranges, which the config loader checks first)."""
         out = []
         if self.backend not in ("auto", "numba", "aot", "numpy"):
             out.append(("backend", "must be auto, numba, aot or numpy"))
-        if not 0 < self.relax <= 1:
-            out.append(("relax", "must be in (0, 1]"))
-        for key in ("history_s", "max_step_s", "c_af", "c_ar", "init_std_pos", "init_std_nu", "init_std_r_rel",
-                    "init_std_force", "init_std_c_rel", "lock_min_speed", "lock_max_decel", "spin_ratio", "gnss_std_course",
-                    "gnss_std_speed", "c_min", "c_max", "r_rel_min", "r_rel_max", "reinit_after_s", "max_slip",
-                    "reinit_max_jump_m", "reinit_confirm_s"):
-            if not getattr(self, key) > 0:
-                out.append((key, "must be > 0"))
-        for key in ("q_pos", "q_nu", "q_r", "q_force", "q_c", "q_r_lock", "min_speed_for_course", "min_speed_for_speed",
-                    "reinit_max_jump_frac"):
-            if getattr(self, key) < 0:
-                out.append((key, "must be >= 0"))
-        for key in ("gate_gnss_pos", "gate_course", "gate_speed", "gate_heading", "gate_pose"):
-            if not 0 < getattr(self, key) <= 1:
-                out.append((key, "must be a probability in (0, 1]"))
-        if not 0 < self.lock_ratio < 1:
-            out.append(("lock_ratio", "must be between 0 and 1"))
         if self.c_min >= self.c_max:
             out.append(("c_min", "must be below c_max"))
         if not self.max_gap_s > max(self.history_s, self.max_step_s):
             out.append(("max_gap_s", "must be above history_s and max_step_s"))
-        if self.reinit_after_gated < 1:
-            out.append(("reinit_after_gated", "must be >= 1"))
         return out
 
 

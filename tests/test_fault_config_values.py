@@ -242,3 +242,17 @@ def test_seeded_fuzz_accepted_configs_hold_every_range_and_the_rest_is_a_config_
             for x in (v.values() if isinstance(v, dict) else [v]):
                 assert lo <= x <= hi and math.isfinite(x), (key, x)
     assert accepted > 50 and refused > 100, (accepted, refused)
+
+
+@pytest.mark.parametrize("section,values,message", [
+    ("alerts", {"slip_deg": 4.0, "slip_hysteresis_deg": 4.0}, "alerts.slip_hysteresis_deg: must be below slip_deg"),
+    ("filter", {"c_min": 2e6}, "filter.c_min: must be below c_max"),
+    ("filter", {"max_gap_s": 0.5, "history_s": 1.0}, "filter.max_gap_s: must be above history_s and max_step_s"),
+], ids=["slip_hysteresis", "c_min", "max_gap_s"])
+def test_relations_between_keys_stay_with_validate(tmp_path, section, values, message):
+    """Each value in its range, the pair not: the class's validate() says so."""
+    doc = base_doc()
+    doc[section] = values
+    with pytest.raises(ConfigError) as exc:
+        load_config(write(tmp_path, doc))
+    assert str(exc.value) == f"{tmp_path / 'navd.yaml'}: {message}"
