@@ -90,3 +90,21 @@ def test_the_floor_is_documented_in_the_sample_config():
     assert "m per axis" in line and "default 0.5" in doc[doc.index(line):doc.index(line) + 300]
     cfg = copy.deepcopy(yaml.safe_load(doc))
     assert cfg["gnss"]["sources"][0]["min_std_m"] == DEFAULT_MIN_STD_M
+
+
+@pytest.mark.parametrize("source", ["nmea", "gpsd:/dev/ttyACM0", "can:GNSS_POS", "can"])
+def test_the_pipeline_floors_every_fix_before_the_filter(source):
+    """Whatever a fix's source, the pipeline hands the estimator the floored fix: the first fix
+    sets the position with its std (plus the 0.8 m lever arm of the reference car's antenna),
+    0.5 + 0.8 m here, not the 1e-300 + 0.8 m claimed; the fix's own object is left as given."""
+    from navd.evaluate import reference_config
+    from navd.pipeline import Pipeline
+
+    pipe = Pipeline(reference_config(), gnss_expected=True)
+    claimed = GnssFix(t=100.0, lat=51.752, lon=-1.2577, std_east=1e-300, std_north=1e-300, mode=3, source=source)
+    pipe.on_fix(claimed)
+    est = pipe.estimator
+    assert est.ctl.pos_init
+    assert math.sqrt(est.ekf.P[0, 0]) == pytest.approx(0.5 + 0.8)
+    assert math.sqrt(est.ekf.P[1, 1]) == pytest.approx(0.5 + 0.8)
+    assert claimed.std_east == 1e-300 and pipe.sanity.floored == 1
