@@ -329,8 +329,6 @@ class GnssSourceConfig:
     min_std_m: float = ranged(0.5, 0.001, 100, "m")
 
     def validate(self) -> None:
-        if not (math.isfinite(self.min_std_m) and 0.001 <= self.min_std_m <= 100.0):
-            raise ConfigError(f"must be in [0.001, 100] m, got {self.min_std_m}", key="min_std_m")
         if self.type == "nmea" and self.device is None and self.path is None:
             raise ConfigError("an nmea source needs a device or a path", key="device")
 
