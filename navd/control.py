@@ -87,6 +87,10 @@ STALE_WHEELS = 1
 STALE_STEER = 2
 #: the slowest speed (m/s) R's random walk is scaled for while the wheels are stale
 STALE_MIN_SPEED = 1.0
+#: the largest position random walk (m per sqrt(s)) while no speed is measured at all
+STALE_MAX_Q_POS = 50.0
+#: the course's random walk (rad per sqrt(s)) while no speed is measured at all
+STALE_Q_NU = 0.5
 
 #: a GNSS speed younger than this (s) is evidence of the car's speed for the slip logic
 GNSS_SPEED_FRESH_S = 0.5
@@ -260,6 +264,22 @@ def predict_stale(x, P, h, t0, t, p, qdiag, qdiag_lock, k, u, F, x_tmp, P_tmp):
                     _forget(P, R, h[H_STALE_RVAR])
                 v = h[H_GNSS_SPEED] + h[H_GNSS_ACC] * (tk - tg)
                 h[H_WHEEL] = (v if v > 0.0 else 0.0) * k[K_RADIUS] / x[R]
+                q[X] = qdiag[X]
+                q[Y] = qdiag[Y]
+                q[NU] = qdiag[NU]
+            else:
+                # no speed measured since `age`: R's range cannot carry a speed far from the
+                # held one (nor any from a held zero), so the position itself random-walks as
+                # the double integral of the acceleration's would: q_pos(age) = q_acc * age,
+                # whose variance grows as q_acc^2 age^3 / 3 (bounded: a fix bounds it again)
+                last = h[H_GNSS_SPEED_T] if h[H_GNSS_SPEED_T] > h[H_WHEEL_T] else h[H_WHEEL_T]
+                qa = k[K_Q_ACC] * (tk - last)
+                qa = qa if qa < STALE_MAX_Q_POS else STALE_MAX_Q_POS
+                q[X] = qdiag[X] + qa * qa
+                q[Y] = qdiag[Y] + qa * qa
+                # and a model without a speed turns no more than its course's random walk:
+                # the course then random-walks as a plausible yaw rate would move it
+                q[NU] = qdiag[NU] + STALE_Q_NU * STALE_Q_NU
             # the speed between two measurements: R (so the speed) a random walk of a
             # plausible acceleration, which the position fixes correct
             v = h[H_WHEEL] * x[R] / k[K_RADIUS]

@@ -23,7 +23,7 @@ from navd import layout as L
 from navd.core import CarModel, Estimator, FilterConfig
 from navd.ekf import chi2_ppf, wrap_angle
 from navd.evaluate import _frame, reference_config
-from navd.inputs import GnssFix, SteerAngle, WheelSpeeds
+from navd.inputs import GnssFix, PoseObservation, SteerAngle, WheelSpeeds
 from navd.model import h_pose
 from navd.pipeline import Pipeline
 from navd.sim import load_dbc, simulate
@@ -284,3 +284,59 @@ def test_stale_inputs_give_the_same_numbers_on_both_backends(sim, control_ids):
     frames = [m for m in sim.can_frames if m.arbitration_id not in control_ids]
     a, b = run_drive(sim, frames, backend="numpy"), run_drive(sim, frames, backend="numba")
     np.testing.assert_allclose(a.err, b.err, atol=1e-6)
+
+
+def run_pose_drive(sim, frames: list) -> Run:
+    """The paper's experiment (``navd.evaluate.paper_experiment``): a pose (x, y, heading) every
+    10 ms with 1 m and 2 deg of white noise, no speed measured at all; the frames as given.
+    NEES after each pose from 1 s on."""
+    tr = sim.truth
+    pipe = Pipeline(reference_config(), frame=_frame(sim), gnss_expected=False)
+    est = pipe.estimator
+    rng = np.random.default_rng(1000)
+    n = len(tr["t"])
+    noise = rng.normal(size=(n, 3)) * [1.0, 1.0, math.radians(2.0)]
+    events = sorted([(m.timestamp, 0, m) for m in frames] + [(float(tr["t"][k]), 1, k) for k in range(n)],
+                    key=lambda e: (e[0], e[1]))
+    rows, stale = [], []
+    z, H = np.empty(3), np.empty((3, L.N_STATE))
+    for t, kind, item in events:
+        if kind == 0:
+            pipe.on_frame(item)
+            continue
+        k = item
+        est.process(PoseObservation(t, tr["x"][k] + noise[k, 0], tr["y"][k] + noise[k, 1],
+                                    wrap_angle(tr["psi"][k] + noise[k, 2]), 1.0, math.radians(2.0)))
+        if not (est.ctl.pos_init and t >= tr["t"][0] + 1.0):
+            continue
+        h_pose(est.ekf.x, est._controls(), est._p, z, H)
+        Pz = H @ est.ekf.P @ H.T
+        e = np.array([z[0] - tr["x"][k], z[1] - tr["y"][k], wrap_angle(z[2] - tr["psi"][k])])
+        rows.append((t, math.hypot(e[0], e[1]), float(e @ np.linalg.solve(Pz, e))))
+        stale.append(est.health()["inputs_stale"])
+    a = np.array(rows)
+    return Run(a[:, 0], a[:, 1], a[:, 2], stale, [], np.zeros(len(a), bool), est)
+
+
+def test_position_only_observations_without_can(sim, control_ids):
+    """No CAN, and no speed measured either: poses only (a receiver giving GGA and nothing
+    else is the same). Before: the held zero speed pinned the model, 3,621 of the 4,201 poses
+    were gated, the error reached 537 m, NEES in its band 5 % of the time. Now the position and the
+    course random-walk as an unknown speed and yaw rate would move them: error under 5 m,
+    NEES in its band at least 80 % of the time."""
+    run = run_pose_drive(sim, [m for m in sim.can_frames if m.arbitration_id not in control_ids])
+    assert run.in_band() >= 0.80, run.in_band()
+    assert run.err.max() < 5.0, run.err.max()
+    assert run.est.ekf.counters.gated_by_kind.get("pose", 0) < 50
+    assert set(run.stale) == {"steer, wheels"}
+
+
+def test_position_only_observations_through_a_can_silence(sim):
+    """The paper's experiment with CAN silent from 5 to 9 s while the car accelerates. Before:
+    3,313 poses gated, the error 367 m, NEES in its band 11 % of the time. Now under 1.5 m and
+    at least 80 % (the clean drive: 0.54 m, 95 %)."""
+    t0 = sim.truth["t"][0]
+    run = run_pose_drive(sim, [m for m in sim.can_frames if not t0 + 5.0 <= m.timestamp < t0 + 9.0])
+    assert run.in_band() >= 0.80, run.in_band()
+    assert run.err.max() < 1.5, run.err.max()
+    assert run.est.ekf.counters.gated_by_kind.get("pose", 0) < 50
