@@ -372,9 +372,13 @@ def fix_from_log(d: Mapping[str, Any]) -> GnssFix:
         kw[k] = _num(v)
     extra = d.get("extra") or {}
     mode = d.get("mode") or 0
-    if not isinstance(extra, Mapping) or not isinstance(mode, int):
-        raise ValueError("extra: not an object" if not isinstance(extra, Mapping)
-                         else f"mode: {printable(mode, 40)} is not an integer")
+    if not isinstance(extra, Mapping):
+        raise ValueError("extra: not an object")
+    if not isinstance(mode, int) or not 0 <= mode <= 3:
+        raise ValueError(f"mode: {printable(mode, 40)} is not a fix mode (0-3)")
+    t_arr = extra.get("t_arrival")  # the sanity check and the pipeline read it
+    if not (t_arr is None or (isinstance(t_arr, (int, float)) and not isinstance(t_arr, bool))):
+        raise ValueError(f"extra.t_arrival: {printable(t_arr, 40)} is not a number")
     return GnssFix(**kw, mode=int(mode), source=str(d.get("source") or "gnss"), extra=dict(extra))
 
 
@@ -400,7 +404,7 @@ def _frame(t: Any, can_id: Any, ext: Any, dlc: Any, data: Any, channel: Any, err
         payload = bytes.fromhex(data)
     except ValueError:
         raise ValueError(f"data: {printable(data, 40)} is not hex") from None
-    if not (channel is None or isinstance(channel, (str, int))):
+    if not (channel is None or isinstance(channel, str) or (isinstance(channel, int) and 0 <= channel < 1 << 31)):
         raise ValueError(f"channel: {printable(channel, 40)} is not a bus name")
     return can.Message(timestamp=float(t), arbitration_id=can_id, is_extended_id=bool(ext), dlc=dlc,
                        data=payload, channel=channel, is_error_frame=bool(error), is_remote_frame=bool(remote),

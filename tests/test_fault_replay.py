@@ -299,17 +299,23 @@ MALFORMED = {
     "rx_missing_column": ("/can/rx", lambda m: {k: v for k, v in m.items() if k != "id"}, "column 'id' missing"),
     "rx_short_column": ("/can/rx", lambda m: dict(m, dlc=m["dlc"][:-1]), "column 'dlc' of"),
     "rx_time_string": ("/can/rx", lambda m: dict(m, t=["abc"] * m["n"]), "t: abc is not a number"),
+    "rx_bus_too_big": ("/can/rx", lambda m: dict(m, channel=[10 ** 30] * m["n"]), "is not a bus name"),
     "rx_id_too_big": ("/can/rx", lambda m: dict(m, id=[1 << 40] * m["n"]), "is not a CAN id"),
     "fix_list": ("/gnss/input", lambda m: [], "not an object but list"),
     "fix_lat_string": ("/gnss/input", lambda m: dict(m, lat="abc"), "lat: abc is not a number"),
-    "fix_mode_string": ("/gnss/input", lambda m: dict(m, mode="x"), "mode: x is not an integer"),
+    "fix_mode_string": ("/gnss/input", lambda m: dict(m, mode="x"), "mode: x is not a fix mode (0-3)"),
+    "fix_mode_huge": ("/gnss/input", lambda m: dict(m, mode=10 ** 30), "mode: 1000000000000000000000000000000 is"),
+    "fix_arrival_string": ("/gnss/input", lambda m: dict(m, extra=dict(m["extra"], t_arrival="x")),
+                           "extra.t_arrival: x is not a number"),
     "fix_extra_string": ("/gnss/input", lambda m: dict(m, extra="abc"), "extra: not an object"),
 }
 
 
 @pytest.mark.parametrize("case", sorted(MALFORMED))
 def test_malformed_mcap_message_is_an_error_naming_topic_and_log_time(clip, tmp_path, capsys, case):
-    """Each ended in a traceback (JSONDecodeError, ValueError, KeyError, AttributeError)."""
+    """Each ended in a traceback (JSONDecodeError, ValueError, KeyError, AttributeError, the
+    sanity check's TypeError for an arrival "x"), or for a mode of 10**30 in exit 74 from the
+    log process without the topic."""
     topic, change, words = MALFORMED[case]
     k = 15
     if change is None:
