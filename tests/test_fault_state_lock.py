@@ -57,7 +57,6 @@ def test_second_daemon_on_the_same_directories_exits_75_and_leaves_the_first_alo
         _started(a, state, log)
         (first,) = log.glob("*.mcap")
         ino = first.stat().st_ino
-        t_a_started = time.time()
         # same state and log; same state, own log; own state, same log
         cases = [(state, log, "state directory"), (state, tmp_path / "log-b", "state directory"),
                  (tmp_path / "state-b", log, "log directory")]
@@ -72,21 +71,21 @@ def test_second_daemon_on_the_same_directories_exits_75_and_leaves_the_first_alo
             assert first.stat().st_ino == ino and not is_finalised(first)
             assert sorted(log.glob("*.mcap")) == [first]
             assert not list((tmp_path / "log-b").glob("*.mcap"))
+        t_b_gone = time.time()
         time.sleep(1.0)
         a.send_signal(signal.SIGTERM)
         out, err = a.communicate(timeout=60)
-        t_a_stopped = time.time()
     finally:
         a.kill()
     assert a.returncode == 0, err[-2000:]
     assert is_finalised(first) and first.stat().st_ino == ino
     assert "navd.repair" not in _metadata_names(first)  # nobody rewrote it
-    # the first one's log covers its whole run: from its start to its SIGTERM, not 5 s of it
-    status = [(t, m) for t, _, m in read_log(first, topics=("/nav/status",))]
+    # the first one's log goes on past the second ones (a repaired copy ended where the second
+    # one started) to its own shutdown
+    status = [(t, m) for _, t, m in read_log(first, topics=("/nav/status",))]
     assert status[-1][1]["stopping"] is True
-    facts = summarize_drive(load(first))
-    assert facts.complete
-    assert facts.duration_s >= (t_a_stopped - t_a_started) - 1.0
+    assert status[-1][0] / 1e9 > t_b_gone
+    assert summarize_drive(load(first)).complete
 
 
 def _metadata_names(path) -> set[str]:
