@@ -227,6 +227,20 @@ def test_a_receiver_claiming_a_tiny_std_for_2_s_changes_nothing(paper, kind, t0)
     assert {n for n, _, _ in d.alerts} == {"ESTIMATE_DEGRADED", "SKID"}
 
 
+@pytest.mark.parametrize("kind", ["gst", "hdop"])
+def test_a_receiver_claiming_a_tiny_std_all_drive_long(paper, kind):
+    """The issue's case: every fix of the paper's drive with an HDOP of 0.0001 (no GST), or a
+    GST std of 1e-300 m. Before the floor: a 27.3 m error (HDOP), 446 m and a non-finite
+    covariance (GST), ESTIMATE_DEGRADED all drive long, a false SKID at 3.2 s and false
+    TRACTION_RISK alerts (GST). Floored: within 0.2 m of the clean drive, its alerts only."""
+    sim, clean = paper
+    d = Drive(sim, (tiny_gst if kind == "gst" else tiny_hdop)(0.0, 1e9))
+    assert d.pipe.sanity.floored == 420
+    assert np.isfinite(d.rows).all()
+    assert d.err.max() <= clean.err.max() + 0.2, (d.err.max(), clean.err.max())
+    assert [(n, round(a, 1)) for n, a, _ in d.alerts] == [(n, round(a, 1)) for n, a, _ in clean.alerts]
+
+
 def test_the_floor_holds_on_a_drive_without_a_dual_antenna(slalom):
     """The slalom (GNSS course only) with an HDOP of 0.0001 (or a GST std of 1e-300) for 2 s at
     30 s. Before the floor, HDOP: 18 fixes gated, ESTIMATE_DEGRADED for 2.4 s, a 3.1 m error;
