@@ -24,9 +24,10 @@ Kinds and the entry point each drives (full scale; ``--scale 0.01`` runs a hundr
             ``navd replay LOG --out NEW`` (in the worker; every tenth as subprocesses).
 
 Every case ends as one of: ``result``, ``clear-error`` (a NavdError; from the CLI an exit status
-of sysexits with an ``error:`` line), ``traceback`` (any other exception, or an exit without an
-``error:`` line), ``hang`` (over its wall-time limit) or ``over-memory`` (MemoryError, or killed
-by the address-space limit). Cases run in worker subprocesses (``--jobs``, default the cores),
+of sysexits with an ``error:`` line), ``traceback`` (any other exception, an exit without an
+``error:`` line, or a worker killed by a signal), ``hang`` (over its limit of CPU time, or of
+WALL_FACTOR times that in wall time for a case that waits) or ``over-memory`` (MemoryError, or
+killed at the address-space limit). Cases run in worker subprocesses (``--jobs``, default the cores),
 each under ``resource.setrlimit(RLIMIT_AS)``; the parent kills a worker whose case overruns and
 goes on after it. Every failure is printed with its reproducer; ``--save DIR`` writes its input.
 
@@ -43,6 +44,7 @@ import json
 import math
 import os
 import random
+import re
 import resource
 import shutil
 import signal
@@ -76,6 +78,8 @@ KINDS = {
     "config": {"cases": 500, "inputs": 1, "timeout": 15.0},
     "mcap": {"cases": 200, "inputs": 1, "timeout": 20.0},
 }
+#: a case that waits (a FIFO, a lock) is a hang after this many times its CPU limit in wall time
+WALL_FACTOR = 4.0
 #: address-space limit of a worker (and of its subprocesses): numba and LLVM map ~1 GB
 MEM_LIMIT = 3 << 30
 #: a subprocess sample: every SUBPROCESS_EVERY-th case of config and mcap goes through the CLI
@@ -322,7 +326,7 @@ def run_can(case: dict, env: "Env") -> str:
                               is_error_frame=error, data=data, dlc=len(data), check=False)
             last = pipe.on_frame(msg).state or last
         pipe.estimator.flush()
-        return _state_note(last)
+        return _state_note(last, bool(fixes))
     rows = [(t, cid, ext, len(data), data.hex(), "vcan0", error, remote) for t, cid, ext, remote, error, data in case["frames"]]
     evs = [(f.t + 0.1, f, None) for f in fixes]
     states = []
@@ -330,14 +334,16 @@ def run_can(case: dict, env: "Env") -> str:
     if case["log"]:
         out = env.tmp / "can-case.mcap"
     run_events(cfg, rows, evs, out, on_state=states.append, log_process=False)
-    return _state_note(states[-1] if states else None)
+    return _state_note(states[-1] if states else None, bool(fixes))
 
 
-def _state_note(state) -> str:
+def _state_note(state, gnss: bool = True) -> str:
+    """Which of the last state's values are not finite (not counting those that are null by
+    design: the dual-antenna slip angles, and lat/lon before any fix gave an origin)."""
     if state is None:
         return "no state"
-    bad = [k for k, v in state.items() if isinstance(v, float) and not math.isfinite(v)
-           and k not in ("alpha_f_gnss", "alpha_r_gnss")]
+    by_design = {"alpha_f_gnss", "alpha_r_gnss"} | (set() if gnss else {"lat", "lon", "antenna_lat", "antenna_lon"})
+    bad = [k for k, v in state.items() if isinstance(v, float) and not math.isfinite(v) and k not in by_design]
     return f"non-finite state: {','.join(sorted(bad)[:8])}" if bad else "finite state"
 
 
@@ -1104,9 +1110,9 @@ def run_probe(case: dict, env: "Env") -> str:
         raise InputError("probe: a clear error")
     if do == "traceback":
         return str({}["no such key"])
-    if do == "hang":
+    if do == "hang":  # busy: the CPU limit; "cli-hang" waits: the wall-time limit
         while True:
-            time.sleep(0.05)
+            pass
     if do == "over-memory":
         return str(len(bytearray(MEM_LIMIT * 2)))  # past the worker's address-space limit
     if do == "crash":  # the worker itself dies (a segfault in compiled code would)
@@ -1182,22 +1188,37 @@ def _verdict(cmd: str, rc: int, stderr: str) -> tuple[str, str]:
     if rc in CLEAR_EXITS and errs and "Traceback (most recent call last)" not in stderr:
         return "clear-error", f"{cmd}: exit {rc}: {printable(errs[-1], 160)}"
     if "Traceback (most recent call last)" in stderr:
-        return "traceback", f"{cmd}: {printable(last, 200)}"
+        frames = [ln.strip() for ln in lines if ln.strip().startswith('File "')]
+        inside = [f for f in frames if "/navd/" in f] or frames
+        where = ""
+        if inside:  # File "/x/navd/review.py", line 174, in load
+            f = inside[-1]
+            path, _, rest = f[6:].partition('", line ')
+            path = path[path.rfind("/navd/") + 1:] if "/navd/" in path else Path(path).name
+            line, _, func = rest.partition(", in ")
+            where = f" [{path}:{line} in {func}]"
+        return "traceback", f"{cmd}: {printable(last, 200)}{where}"
     return "traceback", f"{cmd}: exit {rc} without an error: line: {printable(last, 160)}"
 
 
 def _subprocess(argv: list[str], env: "Env") -> tuple[int, str]:
-    """A command under the worker's memory limit, killed at the case's time limit (hang)."""
+    """A command under the worker's memory limit and 0.8 of the case's time limits (CPU, and
+    wall time for a command that waits): over either is a hang."""
+    cpu = max(1, int(env.timeout * 0.8))
+
     def limits():
         resource.setrlimit(resource.RLIMIT_AS, (MEM_LIMIT, MEM_LIMIT))
+        resource.setrlimit(resource.RLIMIT_CPU, (cpu, cpu + 60))  # SIGXCPU at the soft limit
 
+    name = f"navd {argv[3]}" if argv[1:3] == ["-m", "navd"] else f"{Path(argv[0]).name} {argv[1]}"
     try:
         p = subprocess.run(argv, cwd=env.tmp, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.PIPE, timeout=env.timeout * 0.8, preexec_fn=limits,
+                           stderr=subprocess.PIPE, timeout=env.timeout * WALL_FACTOR * 0.8, preexec_fn=limits,
                            env={**os.environ, "PYTHONPATH": str(REPO)}, start_new_session=True)
     except subprocess.TimeoutExpired as exc:
-        name = f"navd {argv[3]}" if argv[1:3] == ["-m", "navd"] else f"{Path(argv[0]).name} {argv[1]}"
-        raise Verdict("hang", f"{name}: over {exc.timeout:.0f} s (a subprocess)") from None
+        raise Verdict("hang", f"{name}: over {exc.timeout:.0f} s of wall time (a subprocess)") from None
+    if p.returncode == -signal.SIGXCPU:
+        raise Verdict("hang", f"{name}: over {cpu} s of CPU (a subprocess)")
     return p.returncode, p.stderr.decode("utf-8", "replace")
 
 
@@ -1300,6 +1321,16 @@ def worker_main(kind: str, seed: int, start: int, end: int, base: str | None, ti
     return 0
 
 
+def _cpu_s(pid: int) -> float:
+    """CPU seconds of process ``pid`` and of its children it has waited for (/proc)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return sum(int(x) for x in fields[11:15]) / os.sysconf("SC_CLK_TCK")
+
+
 @dataclass
 class Batch:
     kind: str
@@ -1395,27 +1426,27 @@ class Campaign:
         rt.start()
         current = None
         nxt = start
-        deadline = time.monotonic() + max(120.0, timeout)  # start-up: imports, numba's kernels
+        # between cases (start-up: imports, numba's kernels; making a case) a generous limit;
+        # a case's own: its CPU time (a machine shared with other work slows a case down but
+        # gives it no more CPU), and WALL_FACTOR times that in wall time for a case that waits
+        gap_deadline = time.monotonic() + max(180.0, timeout * WALL_FACTOR)
+        t_begin = cpu_begin = 0.0
         try:
             while True:
                 with cond:
-                    while not lines and not done[0]:
-                        left = deadline - time.monotonic()
-                        if left <= 0:
-                            break
-                        cond.wait(min(left, 1.0))
+                    if not lines and not done[0]:
+                        cond.wait(1.0)
                     batch, lines[:] = list(lines), []
                     finished = done[0]
                 for msg in batch:
                     if "begin" in msg:
                         current = msg["begin"]
-                        deadline = time.monotonic() + timeout
+                        t_begin, cpu_begin = time.monotonic(), _cpu_s(p.pid)
                     elif "i" in msg:
                         self._record(kind, msg["i"], msg["o"], msg["d"])
                         current = None
                         nxt = msg["i"] + 1
-                    elif "ready" in msg:
-                        deadline = time.monotonic() + timeout
+                        gap_deadline = time.monotonic() + max(180.0, timeout * WALL_FACTOR)
                 if batch:
                     continue
                 if finished:
@@ -1424,13 +1455,20 @@ class Campaign:
                     except subprocess.TimeoutExpired:
                         pass
                     break
-                if time.monotonic() >= deadline:
-                    self._kill(p)
-                    if current is None:  # never got going
+                now = time.monotonic()
+                if current is None:
+                    if now >= gap_deadline:  # never got going
+                        self._kill(p)
                         errf.seek(0)
                         tail = errf.read().decode("utf-8", "replace").strip().splitlines()[-1:] or ["?"]
                         raise SystemExit(f"fault_campaign: a {kind} worker did not start: {tail[0]}")
-                    self._record(kind, current, "hang", f"over {timeout:.0f} s")
+                    continue
+                cpu = _cpu_s(p.pid) - cpu_begin
+                wall = now - t_begin
+                if cpu > timeout or wall > timeout * WALL_FACTOR:
+                    self._kill(p)
+                    self._record(kind, current, "hang", f"over {timeout:.0f} s of CPU" if cpu > timeout else
+                                 f"over {wall:.0f} s of wall time with {cpu:.1f} s of CPU")
                     return current + 1
         finally:
             if p.poll() is None:
@@ -1504,7 +1542,7 @@ class Campaign:
                 rows.append(f"  {kind}: {k} results ended with a {note} (not counted as a failure)")
         groups: dict[tuple[str, str, str], list[int]] = {}
         for kind, i, outcome, detail, what in sorted(self.failures):
-            key = (kind, outcome, _distinct(detail))
+            key = (kind, outcome, _distinct(detail, outcome, kind, what))
             groups.setdefault(key, []).append((i, what))
         if groups:
             rows.append(f"distinct failures: {len(groups)}")
@@ -1517,8 +1555,12 @@ class Campaign:
         return "\n".join(rows)
 
 
-def _distinct(detail: str) -> str:
-    """A failure's detail without the case's own values: command, exception type and place."""
+def _distinct(detail: str, outcome: str = "traceback", kind: str = "", what: str = "") -> str:
+    """A failure's detail without the case's own values: command, exception type and place; for a
+    hang or an over-memory (no place) the kind of input too (an NMEA case's ten are not one)."""
+    if outcome != "traceback":
+        shape = re.sub(r"[-+]?\d+(\.\d+)?(e[-+]?\d+)?", "N", detail)
+        return shape + (f" / input: {re.sub(r'[-+]?[0-9][0-9.e+]*', 'N', what)[:60]}" if kind != "nmea" else "")
     if "[" in detail and detail.endswith("]"):
         parts = detail.split(": ")
         head = ": ".join(parts[:2]) if parts[0] in ("review", "replay", "check-config") else parts[0]

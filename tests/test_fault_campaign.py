@@ -37,12 +37,12 @@ SLICE = F.plan_for(0.01, ["can", "nmea", "config", "mcap"])
 
 def test_the_classifier_sees_a_traceback_a_hang_and_an_over_memory():
     """The probe kind's cases do, one each: a clean result, a NavdError, an uncaught KeyError, a
-    sleep forever, an allocation past the address-space limit, four CLI subprocesses (an exit
+    busy loop, an allocation past the address-space limit, four CLI subprocesses (an exit
     without an ``error:`` line, a traceback, ``error:`` with 78, a sleep forever) and a worker
     killed by SIGSEGV."""
     assert F.PROBES == ("result", "clear-error", "traceback", "hang", "over-memory", "exit-no-error",
                         "cli-traceback", "cli-clear", "crash", "cli-hang")
-    c = F.Campaign(SEED, 2, None, None, progress=False, timeouts={"probe": 4.0})
+    c = F.Campaign(SEED, 2, None, None, progress=False, timeouts={"probe": 2.0})
     c.run({"probe": 10})
     got = {i: outcome for _, i, outcome, _, _ in c.failures}
     assert got == {2: "traceback", 3: "hang", 4: "over-memory", 5: "traceback", 6: "traceback",
@@ -53,8 +53,9 @@ def test_the_classifier_sees_a_traceback_a_hang_and_an_over_memory():
     assert detail[2].startswith("KeyError: 'no such key'")
     assert "without an error: line" in detail[5]
     assert "ValueError: probe" in detail[6]
+    assert detail[3] == "over 2 s of CPU"  # busy
     assert "exit -11" in detail[8]
-    assert "a subprocess" in detail[9]
+    assert detail[9].endswith("of wall time (a subprocess)")  # asleep
 
 
 def test_the_campaign_exits_1_and_says_the_failures_when_there_are_any():
@@ -73,7 +74,8 @@ def test_the_verdict_of_an_exit_status():
     assert F._verdict("x", 78, "error: f.yaml: car: required key missing\n")[0] == "clear-error"
     assert F._verdict("x", 78, "")[0] == "traceback"  # no error: line
     assert F._verdict("x", 1, "error: something\n")[0] == "traceback"  # not a sysexits status
-    assert F._verdict("x", 1, "Traceback (most recent call last):\n  ...\nValueError: x\n")[0] == "traceback"
+    tb = 'Traceback (most recent call last):\n  File "/a/navd/review.py", line 174, in load\n    x\nValueError: x\n'
+    assert F._verdict("x", 1, tb) == ("traceback", "x: ValueError: x [navd/review.py:174 in load]")
     assert F._verdict("x", 1, "Traceback (most recent call last):\nMemoryError\n")[0] == "over-memory"
     assert F._verdict("x", -9, "")[0] == "over-memory"
 
