@@ -9,8 +9,13 @@ How an input is handled (each step numbered as in the code):
    time is applied now. One stamped in the past but within ``history_s`` is applied at its own
    time: the filter is rewound to the snapshot before ``t`` and every later input re-applied.
    Older ones are dropped and counted. A late measurement is never applied as if current.
+   An input ``max_gap_s`` or more from the others' time is held until the next one: if that
+   one agrees, the time stepped (the filter re-initialises across it), else the held one is
+   dropped and counted (``_time_jump``): one absurd stamp costs nothing.
 2. Predict to ``t`` with the controls held since the last control input (zero-order hold),
-   in steps of at most ``max_step_s``.
+   in steps of at most ``max_step_s``; a gap longer than ``max_gap_s`` is not predicted across
+   but reset, as after a long outage. A control input older than ``control_stale_s`` no
+   longer drives the model (``navd.control``'s stale inputs; ``health()["inputs_stale"]``).
 3. Apply the input: a steer angle or wheel speeds change the held controls; a GNSS fix or a
    pose observation updates the filter through its observation model and chi-square gate.
    Steps 2 and 3 of a control input are one call of the control step (``navd.control``, pure

@@ -80,7 +80,8 @@ class Run:
         return float(np.mean((self.nees[sel] >= NEES_LO) & (self.nees[sel] <= NEES_HI)))
 
 
-def run_drive(sim, frames: list, arrival: dict | None = None, backend: str | None = None) -> Run:
+def run_drive(sim, frames: list, arrival: dict | None = None, backend: str | None = None,
+              fixes: list | None = None) -> Run:
     """Feed the frames (in arrival order: ``arrival`` maps id(frame) to when it arrived, for a
     frame whose stamp is absurd) and the white fixes (50 ms after their time of validity)
     through the daemon's pipeline; sample after each fix from 2 s on."""
@@ -92,7 +93,7 @@ def run_drive(sim, frames: list, arrival: dict | None = None, backend: str | Non
     est = pipe.estimator
     arrival = arrival or {}
     events = [(arrival.get(id(m), m.timestamp), 0, m) for m in frames]
-    events += [(f.t + 0.05, 1, f) for f in white_fixes(sim)]
+    events += [(arrival.get(id(f), f.t + 0.05), 1, f) for f in (white_fixes(sim) if fixes is None else fixes)]
     events.sort(key=lambda e: (e[0], e[1]))
     rows, stale, reasons = [], [], []
     z, H = np.empty(3), np.empty((3, L.N_STATE))
@@ -340,3 +341,18 @@ def test_position_only_observations_through_a_can_silence(sim):
     assert run.in_band() >= 0.80, run.in_band()
     assert run.err.max() < 1.5, run.err.max()
     assert run.est.ekf.counters.gated_by_kind.get("pose", 0) < 50
+
+
+def test_a_fix_dated_a_year_ahead_is_dropped_and_counted(sim, clean):
+    """One fix at 20 s whose date is a year ahead (one RMC with a wrong date; before, it hung
+    the replay as a predict of 6e8 steps): dropped, counted, the drive the clean drive's."""
+    fixes = white_fixes(sim)
+    k = next(i for i, f in enumerate(fixes) if f.t >= sim.truth["t"][0] + 20.0)
+    arrival = {}
+    fixes[k] = dataclasses.replace(fixes[k], t=fixes[k].t + 365 * 86400.0)
+    arrival[id(fixes[k])] = fixes[k].t - 365 * 86400.0 + 0.05
+    run = run_drive(sim, sim.can_frames, arrival, fixes=fixes)
+    c = run.est.counters
+    assert (c.time_outliers, c.time_steps, c.gap_resets) == (1, 0, 0)
+    assert run.in_band() >= 0.80 and run.err.max() < 1.1
+    assert len(run.t) == len(clean.t) and run.t.max() <= sim.truth["t"][-1]  # the filter's time never jumped
