@@ -120,13 +120,16 @@ class TimeBase:
     read) and a change beyond ``step_s`` is a step: recorded in ``steps`` as (navd time,
     size in s). The frames queued in the socket from before the step still carry stamps of
     the old offset, so the map keeps that one until a frame's stamp no longer fits it: a
-    mapped time before the frame before it (a step back) or past the time read (a step
-    forward); the new offset must then fit. A stamp that fits neither (a clock of another
-    epoch, a stamp of 0) is given the time read, counted in ``unmapped``.
+    mapped time before the frame before it (a step back), past the time read or past the
+    read that saw the step (a step forward); the new offset must then fit. A stamp that fits
+    neither (a clock of another epoch, a stamp of 0) is given the time read, counted in
+    ``unmapped``. A step forward smaller than AHEAD_S is seen at the loop's next read, not at
+    the first frame after it: the frames between are off by the step at most.
 
-    So the estimator never sees a step: not a gap, not a reversal. Its cost where nothing
-    steps: an add and two compares per frame, and a read of the wall clock beside each read
-    of the monotonic clock the loop makes anyway (``LoopClock`` calls ``sample``).
+    So the estimator never sees a step: not a gap, not a reversal. Until the first step the
+    frames' times are their stamps, exactly. The cost where nothing steps: an add and three
+    compares per frame (0.5 us here), and a read of the wall clock beside each read of the
+    monotonic clock the loop makes anyway (``LoopClock`` calls ``sample``).
     """
 
     __slots__ = ("_mono", "_wall", "step_s", "zero", "offset", "_frame_off", "_k", "_last", "_read_t",
