@@ -379,7 +379,22 @@ def fix_from_log(d: Mapping[str, Any]) -> GnssFix:
     t_arr = extra.get("t_arrival")  # the sanity check and the pipeline read it
     if not (t_arr is None or (isinstance(t_arr, (int, float)) and not isinstance(t_arr, bool))):
         raise ValueError(f"extra.t_arrival: {printable(t_arr, 40)} is not a number")
+    _loggable(extra, "extra")  # the replay's log writes it again
     return GnssFix(**kw, mode=int(mode), source=str(d.get("source") or "gnss"), extra=dict(extra))
+
+
+def _loggable(v: Any, where: str) -> None:
+    """ValueError when ``v`` (JSON read from a log) holds an integer the log cannot write
+    again (beyond 64 bits)."""
+    if isinstance(v, int):
+        if not -(1 << 63) <= v < 1 << 64:
+            raise ValueError(f"{where}: {printable(v, 40)} is beyond 64 bits")
+    elif isinstance(v, Mapping):
+        for k, x in v.items():
+            _loggable(x, f"{where}.{printable(k, 40)}")
+    elif isinstance(v, list):
+        for x in v:
+            _loggable(x, where)
 
 
 def frame_from_log(f: Mapping[str, Any]) -> can.Message:
@@ -480,6 +495,8 @@ def read_mcap_inputs(path: str | os.PathLike, *, sort: bool = True
                 continue
             fix = fix_from_log(msg)
             raw = msg.get("raw")
+            if not (raw is None or isinstance(raw, str)):
+                raise ValueError(f"raw: {printable(raw, 40)} is not text")
         except (ValueError, TypeError, RecursionError) as exc:
             raise InputError(f"{path}: {topic} at log time {_log_time(rec.log_time)}: {printable(str(exc))}"
                              ) from None
