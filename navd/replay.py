@@ -497,7 +497,7 @@ def read_mcap_inputs(path: str | os.PathLike, *, sort: bool = True
             raw = msg.get("raw")
             if not (raw is None or isinstance(raw, str)):
                 raise ValueError(f"raw: {printable(raw, 40)} is not text")
-        except (ValueError, TypeError, RecursionError) as exc:
+        except (ValueError, TypeError, OverflowError, RecursionError) as exc:
             raise InputError(f"{path}: {topic} at log time {_log_time(rec.log_time)}: {printable(str(exc))}"
                              ) from None
         if fix.source.startswith("can:"):

@@ -307,6 +307,8 @@ MALFORMED = {
     "fix_mode_huge": ("/gnss/input", lambda m: dict(m, mode=10 ** 30), "mode: 1000000000000000000000000000000 is"),
     "fix_extra_huge_int": ("/gnss/input", lambda m: dict(m, extra=dict(m["extra"], nsat=10 ** 30)),
                            "extra.nsat: 1000000000000000000000000000000 is beyond 64 bits"),
+    "fix_lat_int_overflow": ("/gnss/input", lambda m: dict(m, lat=10 ** 400), "int too large to convert to float"),
+    "rx_time_int_overflow": ("/can/rx", lambda m: dict(m, t=[10 ** 400] * m["n"]), "int too large to convert to float"),
     "fix_raw_number": ("/gnss/input", lambda m: dict(m, raw=5), "raw: 5 is not text"),
     "fix_arrival_string": ("/gnss/input", lambda m: dict(m, extra=dict(m["extra"], t_arrival="x")),
                            "extra.t_arrival: x is not a number"),
