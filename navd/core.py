@@ -552,7 +552,10 @@ class Estimator:
     def _gap(self, t: float) -> None:
         """Re-initialise as after a gap (``navd.control.gap_reset``) at time t: the next fixes
         set the position and heading again."""
-        self.k.gap_reset(self.ekf.x, self.ekf.P, self.held, self._k)
+        ekf = self.ekf
+        # the kernel's own gap reset: a prediction over more than max_gap_s does that alone
+        self.k.predict_to(ekf.x, ekf.P, self.held, t - 2.0 * self._max_gap, t, self._p, self._qdiag, self._qdiag_lock,
+                          self._k, self._u, self._F, ekf._x_tmp, ekf._P_tmp)
         if t < self.t:  # the time stepped back: nothing of the history is on the new clock
             h = self.history
             for r in range(h.lo, h.hi):

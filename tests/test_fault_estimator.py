@@ -223,8 +223,10 @@ def test_a_real_step_of_the_time_resets_and_the_fixes_take_over(sim, step):
                           is_extended_id=False, channel=m.channel) for m in sim.can_frames]
     pipe = Pipeline(reference_config(), frame=_frame(sim), gnss_expected=True, defer_controls=True)
     est = pipe.estimator
-    fixes = [f if f.t < t0 + 20.0 else dataclasses.replace(f, t=f.t + step) for f in white_fixes(sim)]
-    events = sorted([(m.timestamp, 0, m) for m in frames] + [(f.t + 0.05, 1, f) for f in fixes],
+    fixes = white_fixes(sim)
+    # in the order they arrived (their true times), with the stamps of the stepped clock
+    events = sorted([(m0.timestamp, 0, m) for m0, m in zip(sim.can_frames, frames)]
+                    + [(f.t + 0.05, 1, f if f.t < t0 + 20.0 else dataclasses.replace(f, t=f.t + step)) for f in fixes],
                     key=lambda e: (e[0], e[1]))
     r_before = None
     err_after = []
@@ -356,3 +358,22 @@ def test_a_fix_dated_a_year_ahead_is_dropped_and_counted(sim, clean):
     assert (c.time_outliers, c.time_steps, c.gap_resets) == (1, 0, 0)
     assert run.in_band() >= 0.80 and run.err.max() < 1.1
     assert len(run.t) == len(clean.t) and run.t.max() <= sim.truth["t"][-1]  # the filter's time never jumped
+
+
+def test_an_absurd_first_input_does_not_become_the_time_base():
+    """The very first input stamped 1e6 s ahead, then a drive on the right time: the drive's
+    first two inputs say the time is theirs, so the filter steps back to it (one time step, one
+    gap reset) and tracks the drive as if the absurd input had not been; O(1) throughout."""
+    from test_core import CAR, drive  # the filter's own model as the truth
+
+    inputs, truth = drive(n=600)
+    est = Estimator(CAR, FilterConfig())
+    est.process(SteerAngle(inputs[0].t + 1e6, 0.0))
+    for inp in inputs:
+        est.process(inp)
+    c = est.counters
+    assert (c.time_steps, c.gap_resets, c.time_outliers, c.late_dropped) == (1, 1, 0, 0)
+    assert est.t == truth[-1][0]
+    x_true = truth[-1][1]
+    e = est.estimate()
+    assert math.hypot(e["x"] - x_true[L.X], e["y"] - x_true[L.Y]) < 0.5
