@@ -181,3 +181,63 @@ def test_a_chunk_in_an_unknown_compression_is_refused(tmp_path):
     offset = write_chunk_file(path, "brotli", b"\x1b\x00", 100)
     assert _refused(path) == (f"{path}: the chunk at byte {offset} is compressed with 'brotli', which this navd "
                               "cannot read (zstd, lz4 or none)")
+
+
+def test_zeros_where_a_record_should_start_end_the_reading_there(tmp_path):
+    """A log whose tail the filesystem never wrote (power lost): 20 MiB of zeros after a whole
+    chunk. The chunk's message is read; the zeros are said, not read as 2.3 million empty
+    records (mcap's reader: 8 s of CPU, then 'unpack requires a buffer of 8 bytes')."""
+    from mcap.records import Channel, Message, Schema
+
+    rb = RecordBuilder()
+    Schema(id=1, name="s", encoding="jsonschema", data=b"{}").write(rb)
+    Channel(id=1, topic="/t", message_encoding="json", schema_id=1, metadata={}).write(rb)
+    Message(channel_id=1, sequence=0, log_time=5, publish_time=5, data=b'{"a": 1}').write(rb)
+    raw = rb.end()
+    rb = RecordBuilder()
+    Header("", "test_fault_mcap").write(rb)
+    Chunk(compression="", data=raw, message_start_time=5, message_end_time=5, uncompressed_crc=zlib.crc32(raw),
+          uncompressed_size=len(raw)).write(rb)
+    data = MCAP0_MAGIC + rb.end()
+    path = tmp_path / "zero-tail.mcap"
+    path.write_bytes(data + bytes(20 << 20))
+    scan = RecordScan()
+    assert [(t, m) for _, t, m in read_log(path, scan=scan)] == [(5, {"a": 1})]
+    assert not scan.complete
+    assert scan.error == f"zeros at byte {len(data)}, where a record should start (a tail never written?)"
+
+
+def test_a_record_longer_than_the_file_is_a_torn_tail_found_before_reading(tmp_path):
+    rb = RecordBuilder()
+    Header("", "test_fault_mcap").write(rb)
+    data = MCAP0_MAGIC + rb.end()
+    path = tmp_path / "long.mcap"
+    path.write_bytes(data + bytes([0x06]) + (1 << 62).to_bytes(8, "little") + b"x" * 100)
+    scan = RecordScan()
+    assert [type(r).__name__ for r in scan_records(path, scan)] == ["Header"]
+    assert scan.error == (f"EndOfFile: the record at byte {len(data)} (opcode 0x06, {1 << 62} bytes) runs past the "
+                          "end of the file")
+
+
+def test_a_wrong_data_section_crc_and_a_missing_end_magic_are_said(tmp_path):
+    rb = RecordBuilder()
+    Header("", "test_fault_mcap").write(rb)
+    DataEnd(12345).write(rb)
+    path = tmp_path / "crc.mcap"
+    path.write_bytes(MCAP0_MAGIC + rb.end())
+    scan = RecordScan()
+    list(scan_records(path, scan))
+    assert not scan.complete and scan.error.startswith("CRCValidationError: crc validation failed in DataEnd")
+    rb = RecordBuilder()
+    Header("", "test_fault_mcap").write(rb)
+    DataEnd(0).write(rb)
+    Footer(0, 0, 0).write(rb)
+    records = rb.end()
+    path.write_bytes(MCAP0_MAGIC + records + b"MCAP")
+    scan = RecordScan()
+    assert [type(r).__name__ for r in scan_records(path, scan)] == ["Header", "DataEnd", "Footer"]
+    assert not scan.complete and scan.error == "InvalidMagic: the footer is not followed by the magic (but MCAP)"
+    path.write_bytes(MCAP0_MAGIC + records + MCAP0_MAGIC)
+    scan = RecordScan()
+    list(scan_records(path, scan))
+    assert scan.complete and scan.error is None

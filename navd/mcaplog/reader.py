@@ -1,11 +1,13 @@
 """Reading navd's MCAP logs, complete or cut short by a crash.
 
 Messages are read in file order (the order navd wrote them, which is the order it processed its
-inputs: what a replay wants), with mcap's stream reader, so a file without its summary (killed,
-power lost) reads up to its last complete chunk; CRCs of chunks are checked, so a torn chunk at
-the end is dropped, never half-read. Chunks are opened here, not in mcap's reader, to bound them:
-a chunk that says it holds more than ``MAX_CHUNK_BYTES``, or that decompresses to more than it
-says, is refused before the memory is taken (a 68 KB file can hold a 2 GB zstd chunk).
+inputs: what a replay wants), record after record as a stream, so a file without its summary
+(killed, power lost) reads up to its last complete chunk; CRCs of chunks are checked, so a torn
+chunk at the end is dropped, never half-read. The records are framed and chunks opened here (mcap's
+record classes parse each record), to bound them: a chunk that says it holds more than
+``MAX_CHUNK_BYTES``, or that decompresses to more than it says, is refused before the memory is
+taken (a 68 KB file can hold a 2 GB zstd chunk), and so is a chunk holding records other than
+schemas, channels and messages.
 
     for topic, log_time_ns, msg in read_log(path): ...
     for frame in iter_can_frames(path): ...          # one dict per CAN frame, batches expanded
@@ -18,6 +20,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import stat
 import struct
 import zlib
 from collections.abc import Iterable, Iterator
@@ -28,8 +31,25 @@ from typing import Any
 from mcap.exceptions import McapError
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Metadata, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+from mcap.stream_reader import CRCValidationError
+from mcap.writer import MCAP0_MAGIC
 
 from ..errors import LogError
 from ..textsafe import printable
@@ -56,8 +76,18 @@ MAX_CHUNK_BYTES = 64 * 1024 * 1024
 #: sequence, log time, publish time), as the MCAP specification lays them out
 _RECORD_HEAD = struct.Struct("<BQ")
 _MESSAGE_FIELDS = struct.Struct("<HIQQ")
+#: the longest record read from a file that is not a regular one (no size to check against):
+#: mcap's reader's default limit
+_MAX_STREAM_RECORD = 4 * 1024**3
+#: the records outside chunks, by opcode (a Message is read with its length)
+_READERS = {Opcode.HEADER: Header.read, Opcode.FOOTER: Footer.read, Opcode.SCHEMA: Schema.read,
+            Opcode.CHANNEL: Channel.read, Opcode.CHUNK: Chunk.read, Opcode.MESSAGE_INDEX: MessageIndex.read,
+            Opcode.CHUNK_INDEX: ChunkIndex.read, Opcode.ATTACHMENT: Attachment.read,
+            Opcode.ATTACHMENT_INDEX: AttachmentIndex.read, Opcode.STATISTICS: Statistics.read,
+            Opcode.METADATA: Metadata.read, Opcode.METADATA_INDEX: MetadataIndex.read,
+            Opcode.SUMMARY_OFFSET: SummaryOffset.read, Opcode.DATA_END: DataEnd.read}
 
-#: what a torn tail raises inside mcap's stream reader
+#: what a torn tail raises while its records are read (mcap's record classes, zstd, lz4)
 TRUNCATION_ERRORS = (McapError, EOFError, struct.error, ValueError, RuntimeError) + _DECODE_ERRORS
 
 
@@ -77,39 +107,86 @@ class RecordScan:
 
 def scan_records(path: str | os.PathLike, scan: RecordScan | None = None) -> Iterator[Any]:
     """Yield the records of ``path`` in file order (chunks opened), filling ``scan`` as it goes;
-    stops quietly at a torn tail (``scan.error`` says why, ``scan.complete`` stays False)."""
+    stops quietly at a torn tail (``scan.error`` says why, ``scan.complete`` stays False).
+
+    The records are framed here (mcap's record classes parse each one): a record that runs past
+    the end of the file is a torn tail, found from its length before anything is read, and so are
+    zeros where a record should start (a tail the filesystem never wrote: mcap's reader took each
+    9 zero bytes for an unknown record, 0.4 s of CPU a megabyte). The data section's CRC, where
+    the file has one, is checked as mcap's reader does."""
     scan = scan if scan is not None else RecordScan()
     try:
         f = open(path, "rb")
     except OSError as exc:
         raise LogError(f"{printable(os.fspath(path))}: cannot open the log: {exc}") from exc
     with f:
-        records = StreamReader(f, validate_crcs=True, emit_chunks=True).records
+        st = os.fstat(f.fileno())
+        size = st.st_size if stat.S_ISREG(st.st_mode) else None
+        magic = f.read(len(MCAP0_MAGIC))
+        if magic != MCAP0_MAGIC:
+            scan.error = f"InvalidMagic: not an MCAP file (it starts with {printable(magic, 40)})" if magic else "empty"
+            return
+        offset = len(magic)
+        crc: int | None = zlib.crc32(magic)  # of the data section, up to its DataEnd record
+        head_size = _RECORD_HEAD.size
         while True:
-            offset = f.tell()  # where the next record starts
-            try:
-                rec = next(records)
-                inner = _open_chunk(path, rec, offset) if isinstance(rec, Chunk) else (rec,)
-            except StopIteration:
-                scan.complete = True
+            head = f.read(head_size)
+            if len(head) < head_size:
+                scan.error = f"EndOfFile: the file ends at byte {offset + len(head)}, where a record should start"
                 return
+            op, length = _RECORD_HEAD.unpack(head)
+            if op == 0:
+                scan.error = f"zeros at byte {offset}, where a record should start (a tail never written?)"
+                return
+            if length > (size - offset - head_size if size is not None else _MAX_STREAM_RECORD):
+                scan.error = (f"EndOfFile: the record at byte {offset} (opcode {op:#04x}, {length} bytes) runs past "
+                              "the end of the file")
+                return
+            body = f.read(length)
+            try:
+                if len(body) < length:
+                    raise EOFError(f"the record at byte {offset} is cut off")
+                rec = _record(op, body)
+                if isinstance(rec, DataEnd):
+                    if rec.data_section_crc and crc is not None and rec.data_section_crc != crc:
+                        raise CRCValidationError(rec.data_section_crc, crc, rec)
+                    crc = None
+                elif crc is not None:
+                    crc = zlib.crc32(body, zlib.crc32(head, crc))
+                inner = _open_chunk(path, rec, offset) if isinstance(rec, Chunk) else () if rec is None else (rec,)
             except TRUNCATION_ERRORS as exc:
                 scan.error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
                 return
-            for rec in inner:
-                if isinstance(rec, Schema):
-                    scan.schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    scan.channels[rec.id] = rec
-                elif isinstance(rec, Attachment):
-                    scan.attachments.append(rec)
-                elif isinstance(rec, Metadata):
-                    scan.metadata.append(rec)
-                elif isinstance(rec, Header):
-                    scan.header = rec
-                elif isinstance(rec, Footer):
-                    pass
-                yield rec
+            offset += head_size + length
+            for r in inner:
+                if isinstance(r, Schema):
+                    scan.schemas[r.id] = r
+                elif isinstance(r, Channel):
+                    scan.channels[r.id] = r
+                elif isinstance(r, Attachment):
+                    scan.attachments.append(r)
+                elif isinstance(r, Metadata):
+                    scan.metadata.append(r)
+                elif isinstance(r, Header):
+                    scan.header = r
+                yield r
+            if isinstance(rec, Footer):
+                end = f.read(len(MCAP0_MAGIC))
+                if end != MCAP0_MAGIC:
+                    scan.error = f"InvalidMagic: the footer is not followed by the magic (but {printable(end, 40)})"
+                    return
+                scan.complete = True
+                return
+
+
+def _record(op: int, body: bytes) -> Any:
+    """The record of opcode ``op`` whose content is ``body`` (None for an opcode MCAP does not
+    define: readers skip those, as the specification says)."""
+    stream = ReadDataStream(io.BytesIO(body))
+    if op == Opcode.MESSAGE:
+        return Message.read(stream, len(body))
+    read = _READERS.get(op)
+    return read(stream) if read is not None else None
 
 
 def _open_chunk(path: str | os.PathLike, chunk: Chunk, offset: int) -> list[Any]:
