@@ -325,3 +325,18 @@ def test_log_file_names_keep_the_order_they_were_written_in_on_a_clock_behind(tm
     # what the files hold is the clock's time, not the name's
     first = next(m for _, _, m in read_log(log.files[0], topics=("/nav/status",)))
     assert first["t"] == t0
+
+
+def test_stamps_that_jump_1e5_s_for_half_a_second_while_the_clock_does_not_step():
+    """The frames' stamps, not the clock, jump (an adapter, a driver): those frames get the
+    time read, no step is recorded, and the frames after are their stamps again."""
+    clocks = Clocks()
+    tb = TimeBase(clocks.mono, clocks.wall)
+    recv = [1000.0 + 0.005 * k for k in range(1000)]
+    spiked = range(400, 500)  # 0.5 s
+    frames = [(r, r + clocks.offset + (1e5 if k in spiked else 0.0)) for k, r in enumerate(recv)]
+    got = loop(tb, clocks, frames, lambda k: recv[k] + 0.0003)
+    err = [abs(t - (r + tb.zero)) for t, r in zip(got, recv)]
+    assert max(err) < 0.001  # the spiked ones: the handling's time, 0.3 ms after the receive
+    assert all(e < 1e-6 for k, e in enumerate(err) if k not in spiked)
+    assert tb.steps == [] and tb.unmapped == len(spiked)
