@@ -20,6 +20,13 @@ Events are merged in arrival order; on a tie the CAN frame goes first. Fixes tha
 CAN (``source`` "can:...") are not re-fed from ``/gnss/input``: they come again from their
 frames.
 
+Faults. Before anything is fed, each stream's times are screened (``screen_inputs``,
+``navd.timescreen``): a NaN, infinite or absurd time (a jump its neighbours do not follow) is
+dropped, and what was dropped, out of order or a jump that stays is counted per stream in the
+``ReplayResult`` and said by ``navd replay``. A candump line that is no frame is skipped and
+counted with its line number; an MCAP message that is not what navd writes is an InputError
+naming the topic and the log time (a replay reproduces a log: it does not guess).
+
 Determinism. Nothing here reads the wall clock or writes a path into the log: attachments are
 named ``<role>/<file name>`` (``log_attachments``), the metadata holds the car's name and what
 ``NavLog`` derives from the inputs, so the same inputs give a byte-identical MCAP file, and so
