@@ -579,7 +579,8 @@ class ReplayResult:
         out = []
         if self.lines_skipped:
             ln, text = self.first_skipped or (0, "")
-            out.append(f"can: {self.lines_skipped} line{'s' if self.lines_skipped > 1 else ''} that are no "
+            many = self.lines_skipped > 1
+            out.append(f"can: {self.lines_skipped} line{'s' if many else ''} that {'are' if many else 'is'} no "
                        f"candump frame skipped, the first line {ln}: {printable(text, 80)}")
         for kind, unit in (("can", "frames"), ("gnss", "fixes")):
             sc = self.times.get(kind)

@@ -386,7 +386,17 @@ def test_a_garbled_candump_line_is_skipped_with_its_line_number(clip, tmp_path, 
     assert res.lines_skipped == 1 and res.first_skipped == (k + 1, bad) and res.frames == len(lines) - 1
     assert res.states == clip["res"].states
     rc, err = _cli(capsys, "--config", str(REF_CAR), "--can", str(path), "--gnss", str(clip["dir"] / "gnss.nmea"))
-    assert rc == 0 and f"warning: can: 1 line that are no candump frame skipped, the first line {k + 1}" in err
+    assert rc == 0 and f"warning: can: 1 line that is no candump frame skipped, the first line {k + 1}: {bad}" in err
+
+
+def test_several_garbled_lines_are_counted_and_the_first_named(clip, tmp_path):
+    lines = list(clip["can"])
+    for k in (900, 300, 1800):
+        lines[k] = "(1780315203.500000) vcan0 120#0\n"
+    lines.append("(1780315209.9999")  # a last line torn by a crash
+    res = R.replay_files(REF_CAR, _write(tmp_path / "can.log", lines), None)
+    assert res.lines_skipped == 4 and res.first_skipped[0] == 301 and res.frames == len(lines) - 4
+    assert res.notes()[0].startswith("can: 4 lines that are no candump frame skipped, the first line 301: ")
 
 
 def test_a_file_of_mostly_garbage_is_refused_naming_the_file_and_line(clip, tmp_path, capsys):
