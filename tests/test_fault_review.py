@@ -143,7 +143,7 @@ def test_every_malformed_message_at_once_report_and_cli(tmp_path, capsys):
     assert "<td>innovation: empty</td>" in doc
     assert main(["review", str(path), "--summary"]) == 0
     out = capsys.readouterr().out
-    assert f"/nav/state                  3  x: beyond 1e+08" in out
+    assert "/nav/state                  3  x: beyond 1e+08" in out
 
 
 def test_a_message_on_an_undefined_channel_is_skipped(tmp_path):
