@@ -727,9 +727,18 @@ def gen_config(seed: int, index: int) -> dict:
 
 
 def save_config(case: dict, path: Path) -> list[Path]:
+    """The YAML as the case ran it: a FIFO of its own beside it where it names one."""
     p = path.with_suffix(".yaml")
-    p.write_bytes(case["yaml"])
-    return [p]
+    data = case["yaml"].replace(b"@SELF@", p.name.encode())
+    out = [p]
+    if b"@FIFO@" in data:
+        fifo = path.with_suffix(".fifo")
+        if not fifo.exists():
+            os.mkfifo(fifo)
+        data = data.replace(b"@FIFO@", fifo.name.encode())
+        out.append(fifo)
+    p.write_bytes(data)
+    return out
 
 
 def _materialise_config(case: dict, env: "Env") -> Path:
