@@ -89,6 +89,7 @@ filter:                        # the estimator (navd.core.FilterConfig)
   control_stale_s: 0.5         # s, a steer angle or wheel speeds older than this no longer drives the model (ESTIMATE_DEGRADED: can inputs stale); range [0.02, 10] s; default 0.5
   q_acc_stale: 1.0             # m/s^2/sqrt(s), the speed's random walk while the wheel speeds are stale and no GNSS speed is fresh; range [0, 20] m/s^2/sqrt(s); default 1.0
   q_force_stale: 3000.0        # N/sqrt(s), the tyre forces' random walk while the steer angle is stale; range [0, 100000] N/sqrt(s); default 3000
+  gnss_bias_std_m: 1.0         # m per axis, the slowly varying part of the receiver's error that no filter averages away (multipath, atmosphere): added to the reported position std, never above the std the fixes claim; range [0, 100] m; default 1.0
 
 alerts:                        # alert thresholds (navd.alerts.AlertConfig); times in s
   min_speed: 3.0               # m/s, slip and traction alerts judged only above; range [0.1, 50] m/s; default 3.0

@@ -150,6 +150,12 @@ class FilterConfig:
     q_acc_stale: float = ranged(1.0, 0, 20, "m/s^2/sqrt(s)")
     #: while the steer angle is stale: the tyre forces' random walk (N per sqrt(s))
     q_force_stale: float = ranged(3000.0, 0, 100000, "N/sqrt(s)")
+    #: the slowly varying part of a receiver's error (multipath, atmosphere; metres per axis,
+    #: correlated over tens of seconds) that no filter can average away: an estimate that
+    #: follows the fixes carries it. It is added to the position std navd reports (never above
+    #: the std the fixes claim, so an RTK receiver's centimetres stay centimetres); the
+    #: filter's own covariance and its gain do not change
+    gnss_bias_std_m: float = ranged(1.0, 0, 100, "m")
 
     def validate(self) -> list[tuple[str, str]]:
         """Problems as (key, reason): the relations between keys (each key's own range is its
@@ -452,6 +458,9 @@ class Estimator:
         self._acc = self.k.vector([0.0] * N_ACC)
         self._ctl_snap: _Ctl | None = None
         self._resets_seen = 0
+        # the receiver's correlated error (east, north variances) carried by a position that
+        # follows the fixes: gnss_bias_std_m^2, at most what the last fix used claims
+        self._bias_var = (0.0, 0.0)
         # scratch buffers: fixed shapes, allocated once
         self._F = np.empty((L.N_STATE, L.N_STATE))
         self._u = np.zeros(L.N_CONTROL)
@@ -799,9 +808,11 @@ class Estimator:
             c.odo_since_gnss += 0.5 * (v + c.odo_speed) * (fix.t - c.last_fix_t)
         c.odo_speed = v
         c.last_fix_t = fix.t
+        b2 = cfg.gnss_bias_std_m**2
         if not c.pos_init:
             lever = math.hypot(self.car.antenna_forward, self.car.antenna_left)
             self._init_position(e, n, max(std_e, std_n) + lever, fix.t)
+            self._bias_var = (min(b2, std_e**2), min(b2, std_n**2))
             c.last_gnss_t = fix.t
             if math.isfinite(fix.course) and math.isfinite(fix.speed) and fix.speed > cfg.min_speed_for_course:
                 self._init_heading(fix.course, cfg.gnss_std_course * 3)
@@ -814,6 +825,7 @@ class Estimator:
         Rm = self._noise(std_e**2, std_n**2)
         res = self._update("gnss_pos", fix.t, z, hx, H, Rm, gate=cfg.gate_gnss_pos)
         if res.accepted:
+            self._bias_var = (min(b2, std_e**2), min(b2, std_n**2))
             c.last_gnss_t = fix.t
             c.gnss_gated_run = 0
             c.gnss_gated_since = math.nan
@@ -1005,8 +1017,8 @@ class Estimator:
             "F_yr": xs[L.FYR],
             "alpha_f": af,
             "alpha_r": ar,
-            "std_x": math.sqrt(max(float(P[L.X, L.X]), 0.0)),
-            "std_y": math.sqrt(max(float(P[L.Y, L.Y]), 0.0)),
+            "std_x": math.sqrt(max(float(P[L.X, L.X]), 0.0) + self._bias_var[0]),
+            "std_y": math.sqrt(max(float(P[L.Y, L.Y]), 0.0) + self._bias_var[1]),
             "std_heading": math.sqrt(max(var_psi, 0.0)),
             "std_speed": math.sqrt(max(var_v, 0.0)),
             "std_R": math.sqrt(max(float(P[L.R, L.R]), 0.0)),
