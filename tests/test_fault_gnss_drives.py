@@ -137,8 +137,13 @@ class Drive:
             te = est.t
             e = np.array([z[0] - np.interp(te, tr["t"], tr["x"]), z[1] - np.interp(te, tr["t"], tr["y"]),
                           wrap_angle(z[2] - np.interp(te, tr["t"], tr["psi"]))])
+            # the covariance navd reports: the filter's, plus the receiver's correlated error
+            # that an estimate following the fixes carries (filter.gnss_bias_std_m)
+            Po = Pz.copy()
+            Po[0, 0] += est._bias_var[0]
+            Po[1, 1] += est._bias_var[1]
             rows.append((te - sim.t0, e[0], e[1], e[2], float(e @ np.linalg.solve(Pz, e)),
-                         out.state["lat"], out.state["lon"]))
+                         out.state["lat"], out.state["lon"], float(e @ np.linalg.solve(Po, e))))
 
         frames = sim.can_frames
         i = j = 0
@@ -159,6 +164,14 @@ class Drive:
 
     def nees(self, t0: float = 2.0, t1: float = math.inf) -> np.ndarray:
         return self.rows[(self.t >= t0) & (self.t < t1), 4]
+
+    def nees_out(self, t0: float = 2.0, t1: float = math.inf) -> np.ndarray:
+        """NEES through the covariance navd reports (the filter's and the receiver's bias)."""
+        return self.rows[(self.t >= t0) & (self.t < t1), 7]
+
+    def nees_out_in_band(self, t0: float = 2.0, t1: float = math.inf) -> float:
+        n = self.nees_out(t0, t1)
+        return float(np.mean((n >= NEES_LO) & (n <= NEES_HI)))
 
     def nees_in_band(self, t0: float = 2.0, t1: float = math.inf) -> float:
         """The fraction of state outputs in [t0, t1) s whose NEES is inside its 95 % band."""
@@ -331,3 +344,29 @@ def test_a_restart_far_from_the_persisted_origin_starts_at_the_fixes(urban):
     assert (d.counters.gnss_jumps_suspected, d.counters.reinits) == (0, 0)
     err = _latlon_error(d, 0.0)
     assert err[d.t >= 5.0].max() < clean.err[clean.t >= 5.0].max() + 0.5, err[d.t >= 5.0].max()
+
+
+# ---------------------------------------------------------------------------------------------
+# the std navd reports, against the simulator's receiver and its correlated bias
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("drive", ["slalom", "urban"])
+@pytest.mark.parametrize("fault", ["clean", "gst", "hdop", "spoof"])
+def test_the_covariance_navd_reports_holds_its_errors(request, drive, fault):
+    """NEES of (x, y, heading) through the covariance navd reports (``std_x``, ``std_y``: the
+    filter's plus ``filter.gnss_bias_std_m``, the receiver's correlated error an estimate that
+    follows the fixes carries). Before that term, on these drives' simulated receiver (1.2 m
+    Gauss-Markov bias over 60 s), the reported std was 0.2 m against errors of 0.5-1.5 m and the
+    NEES was above its band at 53 % (slalom) and 60 % (urban) of the clean drive's outputs. Now
+    it is inside its band at 88 % and 81 % (seed 0), above it at 0 % and 2 %; the fault drives
+    (a GST std of 1e-300 or an HDOP of 0.0001 for 2 s at 30 s, a 50 km spoof over 25-40 s) hold
+    it as well: in band 78-95 %, above at most 2 %. Overconfidence is the failure that matters:
+    a confident wrong position."""
+    sim, clean = request.getfixturevalue(drive)
+    alter = {"clean": None, "gst": tiny_gst(30.0, 32.0), "hdop": tiny_hdop(30.0, 32.0),
+             "spoof": spoof(25.0, 40.0)}[fault]
+    d = clean if alter is None else Drive(sim, alter)
+    n = d.nees_out()
+    assert d.nees_out_in_band() >= 0.75, d.nees_out_in_band()
+    assert np.mean(n > NEES_HI) <= 0.05, np.mean(n > NEES_HI)
+    # the filter's own covariance, without the receiver's bias, is the overconfident one
+    assert np.mean(d.nees() > NEES_HI) >= 0.3, np.mean(d.nees() > NEES_HI)
