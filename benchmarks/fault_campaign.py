@@ -1197,7 +1197,8 @@ def _verdict(cmd: str, rc: int, stderr: str) -> tuple[str, str]:
     if rc in CLEAR_EXITS and errs and "Traceback (most recent call last)" not in stderr:
         return "clear-error", f"{cmd}: exit {rc}: {printable(errs[-1], 160)}"
     if "Traceback (most recent call last)" in stderr:
-        frames = [ln.strip() for ln in lines if ln.strip().startswith('File "')]
+        at = [k for k, ln in enumerate(lines) if ln.strip().startswith('File "')]
+        frames = [lines[k].strip() for k in at]
         inside = [f for f in frames if "/navd/" in f] or frames
         where = ""
         if inside:  # File "/x/navd/review.py", line 174, in load
@@ -1206,7 +1207,11 @@ def _verdict(cmd: str, rc: int, stderr: str) -> tuple[str, str]:
             path = path[path.rfind("/navd/") + 1:] if "/navd/" in path else Path(path).name
             line, _, func = rest.partition(", in ")
             where = f" [{path}:{line} in {func}]"
-        return "traceback", f"{cmd}: {printable(last, 200)}{where}"
+        # the exception's own line: the first after the last frame that is not indented (its
+        # message may go on over more lines)
+        after = [ln for ln in lines[(at[-1] + 1) if at else 0:] if not ln.startswith(" ")]
+        name, _, msg = (after[0] if after else last).partition(": ")
+        return "traceback", f"{cmd}: {name.rsplit('.', 1)[-1]}: {printable(msg, 160)}{where}"
     return "traceback", f"{cmd}: exit {rc} without an error: line: {printable(last, 160)}"
 
 

@@ -76,6 +76,9 @@ def test_the_verdict_of_an_exit_status():
     assert F._verdict("x", 1, "error: something\n")[0] == "traceback"  # not a sysexits status
     tb = 'Traceback (most recent call last):\n  File "/a/navd/review.py", line 174, in load\n    x\nValueError: x\n'
     assert F._verdict("x", 1, tb) == ("traceback", "x: ValueError: x [navd/review.py:174 in load]")
+    tb = ('Traceback (most recent call last):\n  File "/a/navd/config.py", line 9, in f\n    x\n'
+          'yaml.reader.ReaderError: bad byte\n  in "<byte string>", position 4\n')
+    assert F._verdict("x", 1, tb) == ("traceback", "x: ReaderError: bad byte [navd/config.py:9 in f]")
     assert F._verdict("x", 1, "Traceback (most recent call last):\nMemoryError\n")[0] == "over-memory"
     assert F._verdict("x", -9, "")[0] == "over-memory"
 
