@@ -73,9 +73,13 @@ def test_a_2_gib_zstd_chunk_in_a_small_file_is_refused_unopened(bomb):
 
 
 def _cli_peak(argv: list[str]) -> tuple[int, str, int]:
-    """Run ``navd ARGV`` in a child Python; its exit status, stderr and peak RSS (KiB)."""
-    code = ("import resource, sys\nfrom navd.cli import main\nrc = main(sys.argv[1:])\n"
-            "print('maxrss', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\nsys.exit(rc)")
+    """Run ``navd ARGV`` in a child Python; its exit status, stderr and peak RSS (KiB).
+
+    The peak is the child's VmHWM, its own address space's: getrusage's ru_maxrss survives exec
+    and so starts at the forking test process's size (700 MB late in a full suite)."""
+    code = ("import re, sys\nfrom navd.cli import main\nrc = main(sys.argv[1:])\n"
+            "hwm = re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read()).group(1)\n"
+            "print('maxrss', hwm, file=sys.stderr)\nsys.exit(rc)")
     p = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=300)
     *lines, last = p.stderr.strip().splitlines()
     assert last.startswith("maxrss ")
