@@ -689,7 +689,8 @@ class Daemon:
         for name, active, level in out.alert_changes:
             self.counters["alert_changes"] += 1
             self._alert_lines.append(f"{_hms(t)} ALERT {name} {'ON' if active else 'off'} (level {level})"
-                                     + _alert_detail(name, out.state if active else None))
+                                     + _alert_detail(name, out.state if active else None,
+                                                     self.pipeline.estimator.alerts.degraded_reasons))
 
     def _maybe_save_origin(self) -> None:
         frame = self.pipeline.estimator.frame  # a new one after the first fix, and when it moves
@@ -788,7 +789,9 @@ class Daemon:
         else:
             parts.append("no estimate yet")
         active = [n for n, (on, _) in pipe.estimator.alerts.state().items() if on] if pipe else []
-        parts.append("alerts: " + (", ".join(active) if active else "none"))
+        why = pipe.estimator.alerts.degraded_reasons if pipe else ()
+        parts.append("alerts: " + (", ".join(f"{n} ({', '.join(why)})" if n == "ESTIMATE_DEGRADED" and why else n
+                                             for n in active) if active else "none"))
         parts.extend(self._trouble())
         if self.navlog is not None:
             fl = self.navlog.flags()
@@ -869,11 +872,14 @@ def _hms(t: float) -> str:
     return time.strftime("%H:%M:%S", time.gmtime(t)) + f".{int((t % 1) * 10)}"
 
 
-def _alert_detail(name: str, s: dict | None) -> str:
+def _alert_detail(name: str, s: dict | None, reasons: tuple[str, ...] = ()) -> str:
     if s is None:
         return ""
-    return f": {s['speed']:.1f} m/s, R/nominal {s['R_rel']:.2f}, wheel locked {s['wheel_locked']}" \
-        if name == "SKID" else f": {s['speed']:.1f} m/s"
+    if name == "SKID":
+        return f": {s['speed']:.1f} m/s, R/nominal {s['R_rel']:.2f}, wheel locked {s['wheel_locked']}"
+    if name == "ESTIMATE_DEGRADED" and reasons:
+        return f": {', '.join(reasons)}, {s['speed']:.1f} m/s"
+    return f": {s['speed']:.1f} m/s"
 
 
 __all__ = ["Daemon", "apply_overrides", "warm_up_estimator", "LOOP_S"]

@@ -303,7 +303,8 @@ class Pipeline:
             if log is not None:
                 put(log.state, state)
                 for name, active, level in out.alert_changes:
-                    put(log.alert, now, name, active, level, _alert_text(name, active, state))
+                    put(log.alert, now, name, active, level,
+                        _alert_text(name, active, state, est.alerts.degraded_reasons))
             out.frames.extend(enc.encode_state(state))
         if self._alerts_dirty or not now < sched.next_alerts:
             self._alerts_dirty = False
@@ -416,7 +417,7 @@ def _no_source() -> str:
     return "none"
 
 
-def _alert_text(name: str, active: bool, s: dict) -> str:
+def _alert_text(name: str, active: bool, s: dict, reasons: tuple[str, ...] = ()) -> str:
     if not active:
         return f"{name} cleared"
     detail = {
@@ -426,7 +427,7 @@ def _alert_text(name: str, active: bool, s: dict) -> str:
         "TRACTION_RISK_FRONT": f"C_af {s['C_af']:.0f} N/rad",
         "TRACTION_RISK_REAR": f"C_ar {s['C_ar']:.0f} N/rad",
         "GNSS_LOST": "no accepted GNSS position",
-        "ESTIMATE_DEGRADED": f"std {max(s['std_x'], s['std_y']):.1f} m",
+        "ESTIMATE_DEGRADED": f"{', '.join(reasons) or 'position std'}, std {max(s['std_x'], s['std_y']):.1f} m",
     }[name]
     return f"{name}: {detail} at {s['speed']:.1f} m/s"
 

@@ -27,3 +27,61 @@ def test_can_silent_raises_estimate_degraded_with_its_reason(sim):  # noqa: F811
 def test_no_can_raises_estimate_degraded_all_along(sim, control_ids):  # noqa: F811
     run = run_drive(sim, [m for m in sim.can_frames if m.arbitration_id not in control_ids])
     assert all("can inputs stale" in r for r in run.reasons) and run.degraded.all()
+
+
+def test_the_reason_is_in_the_logs_event_and_the_daemons_alert_line(tmp_path):
+    """The reason reaches the user: the paper's drive with its steer and wheel frames cut over
+    5-9 s, through the pipeline with its MCAP log as the daemon runs it: the log's event of
+    ESTIMATE_DEGRADED going on says "can inputs stale" (it said only "std 0.2 m")."""
+    import json
+
+    from mcap.reader import make_reader
+
+    from navd.daemon import _alert_detail
+    from navd.evaluate import _frame, reference_config
+    from navd.gnss.nmea import NmeaParser
+    from navd.mcaplog.writer import NavLog
+    from navd.pipeline import Pipeline
+    from navd.sim import load_dbc, simulate
+
+    sim = simulate("paper", seed=0)
+    t0 = sim.truth["t"][0]
+    ids = {m.name: m.frame_id for m in load_dbc().messages}
+    cut = {ids["STEERING"], ids["WHEEL_SPEEDS"]}
+    cfg = reference_config()
+    path = tmp_path / "silent.mcap"
+    log = NavLog(path, config_files=cfg.source_files, metadata={"car": cfg.car.name})
+    pipe = Pipeline(cfg, log=log, frame=_frame(sim), gnss_expected=True)
+    parser = NmeaParser(uere_m=cfg.gnss.uere_m, default_std_m=cfg.gnss.default_std_m, source="nmea")
+    frames = [m for m in sim.can_frames if not (m.arbitration_id in cut and t0 + 5.0 <= m.timestamp < t0 + 9.0)]
+    lines = [(float(t), ln) for t, ln in sim.nmea]
+    i = j = 0
+    reasons_on = []
+    while i < len(frames) or j < len(lines):
+        if j >= len(lines) or (i < len(frames) and frames[i].timestamp <= lines[j][0]):
+            out = pipe.on_frame(frames[i])
+            i += 1
+        else:
+            t, line = lines[j]
+            j += 1
+            out = None
+            for fix in parser.feed_line(line, t):
+                out = pipe.on_fix(fix, line, t_now=t)
+        for name, active, _ in (out.alert_changes if out is not None else ()):
+            if name == "ESTIMATE_DEGRADED" and active:
+                reasons_on.append((out.state["t"] - t0, _alert_detail(name, out.state,
+                                                                      pipe.estimator.alerts.degraded_reasons)))
+    log.close()
+    alerts, events = [], []
+    with open(path, "rb") as f:
+        for _, ch, msg in make_reader(f).iter_messages(topics=["/nav/alerts", "/nav/events"]):
+            d = json.loads(msg.data)
+            (alerts if ch.topic == "/nav/alerts" else events).append(
+                (msg.log_time / 1e9 - t0, d["text"] if ch.topic == "/nav/alerts" else d["message"]))
+    on = [(t, m) for t, m in alerts if m.startswith("ESTIMATE_DEGRADED:")]
+    # on at the start (the first fix's std), then within 1 s of the silence, saying why
+    assert [m.split(", std")[0] for _, m in on] == ["ESTIMATE_DEGRADED: position std",
+                                                    "ESTIMATE_DEGRADED: can inputs stale"], alerts
+    assert 5.0 < on[1][0] < 6.0, on
+    assert any(m.startswith("ESTIMATE_DEGRADED raised: ESTIMATE_DEGRADED: can inputs stale") for _, m in events)
+    assert [d for t, d in reasons_on if 5.0 <= t < 9.0][0].startswith(": can inputs stale, "), reasons_on
