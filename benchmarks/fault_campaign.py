@@ -33,6 +33,11 @@ goes on after it. Every failure is printed with its reproducer; ``--save DIR`` w
 
 The last line is ``fault_campaign_failures: N`` (tracebacks + hangs + over-memory); the exit
 status is 0 only when N is 0. Progress goes to stderr.
+
+Time at full scale on a 2-core machine, both cores used: 116 s (plus 4 s for the base log) with
+49 failures, none of them hangs; the code before issue 24's fixes, with 173 failures of which 65
+hangs (each one costs its limit), took 12 min for can and nmea and 14 min for config and mcap
+under a load of 5 to 10 from other work.
 """
 
 from __future__ import annotations
