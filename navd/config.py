@@ -626,7 +626,10 @@ def _build(tp: Any, value: Any, key: str, ctx: _Ctx) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ctx.error(key, f"must be a number, got {_yname(value)} {_show(value)}")
-        v = float(value)
+        try:
+            v = float(value)
+        except OverflowError:  # an integer beyond a float's range: 10**400
+            raise ctx.error(key, f"must be a number, got an integer too large for one: {_show(value)}") from None
         if math.isnan(v):
             raise ctx.error(key, "must be a number, got NaN")
         return v
@@ -810,6 +813,11 @@ def _construct_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode) -> dict:
         if knode.tag == "tag:yaml.org,2002:merge":  # ``<<: *base``: its keys may be overridden
             continue
         k = loader.construct_object(knode)
+        try:
+            hash(k)
+        except TypeError:  # ``? [a, b]``: a list or a mapping as a key
+            raise yaml.constructor.ConstructorError(
+                None, None, f"a key must be a plain value, not {_yname(k)}", knode.start_mark) from None
         if k in seen:
             raise yaml.constructor.ConstructorError(
                 None, None, f"duplicate key {_show(k)}", knode.start_mark
@@ -856,13 +864,15 @@ def parse_yaml(data: bytes, source: str) -> Any:
     src = printable(source)
     if len(data) > MAX_YAML_BYTES:
         raise ConfigError(f"{len(data)} bytes, more than the {MAX_YAML_BYTES} a config file may have", file=src)
-    loader = _SafeLoader(data)
+    loader = None
     try:
+        loader = _SafeLoader(data)  # decodes the stream: non-UTF-8 bytes or a NUL raise here
         return loader.get_single_data()
     except yaml.YAMLError as exc:
         raise ConfigError(f"invalid YAML: {printable(str(exc).replace(chr(10), chr(32)), 400)}", file=src) from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
 
 
 def _read_yaml(path: Path, ctx: _Ctx, key: str) -> Any:

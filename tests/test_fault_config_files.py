@@ -121,7 +121,9 @@ def test_a_plain_document_at_the_size_limit_is_under_the_expansion_limit():
     ("car: " + "[" * 100_000 + "]" * 100_000 + "\n", f"nested deeper than {MAX_YAML_DEPTH} levels"),
     ("car: " + "{a: " * 5_000 + "1" + "}" * 5_000 + "\n", f"nested deeper than {MAX_YAML_DEPTH} levels"),
     ("car: {a: 1, a: 2}\n", "duplicate key 'a'"),
-], ids=["self-alias-list", "self-alias-map", "deep-lists", "deep-maps", "duplicate"])
+    # found by benchmarks/fault_campaign.py: a TypeError traceback before
+    ("car:\n  ? [a, b]\n  : 1\n", "a key must be a plain value, not list"),
+], ids=["self-alias-list", "self-alias-map", "deep-lists", "deep-maps", "duplicate", "list-as-key"])
 def test_cycles_deep_nesting_and_duplicates_are_invalid_yaml(tmp_path, text, words, capsys):
     path = tmp_path / "bad.yaml"
     path.write_text(text)
@@ -323,3 +325,27 @@ def test_unknown_message_lists_a_dozen_of_the_dbcs_names_and_their_count(tmp_pat
     err = capsys.readouterr().err
     listed = err.split("; known: ")[1].split(", ... (")[0].split(", ")
     assert len(listed) == 12 and err.endswith(f", ... ({n} in all)\n")
+
+
+@pytest.mark.parametrize("data", [b"car:\n  name: \"\xff\"\n", b"car:\n  name: a\x00b\n"], ids=["non-utf8", "nul"])
+def test_bytes_yaml_cannot_decode_are_invalid_yaml_not_a_traceback(tmp_path, data, capsys):
+    """Found by the fault campaign: the loader decoded its input outside its error handling, so
+    a non-UTF-8 byte or a NUL in a config (or a log's config attachment) was a ReaderError
+    traceback."""
+    path = tmp_path / "bad.yaml"
+    path.write_bytes(data)
+    assert cli.main(["check-config", str(path)]) == 78
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {path}: invalid YAML: ") and "Traceback" not in err, err[:500]
+    with pytest.raises(ConfigError, match="invalid YAML"):
+        parse_yaml(data, "attachment car.yaml")
+
+
+def test_an_integer_too_large_for_a_float_is_a_config_error(tmp_path, capsys):
+    """Found by the fault campaign: ``mass: 999...9`` (500 digits) was an OverflowError traceback."""
+    path = tmp_path / "big.yaml"
+    path.write_text(with_mass("9" * 500))
+    assert cli.main(["check-config", str(path)]) == 78
+    err = capsys.readouterr().err
+    assert "car.geometry.mass: must be a number, got an integer too large for one" in err, err[:500]
+    assert len(err) < 800
