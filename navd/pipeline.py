@@ -112,6 +112,8 @@ class Pipeline:
         self.gnss_source_state: Callable[[], str] = _no_source
         self.fixes_rejected = 0
         self.frames_in = 0
+        # frames whose receive time is not a finite number: no time to apply or log them at
+        self.frames_bad_time = 0
         self.last_state: dict | None = None
         self._wanted = self.decoder.wanted_ids
         # before this time (input clock, s) nothing can be due: see the module docstring
@@ -129,13 +131,16 @@ class Pipeline:
         behind what the last output step deferred: the daemon writes them all after the
         handling of a frame that sent nothing (``Daemon._emit``), so that no frame waits for
         the log."""
+        t = msg.timestamp
+        if not math.isfinite(t):
+            self.frames_bad_time += 1
+            return NO_OUTPUTS
         self.frames_in += 1
         log = self.log
         if log is not None:
             # the frame's record too: a full batch of them is encoded, a full chunk compressed
             # and fsynced, in this call
             (self._defer if self.defer_log else _call)(log.can_rx, msg)
-        t = msg.timestamp
         if msg.arbitration_id in self._wanted:
             if self._feed(msg):
                 return self._outputs(t)
@@ -153,6 +158,9 @@ class Pipeline:
         replay's path from a candump file, where building a ``can.Message`` for each of the 93 %
         of frames navd ignores cost more than the rest of their handling. Same outputs, same log
         as ``on_frame``."""
+        if not math.isfinite(t):
+            self.frames_bad_time += 1
+            return NO_OUTPUTS
         if self._pending_log:
             self.flush_log()
         self.frames_in += 1
@@ -396,7 +404,7 @@ class Pipeline:
             "gnss_state": gstate,
             "inputs_valid": bits,
             "inputs": {k: bool(v) for k, v in ds.valid.items()},
-            "rejected_frames": ds.rejected,
+            "rejected_frames": ds.rejected + self.frames_bad_time,
             "ignored_frames": ds.ignored,
             "rejected_by_message": self.decoder.counts,
             "fixes_rejected": self.fixes_rejected,

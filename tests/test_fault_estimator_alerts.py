@@ -85,3 +85,29 @@ def test_the_reason_is_in_the_logs_event_and_the_daemons_alert_line(tmp_path):
     assert 5.0 < on[1][0] < 6.0, on
     assert any(m.startswith("ESTIMATE_DEGRADED raised: ESTIMATE_DEGRADED: can inputs stale") for _, m in events)
     assert [d for t, d in reasons_on if 5.0 <= t < 9.0][0].startswith(": can inputs stale, "), reasons_on
+
+
+@pytest.mark.parametrize("stamp", [float("nan"), float("inf"), float("-inf")])
+def test_a_frame_without_a_finite_time_is_counted_and_changes_nothing(sim, stamp):  # noqa: F811
+    """Found by benchmarks/fault_campaign.py: a frame stamped NaN or inf reached the status
+    encoder (``int(nan)``: a ValueError traceback). It is counted as rejected and applies
+    nothing: the drive's states are those of the drive without it."""
+    import can
+
+    from navd.evaluate import _frame, reference_config
+    from navd.pipeline import Pipeline
+
+    def states(frames):
+        pipe = Pipeline(reference_config(), frame=_frame(sim), gnss_expected=False)
+        out = [o.state for o in map(pipe.on_frame, frames) if o.state is not None]
+        return pipe, out
+
+    frames = sim.can_frames[:2000]
+    bad = can.Message(timestamp=stamp, arbitration_id=frames[500].arbitration_id, data=frames[500].data,
+                      is_extended_id=False)
+    pipe, with_bad = states(frames[:1000] + [bad] + frames[1000:])
+    _, clean = states(frames)
+    assert pipe.frames_bad_time == 1
+    assert pipe.status(frames[-1].timestamp)["rejected_frames"] >= 1
+    assert len(with_bad) == len(clean) > 0
+    assert [s["x"] for s in with_bad] == [s["x"] for s in clean]
