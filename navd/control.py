@@ -116,6 +116,19 @@ def controls(h, k, u):
     u[OMEGA] = v / k[K_RADIUS]
 
 
+def _step(x, P, h, k, u, dt, p, q, F, x_tmp, P_tmp):
+    """One prediction step of dt with the held controls. It computes into scratch, so (x, P)
+    stay the last good state unless the step is usable; returns 1 for a recovery reset (P
+    inflated by k[K_RESET_INFLATION]), else 0."""
+    controls(h, k, u)
+    if predict_step(x, P, u, dt, p, q, F, x_tmp, P_tmp):  # noqa: F821 - bound by navd.kernels
+        x[:] = x_tmp
+        P[:, :] = P_tmp
+        return 0
+    P *= k[K_RESET_INFLATION]
+    return 1
+
+
 def predict_to(x, P, h, t0, t, p, qdiag, qdiag_lock, k, u, F, x_tmp, P_tmp):
     """Predict (x, P) in place from t0 to t (nothing when t <= t0); returns the recovery resets
     (``<< RESETS_SHIFT``) and FLAG_GAP."""
@@ -141,14 +154,7 @@ def predict_to(x, P, h, t0, t, p, qdiag, qdiag_lock, k, u, F, x_tmp, P_tmp):
             # the reference speed of a slide decays at most at lock_max_decel
             ref = h[H_REF_SPEED] - k[K_LOCK_DECEL] * dt
             h[H_REF_SPEED] = ref if ref > 0.0 else 0.0
-        controls(h, k, u)
-        # the step computes into scratch: (x, P) stay the last good state unless it is usable
-        if predict_step(x, P, u, dt, p, q, F, x_tmp, P_tmp):  # noqa: F821 - bound by navd.kernels
-            x[:] = x_tmp
-            P[:, :] = P_tmp
-        else:
-            resets += 1
-            P *= k[K_RESET_INFLATION]
+        resets += _step(x, P, h, k, u, dt, p, q, F, x_tmp, P_tmp)
     return resets << RESETS_SHIFT
 
 
@@ -285,13 +291,7 @@ def predict_stale(x, P, h, t0, t, p, qdiag, qdiag_lock, k, u, F, x_tmp, P_tmp):
             v = h[H_WHEEL] * x[R] / k[K_RADIUS]
             sr = k[K_Q_ACC] * x[R] / (v if v > STALE_MIN_SPEED else STALE_MIN_SPEED)
             q[R] = sr * sr
-        controls(h, k, u)
-        if predict_step(x, P, u, dt, pp, q, F, x_tmp, P_tmp):  # noqa: F821 - bound by navd.kernels
-            x[:] = x_tmp
-            P[:, :] = P_tmp
-        else:
-            resets += 1
-            P *= k[K_RESET_INFLATION]
+        resets += _step(x, P, h, k, u, dt, pp, q, F, x_tmp, P_tmp)
     return resets << RESETS_SHIFT
 
 

@@ -101,8 +101,9 @@ def _rebind(fn: Callable, ns: dict) -> Callable:
     return clone
 
 
-_CONTROL_FUNCS = ("rear_rolling", "controls", "_forget", "_end_slip", "gap_reset", "_stale_begin", "_stale_end",
-                  "predict_stale", "predict_to", "_fresh_gnss_speed", "wheels", "apply_control", "apply_entries")
+_CONTROL_FUNCS = ("rear_rolling", "controls", "_step", "_forget", "_end_slip", "gap_reset", "_stale_begin",
+                  "_stale_end", "predict_stale", "predict_to", "_fresh_gnss_speed", "wheels", "apply_control",
+                  "apply_entries")
 
 
 def _bind_control(ns: dict, wrap: Callable) -> dict[str, Callable]:
