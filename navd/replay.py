@@ -114,7 +114,8 @@ def config_attachment_name(atts: Mapping[str, bytes]) -> str | None:
 
 
 def _car_file_name(config: Config) -> str:
-    raw = yaml.safe_load(config.sources.get("config", b"")) or {}
+    # bytes the config loader has read already: the same loader, so its bounds hold here too
+    raw = parse_yaml(config.sources.get("config", b""), "config") or {}
     car = raw.get("car") if isinstance(raw, dict) else None
     return Path(car).name if isinstance(car, str) else "car.yaml"
 
