@@ -21,7 +21,7 @@ pipeline as printed in the status line is not used: the MCAP log's received-fram
   one, ``getppid``, and prints its cost) and is accounted as the caller's utime. navd's CPU
   is counted from ``WARMUP_S`` into each play (its first frames load the compiled kernels);
   ``-v`` prints utime, stime, page faults and the CPU second by second;
-* ``virtual``: the same workload on python-can's virtual bus on the host, ``navd.daemon.Daemon``
+* ``virtual``: the same workload on python-can's virtual bus on the host, ``navd.app.daemon.Daemon``
   in a thread of this process, without its log (its CPU is this process's minus the sender's,
   measured alone, counted after ``WARMUP_S`` of traffic). ``--rate 192`` sends only navd's
   inputs: on a native kernel, what navd itself does at full load, where SocketCAN's filter
@@ -34,7 +34,7 @@ pipeline as printed in the status line is not used: the MCAP log's received-fram
   start-up of navd did not finish in 6 min there); the CPU figures then include their cost.
 
 ``NAVD_NO_MMSG=1`` in the environment reaches ``navd run`` in UML: one system call per frame
-sent and received, as before ``navd.canio.rawio`` batched them (an A/B of the batching).
+sent and received, as before ``navd.io.can.rawio`` batched them (an A/B of the batching).
 
 ``--backend aot`` runs it on the kernels ``navd build-kernels`` compiled ahead of time
 (``NAVD_NO_NUMBA=1``: numba's code without its JIT), as the systemd unit does where they are
@@ -193,7 +193,7 @@ def backend_env(backend: str) -> dict[str, str]:
     """The environment that puts navd's estimator on ``backend``: numba's JIT, the kernels built
     ahead of time (``navd build-kernels``, as the systemd unit runs them: no JIT), or numpy."""
     if backend == "aot":
-        from navd import aot
+        from navd.estimator.backends import aot
 
         if aot.load() is None:
             sys.exit("--backend aot: the kernels are not built (or are stale): run navd build-kernels")
@@ -203,7 +203,7 @@ def backend_env(backend: str) -> dict[str, str]:
 def play_under_navd(play: Path, out: Path, name: str, profile: bool = False, backend: str = "numba") -> dict:
     """Start ``navd run`` on vcan0, play ``play`` onto vcan1 with canplayer (the gateway's rules
     already set), stop navd; its CPU over the play and the input frames its log holds."""
-    from navd.mcaplog.reader import iter_can_frames
+    from navd.log.reader import iter_can_frames
 
     cfg_path = config_file(Path("/tmp"), "socketcan", "vcan0", name)
     base = rcvlist_count()
@@ -371,7 +371,7 @@ def bench_vcan(seconds: float, rate: float, profile: bool = False, backend: str 
 
 def bench_virtual(seconds: float, rate: float, profile: bool = False) -> dict:
     from navd.config import load_config
-    from navd.daemon import Daemon
+    from navd.app.daemon import Daemon
 
     second, _ = traffic(rate)
     with tempfile.TemporaryDirectory() as d:

@@ -2,7 +2,7 @@
 
 Side by side in one process, over the same drive (same states, controls and observations):
 
-* navd, compiled kernels (numba), the path ``navd.core`` uses;
+* navd, compiled kernels (numba), the path ``navd.estimator.core`` uses;
 * navd, the pure-numpy fallback;
 * filterpy's ``ExtendedKalmanFilter`` with the *same* model functions (navd's compiled ones, so
   the comparison is of the filter machinery, not of two model implementations);
@@ -26,11 +26,11 @@ import time
 
 import numpy as np
 
-from navd import kernels
-from navd.core import CarModel, Estimator, FilterConfig
-from navd.ekf import ExtendedKalmanFilter
-from navd.inputs import PoseObservation, SteerAngle, WheelSpeeds
-from navd.model import VehicleParams
+from navd.estimator.backends import select as kernels
+from navd.estimator.core import CarModel, Estimator, FilterConfig
+from navd.estimator.ekf import ExtendedKalmanFilter
+from navd.estimator.inputs import PoseObservation, SteerAngle, WheelSpeeds
+from navd.estimator.model import VehicleParams
 
 DT = 0.01
 PARAMS = VehicleParams(1.2, 1.4, 1500.0, 0.5)

@@ -9,7 +9,7 @@ frame's bus time stamp (what a bus analyser would see, without the receiver's ow
 
 Two buses:
 
-* ``virtual``: python-can's in-process virtual bus, ``navd.daemon.Daemon`` in a thread of this
+* ``virtual``: python-can's in-process virtual bus, ``navd.app.daemon.Daemon`` in a thread of this
   process (no kernel);
 * ``vcan``: a real vcan0 inside User-Mode Linux, ``navd run`` as its own process, this script
   re-run inside UML as the sender/receiver (python-can socketcan). UML system calls are slow
@@ -200,7 +200,7 @@ def config_file(tmp: Path, interface: str, channel: str) -> Path:
 
 def bench_virtual(seconds: float, with_log: bool) -> tuple[np.ndarray, np.ndarray]:
     from navd.config import load_config
-    from navd.daemon import Daemon
+    from navd.app.daemon import Daemon
 
     with tempfile.TemporaryDirectory() as d:
         cfg = load_config(config_file(Path(d), "virtual", "navd-bench-latency"))

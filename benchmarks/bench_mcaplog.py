@@ -18,7 +18,7 @@ from pathlib import Path
 
 import can
 
-from navd.mcaplog import NavLog
+from navd.log import NavLog
 
 REPO = Path(__file__).resolve().parents[1]
 

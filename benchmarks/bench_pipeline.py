@@ -38,8 +38,8 @@ CONFIG = REPO / "config" / "examples" / "toyota-rav4.yaml"
 def _log(cfg, path: Path | None):
     if path is None:
         return None
-    from navd.mcaplog import NavLog
-    from navd.replay import REPLAY_CAN_BATCH_MAX, REPLAY_CAN_BATCH_S, REPLAY_CHUNK_BYTES, REPLAY_CHUNK_S
+    from navd.log import NavLog
+    from navd.replay.run import REPLAY_CAN_BATCH_MAX, REPLAY_CAN_BATCH_S, REPLAY_CHUNK_BYTES, REPLAY_CHUNK_S
 
     return NavLog(path, chunk_s=REPLAY_CHUNK_S, chunk_bytes=REPLAY_CHUNK_BYTES, compression=cfg.log.compression,
                   can_batch_s=REPLAY_CAN_BATCH_S, can_batch_max=REPLAY_CAN_BATCH_MAX)
@@ -47,7 +47,7 @@ def _log(cfg, path: Path | None):
 
 def calls(cfg, events, raw: bool, out: Path | None) -> tuple[dict[str, list[int]], float]:
     """ns per call by class (ignored, wanted, state, fix) for one pass; and its CPU s."""
-    from navd.pipeline import Pipeline
+    from navd.app.pipeline import Pipeline
 
     log = _log(cfg, out)
     pipe = Pipeline(cfg, log=log, gnss_expected=True)
@@ -82,7 +82,7 @@ def calls(cfg, events, raw: bool, out: Path | None) -> tuple[dict[str, list[int]
 
 def parts(cfg, events, out: Path | None) -> dict[str, list[int]]:
     """ns per call of each part, from one pass over on_frame with the parts wrapped."""
-    from navd.pipeline import Pipeline
+    from navd.app.pipeline import Pipeline
 
     log = _log(cfg, out)
     pipe = Pipeline(cfg, log=log, gnss_expected=True)
@@ -109,7 +109,7 @@ def parts(cfg, events, out: Path | None) -> dict[str, list[int]]:
         wrap(log, "can_rx", "log.can_rx (incl. batch flushes)")
         wrap(log, "state", "log.state (3 messages)")
         wrap(log, "can_tx", "log.can_tx")
-    from navd.geo import LocalFrame
+    from navd.estimator.geo import LocalFrame
 
     plain = LocalFrame.to_wgs84  # a slotted class: wrapped on the class, restored below
     wrap(LocalFrame, "to_wgs84", "geo.to_wgs84 (scalar)")
@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-mcap", action="store_true", help="without the MCAP log")
     args = ap.parse_args(argv)
     from navd.config import load_config
-    from navd.replay import merge, read_can_log, read_can_rows, read_nmea
+    from navd.replay.run import merge, read_can_log, read_can_rows, read_nmea
 
     cfg = load_config(CONFIG)
     rows = read_can_rows(args.data / "can.log")

@@ -3,7 +3,7 @@
     python benchmarks/eval_rav4.py [DATA_DIR] [--config FILE] [--outage-s 10]
 
 DATA_DIR defaults to ``../shared/data/comma2k19-rav4`` beside the repository. Two replays of
-the drive through ``navd.replay`` (the daemon's Pipeline), with the RAV4 profile
+the drive through ``navd.replay.run`` (the daemon's Pipeline), with the RAV4 profile
 ``config/examples/toyota-rav4.yaml``:
 
 1. every fix: the horizontal distance (m) between navd's antenna estimate (``antenna_lat/lon``
@@ -63,7 +63,7 @@ def run(data: Path, config_path: Path, cut: tuple[float, float] | None = None):
     """Replay the drive (fixes with time of validity in ``cut`` removed); returns arrays t,
     antenna lat, lon of the state outputs and the fixes fed."""
     from navd.config import load_config
-    from navd.replay import read_can_log, read_nmea, run_events
+    from navd.replay.run import read_can_log, read_nmea, run_events
 
     cfg = load_config(config_path)
     frames = read_can_log(data / "can.log")
@@ -90,7 +90,7 @@ class Figures:
 
 
 def evaluate(data: Path = DEFAULT_DATA, config_path: Path = DEFAULT_CONFIG, outage_s: float = 10.0) -> Figures:
-    from navd.geo import LocalFrame
+    from navd.estimator.geo import LocalFrame
 
     ref = load_reference(data)
     frame = LocalFrame(float(ref.lat[0]), float(ref.lon[0]), 0.0)

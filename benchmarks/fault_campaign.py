@@ -7,7 +7,7 @@ Kinds and the entry point each drives (full scale; ``--scale 0.01`` runs a hundr
 
     can     1,000,000 frames (1,000 drives of 1,000 frames) on the watched ids of the shipped
             config/navd.yaml (STEERING 0x120, WHEEL_SPEEDS 0x1A0), through ``Pipeline.on_frame``
-            (the daemon's path, even cases) or ``navd.replay.run_events`` over candump rows (the
+            (the daemon's path, even cases) or ``navd.replay.run.run_events`` over candump rows (the
             replay's path, odd cases; every tenth of those also writes its MCAP log): lengths,
             checksums right and wrong, counters, extreme and NaN-prone values, fault bits,
             29-bit/remote/error flags and, in three drives in a hundred, receive stamps (NaN, inf,
@@ -107,7 +107,7 @@ def _rng(seed: int, kind: str, index: int) -> random.Random:
 
 
 def _crc(frame_id: int, data: bytes) -> int:
-    from navd.checksums import crc8_sae_j1850
+    from navd.io.can.checksums import crc8_sae_j1850
 
     return crc8_sae_j1850(frame_id.to_bytes(2, "big") + bytes(data[:7]))
 
@@ -176,8 +176,8 @@ def clean_drive(rng: random.Random, seconds: float = 5.0, fix_hz: float = 10.0) 
 
 
 def _fix(t: float, lat: float, lon: float, speed: float, track: float):
-    from navd.geo import enu_course
-    from navd.inputs import GnssFix
+    from navd.estimator.geo import enu_course
+    from navd.estimator.inputs import GnssFix
 
     return GnssFix(t=t, lat=lat, lon=lon, alt=520.0, std_east=0.5, std_north=0.5, speed=speed,
                    course=enu_course(track), mode=3, source="fuzz", extra={"t_arrival": t + 0.1})
@@ -313,12 +313,12 @@ def save_can(case: dict, path: Path) -> list[Path]:
 def run_can(case: dict, env: "Env") -> str:
     import can
 
-    from navd.replay import run_events
+    from navd.replay.run import run_events
 
     cfg = env.config
     fixes = [_fix(*f) for f in case["fixes"]]
     if case["path"] == "daemon":
-        from navd.pipeline import Pipeline
+        from navd.app.pipeline import Pipeline
 
         pipe = Pipeline(cfg, gnss_expected=bool(fixes), defer_controls=True)
         fi = 0
@@ -358,7 +358,7 @@ def _state_note(state, gnss: bool = True) -> str:
 
 
 def _nmea(body: str) -> str:
-    from navd.checksums import nmea_checksum
+    from navd.io.can.checksums import nmea_checksum
 
     return f"${body}*{nmea_checksum(body):02X}"
 
@@ -526,7 +526,7 @@ def run_nmea(case: dict, env: "Env") -> str:
     cfg = env.config
     if case["path"] == "live":
         from navd.gnss.nmea import NmeaParser
-        from navd.pipeline import Pipeline
+        from navd.app.pipeline import Pipeline
 
         parser = NmeaParser(uere_m=cfg.gnss.uere_m, default_std_m=cfg.gnss.default_std_m, source="nmea")
         pipe = Pipeline(cfg, gnss_expected=True, defer_controls=True)
@@ -549,7 +549,7 @@ def run_nmea(case: dict, env: "Env") -> str:
             pipe.on_fix(fix, fix.extra.get("raw"))
             n += 1
         return f"{n} fixes, {parser.dropped} dropped"
-    from navd.replay import read_nmea, run_events
+    from navd.replay.run import read_nmea, run_events
 
     p = env.tmp / "case.nmea"
     p.write_bytes(b"".join(case["lines"]))
@@ -771,7 +771,7 @@ def run_config(case: dict, env: "Env") -> str:
         raise Verdict(*verdict)
     # a config that navd accepts must also run: a 3 s drive through the replay
     from navd.config import load_config
-    from navd.replay import run_events
+    from navd.replay.run import run_events
 
     cfg = load_config(p)
     drive = clean_drive(_rng(0, "config-drive", 0), 3.0, 10.0)
@@ -1321,9 +1321,9 @@ def worker_main(kind: str, seed: int, start: int, end: int, base: str | None, ti
         env = Env(Path(tmp), timeout, Path(base) if base else None)
         if kind in ("can", "nmea", "config", "mcap"):
             env.config  # noqa: B018 - load it (and numba's kernels) before the first case's clock
-            import navd.pipeline  # noqa: F401
-            import navd.replay  # noqa: F401
-            from navd.pipeline import Pipeline
+            import navd.app.pipeline  # noqa: F401
+            import navd.replay.run  # noqa: F401
+            from navd.app.pipeline import Pipeline
 
             Pipeline(env.config)
         proto.write(json.dumps({"ready": True}) + "\n")

@@ -41,7 +41,7 @@ gnss:
   max_speed: 100.0             # m/s, fixes implying a faster speed are rejected; range [1, 200] m/s; default 100.0
   lost_after_s: 2.0            # s without a fix before GNSS is lost; range [0.1, 60] s; default 2.0
 
-filter:                        # the estimator (navd.core.FilterConfig)
+filter:                        # the estimator (navd.estimator.core.FilterConfig)
   backend: auto                # auto (numba when installed, else navd build-kernels' aot) | numba | aot | numpy; default auto
   relax: 0.5                   # relaxation gain lambda of the tyre-force update; range [0.01, 1]; default 0.5
   history_s: 1.0               # s, how late a measurement may be and still be applied at its own time; range [0.05, 10] s; default 1.0
@@ -91,7 +91,7 @@ filter:                        # the estimator (navd.core.FilterConfig)
   q_force_stale: 3000.0        # N/sqrt(s), the tyre forces' random walk while the steer angle is stale; range [0, 100000] N/sqrt(s); default 3000
   gnss_bias_std_m: 1.0         # m per axis, the slowly varying part of the receiver's error that no filter averages away (multipath, atmosphere): added to the reported position std, never above the std the fixes claim; range [0, 100] m; default 1.0
 
-alerts:                        # alert thresholds (navd.alerts.AlertConfig); times in s
+alerts:                        # alert thresholds (navd.estimator.alerts.AlertConfig); times in s
   min_speed: 3.0               # m/s, slip and traction alerts judged only above; range [0.1, 50] m/s; default 3.0
   skid_r_rel: 1.3              # SKID when R / nominal exceeds this (the paper's signature); range [1.01, 10]; default 1.3
   skid_r_rate: 1.0             # 1/s, ... or when R / nominal rises faster than this; range [0.01, 100] 1/s; default 1.0

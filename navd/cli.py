@@ -12,8 +12,8 @@ import importlib
 import logging
 import sys
 
-from . import __version__
-from .errors import NavdError
+from navd import __version__
+from navd.errors import NavdError
 
 #: the command modules, in the order ``navd --help`` lists them
 COMMANDS = (

@@ -12,10 +12,10 @@ hints (nested dataclasses, ``Literal[...]``, ``int`` accepted where ``float`` is
 Relative paths (``car`` as a file, ``car.dbc``, ``output.dbc``, ``log.dir``, ``state_dir``) are
 resolved against the directory of the file that contains them.
 
-The ``filter`` and ``alerts`` sections are typed by ``navd.core.FilterConfig`` and
-``navd.alerts.AlertConfig``; they are imported lazily, and while they do not exist these two
+The ``filter`` and ``alerts`` sections are typed by ``navd.estimator.core.FilterConfig`` and
+``navd.estimator.alerts.AlertConfig``; they are imported lazily, and while they do not exist these two
 sections are kept as plain mappings. ``validate()`` may raise or return its problems as a list
-of ``(key, reason)`` (the convention of navd.core and navd.alerts).
+of ``(key, reason)`` (the convention of navd.estimator.core and navd.estimator.alerts).
 """
 
 from __future__ import annotations
@@ -38,9 +38,9 @@ from typing import Any, Literal, Mapping, Optional, Union
 
 import yaml
 
-from .errors import ConfigError
-from .ranges import out_of_range, ranged
-from .textsafe import printable
+from navd.errors import ConfigError
+from navd.ranges import out_of_range, ranged
+from navd.textsafe import printable
 
 #: navd's own output messages, as named in ``dbc/navd.dbc``; frame id = ``output.base_id`` +
 #: index here, unless ``output.ids`` overrides it
@@ -247,7 +247,7 @@ def find_message(db: Any, ref: Union[str, int]) -> Any:
 
 def _check_car_dbc(car: CarConfig) -> None:
     """The messages and signals the profile names exist in its DBC, and checksums sit in the
-    last byte (where navd.checksums computes them)."""
+    last byte (where navd.io.can.checksums computes them)."""
     db = load_dbc(car.dbc)
     inputs: list[tuple[str, Any]] = [("steering", car.steering), ("wheel_speeds", car.wheel_speeds)]
     if car.gnss_can is not None:
@@ -407,7 +407,7 @@ class LogConfig:
 
 
 def _lazy_type(module: str, name: str) -> Optional[type]:
-    """navd.core.FilterConfig / navd.alerts.AlertConfig, or None while they do not exist."""
+    """navd.estimator.core.FilterConfig / navd.estimator.alerts.AlertConfig, or None while they do not exist."""
     try:
         mod = importlib.import_module(module)
     except ModuleNotFoundError as exc:
@@ -425,14 +425,14 @@ def _section_default(module: str, name: str) -> Any:
 
 @dataclass(frozen=True)
 class Config:
-    """navd's whole configuration. ``filter`` is a ``navd.core.FilterConfig`` and ``alerts`` a
-    ``navd.alerts.AlertConfig`` (plain dicts while those classes do not exist)."""
+    """navd's whole configuration. ``filter`` is a ``navd.estimator.core.FilterConfig`` and ``alerts`` a
+    ``navd.estimator.alerts.AlertConfig`` (plain dicts while those classes do not exist)."""
 
     car: CarConfig
     can: CanConfig = CanConfig()
     gnss: GnssConfig = GnssConfig()
-    filter: Any = field(default_factory=lambda: _section_default("navd.core", "FilterConfig"))
-    alerts: Any = field(default_factory=lambda: _section_default("navd.alerts", "AlertConfig"))
+    filter: Any = field(default_factory=lambda: _section_default("navd.estimator.core", "FilterConfig"))
+    alerts: Any = field(default_factory=lambda: _section_default("navd.estimator.alerts", "AlertConfig"))
     output: OutputConfig = OutputConfig()
     log: LogConfig = LogConfig()
     state_dir: Path = Path("/var/lib/navd")
@@ -702,7 +702,7 @@ def _validate(obj: Any, key: str, ctx: _Ctx) -> None:
         raise ctx.error(f"{prefix}{exc.key}" if exc.key else key, exc.reason) from None
     except ValueError as exc:
         raise ctx.error(key, str(exc)) from None
-    # navd.core / navd.alerts return their problems as [(key, reason), ...] instead of raising
+    # navd.estimator.core / navd.estimator.alerts return their problems as [(key, reason), ...] instead of raising
     if problems:
         sub, reason = problems[0]
         raise ctx.error(f"{prefix}{sub}" if sub else key, reason)
@@ -740,8 +740,8 @@ def _build_lazy(module: str, name: str) -> Any:
 
 _SPECIAL = {
     "car": _build_car,
-    "filter": _build_lazy("navd.core", "FilterConfig"),
-    "alerts": _build_lazy("navd.alerts", "AlertConfig"),
+    "filter": _build_lazy("navd.estimator.core", "FilterConfig"),
+    "alerts": _build_lazy("navd.estimator.alerts", "AlertConfig"),
 }
 
 

@@ -36,7 +36,7 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     backend is tested beside numba and numpy, and it is what the systemd unit runs in UML."""
     import importlib.util
 
-    from navd import aot
+    from navd.estimator.backends import aot
 
     if importlib.util.find_spec("numba") is not None and aot.load() is None:
         from navd.errors import EstimatorError

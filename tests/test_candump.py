@@ -1,4 +1,4 @@
-"""The bulk candump reader (``navd.candump.regular_rows``) against the line-by-line one and
+"""The bulk candump reader (``navd.io.candump.regular_rows``) against the line-by-line one and
 python-can's: the same rows for every regular file, None (the line reader decides) for any
 other. Truth: python-can's ``CanutilsLogReader`` and ``float()`` of the timestamp text."""
 
@@ -11,8 +11,9 @@ import can
 import numpy as np
 import pytest
 
-from navd import candump, kernels
-from navd import replay as R
+from navd.io import candump
+from navd.estimator.backends import select as kernels
+from navd.replay import run as R
 
 BACKENDS = (["numpy"] + (["numba"] if kernels.numba_kernels() is not None else [])
             + (["aot"] if kernels.aot_kernels() is not None else []))
@@ -90,7 +91,7 @@ def test_random_regular_files_give_python_cans_rows(tmp_path):
         assert _same(bulk, _python_can(path)), trial
         assert _same(bulk, R._line_rows(raw)), trial
         assert R.read_can_rows(path) == bulk
-        # the columns read beside the rows (navd.candump.CanRows) are the rows' own
+        # the columns read beside the rows (navd.io.candump.CanRows) are the rows' own
         assert bulk.times == [r[0] for r in bulk] and all(type(v) is float for v in bulk.times)
         assert bulk.ids.dtype == np.int64 and bulk.ids.tolist() == [r[1] for r in bulk]
 

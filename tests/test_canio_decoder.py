@@ -10,10 +10,10 @@ from pathlib import Path
 import can
 import pytest
 
-from navd.canio.decoder import CarDecoder
-from navd.checksums import crc8_sae_j1850, toyota_checksum
+from navd.io.can.decoder import CarDecoder
+from navd.io.can.checksums import crc8_sae_j1850, toyota_checksum
 from navd.config import Config, load_config
-from navd.inputs import SteerAngle, WheelSpeeds
+from navd.estimator.inputs import SteerAngle, WheelSpeeds
 
 REPO = Path(__file__).resolve().parents[1]
 RAV4 = REPO.parent / "shared" / "data" / "comma2k19-rav4"

@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from navd.canio.encoder import (ALERTS, STATE_SIGNALS, NavdDecoder, NavdEncoder, OutputSchedule,
+from navd.io.can.encoder import (ALERTS, STATE_SIGNALS, NavdDecoder, NavdEncoder, OutputSchedule,
                                 frame_crc)
-from navd.checksums import crc8_sae_j1850
+from navd.io.can.checksums import crc8_sae_j1850
 from navd.config import OUTPUT_MESSAGES, OutputConfig
 from navd.errors import ChecksumError
 

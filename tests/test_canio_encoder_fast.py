@@ -10,9 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from navd.canio.encoder import ALERTS, STATE_SIGNALS, NavdEncoder, frame_crc
+from navd.io.can.encoder import ALERTS, STATE_SIGNALS, NavdEncoder, frame_crc
 from navd.config import OutputConfig
-from navd.kernels import get_kernels
+from navd.estimator.backends.select import get_kernels
 
 OUT = OutputConfig()
 
@@ -77,7 +77,7 @@ def test_missing_keys_go_as_nan_and_are_clipped():
 @settings(max_examples=200, deadline=None)
 @given(states=st.lists(st.fixed_dictionaries(STATE_KEYS), min_size=1, max_size=20))
 def test_compiled_state_frames_are_the_packers_bytes(backend, states):
-    """``navd.canpack.pack_frames`` on a compiled backend (what a Pipeline on numba or aot
+    """``navd.io.can.canpack.pack_frames`` on a compiled backend (what a Pipeline on numba or aot
     encodes the state with) against the generated packers: the same seven frames, counters
     and clipping record, step after step (the counters roll over at 16)."""
     compiled = NavdEncoder(OUT, kernels=get_kernels(backend))

@@ -1,4 +1,4 @@
-"""``navd.canio.rawio.RawSocketIO`` on a real vcan0 inside User-Mode Linux, against python-can.
+"""``navd.io.can.rawio.RawSocketIO`` on a real vcan0 inside User-Mode Linux, against python-can.
 
 One boot: three receivers on vcan0 (python-can's ``bus.recv``, RawSocketIO batched, RawSocketIO
 unbatched) take the same frames from a fourth socket, and must give the same ``can.Message``s,
@@ -20,7 +20,7 @@ IN_UML = r'''
 import json, subprocess, sys, time
 from pathlib import Path
 import can
-from navd.canio.rawio import BATCH, RawSocketIO
+from navd.io.can.rawio import BATCH, RawSocketIO
 
 out = Path(sys.argv[1])
 res = {}
@@ -111,7 +111,7 @@ def test_batched_receive_gives_python_cans_messages(results):
 
 
 def test_one_receive_call_takes_a_batch(results):
-    from navd.canio.rawio import BATCH
+    from navd.io.can.rawio import BATCH
 
     # all 60 frames were queued before the first receive: one call took BATCH of them
     assert results["pending_after_first"] == BATCH - 1

@@ -1,4 +1,4 @@
-"""``navd.canio.rawio``'s batched calls on this host's kernel, on an AF_UNIX datagram socket pair:
+"""``navd.io.can.rawio``'s batched calls on this host's kernel, on an AF_UNIX datagram socket pair:
 what vcan0 cannot show (tests/test_canio_rawio.py has the real CAN socket). A send buffer
 fills, so ``send_many`` meets EAGAIN part-way through a call; and SO_TIMESTAMPNS works there as
 on CAN, so frames sent by ``send_many`` come back through ``recvmmsg`` into the Messages
@@ -17,7 +17,7 @@ import pytest
 from can.interfaces.socketcan.constants import SO_TIMESTAMPNS
 from can.interfaces.socketcan.socketcan import capture_message
 
-from navd.canio.rawio import BATCH, RawSocketIO
+from navd.io.can.rawio import BATCH, RawSocketIO
 
 
 def frames(n: int) -> list[can.Message]:

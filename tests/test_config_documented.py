@@ -16,9 +16,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from navd.alerts import AlertConfig
+from navd.estimator.alerts import AlertConfig
 from navd.config import CanConfig, Config, GnssConfig, LogConfig, OutputConfig
-from navd.core import FilterConfig
+from navd.estimator.core import FilterConfig
 from navd.ranges import RANGE, UNIT
 
 REPO = Path(__file__).resolve().parents[1]

@@ -1,4 +1,4 @@
-"""The control step (``navd.control``): held controls, lock and spin detection, the prediction's
+"""The control step (``navd.estimator.control``): held controls, lock and spin detection, the prediction's
 recovery resets; and its two backends, which must take the same decisions and give the same
 numbers."""
 
@@ -9,9 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from navd import control, kernels
-from navd import layout as L
-from navd.core import CarModel, Estimator, FilterConfig, _initial_held
+from navd.estimator import control
+from navd.estimator.backends import select as kernels
+from navd.estimator import layout as L
+from navd.estimator.core import CarModel, Estimator, FilterConfig, _initial_held
 
 CAR = CarModel(a=1.2, b=1.4, mass=1500.0, nominal_radius=0.31, antenna_forward=1.0, antenna_left=0.0)
 BACKENDS = (["numpy"] + (["numba"] if kernels.numba_kernels() is not None else [])
@@ -175,7 +176,7 @@ def test_apply_entries_records_applies_counts_and_stops_at_other_inputs(backend)
     """A run of rows through apply_entries: each row holds the state before its input, the
     filter ends where a call of apply_control per input takes it, the codes are counted into
     acc (a lock, a NaN wheel), and the run stops before the first row that is not a control."""
-    from navd.core import OTHER, _History
+    from navd.estimator.core import OTHER, _History
 
     a_est, b_est = started(backend), started(backend)
     rows = [(control.WHEELS, 20.0, 20.0), (control.STEER, 0.05, 0.0), (control.WHEELS, 2.0, 19.5),  # lock

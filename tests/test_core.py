@@ -8,13 +8,13 @@ import math
 import numpy as np
 import pytest
 
-from navd import layout as L
-from navd.alerts import AlertConfig, AlertEngine
-from navd import kernels
-from navd.core import CarModel, Estimator, FilterConfig, _History
-from navd.geo import LocalFrame
-from navd.inputs import GnssFix, PoseObservation, SteerAngle, WheelSpeeds
-from navd.model import VehicleParams, aux, f
+from navd.estimator import layout as L
+from navd.estimator.alerts import AlertConfig, AlertEngine
+from navd.estimator.backends import select as kernels
+from navd.estimator.core import CarModel, Estimator, FilterConfig, _History
+from navd.estimator.geo import LocalFrame
+from navd.estimator.inputs import GnssFix, PoseObservation, SteerAngle, WheelSpeeds
+from navd.estimator.model import VehicleParams, aux, f
 
 CAR = CarModel(a=1.2, b=1.4, mass=1500.0, nominal_radius=0.31, antenna_forward=1.0, antenna_left=0.0)
 T0 = 1.8e9

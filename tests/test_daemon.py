@@ -12,10 +12,10 @@ import can
 import numpy as np
 import pytest
 
-from navd.canio.encoder import NavdDecoder
+from navd.io.can.encoder import NavdDecoder
 from navd.commands.demo import run_demo
 from navd.config import OUTPUT_MESSAGES, OutputConfig
-from navd.evaluate import gnss_experiment
+from navd.analysis.evaluate import gnss_experiment
 from navd.sim import simulate
 
 SPEED = 20.0
@@ -102,7 +102,7 @@ def test_positions_on_the_bus_match_the_truth(drive):
     tr = sim.truth
     sel = t >= float(sim.nmea_valid[0]) + 2.0
     err = np.hypot(x[sel] - np.interp(t[sel], tr["t"], tr["x"]), y[sel] - np.interp(t[sel], tr["t"], tr["y"]))
-    # the socket-less pipeline on the same drive (navd.evaluate) is the yardstick: the daemon
+    # the socket-less pipeline on the same drive (navd.analysis.evaluate) is the yardstick: the daemon
     # may lose a little to quantised output and thread timing, not more
     assert np.mean(err) <= 1.15 * ref.mean_err_m + 0.3, (np.mean(err), ref.mean_err_m)
     assert np.percentile(err, 95) <= 1.15 * ref.p95_err_m + 0.5
@@ -123,7 +123,7 @@ def test_gnss_clock_mapped_the_replayed_nmea(drive):
 
 
 def test_ordered_shutdown_left_a_finalised_log(drive):
-    from navd.mcaplog import is_finalised, read_log
+    from navd.log import is_finalised, read_log
 
     files = drive["log_files"]
     assert len(files) == 1 and is_finalised(files[0])
@@ -137,8 +137,8 @@ def test_the_log_holds_every_frame_sent_in_order(drive):
     next quiet (or before the next frame's): none is lost or reordered. The log's /can/tx is
     exactly what the listener took off the bus from navd, in order, and /nav/state has one
     record per NAVD_MOTION frame."""
-    from navd.mcaplog import read_log
-    from navd.mcaplog.reader import iter_can_frames
+    from navd.log import read_log
+    from navd.log.reader import iter_can_frames
 
     (path,) = drive["log_files"]
     sent = _navd_frames(drive)
@@ -155,14 +155,14 @@ def test_the_daemons_log_replays_from_its_own_attachments(drive, tmp_path):
     attached to the daemon's log rebuild its pipeline, which runs the log's inputs to the
     daemon's estimates (not to its exact floats: the daemon hands a fix over when the bus has
     reached it, the replay at its arrival time, so the outputs fall at other instants)."""
-    from navd.mcaplog import read_log
-    from navd.mcaplog.reader import attachments
-    from navd.replay import replay_mcap
+    from navd.log import read_log
+    from navd.log.reader import attachments
+    from navd.replay.run import replay_mcap
 
     (path,) = drive["log_files"]
     assert {n.partition("/")[0] for n in attachments(path)} == {"config", "car_dbc", "output_dbc"}
     res = replay_mcap(path, tmp_path / "replayed.mcap")
-    from navd.mcaplog.reader import iter_can_frames
+    from navd.log.reader import iter_can_frames
 
     frame_t = [f["t"] for f in iter_can_frames(path)]
     assert res.frames == len(frame_t) > 8000

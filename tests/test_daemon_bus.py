@@ -14,7 +14,7 @@ import can
 import pytest
 
 from navd.config import load_config
-from navd.daemon import Daemon
+from navd.app.daemon import Daemon
 from navd.sim import simulate
 
 REPO = Path(__file__).resolve().parents[1]
@@ -73,7 +73,7 @@ def test_backoff_recovery_and_estimate_kept(tmp_path, frames):
         it0, reads0 = d.iterations, d.loop_clock.reads
         feed(frames[:200])
         it1, reads1 = d.iterations, d.loop_clock.reads
-        # while frames flow the loop's time comes from their stamps (navd.loopclock): a real
+        # while frames flow the loop's time comes from their stamps (navd.app.loopclock): a real
         # read of the clock per READ_EVERY frames or MAX_SPAN_S, plus one after each idle spell
         assert it1 - it0 >= 190
         assert reads1 - reads0 <= (it1 - it0) / 8, (reads1 - reads0, it1 - it0)
@@ -114,10 +114,10 @@ def test_a_steps_log_waits_for_a_frame_that_sends_nothing_and_is_never_lost(tmp_
     sends nothing, whose handling writes them (its own record queued behind them), or for a
     receive that times out (a quiet bus), or not at all once more than MAX_DEFERRED_LOG
     records wait. Every record reaches the log, in order."""
-    import navd.daemon as daemon_mod
-    from navd.daemon import LOOP_S
-    from navd.mcaplog import read_log
-    from navd.replay import read_mcap_inputs
+    import navd.app.daemon as daemon_mod
+    from navd.app.daemon import LOOP_S
+    from navd.log import read_log
+    from navd.replay.run import read_mcap_inputs
 
     cfg = load_config(REPO / "config" / "examples" / "reference-car.yaml")
     cfg = dataclasses.replace(cfg, gnss=dataclasses.replace(cfg.gnss, sources=()), state_dir=tmp_path,

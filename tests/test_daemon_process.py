@@ -55,7 +55,7 @@ def _collect(sock, seconds, until=None):
 
 def test_sigterm_ordered_shutdown(tmp_path, notify_socket):
     from navd.config import OutputConfig
-    from navd.mcaplog import is_finalised, iter_can_frames, read_log
+    from navd.log import is_finalised, iter_can_frames, read_log
 
     sock, path = notify_socket
     p = _navd(tmp_path, env={"NOTIFY_SOCKET": path})

@@ -17,7 +17,7 @@ Asserted from navd's MCAP log (states at their time of validity, against truth.c
 the GNSS-vs-CAN time error as a gpsd client sees it and navd's mapping of fix times onto its
 clock (both median < 20 ms); GNSS_LOST raised 1.5-2.5 s into the outage and cleared within
 1 s after it; the error grows by < 1 m over each jump (off-line,
-``navd.evaluate.gnss_experiment``: < 0.4 m); < 3 m through the outage; the gpsd source lost
+``navd.analysis.evaluate.gnss_experiment``: < 0.4 m); < 3 m through the outage; the gpsd source lost
 after the kill and back after the restart (``/nav/status`` ``gnss_source``), fixes resume,
 state frames never stop (largest gap). This test found two defects of navd's gpsd source,
 since fixed in ``navd/gnss/gpsd.py``: gpsd's DOP-based eph used instead of the receiver's GST

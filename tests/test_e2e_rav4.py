@@ -28,7 +28,7 @@ pytestmark = [pytest.mark.uml, pytest.mark.slow]
 
 NO_SLIDE_ALERTS = ("SKID", "SLIP_FRONT", "SLIP_REAR", "TRACTION_RISK_FRONT", "TRACTION_RISK_REAR")
 SETTLE_S = 5.0  # s after the first state before position errors count (as eval_rav4.py)
-OFFLINE_MEAN_M = 0.55  # benchmarks/eval_rav4.py, navd.replay of the same drive
+OFFLINE_MEAN_M = 0.55  # benchmarks/eval_rav4.py, navd.replay.run of the same drive
 STATE_HZ = 50.0
 
 
@@ -111,7 +111,7 @@ def test_rav4_state_rate_and_frames(rav4):
 
 
 def test_rav4_antenna_vs_reference(rav4):
-    from navd.geo import LocalFrame
+    from navd.estimator.geo import LocalFrame
 
     cap, truth = rav4["cap"], rav4["truth"]
     states = [s for s in C.read_topic(rav4["log"], "/nav/state")

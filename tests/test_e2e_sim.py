@@ -6,7 +6,7 @@ into a FIFO navd reads as its GNSS source, at the receiver's own emission times.
 candump's capture of vcan0, decoded with dbc/navd.dbc: CRC of every navd frame, counters
 continuous except across the outage, no frame on an id that is neither played nor navd's, the
 position error against truth at each state's time of validity (navd's MCAP log: mean < 2x
-what the same filter reaches off-line on the same drive, ``navd.evaluate.gnss_experiment``),
+what the same filter reaches off-line on the same drive, ``navd.analysis.evaluate.gnss_experiment``),
 the same states on the bus (median error < 2x, median latency < 10 ms), state frames again within 1 s of link-up, SKID raised within
 0.3 s of the front lock-up and not before, a final status frame after SIGTERM and exit 0.
 
@@ -84,7 +84,7 @@ def paper(uml_navd, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def offline():
-    from navd.evaluate import gnss_experiment
+    from navd.analysis.evaluate import gnss_experiment
 
     return {s: gnss_experiment(s) for s in ("paper", "slalom")}
 
@@ -93,7 +93,7 @@ def test_paper_frames_crc_counters_ids(paper):
     sim, cap, res, _ = paper
     assert res["navd_rc"] == 0, res
     # on SocketCAN navd reads and writes the socket itself, a batch of frames a system call
-    # (navd.canio.rawio), and says so at every bus open (twice: the link goes down and up)
+    # (navd.io.can.rawio), and says so at every bus open (twice: the link goes down and up)
     assert res["navd_stderr"].count("raw socket I/O (recvmmsg, sendmmsg)") >= 2, res["navd_stderr"][-2000:]
     assert cap.crc_errors == 0
     assert cap.foreign == {}, {hex(k): v for k, v in cap.foreign.items()}

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from navd import kernels
-from navd import model
-from navd.ekf import ExtendedKalmanFilter, chi2_ppf, wrap_angle
+from navd.estimator.backends import select as kernels
+from navd.estimator import model
+from navd.estimator.ekf import ExtendedKalmanFilter, chi2_ppf, wrap_angle
 
 BACKENDS = (["numpy"] + (["numba"] if kernels.numba_kernels() is not None else [])
             + (["aot"] if kernels.aot_kernels() is not None else []))

@@ -89,7 +89,7 @@ def test_the_verdict_of_an_exit_status():
 
 
 def test_the_clean_drive_decodes_to_its_own_values_with_cantools_and_navd():
-    from navd.canio.decoder import CarDecoder
+    from navd.io.can.decoder import CarDecoder
     from navd.config import load_config, load_dbc
 
     cfg = load_config(F.CONFIG)
@@ -117,7 +117,7 @@ def test_the_clean_drive_decodes_to_its_own_values_with_cantools_and_navd():
 def test_a_hostile_frame_is_what_it_says():
     rng = random.Random(5)
     seen = set()
-    from navd.canio.decoder import CarDecoder
+    from navd.io.can.decoder import CarDecoder
     from navd.config import load_config
 
     dec = CarDecoder(load_config(F.CONFIG).car)

@@ -1,4 +1,4 @@
-"""The system clock steps under the daemon: navd's time base is monotonic (navd.loopclock.TimeBase).
+"""The system clock steps under the daemon: navd's time base is monotonic (navd.app.loopclock.TimeBase).
 
 The frames' stamps are the wall clock's, as SocketCAN's kernel receive stamps are. A step of the
 wall clock of any size or sign, with frames from before it still queued in the socket, must
@@ -21,7 +21,7 @@ from pathlib import Path
 import can
 import pytest
 
-from navd.loopclock import AHEAD_S, STEP_S, LoopClock, TimeBase
+from navd.app.loopclock import AHEAD_S, STEP_S, LoopClock, TimeBase
 
 REPO = Path(__file__).resolve().parents[1]
 YEAR = 365 * 86400.0
@@ -156,7 +156,7 @@ def _run_daemon(tmp: Path, frames, steps: dict[int, float], *, seconds: float = 
     steps it by ``steps[k]`` before frame k. Dead reckoning from the inputs alone (no GNSS),
     with its MCAP log. Returns (daemon, log dir, [monotonic send time of each frame])."""
     from navd.config import load_config
-    from navd.daemon import Daemon
+    from navd.app.daemon import Daemon
 
     cfg = load_config(REPO / "config" / "examples" / "reference-car.yaml")
     cfg = dataclasses.replace(cfg, gnss=dataclasses.replace(cfg.gnss, sources=()), state_dir=tmp,
@@ -200,7 +200,7 @@ def _run_daemon(tmp: Path, frames, steps: dict[int, float], *, seconds: float = 
 
 @pytest.mark.parametrize("delta", [-3600.0, 3600.0, 1e5])
 def test_the_daemon_through_a_step_as_without_it(tmp_path, frames, delta):
-    from navd.mcaplog import read_log
+    from navd.log import read_log
 
     def states(log_dir):
         return [m for p in sorted(log_dir.glob("*.mcap")) for _, _, m in read_log(p, topics=("/nav/state",))]
@@ -254,8 +254,8 @@ def test_no_watchdog_ping_while_the_inputs_decode_but_no_state_goes_out(tmp_path
     """Frames whose stamps stop moving (a clock that stands still, on a bus whose stamps
     navd takes as its clock): the inputs still decode, the estimator can output no state."""
     from navd.config import load_config
-    from navd.daemon import STALL_S, Daemon
-    from navd.notify import Notifier
+    from navd.app.daemon import STALL_S, Daemon
+    from navd.app.notify import Notifier
 
     cfg = load_config(REPO / "config" / "examples" / "reference-car.yaml")
     cfg = dataclasses.replace(cfg, gnss=dataclasses.replace(cfg.gnss, sources=()), state_dir=tmp_path)
@@ -308,7 +308,7 @@ def test_log_file_names_keep_the_order_they_were_written_in_on_a_clock_behind(tm
     """A log directory holding a file named for tomorrow (the last run's clock was ahead, or a
     stepped one named it): the next files sort after it, and after each other, while their own
     times stay what the clock said."""
-    from navd.mcaplog import NavLog, read_log
+    from navd.log import NavLog, read_log
 
     d = tmp_path / "log"
     d.mkdir()

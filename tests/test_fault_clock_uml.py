@@ -39,7 +39,7 @@ SKIP_START_S = 3.0  # s: the first fix and the filter's convergence (the same in
 def _bus(out: Path, name: str, res: dict, cfg) -> dict:
     """The run's states as the bus carried them: NAVD_POS_LOCAL frames timed by the receiving
     socket's monotonic clock, during the drive."""
-    from navd.canio.encoder import NavdDecoder
+    from navd.io.can.encoder import NavdDecoder
 
     dec = NavdDecoder(cfg.output)
     pid = cfg.output.frame_ids["NAVD_POS_LOCAL"]
@@ -58,7 +58,7 @@ def _log(out: Path, name: str, res: dict, sim, played: list) -> dict:
     """The run's states in navd's MCAP log, each at its time of validity (navd's clock, put on
     the drive's by the receive times of the first played frames, before any step), against the
     simulator's truth; the alerts raised; the step events."""
-    from navd.mcaplog.reader import expand_can, read_log
+    from navd.log.reader import expand_can, read_log
 
     states, rx, alerts, events = [], [], set(), []
     for p in sorted((out / f"log-{name}").glob("*.mcap")):

@@ -16,7 +16,7 @@ import pytest
 import yaml
 
 from navd import cli
-from navd import replay as R
+from navd.replay import run as R
 from navd.config import MAX_YAML_BYTES, MAX_YAML_DEPTH, MAX_YAML_EXPANDED, load_config, parse_yaml
 from navd.errors import ConfigError
 
@@ -300,7 +300,7 @@ def test_review_reads_a_hostile_config_attachment_with_the_same_loader(log, tmp_
     """navd review takes alerts.slip_deg from the log's config: a nesting bomb there ended the
     review in a RecursionError traceback; now the attachment is skipped (navd's default line)
     and a sound one is still read."""
-    from navd import review
+    from navd.analysis import review
 
     deep = tmp_path / "deep.mcap"
     with_config_attachment(log, deep, b"car: " + b"[" * 100_000 + b"]" * 100_000)

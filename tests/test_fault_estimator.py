@@ -7,7 +7,7 @@ made here from the simulator's truth with white noise of exactly the std they cl
 0.1 m/s, 0.01 rad course, 0.3 deg dual-antenna heading): the simulated receiver's Gauss-Markov
 bias is left out so that NEES measures the filter, not an unmodelled receiver (on the biased
 fixes even the clean drive is never in its band). NEES of (x, y, heading) is taken after each
-fix, as ``navd.evaluate.paper_experiment`` does after each pose."""
+fix, as ``navd.analysis.evaluate.paper_experiment`` does after each pose."""
 
 from __future__ import annotations
 
@@ -18,14 +18,15 @@ import can
 import numpy as np
 import pytest
 
-from navd import control, kernels
-from navd import layout as L
-from navd.core import CarModel, Estimator, FilterConfig
-from navd.ekf import chi2_ppf, wrap_angle
-from navd.evaluate import _frame, reference_config
-from navd.inputs import GnssFix, PoseObservation, SteerAngle, WheelSpeeds
-from navd.model import h_pose
-from navd.pipeline import Pipeline
+from navd.estimator import control
+from navd.estimator.backends import select as kernels
+from navd.estimator import layout as L
+from navd.estimator.core import CarModel, Estimator, FilterConfig
+from navd.estimator.ekf import chi2_ppf, wrap_angle
+from navd.analysis.evaluate import _frame, reference_config
+from navd.estimator.inputs import GnssFix, PoseObservation, SteerAngle, WheelSpeeds
+from navd.estimator.model import h_pose
+from navd.app.pipeline import Pipeline
 from navd.sim import load_dbc, simulate
 
 pytestmark = pytest.mark.slow
@@ -290,7 +291,7 @@ def test_stale_inputs_give_the_same_numbers_on_both_backends(sim, control_ids):
 
 
 def run_pose_drive(sim, frames: list) -> Run:
-    """The paper's experiment (``navd.evaluate.paper_experiment``): a pose (x, y, heading) every
+    """The paper's experiment (``navd.analysis.evaluate.paper_experiment``): a pose (x, y, heading) every
     10 ms with 1 m and 2 deg of white noise, no speed measured at all; the frames as given.
     NEES after each pose from 1 s on."""
     tr = sim.truth

@@ -37,11 +37,11 @@ def test_the_reason_is_in_the_logs_event_and_the_daemons_alert_line(tmp_path):
 
     from mcap.reader import make_reader
 
-    from navd.daemon import _alert_detail
-    from navd.evaluate import _frame, reference_config
+    from navd.app.daemon import _alert_detail
+    from navd.analysis.evaluate import _frame, reference_config
     from navd.gnss.nmea import NmeaParser
-    from navd.mcaplog.writer import NavLog
-    from navd.pipeline import Pipeline
+    from navd.log.writer import NavLog
+    from navd.app.pipeline import Pipeline
     from navd.sim import load_dbc, simulate
 
     sim = simulate("paper", seed=0)
@@ -94,8 +94,8 @@ def test_a_frame_without_a_finite_time_is_counted_and_changes_nothing(sim, stamp
     nothing: the drive's states are those of the drive without it."""
     import can
 
-    from navd.evaluate import _frame, reference_config
-    from navd.pipeline import Pipeline
+    from navd.analysis.evaluate import _frame, reference_config
+    from navd.app.pipeline import Pipeline
 
     def states(frames):
         pipe = Pipeline(reference_config(), frame=_frame(sim), gnss_expected=False)

@@ -9,7 +9,7 @@ the same ``Pipeline`` as the daemon, against the simulator's truth.
   adopted, and a restart far from the persisted origin starts where the fixes are.
 
 NEES of (x, y, heading of G) at every state output: the error against the truth through the
-estimate's pose covariance (``navd.model.h_pose``'s Jacobian), as ``navd.evaluate`` does for the
+estimate's pose covariance (``navd.estimator.model.h_pose``'s Jacobian), as ``navd.analysis.evaluate`` does for the
 paper's experiment. Its 95 % band holds far less than 80 % of the samples already on the clean
 drives: 41 % on the slalom, 0 % on the paper's drive (seed 0). The simulated receiver's 1.2 m
 bias, correlated over 60 s, is taken by the filter as white noise, so on fixes it is
@@ -25,14 +25,14 @@ import math
 import numpy as np
 import pytest
 
-from navd import layout as L
-from navd.checksums import nmea_checksum
-from navd.ekf import chi2_ppf, wrap_angle
-from navd.evaluate import reference_config
-from navd.geo import LocalFrame
+from navd.estimator import layout as L
+from navd.io.can.checksums import nmea_checksum
+from navd.estimator.ekf import chi2_ppf, wrap_angle
+from navd.analysis.evaluate import reference_config
+from navd.estimator.geo import LocalFrame
 from navd.gnss.nmea import NmeaParser
-from navd.model import h_pose
-from navd.pipeline import Pipeline
+from navd.estimator.model import h_pose
+from navd.app.pipeline import Pipeline
 from navd.sim import simulate
 
 pytestmark = pytest.mark.slow

@@ -14,7 +14,7 @@ from navd import cli
 from navd.config import load_config
 from navd.errors import ConfigError
 from navd.gnss.sanity import DEFAULT_MIN_STD_M, FixSanity
-from navd.inputs import GnssFix
+from navd.estimator.inputs import GnssFix
 
 REPO = Path(__file__).resolve().parents[1]
 RAV4_YAML = REPO / "config" / "examples" / "toyota-rav4.yaml"
@@ -97,8 +97,8 @@ def test_the_pipeline_floors_every_fix_before_the_filter(source):
     """Whatever a fix's source, the pipeline hands the estimator the floored fix: the first fix
     sets the position with its std (plus the 0.8 m lever arm of the reference car's antenna),
     0.5 + 0.8 m here, not the 1e-300 + 0.8 m claimed; the fix's own object is left as given."""
-    from navd.evaluate import reference_config
-    from navd.pipeline import Pipeline
+    from navd.analysis.evaluate import reference_config
+    from navd.app.pipeline import Pipeline
 
     pipe = Pipeline(reference_config(), gnss_expected=True)
     claimed = GnssFix(t=100.0, lat=51.752, lon=-1.2577, std_east=1e-300, std_north=1e-300, mode=3, source=source)

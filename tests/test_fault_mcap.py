@@ -21,7 +21,7 @@ from mcap.records import Chunk, DataEnd, Footer, Header
 from mcap.writer import MCAP0_MAGIC
 
 from navd.errors import LogError
-from navd.mcaplog.reader import MAX_CHUNK_BYTES, RecordScan, read_log, scan_records
+from navd.log.reader import MAX_CHUNK_BYTES, RecordScan, read_log, scan_records
 
 GIB = 1 << 30
 ZEROS = bytes(1 << 24)

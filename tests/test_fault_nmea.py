@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from navd.checksums import nmea_checksum
+from navd.io.can.checksums import nmea_checksum
 from navd.gnss.nmea import NmeaParser, iter_lines, parse_file, split_lines
 
 DAY = calendar.timegm((2026, 12, 22, 0, 0, 0))
@@ -84,8 +84,8 @@ def test_feed_lines_over_a_file_iterated_by_lf(tmp_path, eol):
 
 @pytest.mark.parametrize("eol", list(EOLS), ids=list(EOLS))
 def test_the_replays_nmea_reader(tmp_path, eol):
-    from navd.evaluate import reference_config
-    from navd.replay import read_nmea
+    from navd.analysis.evaluate import reference_config
+    from navd.replay.run import read_nmea
 
     cfg = reference_config()
     out = read_nmea(write(tmp_path / "f.nmea", EOLS[eol]), cfg)

@@ -19,10 +19,10 @@ import math
 import numpy as np
 import pytest
 
-from navd import layout as L
-from navd.core import CarModel, Estimator, FilterConfig
-from navd.geo import REORIGIN_M, LocalFrame, geodetic_to_ecef
-from navd.inputs import GnssFix, SteerAngle, WheelSpeeds
+from navd.estimator import layout as L
+from navd.estimator.core import CarModel, Estimator, FilterConfig
+from navd.estimator.geo import REORIGIN_M, LocalFrame, geodetic_to_ecef
+from navd.estimator.inputs import GnssFix, SteerAngle, WheelSpeeds
 
 CAR = CarModel(a=1.2, b=1.4, mass=1500.0, nominal_radius=0.31)
 T0 = 1.8e9
@@ -131,7 +131,7 @@ def test_origin_moves_the_state_and_covariance_with_it(backend, monkeypatch):
     map of the old one between the planes (through the ground), and the new P is T P T^T with
     T that map's Jacobian by central differences, to 1e-6 of each element's scale. And the
     output stays on the fixes."""
-    from navd import geo
+    from navd.estimator import geo
 
     monkeypatch.setattr(geo, "REORIGIN_M", 1000.0)
     v = 40.0
@@ -227,9 +227,9 @@ def test_daemon_saves_the_origin_again_when_it_moves(tmp_path):
     """``navd run`` keeps the origin in the state directory: after a move the new one is saved
     (before: only the first), so a restart is not 1,000 km from its origin."""
     from navd.config import load_config
-    from navd.daemon import Daemon, apply_overrides
+    from navd.app.daemon import Daemon, apply_overrides
     from navd.gnss.origin import load_origin, save_origin
-    from navd.pipeline import Pipeline
+    from navd.app.pipeline import Pipeline
     from pathlib import Path
 
     repo = Path(__file__).resolve().parents[1]
@@ -259,11 +259,11 @@ def test_the_bus_says_where_the_fix_is_with_a_far_persisted_origin(tmp_path, ori
     1 cm of the fix (before: 12.1 km off, and the other hemisphere)."""
     from pathlib import Path
 
-    from navd.canio.encoder import NavdDecoder
+    from navd.io.can.encoder import NavdDecoder
     from navd.config import load_config
-    from navd.daemon import apply_overrides
+    from navd.app.daemon import apply_overrides
     from navd.gnss.origin import resolve_origin, save_origin
-    from navd.pipeline import Pipeline
+    from navd.app.pipeline import Pipeline
 
     repo = Path(__file__).resolve().parents[1]
     cfg = apply_overrides(load_config(repo / "config" / "examples" / "reference-car.yaml"), state_dir=tmp_path)

@@ -16,11 +16,11 @@ import pytest
 import yaml
 
 from navd import cli
-from navd import replay as R
-from navd import timescreen as T
+from navd.replay import run as R
+from navd.replay import timescreen as T
 from navd.errors import InputError
-from navd.geo import LocalFrame
-from navd.mcaplog import read_log
+from navd.estimator.geo import LocalFrame
+from navd.log import read_log
 
 REPO = Path(__file__).resolve().parents[1]
 REF_CAR = REPO / "config" / "examples" / "reference-car.yaml"

@@ -16,9 +16,9 @@ from pathlib import Path
 import pytest
 
 from navd.cli import main
-from navd.mcaplog import NavLog
-from navd.mcaplog.writer import SCHEMA_DIR, TOPICS, to_ns
-from navd.review import DIAGNOSTICS_SPECS, SPECS, load, render_html, summarize_drive, summary_text
+from navd.log import NavLog
+from navd.log.writer import SCHEMA_DIR, TOPICS, to_ns
+from navd.analysis.review import DIAGNOSTICS_SPECS, SPECS, load, render_html, summarize_drive, summary_text
 
 T0 = 1_780_315_200.0
 ESC = "\x1b[2J\x1b]0;owned\x07"

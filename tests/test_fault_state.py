@@ -19,9 +19,9 @@ from pathlib import Path
 import pytest
 
 from navd.config import load_config
-from navd.geo import LocalFrame
+from navd.estimator.geo import LocalFrame
 from navd.gnss.origin import ORIGIN_FILE, load_origin, save_origin
-from navd.persist import LEARNED_FILE, MAX_STATE_BYTES, load_learned, read_state_json, save_learned
+from navd.app.persist import LEARNED_FILE, MAX_STATE_BYTES, load_learned, read_state_json, save_learned
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / "config" / "examples" / "reference-car.yaml"

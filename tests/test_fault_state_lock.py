@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from navd.lock import LOCK_FILE, lock_dirs
+from navd.app.lock import LOCK_FILE, lock_dirs
 from navd.errors import InstanceError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -48,8 +48,8 @@ def _started(p: subprocess.Popen, state: Path, log: Path):
 
 
 def test_second_daemon_on_the_same_directories_exits_75_and_leaves_the_first_alone(tmp_path):
-    from navd.mcaplog import is_finalised, read_log
-    from navd.review import load, summarize_drive
+    from navd.log import is_finalised, read_log
+    from navd.analysis.review import load, summarize_drive
 
     state, log = tmp_path / "state", tmp_path / "log"
     a = _navd(state, log)

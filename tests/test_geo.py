@@ -1,4 +1,4 @@
-"""navd.geo against known points: GeographicLib's CartConvert examples, the WGS84 radii of
+"""navd.estimator.geo against known points: GeographicLib's CartConvert examples, the WGS84 radii of
 curvature, and round trips."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from navd import geo
-from navd.geo import LocalFrame, enu_course, track_from_enu, wrap_angle
+from navd.estimator import geo
+from navd.estimator.geo import LocalFrame, enu_course, track_from_enu, wrap_angle
 
 
 def test_ecef_known_point_geographiclib():
@@ -192,7 +192,7 @@ def test_latlon_kernel_is_to_wgs84(lat0, lon0, e0, n0, e1, n1):
     """``latlon_of_enu`` (the state output's two points in one call): under CPython the very
     doubles of ``to_wgs84``; compiled (numba, aot) the same to rounding, far below a
     nanometre (the C library's hypot can differ from CPython's in the last bit)."""
-    from navd import kernels
+    from navd.estimator.backends import select as kernels
 
     f = LocalFrame(lat0, lon0, 0.0)
     want = [v for e, n in ((e0, n0), (e1, n1)) for v in f.to_wgs84(e, n, 0.0)[:2]]

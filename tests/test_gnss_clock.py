@@ -7,7 +7,7 @@ import math
 import pytest
 
 from navd.gnss.clock import GnssClock
-from navd.inputs import GnssFix
+from navd.estimator.inputs import GnssFix
 
 T = 1_780_315_200.0  # a fix time (UTC epoch s)
 

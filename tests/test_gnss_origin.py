@@ -7,7 +7,7 @@ import json
 import pytest
 
 from navd.errors import ConfigError
-from navd.geo import LocalFrame
+from navd.estimator.geo import LocalFrame
 from navd.gnss.origin import ORIGIN_FILE, load_origin, resolve_origin, save_origin
 from navd.gnss.sources import make_sources
 

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from navd.gnss.sanity import FixSanity
-from navd.inputs import GnssFix
+from navd.estimator.inputs import GnssFix
 
 LAT, LON = 37.72, -122.47
 DLAT_PER_M = 1.0 / 111_000.0

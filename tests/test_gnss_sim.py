@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from navd.geo import LocalFrame
+from navd.estimator.geo import LocalFrame
 from navd.gnss.nmea import NmeaParser
 
 

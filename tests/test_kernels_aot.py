@@ -1,4 +1,4 @@
-"""The kernels compiled ahead of time (``navd build-kernels``, ``navd.aot``): numba's numbers
+"""The kernels compiled ahead of time (``navd build-kernels``, ``navd.estimator.backends.aot``): numba's numbers
 bit for bit, under the kernel's own W^X (what systemd's MemoryDenyWriteExecute=yes sets up)
 without numba in the process, and never from a build of other sources.
 
@@ -17,10 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from navd import aot, kernels
+from navd.estimator.backends import aot
+from navd.estimator.backends import select as kernels
 from navd.config import load_config
 from navd.errors import EstimatorError
-from navd.replay import read_can_rows, read_nmea, run_events
+from navd.replay.run import read_can_rows, read_nmea, run_events
 
 REPO = Path(__file__).resolve().parents[1]
 RAV4 = REPO.parent / "shared" / "data" / "comma2k19-rav4"
@@ -68,7 +69,7 @@ if ctypes.CDLL(None, use_errno=True).prctl(PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN
     print(json.dumps({"no_mdwe": ctypes.get_errno()})); sys.exit(0)
 sys.path.insert(0, sys.argv[1])
 import test_kernels_aot as T
-from navd.kernels import get_kernels
+from navd.estimator.backends.select import get_kernels
 name = get_kernels().name
 states = T._states("auto")
 jit = sorted(m for m in sys.modules if m.split(".")[0] in ("numba", "llvmlite"))

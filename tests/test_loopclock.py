@@ -1,4 +1,4 @@
-"""The daemon loop's clock (navd.loopclock): few real reads while frames flow, and against a
+"""The daemon loop's clock (navd.app.loopclock): few real reads while frames flow, and against a
 true monotonic clock never off by more than a frame's wait, never going back, whatever the
 frames' stamps do."""
 
@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-from navd.loopclock import MAX_SPAN_S, READ_EVERY, LoopClock
+from navd.app.loopclock import MAX_SPAN_S, READ_EVERY, LoopClock
 
 
 class FakeClock:

@@ -16,9 +16,9 @@ from harness.mcapjs import node_read
 from mcap.reader import make_reader
 
 from navd import __version__
-from navd.candump import CanRows
-from navd.inputs import GnssFix
-from navd.mcaplog import (
+from navd.io.candump import CanRows
+from navd.estimator.inputs import GnssFix
+from navd.log import (
     TOPICS, NavLog, attachments, find_unfinished, iter_can_frames, load_schema, metadata, read_log, summarize,
 )
 
@@ -287,7 +287,7 @@ def test_nan_numpy_and_flags(tmp_path):
 
 def received_rows(n: int, source: str) -> list | CanRows:
     """``n`` received frames' rows (``CAN_KEYS`` order) 0.7 ms apart on two buses, in a list
-    (``source`` "list") or as the bulk reader's columns ("columns": ``navd.candump.CanRows``)."""
+    (``source`` "list") or as the bulk reader's columns ("columns": ``navd.io.candump.CanRows``)."""
     import numpy as np
 
     rows = []
@@ -353,7 +353,7 @@ def test_rows_by_index_are_a_call_per_frame_byte_for_byte(tmp_path, encoding, so
     sent frames, status with the log's flags, flushes ending chunks, diagnostics, frames from
     elsewhere. The flags read between are the same too, and so they are with the disk full
     from the start (every message dropped and counted). So for rows in a list and for the
-    bulk reader's columns (``navd.candump.CanRows``: the batches are spans of them)."""
+    bulk reader's columns (``navd.io.candump.CanRows``: the batches are spans of them)."""
     import random
 
     rows = received_rows(6000, source)
@@ -381,7 +381,7 @@ def test_state_straight_through_orjson_is_the_jsonable_copy():
     are not str go through the copy."""
     import numpy as np
 
-    from navd.mcaplog.writer import _dumps_native, dumps, jsonable
+    from navd.log.writer import _dumps_native, dumps, jsonable
 
     st = {**state_at(T0, 3), "x": math.nan, "heading": -math.inf, "wheel_locked": True, "gnss_mode": 3,
           "cov": (1.0, 2.5), "none": None, "tiny": 1e-300, "neg": -0.0}
@@ -396,7 +396,7 @@ def test_fixes_and_diagnostics_straight_through_orjson_are_the_jsonable_copy(tmp
     the copy, for numpy values, an int key and bytes in ``extra``."""
     import numpy as np
 
-    from navd.mcaplog.writer import _FIX_KEYS, dumps, jsonable
+    from navd.log.writer import _FIX_KEYS, dumps, jsonable
 
     fixes = [GnssFix(t=T0, lat=37.4, lon=-122.2, speed=math.inf, mode=2, source="nmea"),
              GnssFix(t=T0 + 0.1, lat=37.4, lon=-122.2, std_east=np.float64(1.5),

@@ -1,4 +1,4 @@
-"""navd's MCAP writer (``navd.mcaplog.chunked.ChunkedWriter``) against the mcap library's:
+"""navd's MCAP writer (``navd.log.chunked.ChunkedWriter``) against the mcap library's:
 the same calls give the same file, byte for byte, and the library's reader reads it back."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from navd.mcaplog.chunked import ChunkedWriter
+from navd.log.chunked import ChunkedWriter
 
 NEVER = 1 << 62  # NavLog's chunk size: chunks end at flush() only
 

@@ -14,14 +14,14 @@ from pathlib import Path
 import pytest
 from harness.mcapjs import node_read
 
-from navd.mcaplog import attachments, find_unfinished, is_finalised, iter_can_frames, read_log, repair, summarize
-from navd.mcaplog.reader import RecordScan
+from navd.log import attachments, find_unfinished, is_finalised, iter_can_frames, read_log, repair, summarize
+from navd.log.reader import RecordScan
 
 REPO = Path(__file__).resolve().parent.parent
 
 CHILD = r"""
 import sys, can
-from navd.mcaplog import NavLog
+from navd.log import NavLog
 log = NavLog(sys.argv[1], chunk_s=0.05, config_files={"navd.yaml": b"car: rav4\n", "car.dbc": b"VERSION \"\"\n"})
 t0 = 1533199488.0
 last = -1
@@ -105,7 +105,7 @@ def test_kill_9_then_read_and_repair(tmp_path):
 def test_any_cut_reads_a_prefix_and_repairs(tmp_path):
     """Cut a complete file at many offsets (what a crash mid-write leaves): never an error,
     always a prefix of whole chunks, always repairable."""
-    from navd.mcaplog import NavLog
+    from navd.log import NavLog
     import can
 
     full = tmp_path / "full.mcap"
@@ -137,7 +137,7 @@ def test_kill_before_first_chunk_keeps_attachments(tmp_path, signame):
     """Killed right after start: no message, but the file still holds config and metadata."""
     path = tmp_path / "early.mcap"
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    code = ("import sys, time; from navd.mcaplog import NavLog; "
+    code = ("import sys, time; from navd.log import NavLog; "
             "log = NavLog(sys.argv[1], config_files={'navd.yaml': b'car: x\\n'}); "
             "log.state({'t': 1533199488.0}); log.flush(); "
             "log.state({'t': 1533199488.1}); print('ok', flush=True); time.sleep(60)")

@@ -10,7 +10,7 @@ import subprocess
 import can
 import pytest
 
-from navd.mcaplog import NavLog, find_unfinished, iter_can_frames, repair, summarize
+from navd.log import NavLog, find_unfinished, iter_can_frames, repair, summarize
 
 
 def _ci() -> bool:

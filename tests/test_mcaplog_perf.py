@@ -10,7 +10,7 @@ from pathlib import Path
 import can
 import pytest
 
-from navd.mcaplog import NavLog, iter_can_frames, summarize
+from navd.log import NavLog, iter_can_frames, summarize
 
 REPO = Path(__file__).resolve().parent.parent
 RAV4 = REPO.parent / "shared" / "data" / "comma2k19-rav4"

@@ -1,4 +1,4 @@
-"""The log written by a process of its own (``navd.mcaplog.LogProcess``): the file is the
+"""The log written by a process of its own (``navd.log.LogProcess``): the file is the
 in-process ``NavLog``'s, byte for byte, for the same calls; its errors reach the parent as
 ``LogError`` naming the file; a parent that goes away leaves a finished file behind.
 
@@ -17,11 +17,11 @@ import can
 import pytest
 from mcap.reader import make_reader
 
-from navd.candump import CanRows
+from navd.io.candump import CanRows
 from navd.config import load_config
 from navd.errors import LogError
-from navd.mcaplog import LogProcess, NavLog
-from navd.replay import read_can_log, read_can_rows, read_nmea, run_events
+from navd.log import LogProcess, NavLog
+from navd.replay.run import read_can_log, read_can_rows, read_nmea, run_events
 
 from test_mcaplog import T0, _rows_drive, frame, received_rows, state_at
 
@@ -60,7 +60,7 @@ def test_the_same_calls_make_the_same_file(tmp_path, source):
 def test_messages_received_as_can_message_and_fixes(tmp_path):
     """``can_rx`` of ``can.Message`` objects (ASC, BLF: the replay's path without rows), in
     both CAN encodings, states, fixes, alerts and events: the in-process file."""
-    from navd.inputs import GnssFix
+    from navd.estimator.inputs import GnssFix
 
     def drive(log):
         for i in range(1500):
@@ -172,8 +172,8 @@ def test_the_frames_made_in_the_child_are_the_frames_made_here(tmp_path):
     GNSS outage changes the status), from python-can's messages and from the bulk reader's
     rows: the file of the pipeline that makes the frames itself, byte for byte, and every
     /can/tx frame's counter and CRC checks."""
-    from navd.canio.encoder import NavdDecoder
-    from navd.mcaplog import read_log
+    from navd.io.can.encoder import NavdDecoder
+    from navd.log import read_log
     from navd.sim import simulate, write
 
     paths = write(simulate("paper", seed=0), tmp_path / "sim")

@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from navd import layout as L
-from navd import model
-from navd.model import VehicleParams
+from navd.estimator import layout as L
+from navd.estimator import model
+from navd.estimator.model import VehicleParams
 
 P = VehicleParams(a=1.2, b=1.4, mass=1500.0, relax=0.5)
 PA = P.as_array()
@@ -253,7 +253,7 @@ def test_the_numpy_backends_step_on_floats_gives_the_bits_of_the_step_on_arrays(
     """kernels._np_f_and_jac runs the model on Python floats (x.tolist()): the same bits as
     on the arrays' numpy scalars, for every case; and where a float division by zero would
     raise (C_af = 0), the inf and NaN the arrays give."""
-    from navd.kernels import _np_f_and_jac
+    from navd.estimator.backends.select import _np_f_and_jac
 
     cases = [(x, u) for x, u, _ in random_cases(400, seed=3)]
     x0, u0 = cases[0]

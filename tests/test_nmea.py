@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from navd.checksums import nmea_checksum
-from navd.geo import LocalFrame
+from navd.io.can.checksums import nmea_checksum
+from navd.estimator.geo import LocalFrame
 from navd.gnss.nmea import KNOT, NmeaParser, parse_file
 
 REPO = Path(__file__).resolve().parents[1]

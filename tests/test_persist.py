@@ -1,4 +1,4 @@
-"""navd.persist: learned parameters saved atomically, reloaded, and rejected when not sane."""
+"""navd.app.persist: learned parameters saved atomically, reloaded, and rejected when not sane."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from navd.config import load_config
-from navd.persist import LEARNED_FILE, load_learned, save_learned
+from navd.app.persist import LEARNED_FILE, load_learned, save_learned
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -17,9 +17,9 @@ from pathlib import Path
 import can
 import pytest
 
-from navd import replay as R
+from navd.replay import run as R
 from navd.config import load_config
-from navd.pipeline import NO_OUTPUTS, Pipeline
+from navd.app.pipeline import NO_OUTPUTS, Pipeline
 
 REPO = Path(__file__).resolve().parents[1]
 REF_CAR = REPO / "config" / "examples" / "reference-car.yaml"
@@ -180,7 +180,7 @@ def test_deferred_log_is_the_immediate_log_byte_for_byte(drive, tmp_path, monkey
     (``defer_log``), and the daemon writes them after the next call that sends nothing, whose
     own records queue behind them (``Daemon._emit``): during a call that sends frames nothing
     reaches the log; in the end the log is the replay's (immediate) log byte for byte."""
-    from navd.daemon import MAX_DEFERRED_LOG
+    from navd.app.daemon import MAX_DEFERRED_LOG
 
     cfg, paths, msgs, fixes = drive
     rows = msgs if kind == "messages" else R.read_can_rows(paths["can"])  # on_frame / on_raw

@@ -51,8 +51,8 @@ def test_replay_of_the_rav4_log_keeps_every_frame(tmp_path):
         from conftest import need_or_skip
 
         need_or_skip(f"{DATA}: the comma2k19 RAV4 data is not there")
-    from navd.mcaplog import summarize
-    from navd.replay import replay_files
+    from navd.log import summarize
+    from navd.replay.run import replay_files
 
     out = tmp_path / "rav4.mcap"
     res = replay_files(REPO / "config" / "examples" / "toyota-rav4.yaml", DATA / "can.log",

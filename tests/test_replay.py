@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from navd import cli
-from navd import replay as R
-from navd.mcaplog import iter_can_frames, read_log
+from navd.replay import run as R
+from navd.log import iter_can_frames, read_log
 
 REPO = Path(__file__).resolve().parents[1]
 REF_CAR = REPO / "config" / "examples" / "reference-car.yaml"

@@ -1,7 +1,7 @@
 """The paper's Results, reproduced and beaten, against the simulator's truth (issue 3), and the
 GNSS trouble scenarios (issue 5) at the level of the pipeline the daemon runs.
 
-Every figure here comes from ``navd.evaluate`` (also printed by ``navd evaluate``): the
+Every figure here comes from ``navd.analysis.evaluate`` (also printed by ``navd evaluate``): the
 reference car's simulated CAN traffic through its DBC and the decoder, the simulated receiver's
 NMEA through the parser as it arrives, the same ``Pipeline`` as the daemon."""
 
@@ -13,7 +13,7 @@ import pytest
 
 import dataclasses
 
-from navd.evaluate import gnss_experiment, paper_experiment, reference_config, truth_spans
+from navd.analysis.evaluate import gnss_experiment, paper_experiment, reference_config, truth_spans
 from navd.sim import simulate
 
 pytestmark = pytest.mark.slow

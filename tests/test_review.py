@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from navd.inputs import GnssFix
-from navd.mcaplog import NavLog
-from navd.review import SECTIONS, load, render_html, slip_threshold_deg, summarize_drive, summary_text, write_report
+from navd.estimator.inputs import GnssFix
+from navd.log import NavLog
+from navd.analysis.review import SECTIONS, load, render_html, slip_threshold_deg, summarize_drive, summary_text, write_report
 
 T0 = 1_780_315_200.0
 CHROMIUM = "/usr/bin/chromium"
@@ -201,9 +201,9 @@ def test_log_without_gnss(tmp_path):
 def write_sim_log(path: Path, scenario: str = "paper", seed: int = 0):
     """Run ``navd.sim.simulate(scenario)`` through the Pipeline (CAN + NMEA as they arrive),
     logging with NavLog as the daemon does. Returns the SimResult."""
-    from navd.evaluate import _frame, reference_config
+    from navd.analysis.evaluate import _frame, reference_config
     from navd.gnss.nmea import NmeaParser
-    from navd.pipeline import Pipeline
+    from navd.app.pipeline import Pipeline
     from navd.sim import simulate
 
     sim = simulate(scenario, seed=seed)

@@ -16,9 +16,9 @@ import jsonschema
 import pytest
 from mcap.reader import make_reader
 
-from navd.inputs import GnssFix
-from navd.mcaplog import NavLog, load_schema
-from navd.mcaplog.writer import SCHEMA_DIR
+from navd.estimator.inputs import GnssFix
+from navd.log import NavLog, load_schema
+from navd.log.writer import SCHEMA_DIR
 
 #: sha256 of the official files (foxglove/foxglove-sdk, schemas/jsonschema/<name>.json)
 PUBLISHED = {

@@ -30,11 +30,11 @@ import can
 import pytest
 
 from harness.systemd_uml import run_systemd_uml
-from navd.canio.encoder import NavdDecoder
+from navd.io.can.encoder import NavdDecoder
 from navd.config import OUTPUT_MESSAGES, OutputConfig
 from navd.errors import ChecksumError
-from navd.mcaplog.reader import summarize
-from navd.mcaplog.recover import is_finalised
+from navd.log.reader import summarize
+from navd.log.recover import is_finalised
 
 pytestmark = [pytest.mark.uml, pytest.mark.slow]
 

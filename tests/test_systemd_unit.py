@@ -104,7 +104,7 @@ def test_run_imports_no_jit():
     """What ``navd run`` loads before it starts: the whole CLI (every command's parser) and
     the daemon with its estimator, as systemd's MemoryDenyWriteExecute=yes will run it."""
     code = ("import sys; from navd import cli, daemon; cli.build_parser(); "
-            "from navd.kernels import get_kernels; k = get_kernels(); "
+            "from navd.estimator.backends.select import get_kernels; k = get_kernels(); "
             "print(k.name, sorted(m for m in sys.modules if m.split('.')[0] in "
             "('numba', 'llvmlite', 'scipy', 'matplotlib') or m.startswith('navd.sim')))")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
@@ -208,9 +208,10 @@ import ctypes, sys
 PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN = 65, 1
 if ctypes.CDLL(None, use_errno=True).prctl(PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN, 0, 0, 0) != 0:
     print("no-mdwe", ctypes.get_errno()); sys.exit(0)
-from navd import cli, daemon
+from navd import cli
+from navd.app import daemon
 cli.build_parser()
-from navd.kernels import get_kernels
+from navd.estimator.backends.select import get_kernels
 print(get_kernels().name)
 '''
 

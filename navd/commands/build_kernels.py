@@ -3,7 +3,7 @@
 For a car computer whose navd runs under systemd: the unit's ``MemoryDenyWriteExecute=yes``
 leaves numba's JIT no memory to run in, and the estimator falls back to numpy at about five
 times the CPU. This builds numba's machine code once, at install, into an extension module
-beside navd's sources (``navd.aot``); the service loads it as any extension is loaded. Run it
+beside navd's sources (``navd.estimator.backends.aot``); the service loads it as any extension is loaded. Run it
 again after every update of navd: a module built from other sources is never used.
 """
 
@@ -14,7 +14,7 @@ import time
 
 
 def _run(args: argparse.Namespace) -> int:
-    from .. import aot
+    from navd.estimator.backends import aot
 
     where = args.out or aot.package_dir()
     print(f"compiling navd's kernels ahead of time into {where} (numba.pycc; 15-60 s) ...", flush=True)

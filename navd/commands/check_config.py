@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import argparse
 
-from ..config import Config, load_config
-from ..textsafe import printable
+from navd.config import Config, load_config
+from navd.textsafe import printable
 
 
 def summary(cfg: Config) -> str:
     """One paragraph: car, DBC, input and output ids, GNSS sources."""
-    from ..config import find_message, load_dbc
+    from navd.config import find_message, load_dbc
 
     car = cfg.car
     db = load_dbc(car.dbc)

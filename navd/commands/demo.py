@@ -1,6 +1,6 @@
 """``navd demo``: the daemon on a virtual bus fed by a simulated drive (or the RAV4 log).
 
-Everything runs in one process, with the same ``navd.daemon.Daemon`` that ``navd run`` uses
+Everything runs in one process, with the same ``navd.app.daemon.Daemon`` that ``navd run`` uses
 in the main thread, because this machine (and most laptops) has no SocketCAN:
 
 * a player thread puts the drive's CAN frames on a python-can ``virtual`` channel at
@@ -148,21 +148,21 @@ def run_demo(*, scenario: str = "paper", rav4: bool = False, speed: float = 1.0,
     """Run the demo; returns {log_files, states, alerts, sim, t0, drive_t0, mean_err_m, skid_t,
     lock_t (s from the drive's start), daemon}. channel: the virtual channel (default: one
     named after the process); sim: an already simulated ``SimResult`` to play."""
-    from ..config import GnssSourceConfig, OriginConfig, load_config
-    from ..daemon import Daemon
+    from navd.config import GnssSourceConfig, OriginConfig, load_config
+    from navd.app.daemon import Daemon
 
     stream = stream if stream is not None else sys.stdout
     out = Path(out).resolve()
     if rav4:
         sim = None
         if not (RAV4_DIR / "can.log").is_file():
-            from ..errors import ConfigError
+            from navd.errors import ConfigError
 
             raise ConfigError(f"the RAV4 drive is not there: {RAV4_DIR}", key="--rav4")
         cfg_path, frames, lines, drive_t0 = _rav4_drive()
         duration = frames[-1].timestamp - drive_t0
     else:
-        from ..sim import simulate
+        from navd.sim import simulate
 
         if sim is None:
             print(f"simulating '{scenario}' (seed {seed}) ...", file=stream, flush=True)
@@ -257,7 +257,7 @@ def _compare(res: dict) -> dict:
     """Read the states and alerts back from the log; compare with the truth if simulated."""
     import numpy as np
 
-    from ..mcaplog import read_log
+    from navd.log import read_log
 
     states, alerts = [], []
     for p in res["log_files"]:
@@ -310,7 +310,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _scenarios_epilog() -> str:
-    from ..sim.scenarios import SCENARIOS
+    from navd.sim.scenarios import SCENARIOS
 
     return ("scenarios: " + "; ".join(f"{s.name} ({s.duration:.0f} s)" for s in SCENARIOS.values())
             + ". Example: navd demo --speed 10")
@@ -318,7 +318,7 @@ def _scenarios_epilog() -> str:
 
 def add_subparser(subparsers) -> None:
     # no navd.sim import here (it imports numba): see navd.commands.sim.LazyEpilogFormatter
-    from .sim import LazyEpilogFormatter, scenario_name
+    from navd.commands.sim import LazyEpilogFormatter, scenario_name
 
     p = subparsers.add_parser(
         "demo", help="navd on a virtual bus fed by a simulated drive (start here)",

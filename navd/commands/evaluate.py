@@ -24,8 +24,8 @@ def _alerts(rep, t0: float) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..evaluate import gnss_experiment, paper_experiment, plot_paper
-    from ..sim import simulate
+    from navd.analysis.evaluate import gnss_experiment, paper_experiment, plot_paper
+    from navd.sim import simulate
 
     print(f"simulating {args.scenario} (seed {args.seed}) ...", file=sys.stderr)
     sim = simulate(args.scenario, seed=args.seed)
@@ -55,7 +55,7 @@ def _truth_events(tr, t0: float) -> str:
     """The simulator's slides and lock-ups, as the alerts' spans are printed."""
     import numpy as np
 
-    from ..evaluate import truth_spans
+    from navd.analysis.evaluate import truth_spans
 
     rows = []
     for name, on in (("front slip > 4 deg", np.degrees(np.abs(tr["alpha_f"])) > 4.0),

@@ -33,7 +33,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..errors import ConfigError, NavdError  # noqa: F401 (ConfigError: part of this module's API)
+from navd.errors import ConfigError, NavdError  # noqa: F401 (ConfigError: part of this module's API)
 
 #: the source tree's root (an editable install or a checkout): systemd/, config/, dbc/
 SOURCE_ROOT = Path(__file__).resolve().parents[2]
@@ -218,7 +218,7 @@ def install(root: Path = Path("/"), *, channel: str = SHIPPED_CHANNEL, bitrate: 
     """Write the unit, the networkd file and the config under ``root`` (see the module
     docstring) and return what was written and kept. The config at ``root/etc/navd/navd.yaml``
     is loaded at the end; a ConfigError names it."""
-    from ..config import load_config
+    from navd.config import load_config
 
     root = Path(root)
     result = InstallResult()
@@ -273,7 +273,7 @@ def _run(args: argparse.Namespace) -> int:
     for p in result.kept:
         print(f"kept  {p} (already there; not overwritten)")
     print(result.exec_start)
-    from .. import aot
+    from navd.estimator.backends import aot
 
     # under the unit's MemoryDenyWriteExecute=yes there is no JIT: the estimator runs on the
     # kernels built ahead of time, else on numpy at about five times the CPU

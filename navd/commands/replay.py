@@ -1,4 +1,4 @@
-"""``navd replay``: the estimator over recorded inputs, as fast as it can (``navd.replay``).
+"""``navd replay``: the estimator over recorded inputs, as fast as it can (``navd.replay.run``).
 
     navd replay --config FILE --can LOG [--gnss NMEA] --out OUT.mcap
     navd replay LOG.mcap --out NEW.mcap [--config FILE]
@@ -13,8 +13,8 @@ import os
 import sys
 from pathlib import Path
 
-from ..errors import ConfigError, NavdError
-from ..textsafe import printable
+from navd.errors import ConfigError, NavdError
+from navd.textsafe import printable
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -28,7 +28,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from .. import replay as R
+    from navd.replay import run as R
 
     progress = None if args.no_progress else R.tty_progress(sys.stderr)
     if args.to_bus:
@@ -65,7 +65,7 @@ def _replay(args: argparse.Namespace) -> int:
 def _to_bus(R, src: str, args: argparse.Namespace) -> int:
     import can
 
-    from ..errors import BusError
+    from navd.errors import BusError
 
     notes: list[str] = []
     frames = R.frames_of(src, notes)

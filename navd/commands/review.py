@@ -2,7 +2,7 @@
 
 Without ``--summary`` it writes one self-contained HTML report (plots inlined; needs the
 ``review`` extra, matplotlib) and prints its path; with ``--summary`` it prints the same facts
-as aligned text. See ``navd.review``.
+as aligned text. See ``navd.analysis.review``.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ import sys
 import time
 from pathlib import Path
 
-from ..errors import UsageError
-from ..textsafe import printable
+from navd.errors import UsageError
+from navd.textsafe import printable
 
 
 def _is_same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
@@ -27,7 +27,7 @@ def _is_same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..review import load, summarize_drive, summary_text, write_report
+    from navd.analysis.review import load, summarize_drive, summary_text, write_report
 
     t = time.monotonic()
     if args.out:

@@ -1,4 +1,4 @@
-"""``navd run --config FILE``: the daemon (``navd.daemon.Daemon``) on the configured bus.
+"""``navd run --config FILE``: the daemon (``navd.app.daemon.Daemon``) on the configured bus.
 
 Exit status: 0 after SIGTERM/SIGINT or ``--max-seconds`` (ordered shutdown); 78 on a
 configuration error; 69 when the bus cannot be opened at start and ``--exit-on-bus-error``
@@ -23,9 +23,9 @@ def _positive(text: str) -> float:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..config import load_config
-    from ..daemon import Daemon, apply_overrides
-    from ..lock import lock_dirs
+    from navd.config import load_config
+    from navd.app.daemon import Daemon, apply_overrides
+    from navd.app.lock import lock_dirs
 
     config = load_config(args.config)
     config = apply_overrides(config, interface=args.interface, channel=args.channel,

@@ -8,7 +8,7 @@ import time
 
 
 def _scenario_help() -> str:
-    from ..sim.scenarios import SCENARIOS
+    from navd.sim.scenarios import SCENARIOS
 
     lines = ["scenarios:"]
     for s in SCENARIOS.values():
@@ -22,7 +22,7 @@ def _scenario_help() -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..sim import simulate, write
+    from navd.sim import simulate, write
 
     t = time.monotonic()
     print(f"simulating {args.scenario} (seed {args.seed}) ...", file=sys.stderr)
@@ -49,7 +49,7 @@ class LazyEpilogFormatter(argparse.RawDescriptionHelpFormatter):
 def scenario_name(name: str) -> str:
     """argparse ``type=`` for a scenario name, checked (and ``navd.sim`` imported) only when a
     scenario is actually parsed."""
-    from ..sim.scenarios import SCENARIOS
+    from navd.sim.scenarios import SCENARIOS
 
     if name not in SCENARIOS:
         raise argparse.ArgumentTypeError(

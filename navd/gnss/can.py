@@ -24,9 +24,9 @@ from collections import Counter
 from collections.abc import Mapping
 from typing import Any
 
-from ..errors import DbcError
-from ..geo import enu_course
-from ..inputs import GnssFix
+from navd.errors import DbcError
+from navd.estimator.geo import enu_course
+from navd.estimator.inputs import GnssFix
 
 
 def _get(cfg: Any, key: str, default: Any = None) -> Any:

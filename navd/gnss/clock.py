@@ -31,7 +31,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from ..inputs import GnssFix
+from navd.estimator.inputs import GnssFix
 
 
 class GnssClock:

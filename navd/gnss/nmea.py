@@ -37,10 +37,10 @@ import re
 from collections import Counter
 from dataclasses import dataclass, field
 
-from ..checksums import nmea_checksum
-from ..geo import enu_course
-from ..inputs import GnssFix
-from ..textsafe import printable
+from navd.io.can.checksums import nmea_checksum
+from navd.estimator.geo import enu_course
+from navd.estimator.inputs import GnssFix
+from navd.textsafe import printable
 
 log = logging.getLogger("navd.gnss.nmea")
 

@@ -11,9 +11,9 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from ..errors import ConfigError
-from ..geo import LocalFrame
-from ..persist import read_state_json, write_state_json
+from navd.errors import ConfigError
+from navd.estimator.geo import LocalFrame
+from navd.app.persist import read_state_json, write_state_json
 
 log = logging.getLogger("navd.gnss.origin")
 
@@ -46,7 +46,7 @@ def load_origin(state_dir: str | os.PathLike) -> LocalFrame | None:
 
 
 def save_origin(state_dir: str | os.PathLike, frame: LocalFrame) -> Path:
-    """Write the origin atomically (``navd.persist.write_state_json``)."""
+    """Write the origin atomically (``navd.app.persist.write_state_json``)."""
     return write_state_json(Path(state_dir) / ORIGIN_FILE, frame.to_dict())
 
 

@@ -7,7 +7,7 @@ filter (where a few of them in a row could still pass a gate widened by a long o
 A fix claiming to be better than its receiver can be (a GST std of 1e-300, an HDOP of 0.0001)
 is not impossible, only dishonest: ``FixSanity.floor`` raises its std to the source's
 ``min_std_m`` (``gnss.sources[]``), once, for every fix whatever its source, before the checks
-(``navd.pipeline``). Believed as given, two seconds of such fixes collapse the position
+(``navd.app.pipeline``). Believed as given, two seconds of such fixes collapse the position
 covariance and the correlations with it, so the filter then gates the honest fixes that follow.
 """
 
@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from dataclasses import replace
 from typing import Any
 
-from ..inputs import GnssFix
+from navd.estimator.inputs import GnssFix
 
 #: the reasons ``FixSanity.check`` returns, in the order they are tested
 REASONS = ("no-fix", "range", "accuracy", "speed", "time-backwards", "stale")

@@ -17,7 +17,7 @@ from collections import Counter
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from ..inputs import GnssFix
+from navd.estimator.inputs import GnssFix
 
 log = logging.getLogger("navd.gnss")
 
@@ -151,8 +151,8 @@ def make_sources(gnss_cfg: Any, out: queue.Queue, *, stamp_latency_s: float = 0.
     its time of validity the receiver stamps a fix (the car profile's
     ``gnss_antenna.stamp_latency_s``), taken off once, here, never again downstream. ``type:
     can`` is skipped here: CAN fixes come through the CAN decoder."""
-    from .gpsd import GpsdSource
-    from .stream import NmeaStreamSource
+    from navd.gnss.gpsd import GpsdSource
+    from navd.gnss.stream import NmeaStreamSource
 
     common = {
         "uere_m": float(_get(gnss_cfg, "uere_m", 3.0)),
@@ -170,7 +170,7 @@ def make_sources(gnss_cfg: Any, out: queue.Queue, *, stamp_latency_s: float = 0.
         elif kind == "nmea":
             path = _get(src, "device") or _get(src, "path")
             if not path:
-                from ..errors import ConfigError
+                from navd.errors import ConfigError
 
                 raise ConfigError("an nmea source needs 'device' or 'path'", key=f"gnss.sources[{i}]")
             built.append(NmeaStreamSource(path, out, baudrate=_get(src, "baudrate", None),
@@ -178,7 +178,7 @@ def make_sources(gnss_cfg: Any, out: queue.Queue, *, stamp_latency_s: float = 0.
         elif kind == "can":
             continue
         else:
-            from ..errors import ConfigError
+            from navd.errors import ConfigError
 
             raise ConfigError(f"unknown source type {kind!r} (gpsd, nmea or can)", key=f"gnss.sources[{i}].type")
     return built

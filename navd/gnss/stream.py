@@ -21,8 +21,8 @@ import select
 import stat
 import threading
 
-from .nmea import NmeaParser, _tod, split_lines
-from .sources import POLL_S, ThreadSource
+from navd.gnss.nmea import NmeaParser, _tod, split_lines
+from navd.gnss.sources import POLL_S, ThreadSource
 
 MAX_LINE = 4096  # bytes without a newline: line noise, not NMEA
 

@@ -53,9 +53,9 @@ truth.csv columns (ENU about ``core.ORIGIN``; angles counter-clockwise from east
     x_ant, y_ant  m      ENU position of the GNSS antenna (the lever arm applied)
 """
 
-from .core import (ORIGIN, T0, TRUTH_COLUMNS, SimResult, load_dbc, simulate, write)
-from .scenarios import SCENARIOS
-from .vehicle import CarParams
+from navd.sim.core import (ORIGIN, T0, TRUTH_COLUMNS, SimResult, load_dbc, simulate, write)
+from navd.sim.scenarios import SCENARIOS
+from navd.sim.vehicle import CarParams
 
 __all__ = ["simulate", "write", "SimResult", "SCENARIOS", "CarParams", "T0", "ORIGIN",
            "TRUTH_COLUMNS", "load_dbc"]

@@ -13,11 +13,11 @@ import can
 import cantools
 import numpy as np
 
-from ..checksums import crc8_sae_j1850, toyota_checksum
-from ..errors import DbcError, NavdError
-from . import gnss as G
-from .scenarios import SCENARIOS, Scenario, build_inputs
-from .vehicle import DT, N_S, RC, REC_COLS, CarParams, integrate
+from navd.io.can.checksums import crc8_sae_j1850, toyota_checksum
+from navd.errors import DbcError, NavdError
+from navd.sim import gnss as G
+from navd.sim.scenarios import SCENARIOS, Scenario, build_inputs
+from navd.sim.vehicle import DT, N_S, RC, REC_COLS, CarParams, integrate
 
 #: start of every run: 2026-06-01T12:00:00Z (UTC epoch seconds); the clock of can.log
 T0 = 1780315200.0

@@ -19,7 +19,7 @@ from typing import Callable
 
 import numpy as np
 
-from .vehicle import DT
+from navd.sim.vehicle import DT
 
 
 @dataclass(frozen=True)

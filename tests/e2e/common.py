@@ -139,7 +139,7 @@ class Capture:
 def capture(candump: Path, played: list[can.Message], output_cfg) -> Capture:
     """Decode a candump capture. ``played``: the frames canplayer played (log clock), in order;
     ``output_cfg``: navd's ``OutputConfig`` (ids, DBC)."""
-    from navd.canio.encoder import NavdDecoder
+    from navd.io.can.encoder import NavdDecoder
     from navd.errors import ChecksumError
 
     frames = read_candump(candump)
@@ -240,7 +240,7 @@ class LoggedStates:
 
 def logged_states(log_dir: Path) -> LoggedStates:
     """/nav/state of every MCAP file in ``log_dir`` (file order)."""
-    from navd.mcaplog.reader import read_log
+    from navd.log.reader import read_log
 
     t, x, y = [], [], []
     files = sorted(Path(log_dir).glob("*.mcap"))
@@ -283,7 +283,7 @@ def logged_errors(logged: LoggedStates, offset: float, truth: dict) -> tuple[np.
 def read_topic(log_dir: Path, topic: str) -> list[dict]:
     """Every message of ``topic`` in the MCAP files of ``log_dir`` (file order); /can/rx and
     /can/tx batches are expanded to one dict per frame."""
-    from navd.mcaplog.reader import expand_can, read_log
+    from navd.log.reader import expand_can, read_log
 
     files = sorted(Path(log_dir).glob("*.mcap"))
     if not files:

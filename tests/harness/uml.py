@@ -526,8 +526,8 @@ _WARM_SCRIPT = """\
 import dataclasses, json, sys, time
 t0 = time.monotonic()
 from navd.config import load_config
-from navd.daemon import warm_up_estimator
-from navd.kernels import numba_kernels
+from navd.app.daemon import warm_up_estimator
+from navd.estimator.backends.select import numba_kernels
 t1 = time.monotonic()
 backend = numba_kernels()
 warm_up_estimator(load_config(sys.argv[1]))

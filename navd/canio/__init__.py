@@ -1,6 +1,0 @@
-"""navd's CAN layer: the car's frames in (``decoder``), navd's own frames out (``encoder``)."""
-
-from .decoder import CarDecoder, DecoderStatus
-from .encoder import NavdDecoder, NavdEncoder, NavdFrame, OutputSchedule
-
-__all__ = ["CarDecoder", "DecoderStatus", "NavdDecoder", "NavdEncoder", "NavdFrame", "OutputSchedule"]

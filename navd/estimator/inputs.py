@@ -1,0 +1,91 @@
+"""Timestamped inputs to the estimator core.
+
+Every input carries ``t``: its time of validity in UTC epoch seconds on navd's clock (for CAN
+frames, the receive timestamp; for GNSS, the fix's own time of validity, mapped onto navd's
+clock and corrected for the receiver's latency). Never the time it was processed.
+
+These are plain, frozen value objects: the CAN layer, the GNSS layer, the replay and the tests
+build them; the core (``navd.estimator.core``) consumes them. No I/O here.
+
+The two control inputs, which come at 80-100 Hz each, are named tuples: a frozen dataclass's
+``__init__`` sets each field through ``object.__setattr__``, 1.2 us for a ``WheelSpeeds``
+against 0.35 us for the tuple, at 10,000 frames a minute of the RAV4 replay. The fixes and
+poses, at 10 Hz, stay dataclasses.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+
+class SteerAngle(NamedTuple):
+    """Road-wheel steer angle (rad, positive = left), already converted from the
+    steering-wheel angle with the car profile's offset and ratio."""
+
+    t: float
+    delta: float
+
+
+class WheelSpeeds(NamedTuple):
+    """The four wheel speeds in m/s, as the car computes them with its own nominal radius
+    (``omega = v / nominal_radius``). ``nan`` for a wheel the car does not report."""
+
+    t: float
+    fl: float
+    fr: float
+    rl: float = math.nan
+    rr: float = math.nan
+
+    @property
+    def front(self) -> float:
+        return 0.5 * (self.fl + self.fr)
+
+    @property
+    def rear(self) -> float:
+        return 0.5 * (self.rl + self.rr)
+
+
+@dataclass(frozen=True, slots=True)
+class GnssFix:
+    """One GNSS fix at its time of validity.
+
+    lat, lon in degrees (WGS84), alt in metres; std_east/std_north: 1-sigma horizontal
+    accuracy (m) of the antenna position; speed (m/s) and course (rad, counter-clockwise from
+    east, i.e. ENU, *not* the NMEA clockwise-from-north track) over ground where given;
+    heading (rad, ENU convention) only from dual-antenna receivers. ``nan`` = not given.
+    mode: 0 no fix, 1 no fix (NMEA/gpsd "1"), 2 = 2D, 3 = 3D.
+    """
+
+    t: float
+    lat: float
+    lon: float
+    alt: float = math.nan
+    std_east: float = math.nan
+    std_north: float = math.nan
+    speed: float = math.nan
+    course: float = math.nan
+    heading: float = math.nan
+    std_speed: float = math.nan
+    std_course: float = math.nan
+    std_heading: float = math.nan
+    mode: int = 3
+    source: str = "gnss"
+    extra: dict = field(default_factory=dict, compare=False, hash=False)
+
+
+@dataclass(frozen=True, slots=True)
+class PoseObservation:
+    """A direct observation of the pose of G, as in the paper's experiments: position (m, ENU)
+    and heading psi (rad, counter-clockwise from east), with 1-sigma noise figures."""
+
+    t: float
+    x: float
+    y: float
+    psi: float
+    std_xy: float
+    std_psi: float
+
+
+Input = SteerAngle | WheelSpeeds | GnssFix | PoseObservation
