@@ -431,7 +431,7 @@ class Config:
     car: CarConfig
     can: CanConfig = CanConfig()
     gnss: GnssConfig = GnssConfig()
-    filter: Any = field(default_factory=lambda: _section_default("navd.estimator.core", "FilterConfig"))
+    filter: Any = field(default_factory=lambda: _section_default("navd.estimator.settings", "FilterConfig"))
     alerts: Any = field(default_factory=lambda: _section_default("navd.estimator.alerts", "AlertConfig"))
     output: OutputConfig = OutputConfig()
     log: LogConfig = LogConfig()
@@ -740,7 +740,7 @@ def _build_lazy(module: str, name: str) -> Any:
 
 _SPECIAL = {
     "car": _build_car,
-    "filter": _build_lazy("navd.estimator.core", "FilterConfig"),
+    "filter": _build_lazy("navd.estimator.settings", "FilterConfig"),
     "alerts": _build_lazy("navd.estimator.alerts", "AlertConfig"),
 }
 
