@@ -72,19 +72,7 @@ def config_from_attachments(atts: Mapping[str, bytes], workdir: str | os.PathLik
         if role is not None:
             by_role.setdefault(role, (name, data))
         by_base.setdefault(base, (name, data))
-    yamls = [n for n in atts if n.lower().endswith((".yaml", ".yml"))]
-
-    if "config" in by_role:
-        cname, cdata = by_role["config"]
-    elif config_name is not None and config_name in atts:
-        cname, cdata = config_name, atts[config_name]
-    else:
-        # the config is the YAML that is not a bare car file (a car file has only ``car:``)
-        cands = [n for n in yamls if not _is_car_file(atts[n])] or yamls
-        if not cands:
-            raise ConfigError("the log has no configuration attached (give one with --config)",
-                              key="attachments")
-        cname, cdata = cands[0], atts[cands[0]]
+    cname, cdata = _config_file(atts, by_role, config_name)
     raw = _yaml(cdata, cname)
     car = raw.get("car")
     if isinstance(car, str):
@@ -119,6 +107,23 @@ def config_from_attachments(atts: Mapping[str, bytes], workdir: str | os.PathLik
     path = work / "config.yaml"
     path.write_text(yaml.safe_dump(raw, sort_keys=False))
     return load_config(path)
+
+
+def _config_file(atts: Mapping[str, bytes], by_role: Mapping[str, tuple[str, bytes]],
+                 config_name: str | None) -> tuple[str, bytes]:
+    """The attachment that is the configuration (name, bytes): by role, else by the name the
+    log's metadata gives, else the YAML that is not a bare car file."""
+    if "config" in by_role:
+        return by_role["config"]
+    if config_name is not None and config_name in atts:
+        return config_name, atts[config_name]
+    # the config is the YAML that is not a bare car file (a car file has only ``car:``)
+    yamls = [n for n in atts if n.lower().endswith((".yaml", ".yml"))]
+    cands = [n for n in yamls if not _is_car_file(atts[n])] or yamls
+    if not cands:
+        raise ConfigError("the log has no configuration attached (give one with --config)",
+                          key="attachments")
+    return cands[0], atts[cands[0]]
 
 
 def _yaml(data: bytes, name: str) -> dict:
