@@ -30,7 +30,7 @@ from navd.estimator.ekf import chi2_ppf, wrap_angle
 from navd.estimator.inputs import PoseObservation
 from navd.app.pipeline import Pipeline
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 REFERENCE_CAR = REPO / "config" / "examples" / "reference-car.yaml"
 
 
