@@ -4,7 +4,7 @@ A value can be a valid number and still break a run: ``filter.q_pos: .inf`` null
 ``steering.ratio: 1e-300`` turns the steering wheel into a 1e300 rad road-wheel angle,
 ``filter.max_step_s: 1e-12`` splits one second into 1e12 prediction steps. So every numeric
 field of a config dataclass is declared with ``ranged(default, lo, hi, unit)``: the loader
-(``navd.config``) refuses a value outside ``[lo, hi]`` (both finite, both included), and
+(``navd.config.build``) refuses a value outside ``[lo, hi]`` (both finite, both included), and
 config/navd.yaml documents the same range beside the key (tests/test_config_documented.py
 reads both). This module imports nothing of navd, so the estimator's classes can use it.
 """

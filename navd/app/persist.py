@@ -31,9 +31,12 @@ import os
 import stat
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from navd.textsafe import printable
+
+if TYPE_CHECKING:  # the daemon has loaded the config; state files alone need not import it
+    from navd.config import Config
 
 log = logging.getLogger("navd.persist")
 
@@ -145,12 +148,6 @@ def write_state_json(path: str | os.PathLike, body: Any, *, indent: int | None =
     return p
 
 
-def _get(cfg: Any, key: str, default: Any = None) -> Any:
-    if isinstance(cfg, dict):
-        return cfg.get(key, default)
-    return getattr(cfg, key, default)
-
-
 def check_learned(data: Any, *, car_name: str, nominal_radius: float, c_min: float, c_max: float) -> tuple[dict | None, str | None]:
     """(params, None) when ``data`` (the parsed file) is usable, else (None, reason)."""
     if not isinstance(data, dict):
@@ -183,7 +180,7 @@ def check_learned(data: Any, *, car_name: str, nominal_radius: float, c_min: flo
     return out, None
 
 
-def load_learned(state_dir: str | os.PathLike | None, config: Any) -> dict | None:
+def load_learned(state_dir: str | os.PathLike | None, config: Config) -> dict | None:
     """The learned parameters of ``<state_dir>/learned.json`` for ``config``'s car, or None
     (no file, or a file that fails the checks: then a warning says why)."""
     if state_dir is None:
@@ -194,7 +191,7 @@ def load_learned(state_dir: str | os.PathLike | None, config: Any) -> dict | Non
         return None
     params, reason = check_learned(
         data, car_name=config.car.name, nominal_radius=config.car.wheel_speeds.nominal_radius,
-        c_min=float(_get(config.filter, "c_min", 0.0)), c_max=float(_get(config.filter, "c_max", math.inf)))
+        c_min=config.filter.c_min, c_max=config.filter.c_max)
     if params is None:
         log.warning("%s: ignored (%s); using the defaults", p, reason)
         return None
@@ -203,7 +200,7 @@ def load_learned(state_dir: str | os.PathLike | None, config: Any) -> dict | Non
     return params
 
 
-def save_learned(state_dir: str | os.PathLike, config: Any, params: dict, now: float | None = None) -> Path:
+def save_learned(state_dir: str | os.PathLike, config: Config, params: dict, now: float | None = None) -> Path:
     """Write ``params`` ({R, C_af, C_ar}) atomically; returns the file's path. OSError passes
     to the caller (the daemon logs it and goes on)."""
     body = {"format": FORMAT, "car": config.car.name,
