@@ -11,27 +11,28 @@ import can
 import numpy as np
 import pytest
 
-from navd.io import candump
-from navd.estimator.backends import select as kernels
+from navd import compiled
+from navd.io import candump, candump_scan
 from navd.replay import run as R
 
-BACKENDS = (["numpy"] + (["numba"] if kernels.numba_kernels() is not None else [])
-            + (["aot"] if kernels.aot_kernels() is not None else []))
+#: the scanners: numpy's array operations (None), and the compiled ``scan_lines`` of numba
+#: and of navd build-kernels, where they are there
+SCANS = {"numpy": None, "numba": compiled.jit(candump_scan.scan_lines), "aot": compiled.aot("scan_candump")}
+BACKENDS = [name for name, scan in SCANS.items() if name == "numpy" or scan is not None]
 
 
 @pytest.fixture(autouse=True, params=BACKENDS)
 def backend(request, monkeypatch):
     """Every test of the bulk reader on each backend: numpy's array operations, and the
     compiled ``scan_lines`` of numba and of navd build-kernels (the same rows, the same None)."""
-    k = kernels.get_kernels(request.param)
+    scan = SCANS[request.param]
     plain = candump.regular_rows
 
-    def regular_rows(raw, *, kernels=k):
-        return plain(raw, kernels=kernels)
+    def regular_rows(raw, *, scan=scan):
+        return plain(raw, scan=scan)
 
-    monkeypatch.setattr(candump, "regular_rows", regular_rows)
-    monkeypatch.setattr(R, "regular_rows", regular_rows)
-    return k
+    monkeypatch.setattr(candump, "regular_rows", regular_rows)  # the replay's readers look it up there
+    return scan
 
 RAV4 = Path(__file__).resolve().parents[2] / "shared" / "data" / "comma2k19-rav4" / "can.log"
 

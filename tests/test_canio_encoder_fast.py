@@ -10,15 +10,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from navd.io.can.encoder import ALERTS, STATE_SIGNALS, NavdEncoder, frame_crc
+from navd import compiled
 from navd.config import OutputConfig
-from navd.estimator.backends.select import get_kernels
+from navd.io.can import canpack, encoder
+from navd.io.can.encoder import ALERTS, STATE_SIGNALS, NavdEncoder, frame_crc
 
 OUT = OutputConfig()
+#: the compiled pack_frames of numba's JIT and of navd build-kernels (None where not there)
+PACK_FRAMES = {"numba": compiled.jit(canpack.pack_frames), "aot": compiled.aot("pack_frames"), "numpy": None}
 
 
 def _pair() -> tuple[NavdEncoder, NavdEncoder]:
-    fast, ref = NavdEncoder(OUT), NavdEncoder(OUT)
+    """The generated packers (fast) and cantools (ref)."""
+    fast, ref = NavdEncoder(OUT, pack_frames=None), NavdEncoder(OUT, pack_frames=None)
     for o in ref._out.values():
         o.sigs = None  # the reference: every frame through cantools' Message.encode
     assert all(o.sigs is not None for o in fast._out.values())
@@ -80,8 +84,8 @@ def test_compiled_state_frames_are_the_packers_bytes(backend, states):
     """``navd.io.can.canpack.pack_frames`` on a compiled backend (what a Pipeline on numba or aot
     encodes the state with) against the generated packers: the same seven frames, counters
     and clipping record, step after step (the counters roll over at 16)."""
-    compiled = NavdEncoder(OUT, kernels=get_kernels(backend))
-    packers = NavdEncoder(OUT)
+    compiled = NavdEncoder(OUT, pack_frames=PACK_FRAMES[backend])
+    packers = NavdEncoder(OUT, pack_frames=None)
     assert compiled._batch is not None and packers._batch is None
     for i, est in enumerate(states * 2):
         est = dict(est, t=1000.0 + i * 0.02)
@@ -92,16 +96,23 @@ def test_compiled_state_frames_are_the_packers_bytes(backend, states):
     assert compiled.clipped == packers.clipped and compiled.clipped_total == packers.clipped_total
 
 
-def test_numpy_backend_keeps_the_packers():
-    """Under CPython the generated packers are the faster form: no batch on numpy."""
+def test_numpy_backend_keeps_the_packers(monkeypatch):
+    """Under CPython the generated packers are the faster form: no batch on numpy (nothing
+    compiled there, or a Pipeline's estimator on numpy)."""
+    assert NavdEncoder(OUT, pack_frames=None)._batch is None
+    # the kernels= keyword navd.app.pipeline passes (kept until the integration drops it)
+    from navd.estimator.backends.select import get_kernels
+
     assert NavdEncoder(OUT, kernels=get_kernels("numpy"))._batch is None
+    monkeypatch.setattr(encoder, "compiled_pack_frames", lambda: None)
+    assert NavdEncoder(OUT)._batch is None
 
 
 @pytest.mark.parametrize("backend", ["numpy", "numba"])
 def test_frames_are_plain_data_frames(backend):
     """The encoder builds its messages with positional arguments (python-can's keywords cost
     more than the packing): each field lands where python-can's keywords would put it."""
-    enc = NavdEncoder(OUT, kernels=get_kernels(backend))
+    enc = NavdEncoder(OUT, pack_frames=PACK_FRAMES[backend])
     for m in enc.encode_state({"t": 12.5, "x": 1.0}) + enc.encode_alerts({}, 12.5) + \
             enc.encode_status({"health": 1}, 12.5):
         ref = can.Message(timestamp=12.5, arbitration_id=m.arbitration_id, is_extended_id=OUT.extended,

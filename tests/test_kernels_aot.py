@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from navd import compiled
 from navd.estimator.backends import aot
 from navd.estimator.backends import select as kernels
 from navd.config import load_config
@@ -104,8 +105,10 @@ def test_a_build_of_other_sources_is_refused(monkeypatch, caplog):
     """A module whose stamp is not the sources' (navd updated, the model edited) is never
     loaded: a warning says to build again, ``auto`` goes on to numpy, ``aot`` asked for by name
     is an error that says what to run."""
-    real = aot.source_stamp()
-    monkeypatch.setattr(aot, "source_stamp", lambda: real ^ 1)
+    real = compiled.source_stamp()
+    monkeypatch.setattr(compiled, "source_stamp", lambda: real ^ 1)
+    monkeypatch.setattr(compiled, "_AOT_TRIED", False)
+    monkeypatch.setattr(compiled, "_AOT", None)
     monkeypatch.setattr(kernels, "_AOT_TRIED", False)
     monkeypatch.setattr(kernels, "_AOT", None)
     monkeypatch.setattr(kernels, "_NUMBA_TRIED", True)
@@ -119,10 +122,10 @@ def test_a_build_of_other_sources_is_refused(monkeypatch, caplog):
 
 def test_no_aot_env_leaves_it_out(monkeypatch):
     monkeypatch.setenv("NAVD_NO_AOT", "1")
-    assert aot.load() is None
+    assert compiled.load() is None
     monkeypatch.setenv("NAVD_NO_AOT", "0")
-    mod = aot.load()
-    assert mod is not None and mod.source_stamp() == aot.source_stamp()
+    mod = compiled.load()
+    assert mod is not None and mod.source_stamp() == compiled.source_stamp()
 
 
 def test_build_kernels_command_writes_a_stamped_module(tmp_path):
@@ -133,14 +136,14 @@ def test_build_kernels_command_writes_a_stamped_module(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     assert "built " in done.stdout
     files = sorted(p.name for p in tmp_path.iterdir())
-    assert len(files) == 2 and files[1] == aot.STAMP_FILE and files[0].startswith(aot.MODULE_NAME + ".")
-    assert int((tmp_path / aot.STAMP_FILE).read_text(), 16) == aot.source_stamp()
+    assert len(files) == 2 and files[1] == compiled.STAMP_FILE and files[0].startswith(compiled.MODULE_NAME + ".")
+    assert int((tmp_path / compiled.STAMP_FILE).read_text(), 16) == compiled.source_stamp()
     probe = ("import sys, numpy as np; sys.path.insert(0, sys.argv[1]); import _kernels_aot as m; "
              "P = np.eye(8) * 2.0; print(m.source_stamp(), m.chol_ok(P), m.chol_ok(-P))")
     run = subprocess.run([sys.executable, "-c", probe, str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert run.returncode == 0, run.stderr
     stamp, ok, bad = run.stdout.split()
-    assert int(stamp) == aot.source_stamp() and (ok, bad) == ("True", "False")
+    assert int(stamp) == compiled.source_stamp() and (ok, bad) == ("True", "False")
 
 
 def test_every_kernel_is_in_the_table():
@@ -153,16 +156,16 @@ def test_every_kernel_is_in_the_table():
 def test_the_stamp_follows_every_source(tmp_path, monkeypatch):
     """The stamp is the sources' as they are: the same for a copy of them, another as soon as
     one byte of any of them changes."""
-    for name in aot.SOURCES:
+    for name in compiled.SOURCES:
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
-        (tmp_path / name).write_bytes((aot.package_dir() / name).read_bytes())
-    real = aot.source_stamp()
-    monkeypatch.setattr(aot, "package_dir", lambda: tmp_path)
-    assert aot.source_stamp() == real < 1 << 60
+        (tmp_path / name).write_bytes((compiled.package_dir() / name).read_bytes())
+    real = compiled.source_stamp()
+    monkeypatch.setattr(compiled, "package_dir", lambda: tmp_path)
+    assert compiled.source_stamp() == real < 1 << 60
     seen = {real}
-    for name in aot.SOURCES:
+    for name in compiled.SOURCES:
         text = (tmp_path / name).read_bytes()
         (tmp_path / name).write_bytes(text + b"#")
-        seen.add(aot.source_stamp())
+        seen.add(compiled.source_stamp())
         (tmp_path / name).write_bytes(text)
-    assert len(seen) == 1 + len(aot.SOURCES) and aot.source_stamp() == real
+    assert len(seen) == 1 + len(compiled.SOURCES) and compiled.source_stamp() == real

@@ -11,9 +11,9 @@ id of neither 3 nor 8 digits ...): that reader then decides.
 Why: at 100x real time the whole budget of the 60 s RAV4 replay is 0.6 s, and reading its
 135,468 lines one by one cost 0.29-0.53 s. On numpy the checks and the numbers are array
 operations over the file's bytes (the line reader took 0.22 s, the bulk one with a tuple per
-row 0.13 s; best of 5, three times over). On numba and aot one compiled pass over the bytes
-(``scan_lines``) makes the same checks and numbers: 28 ms against numpy's 111 ms (medians of
-9, alternated). Both leave the payload strings and the buses to be made when asked for
+row 0.13 s; best of 5, three times over). Compiled, one pass over the bytes
+(``navd.io.candump_scan``) makes the same checks and numbers: 28 ms against numpy's 111 ms
+(medians of 9, alternated). Both leave the payload strings and the buses to be made when asked for
 (``CanRows``).
 
 Exactness. A timestamp is parsed as the integer N of its digits and divided by 10**d (d
@@ -26,153 +26,23 @@ from __future__ import annotations
 
 import binascii
 from collections.abc import Sequence
+from typing import Callable
 
 import numpy as np
+
+from navd.io.candump_scan import HEXVAL, MAX_BUSES, compiled_scan_lines
 
 _NL, _SP, _HASH, _DOT, _LPAR, _RPAR = (ord(c) for c in "\n #.()")
 
 #: the bytes a regular file may hold: printable ASCII, space and newline (no CR, tab, NUL)
 _ALLOWED = bytes(range(0x20, 0x7F)) + b"\n"
 
-#: hex digit values, -1 for any other byte
-_HEXVAL = np.full(256, -1, dtype=np.int64)
-for _i, _c in enumerate("0123456789abcdef"):
-    _HEXVAL[ord(_c)] = _i
-    _HEXVAL[ord(_c.upper())] = _i
-
 _MAX_DIGITS = 18  # N fits an int64; below 2**53 it is exact as a double (checked)
-
-#: the most distinct buses a file may name for ``scan_lines`` (more: the numpy path decides)
-MAX_BUSES = 64
 
 
 def bus_name(text: str) -> str | int:
     """A candump line's bus as python-can's reader gives it: an int when all digits."""
     return int(text) if text.isdigit() else text
-
-
-def scan_lines(buf, lo, hi, hexval, t, ids, ext, dlc, d0, d1, chan, names):
-    """The lines ``buf[lo:hi]`` (``buf`` the file's bytes as uint8, ASCII and printable with
-    newlines, checked by the caller; ``buf[hi - 1]`` a newline) parsed in one pass, as the
-    numpy path ``_block_rows`` parses them, for the compiled backends (``navd.estimator.backends.select``: it is
-    the same check of every byte as there, in a loop instead of array operations, and the same
-    numbers: tests/test_candump.py compares the two). Line k's time, id, 29-bit flag, length,
-    payload's first and past-last byte offsets, and bus go to ``t[k]``, ``ids[k]``,
-    ``ext[k]``, ``dlc[k]``, ``d0[k]``, ``d1[k]``, ``chan[k]``; ``chan[k]`` indexes the buses
-    in ``names`` (``names[0]`` their count, then each one's offset and length in ``buf``; a
-    bus not there yet is added). ``hexval``: ``_HEXVAL``. Returns the number of lines, or -1
-    when a line is not of the regular layout (the same lines as ``_block_rows`` refuses, with
-    the timestamp's width and dot taken from the first line), -2 when the lines name more than
-    ``MAX_BUSES`` buses (the numpy path then parses the file)."""
-    k = 0
-    pos = lo
-    w = -1
-    dot = -1
-    p10 = 1.0
-    nnames = names[0]
-    while pos < hi:
-        # the line's two spaces, its '#' and its newline
-        s1 = -1
-        s2 = -1
-        h = -1
-        q = pos
-        while buf[q] != 10:
-            c = buf[q]
-            if c == 32:
-                if s1 < 0:
-                    s1 = q
-                elif s2 < 0:
-                    s2 = q
-                else:
-                    return -1
-            elif c == 35:
-                if h >= 0:
-                    return -1
-                h = q
-            q += 1
-        nl = q
-        if nl == pos or s2 < 0 or h < s2 or s2 - s1 < 2:
-            return -1
-        # the timestamp: "(" digits "." digits ")", its width and dot those of the first line
-        if w < 0:
-            w = s1 - pos
-            if w < 4 or w - 3 > 18:
-                return -1
-            for j in range(pos + 1, s1 - 1):
-                if buf[j] == 46:
-                    if dot >= 0:
-                        return -1
-                    dot = j - pos
-            if dot < 0 or w - 2 - dot < 1:
-                return -1
-            for _ in range(w - 2 - dot):
-                p10 *= 10.0  # 10**n, exact as a double up to n = 22
-        elif s1 - pos != w:
-            return -1
-        if buf[pos] != 40 or buf[s1 - 1] != 41:
-            return -1
-        n = 0
-        for j in range(pos + 1, s1 - 1):
-            c = buf[j]
-            if j - pos == dot:
-                if c != 46:
-                    return -1
-            elif c < 48 or c > 57:
-                return -1
-            else:
-                n = n * 10 + (c - 48)
-        if n >= 9007199254740992:  # 2**53
-            return -1
-        t[k] = n / p10
-        # the id: 3 hex digits or 8, not the error flag
-        id_len = h - s2 - 1
-        if id_len != 3 and id_len != 8:
-            return -1
-        v = 0
-        for j in range(s2 + 1, h):
-            x = hexval[buf[j]]
-            if x < 0:
-                return -1
-            v = v * 16 + x
-        if id_len == 8 and (v & 0x20000000) != 0:
-            return -1
-        ids[k] = v
-        ext[k] = 1 if id_len == 8 else 0
-        # the payload: an even number of hex digits, at most 16
-        nh = nl - h - 1
-        if nh % 2 != 0 or nh > 16:
-            return -1
-        for j in range(h + 1, nl):
-            if hexval[buf[j]] < 0:
-                return -1
-        dlc[k] = nh // 2
-        d0[k] = h + 1
-        d1[k] = nl
-        # the bus, by its bytes
-        cs = s1 + 1
-        cl = s2 - cs
-        code = -1
-        for m in range(nnames):
-            if names[2 + 2 * m] == cl:
-                ms = names[1 + 2 * m]
-                j = 0
-                while j < cl and buf[ms + j] == buf[cs + j]:
-                    j += 1
-                if j == cl:
-                    code = m
-                    break
-        if code < 0:
-            if nnames == (len(names) - 1) // 2:
-                return -2
-            names[1 + 2 * nnames] = cs
-            names[2 + 2 * nnames] = cl
-            code = nnames
-            nnames += 1
-        chan[k] = code
-        k += 1
-        pos = nl + 1
-    names[0] = nnames
-    return k
 
 
 #: the file is parsed this many bytes at a time (cut at a line's end): a block's arrays take
@@ -343,19 +213,17 @@ class CanRows(Sequence):
         return f"CanRows({len(self)} rows)"
 
 
-def regular_rows(raw: bytes, *, kernels=None) -> CanRows | None:
+def regular_rows(raw: bytes, *, scan: Callable | None | str = "auto") -> CanRows | None:
     """The rows (``navd.replay.run.CanRow``) of a candump -L file's bytes, or None when any line is
-    not of the regular layout (see the module docstring). ``kernels``: a ``navd.estimator.backends.select``
-    backend (default: ``get_kernels("auto")``); a compiled one parses with ``scan_lines``,
-    numpy's with array operations: the same rows."""
+    not of the regular layout (see the module docstring). ``scan``: a compiled ``scan_lines``
+    (``"auto"``: ``navd.io.candump_scan.compiled_scan_lines()``), or None for numpy's array
+    operations: the same rows."""
     if not raw or raw[-1:] != b"\n" or not raw.isascii() or raw.translate(None, _ALLOWED):
         return None
-    if kernels is None:
-        from navd.estimator.backends.select import get_kernels
-
-        kernels = get_kernels("auto")
-    if kernels.scan_candump is not None:
-        rows = _scanned_rows(raw, kernels.scan_candump)
+    if scan == "auto":
+        scan = compiled_scan_lines()
+    if scan is not None:
+        rows = _scanned_rows(raw, scan)
         if rows is not False:
             return rows
     columns: tuple[list, ...] = tuple([] for _ in range(8))
@@ -406,7 +274,7 @@ def _scanned_rows(raw: bytes, scan) -> CanRows | None | bool:
     for block in _blocks(raw):
         if block is None:
             return None
-        got = scan(buf, block[0], block[1], _HEXVAL, t[k:], ids[k:], ext[k:], dlc[k:], d0[k:], d1[k:], chan[k:],
+        got = scan(buf, block[0], block[1], HEXVAL, t[k:], ids[k:], ext[k:], dlc[k:], d0[k:], d1[k:], chan[k:],
                    names)
         if got < 0:
             return None if got == -1 else False
@@ -468,7 +336,7 @@ def _block_rows(raw: bytes, offset: int) -> tuple[tuple[list | None, ...], np.nd
     if not np.all((id_len == 3) | (id_len == 8)):
         return None
     pos = np.minimum(s2[:, None] + 1 + np.arange(8), len(raw) - 1)
-    nib = _HEXVAL[buf[pos]]
+    nib = HEXVAL[buf[pos]]
     shift = (id_len[:, None] - 1 - np.arange(8)) * 4
     used = shift >= 0
     if np.any(nib[used] < 0):
@@ -484,7 +352,7 @@ def _block_rows(raw: bytes, offset: int) -> tuple[tuple[list | None, ...], np.nd
     if np.any(n_hex % 2) or np.any(n_hex > 16):
         return None
     pos = np.minimum(d0[:, None] + np.arange(16), len(raw) - 1)
-    if np.any(_HEXVAL[buf[pos]][np.arange(16) < n_hex[:, None]] < 0):
+    if np.any(HEXVAL[buf[pos]][np.arange(16) < n_hex[:, None]] < 0):
         return None
 
     chans = _channels(buf, s1 + 1, s2)

@@ -1,62 +1,35 @@
-"""navd's kernels compiled ahead of time: numba's machine code, without numba at run time.
+"""navd's compiled code built ahead of time: numba's machine code, without numba at run time.
 
-Why: systemd's ``MemoryDenyWriteExecute=yes`` forbids memory that is both writable and
-executable, which a JIT needs, so the service could only run the estimator on numpy, about
-five times the CPU of numba's code (systemd/README.md). ``navd build-kernels`` compiles the
-numba backend's kernels (the very functions ``navd.estimator.backends.select`` binds, one source for every
-backend) with numba's ahead-of-time compiler, ``numba.pycc``, into an ordinary extension
-module beside navd's sources, ``navd/_kernels_aot.*.so``. Loading it is a plain ``dlopen`` of a
-file: W^X allows that, and navd then imports neither numba nor llvmlite.
-
-The module is stamped with a hash of the sources it was built from (``source_stamp``): a
-module built from other sources (navd updated, the model edited) is refused with a warning
-that says to build again, never run. ``navd.estimator.backends.select.get_kernels`` takes it as the ``aot``
-backend: for ``auto`` when numba's JIT is off (``NAVD_NO_NUMBA=1``, as the unit sets it) or
-unusable, before numpy; ``NAVD_NO_AOT=1`` leaves it out.
-
-pycc compiles one signature per function and the functions it makes do not check the types of
-their arguments (numba's JIT does, and compiles another version for another type). navd calls
-its kernels only with the fixed-shape float64 arrays the estimator allocates once, in C order,
-and Python floats and ints: ``ARGS`` below is that contract, and the tests run the estimator
-on this backend against numba's JIT, number for number.
-"""
+systemd's ``MemoryDenyWriteExecute=yes`` forbids the writable and executable memory a JIT needs.
+``navd build-kernels`` compiles what the service runs compiled (the estimator's kernels, the very
+dispatchers ``jit`` binds, and the io helpers: the frame packer, the candump scanner) with
+``numba.pycc`` into one extension module beside navd's sources, stamped with a hash of the
+sources it was built from; ``navd.compiled.load`` maps it (a plain ``dlopen``, which W^X
+allows) and refuses a module of other sources. pycc compiles one signature per function and
+does not check argument types: ``ARGS`` (and each io helper's own ``ARGS``) is the contract."""
 
 from __future__ import annotations
 
-import hashlib
-import importlib
 import logging
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Callable
+
+from navd.compiled import JIT_OPTIONS, MODULE, MODULE_NAME, SOURCES, STAMP_FILE, load, package_dir, source_stamp
 
 log = logging.getLogger("navd.kernels")
 
-#: the module navd imports (``build`` writes it into navd's package directory)
-MODULE = "navd._kernels_aot"
-MODULE_NAME = MODULE.rsplit(".", 1)[1]
-#: the build's stamp, also written beside the module (see ``build``)
-STAMP_FILE = f"{MODULE_NAME}.stamp"
-
-#: the sources compiled into the module: an edit of any of them makes a built module stale
-SOURCES = ("estimator/model.py", "estimator/control.py", "estimator/backends/select.py", "estimator/layout.py",
-           "estimator/backends/aot.py", "estimator/geo.py", "io/can/canpack.py", "io/candump.py")
-
-# argument types, as numba spells them: 1-, 2- and 3-d C-ordered float64 arrays, a float, an int;
-# and the int64 and uint8 arrays of the frame packer
+# argument types, as numba spells them: 1-, 2- and 3-d C-ordered float64 arrays, a float, an int
 _A1, _A2, _A3, _F, _I = "float64[::1]", "float64[:, ::1]", "float64[:, :, ::1]", "float64", "int64"
-_I1, _I2, _U1 = "int64[::1]", "int64[:, ::1]", "uint8[::1]"
 
-#: each kernel's arguments (the names of ``navd.estimator.backends.select``' docstring)
+#: each estimator kernel's arguments (the fields of ``select.Kernels``)
 ARGS: dict[str, tuple[str, ...]] = {
     "f_and_jac": (_A1, _A1, _F, _A1, _A1, _A2),  # x, u, dt, p, x_out, F_out
     "h_pose": (_A1, _A1, _A1, _A1, _A2),  # x, u, p, z_out, H_out
     "h_gnss_position": (_A1, _A1, _A1, _A1, _A1, _A2),  # x, u, p, lever, z_out, H_out
     "h_gnss_velocity": (_A1, _A1, _A1, _A1, _A1, _A2),
-    "h_course": (_A1, _A1, _A1, _A1, _A2),
-    "h_speed": (_A1, _A1, _A1, _A1, _A2),
     "h_heading": (_A1, _A1, _A1, _A1, _A2),
     "clamp_state": (_A1, _F, _F, _F, _F, _F, _F),  # x, nominal_radius, c_min, c_max, max_slip, r_rel_*
     "derived": (_A1, _A1, _A1, _A1, _A2, _A1),  # x, u, p, lever, P, out
@@ -74,27 +47,21 @@ ARGS: dict[str, tuple[str, ...]] = {
     "apply_entries": (_A1, _A2, _A1, _F, _A1, _A1, _A1, _A1, _I, _I, _A2, _A3, _A2, _A1, _A1, _A1, _A1, _A1,
                       _A1, _A1, _A2, _A1, _A2),
     "latlon_of_enu": (_A1, _A1, _A1),  # c, en, out
-    "pack_frames": (_A1, _A2, _I2, _I2, _I1, _I1, _U1),  # vals, sigf, sigi, msgi, crc, counters, out
-    # buf, lo, hi, hexval, t, ids, ext, dlc, d0, d1, chan, names
-    "scan_candump": (_U1, _I, _I, _I1, _A1, _I1, _U1, _I1, _I1, _I1, _I1, _I1),
 }
 
 
-def package_dir() -> Path:
-    """navd's package directory: ``SOURCES`` are named from it, and the module is built into it."""
-    return Path(__file__).resolve().parents[2]
+def _io_helpers() -> dict[str, tuple[Callable, tuple[str, ...]]]:
+    """The io helpers the service runs compiled too, by their names in the module: each one's
+    function and argument types, declared beside it."""
+    from navd.io import candump_scan
+    from navd.io.can import canpack
 
-
-def source_stamp() -> int:
-    """A 60-bit hash of ``SOURCES`` as they are now (what a built module must carry)."""
-    h = hashlib.sha256()
-    for name in SOURCES:
-        h.update(name.encode() + b"\0" + (package_dir() / name).read_bytes())
-    return int(h.hexdigest()[:15], 16)
+    return {"pack_frames": (canpack.pack_frames, canpack.ARGS),
+            "scan_candump": (candump_scan.scan_lines, candump_scan.ARGS)}
 
 
 def build(out_dir: str | os.PathLike | None = None, *, verbose: bool = False) -> Path:
-    """Compile the kernels into ``MODULE``'s extension file in ``out_dir`` (default: navd's
+    """Compile the estimator's kernels and the io helpers into ``MODULE``'s extension file in ``out_dir`` (default: navd's
     package directory) and return its path. Needs numba (navd's ``fast`` extra), setuptools
     and a C compiler; takes some 15-60 s. Raises ``navd.errors.EstimatorError`` saying what
     is missing or what failed."""
@@ -106,14 +73,16 @@ def build(out_dir: str | os.PathLike | None = None, *, verbose: bool = False) ->
     except Exception as exc:  # noqa: BLE001 - ImportError, or numba failing under W^X
         raise EstimatorError(f"build-kernels needs numba (pip install 'navd[fast]'): {type(exc).__name__}: {exc}") \
             from exc
-    from navd.estimator.backends import select as kernels
+    from navd.estimator.backends.jit import compile_kernels
 
     out = Path(out_dir) if out_dir is not None else package_dir()
-    jit = kernels._compile_with(numba)  # the numba backend's dispatchers, bound to their siblings
+    kernels = compile_kernels(numba)  # the numba backend's dispatchers, bound to their siblings
+    njit = numba.njit(**JIT_OPTIONS)
+    exports = {name: (kernels[name], args) for name, args in ARGS.items()}
+    exports.update({name: (njit(fn), args) for name, (fn, args) in _io_helpers().items()})
     cc = CC(MODULE_NAME)
     cc.verbose = verbose
-    for name, args in ARGS.items():
-        disp = getattr(jit, name)
+    for name, (disp, args) in exports.items():
         sig = tuple(numba.types.Array(getattr(numba.types, a.split("[")[0]), a.count(",") + 1, "C") if "[" in a
                     else getattr(numba.types, a) for a in args)
         disp.compile(sig)  # the JIT says the return type (and refuses a wrong table at once)
@@ -149,37 +118,6 @@ def build(out_dir: str | os.PathLike | None = None, *, verbose: bool = False) ->
     return path
 
 
-def _stale(where: object, built: int, stamp: int) -> None:
-    log.warning("%s was built from other sources (stamp %x, these are %x): not used; run "
-                "navd build-kernels again", where, built, stamp)
-
-
-def load() -> object | None:
-    """The built module, or None: not built, or built from other sources (with a warning),
-    or ``NAVD_NO_AOT=1``."""
-    if os.environ.get("NAVD_NO_AOT", "") not in ("", "0"):
-        return None
-    stamp = source_stamp()
-    try:
-        built_stamp = int((package_dir() / STAMP_FILE).read_text().strip(), 16)
-    except (OSError, ValueError):
-        return None  # not built (or a build that did not finish)
-    if built_stamp != stamp:
-        _stale(package_dir() / MODULE_NAME, built_stamp, stamp)
-        return None
-    try:
-        mod = importlib.import_module(MODULE)
-    except ImportError:
-        return None
-    except Exception as exc:  # noqa: BLE001 - a broken file must leave navd on numpy
-        log.warning("%s unusable (%s: %s): run navd build-kernels again", MODULE, type(exc).__name__, exc)
-        return None
-    built = mod.source_stamp()
-    if built != stamp:  # a module swapped under its stamp file
-        _stale(getattr(mod, "__file__", MODULE), built, stamp)
-        sys.modules.pop(MODULE, None)
-        return None
-    return mod
-
-
-__all__ = ["ARGS", "MODULE", "SOURCES", "build", "load", "source_stamp"]
+# load, MODULE, SOURCES, source_stamp, package_dir: navd.compiled's, named here too for the callers of
+# build (tests/conftest.py, navd install-service, benchmarks/bench_busload.py)
+__all__ = ["ARGS", "MODULE", "SOURCES", "build", "load", "package_dir", "source_stamp"]

@@ -1,13 +1,11 @@
-"""navd's output frames packed by one compiled function: the state step's seven frames in a call.
+"""navd's state frames packed in one call, compiled where it can be: seven frames a step.
 
 ``NavdEncoder`` packs a frame with a packer generated per message (``encoder._make_packer``):
-unrolled Python, the fastest form under CPython, and the reference. Where the estimator runs on
-compiled kernels (``navd.estimator.backends.select``: numba, or the ahead-of-time build), ``pack_frames`` below,
-compiled by the same backend, packs every state frame of an output step at once: the seven
-packers' rounding, shifts and 49 CRC table lookups in the interpreter made ``encode_state``
-24 us a step, against 14 so (20,000 steps, quiet host; most of the rest is the seven
-``can.Message``). Same bytes, same clipping, same counters as the packers
-(``tests/test_canio_encoder_fast.py`` checks it on both compiled backends).
+unrolled Python, the fastest form under CPython, and the reference. Compiled (``compiled_pack_frames()``:
+numba's JIT, else the module ``navd build-kernels`` built), ``pack_frames`` packs every state
+frame of an output step at once: the seven packers' rounding, shifts and 49 CRC lookups in the
+interpreter made ``encode_state`` 24 us a step, against 14 so (20,000 steps, quiet host). Same
+bytes, clipping and counters (tests/test_canio_encoder_fast.py).
 
 Tables (built by ``NavdEncoder`` from the DBC; little-endian integer signals only, byte 7 the
 CRC, as ``encoder``'s docstring lays navd's frames out):
@@ -22,15 +20,30 @@ CRC, as ``encoder``'s docstring lays navd's frames out):
     out   uint8[8 m]      the frames' payloads, message by message
 
 and it returns a bit mask of the signals that were clipped (or NaN): bit i for signal i.
-A pure function of its arguments (no I/O, no state of its own), written in the subset of
-Python that numba compiles, as ``navd.estimator.model`` is.
 """
 
 from __future__ import annotations
 
+import functools
+from typing import Callable
+
+from navd import compiled
+
+#: ``pack_frames``' argument types for the ahead-of-time build (the tables above)
+ARGS = ("float64[::1]", "float64[:, ::1]", "int64[:, ::1]", "int64[:, ::1]", "int64[::1]", "int64[::1]",
+        "uint8[::1]")
+
+
+@functools.cache
+def compiled_pack_frames() -> Callable | None:
+    """``pack_frames`` compiled (numba's JIT, else the ahead-of-time build's), or None."""
+    fn = compiled.jit(pack_frames)
+    return fn if fn is not None else compiled.aot("pack_frames")
+
 
 def pack_frames(vals, sigf, sigi, msgi, crc, counters, out):
-    """Pack ``msgi.shape[0]`` frames into ``out`` (see the module docstring); the clip mask."""
+    """Pack ``msgi.shape[0]`` frames into ``out`` (see the module docstring); the clip mask.
+    Pure, in the subset of Python that numba compiles."""
     clipped = 0
     for m in range(msgi.shape[0]):
         first = msgi[m, 0]

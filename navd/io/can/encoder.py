@@ -23,6 +23,7 @@ from typing import Any, Callable, Mapping, Optional
 import can
 import numpy as np
 
+from navd.io.can.canpack import compiled_pack_frames
 from navd.io.can.checksums import _table as _crc_table
 from navd.io.can.checksums import crc8_sae_j1850
 from navd.config import OUTPUT_MESSAGES, OutputConfig, load_dbc
@@ -197,9 +198,14 @@ class NavdEncoder:
     """Encode navd's outputs into python-can messages on the configured ids.
 
     ``clipped`` holds the (message, signal) pairs clipped since the last status frame.
+    ``pack_frames``: the compiled ``canpack.pack_frames`` the state frames go through
+    (``"auto"``: ``compiled_pack_frames()``), or None for the generated packers.
+    ``kernels``: kept for navd.app.pipeline until the integration; an estimator backend named
+    "numpy" there means the generated packers, as before.
     """
 
-    def __init__(self, output: OutputConfig, dbc_path: Optional[Path] = None, *, kernels: Any = None):
+    def __init__(self, output: OutputConfig, dbc_path: Optional[Path] = None, *,
+                 pack_frames: Callable | None | str = "auto", kernels: Any = None):
         self.output = output
         path = Path(dbc_path) if dbc_path is not None else output.dbc_path
         self.db = load_dbc(path)
@@ -240,13 +246,16 @@ class NavdEncoder:
             order = tuple(c.name for c in o.sigs) if o.sigs is not None else tuple(sig_keys)
             keys = tuple(sig_keys[n] for n in order)
             self._state_plan.append((o, keys, order, tuple(i for i, k in enumerate(keys) if k in _ANGLES)))
-        self._batch = self._state_batch(kernels)
+        if kernels is not None and kernels.name == "numpy":
+            pack_frames = None
+        if isinstance(pack_frames, str):  # "auto"
+            pack_frames = compiled_pack_frames()
+        self._batch = self._state_batch(pack_frames) if pack_frames is not None else None
 
-    def _state_batch(self, kernels: Any) -> Optional[_StateBatch]:
-        """The tables of ``navd.io.can.canpack`` for the state frames, when ``kernels`` (a
-        ``navd.estimator.backends.select.Kernels``) is a compiled backend and every state message is of
-        little-endian integer signals; else None (the generated packers do it)."""
-        if kernels is None or kernels.name == "numpy" or not self._state_plan:
+    def _state_batch(self, pack_frames: Callable) -> Optional[_StateBatch]:
+        """The tables of ``navd.io.can.canpack`` for the state frames, when every state message
+        is of little-endian integer signals; else None (the generated packers do it)."""
+        if not self._state_plan:
             return None
         plan = self._state_plan
         if any(o.sigs is None or not all(c.little for c in o.sigs) or not o.counter_sig.little for o, *_ in plan):
@@ -273,7 +282,7 @@ class NavdEncoder:
             counters=np.zeros(len(plan), dtype=np.int64),
             out=np.zeros(8 * len(plan), dtype=np.uint8),
             outs=tuple(o for o, *_ in plan),
-            pack=kernels.pack_frames,
+            pack=pack_frames,
         )
 
     @property
