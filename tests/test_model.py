@@ -78,10 +78,17 @@ def test_process_jacobian_matches_finite_differences():
     assert worst < 1e-6, worst
 
 
+def _speed(x, u, p, z_out, H_out):
+    """Speed over ground of G and its gradient: ``_beta_grad``'s second row, which ``derived``
+    takes for the speed's variance (an observation model of its own no estimator step uses)."""
+    g = np.empty((2, L.N_STATE))
+    _, z_out[0] = model._beta_grad(x, u, p, g)
+    H_out[0] = g[1]
+
+
 OBS = {
     "pose": (model.h_pose, 3, np.array([1.0, 1.0, 0.1])),
-    "course": (model.h_course, 1, np.array([0.1])),
-    "speed": (model.h_speed, 1, np.array([1.0])),
+    "speed": (_speed, 1, np.array([1.0])),
     "heading": (model.h_heading, 1, np.array([0.1])),
 }
 
@@ -223,7 +230,7 @@ def test_antenna_velocity_jacobian_and_lever_arm_effect():
     ve = v - yaw * 0.8 * math.sin(psi)
     vn = yaw * 0.8 * math.cos(psi)
     assert zz[0] == pytest.approx(math.atan2(vn, ve), abs=1e-12)
-    assert math.degrees(zz[0]) > 3.0  # the effect h_course alone would miss
+    assert math.degrees(zz[0]) > 3.0  # the effect a course of nu alone would miss
 
 
 def test_derived_matches_the_observation_models():
@@ -241,7 +248,7 @@ def test_derived_matches_the_observation_models():
         model.h_heading(x, u, PA, z, H)
         assert d[6] == pytest.approx(math.remainder(z[0], 2 * math.pi), abs=1e-12)
         assert d[7] == pytest.approx(float(H[0] @ P @ H[0]), rel=1e-10, abs=1e-15)
-        model.h_speed(x, u, PA, z, H)
+        _speed(x, u, PA, z, H)
         assert d[4] == pytest.approx(z[0], rel=1e-12, abs=1e-12)
         assert d[8] == pytest.approx(float(H[0] @ P @ H[0]), rel=1e-10, abs=1e-15)
         z2 = np.empty(2)

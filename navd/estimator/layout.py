@@ -23,8 +23,6 @@ from __future__ import annotations
 
 from typing import Final
 
-import numpy as np
-
 X: Final = 0
 Y: Final = 1
 NU: Final = 2
@@ -46,8 +44,6 @@ STATE_UNITS: Final = ("m", "m", "rad", "m", "N", "N", "N/rad", "N/rad")
 DELTA: Final = 0
 OMEGA: Final = 1
 N_CONTROL: Final = 2
-
-DTYPE: Final = np.float64
 
 # The held controls and wheel-slip state (``Estimator.held``, see ``navd.estimator.control``): what a
 # steer angle or wheel speeds input changes, and what the prediction reads. One flat float
@@ -103,16 +99,3 @@ K_Q_FORCE_STALE: Final = 17  # N per sqrt(s), the tyre forces' random walk while
 K_GAP_VAR_POS: Final = 18  # m^2, the position variance after a gap (as at the start)
 K_GAP_VAR_FORCE: Final = 19  # N^2, the tyre forces' variance after a gap
 N_K: Final = 20
-
-
-def check_state(x: np.ndarray, name: str = "x") -> np.ndarray:
-    """Assert the fixed shape and dtype of a state vector at a boundary."""
-    if x.shape != (N_STATE,) or x.dtype != DTYPE:
-        raise ValueError(f"{name} must be float64 of shape ({N_STATE},), got {x.dtype} {x.shape}")
-    return x
-
-
-def check_cov(p: np.ndarray, name: str = "P") -> np.ndarray:
-    if p.shape != (N_STATE, N_STATE) or p.dtype != DTYPE:
-        raise ValueError(f"{name} must be float64 of shape ({N_STATE}, {N_STATE}), got {p.dtype} {p.shape}")
-    return p

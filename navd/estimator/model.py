@@ -9,7 +9,7 @@ paper's.
 
 Why the functions are written in scalar ``math`` and explicit loops, not numpy expressions:
 an 8-state step is dominated by per-call overhead, and this form is also what numba compiles
-(``navd.estimator.backends.select`` jit-compiles these very functions when numba is installed). Without numba the
+(``navd.estimator.backends.jit`` compiles these very functions when numba is installed). Without numba the
 same source runs under CPython and gives the same numbers, only slower.
 
 Two simplifications of the model, each derived rather than guessed:
@@ -398,25 +398,6 @@ def h_gnss_velocity(
         dvn = dV * sn + V * cn * dnu + gy[j] * rx - yaw * ry * dpsi
         H_out[0, j] = (ve * dvn - vn * dve) / sp2
         H_out[1, j] = (ve * dve + vn * dvn) / spd
-
-
-def h_course(x: np.ndarray, u: np.ndarray, p: np.ndarray, z_out: np.ndarray, H_out: np.ndarray) -> None:
-    """Course over ground: the direction of travel of G, nu (1 x 8). (The antenna's own course
-    differs from nu by lever-arm terms of order yaw_rate*lever/V, neglected: below 0.2 deg for
-    a 1 m arm at 0.1 rad/s and 20 m/s.)"""
-    z_out[0] = x[NU]
-    for j in range(N_STATE):
-        H_out[0, j] = 0.0
-    H_out[0, NU] = 1.0
-
-
-def h_speed(x: np.ndarray, u: np.ndarray, p: np.ndarray, z_out: np.ndarray, H_out: np.ndarray) -> None:
-    """Speed over ground of G, V_G = R*omega*cos(delta)/cos(beta) (1 x 8)."""
-    g = np.empty((2, N_STATE))
-    _, v = _beta_grad(x, u, p, g)
-    z_out[0] = v
-    for j in range(N_STATE):
-        H_out[0, j] = g[1, j]
 
 
 def h_heading(x: np.ndarray, u: np.ndarray, p: np.ndarray, z_out: np.ndarray, H_out: np.ndarray) -> None:
