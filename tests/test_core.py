@@ -11,8 +11,9 @@ import pytest
 from navd.estimator import layout as L
 from navd.estimator.alerts import AlertConfig, AlertEngine
 from navd.estimator.backends import select as kernels
-from navd.estimator.core import CarModel, Estimator, FilterConfig, _History
+from navd.estimator.core import CarModel, Estimator, FilterConfig
 from navd.estimator.geo import LocalFrame
+from navd.estimator.history import History
 from navd.estimator.inputs import GnssFix, PoseObservation, SteerAngle, WheelSpeeds
 from navd.estimator.model import VehicleParams, aux, f
 
@@ -104,7 +105,7 @@ BACKENDS = (["numpy"] + (["numba"] if kernels.numba_kernels() is not None else [
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_late_controls_and_poses_rewind_through_a_small_history(backend):
     """Late steer, wheel and pose inputs alike are put back at their own time, and the rows
-    kept for the rewind (``_History``) give the same numbers, to the bit, whether they start
+    kept for the rewind (``History``) give the same numbers, to the bit, whether they start
     with room for 4 inputs (so that they are moved up and grown again and again) or 512."""
     inputs, _ = drive(n=900)
     late_inputs = _late(inputs, 7, 0.15)
@@ -115,7 +116,7 @@ def test_late_controls_and_poses_rewind_through_a_small_history(backend):
     ests = []
     for cap in (4, 512):
         est = Estimator(CAR, FilterConfig(backend=backend))
-        est.history = _History(est.k.vector, capacity=cap)
+        est.history = History(est.k.vector, capacity=cap)
         moved = 0
         for inp in late_inputs:
             lo = est.history.lo

@@ -56,13 +56,14 @@ from __future__ import annotations
 
 import math
 
-from navd.estimator.layout import (CAF, CAR, DELTA, FYF, FYR, H_DELTA, H_GNSS_ACC, H_GNSS_PREV, H_GNSS_PREV_T, H_GNSS_SPEED, H_GNSS_SPEED_T, H_GOOD_SPEED, H_GOOD_T,
-                     H_LOCKED, H_REAR, H_REF_SPEED, H_R_SAVED, H_RVAR_SAVED, H_SPINNING, H_STALE, H_STALE_CAF,
-                     H_STALE_CAFVAR, H_STALE_CAR, H_STALE_CARVAR, H_STALE_R, H_STALE_RVAR, H_STEER_T, H_WHEEL,
-                     H_WHEEL_T, K_C_MAX, K_C_MIN, K_GAP_VAR_FORCE, K_GAP_VAR_POS, K_LOCK_DECEL, K_LOCK_MIN_SPEED,
-                     K_LOCK_RATIO, K_MAX_GAP, K_MAX_SLIP, K_MAX_STEP, K_Q_ACC, K_Q_FORCE_STALE, K_R_REL_MAX,
-                     K_R_REL_MIN, K_RADIUS, K_RESET_INFLATION, K_SLIP_HANDLING, K_SPIN_MARGIN, K_SPIN_RATIO,
-                     K_STALE_S, N_STATE, NU, OMEGA, R, X, Y)
+from navd.estimator.layout import (CAF, CAR, DELTA, FYF, FYR, H_DELTA, H_GNSS_ACC, H_GNSS_PREV, H_GNSS_PREV_T,
+                                   H_GNSS_SPEED, H_GNSS_SPEED_T, H_GOOD_SPEED, H_GOOD_T, H_LOCKED, H_R_SAVED, H_REAR,
+                                   H_REF_SPEED, H_RVAR_SAVED, H_SPINNING, H_STALE, H_STALE_CAF, H_STALE_CAFVAR,
+                                   H_STALE_CAR, H_STALE_CARVAR, H_STALE_R, H_STALE_RVAR, H_STEER_T, H_WHEEL, H_WHEEL_T,
+                                   K_C_MAX, K_C_MIN, K_GAP_VAR_FORCE, K_GAP_VAR_POS, K_LOCK_DECEL, K_LOCK_MIN_SPEED,
+                                   K_LOCK_RATIO, K_MAX_GAP, K_MAX_SLIP, K_MAX_STEP, K_Q_ACC, K_Q_FORCE_STALE,
+                                   K_R_REL_MAX, K_R_REL_MIN, K_RADIUS, K_RESET_INFLATION, K_SLIP_HANDLING,
+                                   K_SPIN_MARGIN, K_SPIN_RATIO, K_STALE_S, N_HELD, N_K, N_STATE, NU, OMEGA, R, X, Y)
 
 #: input kinds of apply_control
 STEER = 0
@@ -94,6 +95,53 @@ STALE_Q_NU = 0.5
 
 #: a GNSS speed younger than this (s) is evidence of the car's speed for the slip logic
 GNSS_SPEED_FRESH_S = 0.5
+
+
+# --------------------------------------------------------------------------------------------
+# The two vectors the kernels take besides (x, P), built once by the core (under CPython)
+
+
+def initial_held() -> list[float]:
+    """The held-control vector (``navd.estimator.layout.H_*``) before any input."""
+    h = [0.0] * N_HELD
+    h[H_REAR] = math.nan  # not measured
+    h[H_GOOD_T] = -math.inf
+    h[H_R_SAVED] = h[H_RVAR_SAVED] = math.nan
+    h[H_GNSS_SPEED] = math.nan
+    h[H_GNSS_SPEED_T] = -math.inf
+    h[H_WHEEL_T] = h[H_STEER_T] = math.nan  # set at the first input: from then on, stale is judged
+    h[H_STALE_R] = h[H_STALE_RVAR] = math.nan
+    h[H_STALE_CAF] = h[H_STALE_CAFVAR] = h[H_STALE_CAR] = h[H_STALE_CARVAR] = math.nan
+    h[H_GNSS_PREV] = math.nan
+    h[H_GNSS_PREV_T] = -math.inf
+    return h
+
+
+def constants(car, cfg, reset_inflation: float) -> list[float]:
+    """The control step's constants (``K_*``) from the car (``CarModel``), the filter's tuning
+    (``FilterConfig``) and the filter's reset inflation."""
+    k = [0.0] * N_K
+    k[K_MAX_STEP] = cfg.max_step_s
+    k[K_RADIUS] = car.nominal_radius
+    k[K_LOCK_RATIO] = cfg.lock_ratio
+    k[K_LOCK_DECEL] = cfg.lock_max_decel
+    k[K_LOCK_MIN_SPEED] = cfg.lock_min_speed
+    k[K_SPIN_RATIO] = cfg.spin_ratio
+    k[K_SPIN_MARGIN] = cfg.spin_margin
+    k[K_SLIP_HANDLING] = 1.0 if cfg.slip_handling else 0.0
+    k[K_C_MIN] = cfg.c_min
+    k[K_C_MAX] = cfg.c_max
+    k[K_MAX_SLIP] = cfg.max_slip
+    k[K_R_REL_MIN] = cfg.r_rel_min
+    k[K_R_REL_MAX] = cfg.r_rel_max
+    k[K_RESET_INFLATION] = reset_inflation
+    k[K_MAX_GAP] = cfg.max_gap_s
+    k[K_STALE_S] = cfg.control_stale_s
+    k[K_Q_ACC] = cfg.q_acc_stale
+    k[K_Q_FORCE_STALE] = cfg.q_force_stale
+    k[K_GAP_VAR_POS] = cfg.init_std_pos**2
+    k[K_GAP_VAR_FORCE] = cfg.init_std_force**2
+    return [float(v) for v in k]
 
 
 def rear_rolling(h, k):

@@ -19,6 +19,10 @@ import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
+#: m, the per-axis 1-sigma of a fix that claims none (the ``gnss.default_std_m`` default, with
+#: which the parsers fill in a fix without accuracy or HDOP)
+DEFAULT_FIX_STD_M = 2.5
+
 
 class SteerAngle(NamedTuple):
     """Road-wheel steer angle (rad, positive = left), already converted from the
