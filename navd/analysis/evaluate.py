@@ -10,8 +10,8 @@ noise, sensor offset and the car's own (wrong by ~1 %) nominal wheel radius.
   (x, y, heading) against its 95 % chi-square band; the SKID alert against the simulated
   lock-up.
 * ``gnss_experiment``: the same drive with the simulated receiver (NMEA at 10 Hz, 0.7 m white noise
-  and a 1.2 m slowly varying bias per axis, 100 ms latency) fed through the NMEA parser as it arrives.
-* ``alert_intervals``: which alerts a scenario raises, and when.
+  and a 1.2 m slowly varying bias per axis, 100 ms latency) fed through the NMEA parser as it arrives;
+  its report also says which alerts the scenario raises, and when.
 
 ``navd evaluate`` prints these and writes the plots (the paper's Figures 4 and 5).
 """
@@ -40,6 +40,7 @@ def reference_config() -> Config:
 
 
 def _frame(sim):
+    """The local plane about the simulated drive's origin."""
     from navd.estimator.geo import LocalFrame
 
     lat0, lon0 = sim.origin[0], sim.origin[1]
@@ -58,6 +59,8 @@ class Track:
 
 
 def _alert_intervals(changes: list[tuple[float, str, bool]], t_end: float) -> list[tuple[str, float, float]]:
+    """Alert changes (t, name, active) paired into (name, t_on, t_off), one still raised ending at
+    ``t_end``; in order of raising."""
     on: dict[str, float] = {}
     out = []
     for t, name, active in changes:
@@ -71,6 +74,9 @@ def _alert_intervals(changes: list[tuple[float, str, bool]], t_end: float) -> li
 
 @dataclass
 class PaperReport:
+    """The paper's experiment: the errors as fractions of the observation noise, the NEES, the
+    SKID alert against the lock-up (UTC s), the track and the truth for the figures."""
+
     sigma_xy: float
     sigma_psi: float
     rms_frac: dict  # x, y, heading: RMS error / observation noise, over the whole drive
@@ -134,6 +140,7 @@ def _feed_can_and(sim, pipe: Pipeline, extra: list, on_extra, sample_state) -> l
 
 def paper_experiment(seed: int = 0, sigma_xy: float = 1.0, sigma_psi: float = math.radians(2.0), sim=None,
                      config: Config | None = None) -> PaperReport:
+    """The paper's experiment on the ``paper`` drive (or ``sim``): pose observed every step."""
     from navd.estimator.model import h_pose
 
     if sim is None:
@@ -169,19 +176,7 @@ def paper_experiment(seed: int = 0, sigma_xy: float = 1.0, sigma_psi: float = ma
     states: list[dict] = []
     changes = _feed_can_and(sim, pipe, extra, on_pose, states.append)
     t = tr["t"]
-    warm = t - t[0] >= 1.0  # the first second: the filter is initialising from the first fix
-    ok = warm & np.isfinite(rec[:, 0])
-    err = np.stack([rec[:, 0] - tr["x"], rec[:, 1] - tr["y"],
-                    np.vectorize(wrap_angle)(rec[:, 2] - tr["psi"])], axis=1)
-    sig = np.array([sigma_xy, sigma_xy, sigma_psi])
-    names = ("x", "y", "heading")
-    skid = tr["skid"] > 0
-    rms = {nm: float(np.sqrt(np.mean(err[ok, i] ** 2)) / sig[i]) for i, nm in enumerate(names)}
-    ns = ok & ~skid
-    rms_ns = {nm: float(np.sqrt(np.mean(err[ns, i] ** 2)) / sig[i]) for i, nm in enumerate(names)}
-    std = {nm: float(np.mean(rec[ok, 3 + i]) / sig[i]) for i, nm in enumerate(names)}
-    lo, hi = chi2_ppf(0.025, 3), chi2_ppf(0.975, 3)
-    band = float(np.mean((nees[ok] >= lo) & (nees[ok] <= hi)))
+    rms, rms_ns, std, band, (lo, hi) = _paper_scores(tr, rec, nees, np.array([sigma_xy, sigma_xy, sigma_psi]))
     lock = np.flatnonzero(tr["wheel_locked_f"] > 0)
     lock_t = float(t[lock[0]]) if len(lock) else None
     alerts = _alert_intervals(changes, float(t[-1]))
@@ -196,8 +191,30 @@ def paper_experiment(seed: int = 0, sigma_xy: float = 1.0, sigma_psi: float = ma
                        alerts, track, tr)
 
 
+def _paper_scores(tr: dict, rec: np.ndarray, nees: np.ndarray, sig: np.ndarray) -> tuple:
+    """RMS error / noise over the drive and outside the skid, mean std / noise (x, y, heading),
+    and the share of NEES inside its 95 % band, with the band; the first second left out."""
+    t = tr["t"]
+    warm = t - t[0] >= 1.0  # the first second: the filter is initialising from the first fix
+    ok = warm & np.isfinite(rec[:, 0])
+    err = np.stack([rec[:, 0] - tr["x"], rec[:, 1] - tr["y"],
+                    np.vectorize(wrap_angle)(rec[:, 2] - tr["psi"])], axis=1)
+    names = ("x", "y", "heading")
+    skid = tr["skid"] > 0
+    rms = {nm: float(np.sqrt(np.mean(err[ok, i] ** 2)) / sig[i]) for i, nm in enumerate(names)}
+    ns = ok & ~skid
+    rms_ns = {nm: float(np.sqrt(np.mean(err[ns, i] ** 2)) / sig[i]) for i, nm in enumerate(names)}
+    std = {nm: float(np.mean(rec[ok, 3 + i]) / sig[i]) for i, nm in enumerate(names)}
+    lo, hi = chi2_ppf(0.025, 3), chi2_ppf(0.975, 3)
+    band = float(np.mean((nees[ok] >= lo) & (nees[ok] <= hi)))
+    return rms, rms_ns, std, band, (lo, hi)
+
+
 @dataclass
 class GnssReport:
+    """A drive with the simulated receiver: errors in m and deg, the alerts as (name, t_on, t_off)
+    in UTC s, the state outputs and the truth."""
+
     scenario: str
     mean_err_m: float  # estimate of G vs truth, whole drive after the first fix + 2 s
     p95_err_m: float
@@ -224,6 +241,7 @@ class GnssReport:
 
 
 def gnss_experiment(scenario: str = "paper", seed: int = 0, sim=None, config: Config | None = None) -> GnssReport:
+    """``scenario`` (or ``sim``) with the simulated receiver's NMEA fed as it arrives."""
     from navd.gnss.nmea import NmeaParser
 
     if sim is None:
@@ -279,12 +297,6 @@ def gnss_experiment(scenario: str = "paper", seed: int = 0, sim=None, config: Co
                       _alert_intervals(changes, float(t_tr[-1])), states, tr)
 
 
-def alert_intervals(scenario: str, seed: int = 0, sim=None) -> tuple[list, object]:
-    """The alerts a scenario raises with the simulated GNSS, as (name, t_on, t_off) in UTC s."""
-    rep = gnss_experiment(scenario, seed, sim=sim)
-    return rep.alerts, rep
-
-
 def plot_paper(rep: PaperReport, out_dir: Path) -> list[Path]:
     """The paper's Figures 4 and 5: state errors with 2-sigma bounds; R, forces, stiffnesses."""
     import matplotlib
@@ -293,11 +305,23 @@ def plot_paper(rep: PaperReport, out_dir: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for draw, name in ((_fig4, "paper_fig4_errors.png"), (_fig5, "paper_fig5_parameters.png")):
+        fig, axs = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+        draw(rep, axs)
+        p = out_dir / name
+        fig.tight_layout()
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def _fig4(rep: PaperReport, axs) -> None:
+    """The errors of x, y and heading against their 2-sigma bounds."""
     tr = rep.truth
     t = rep.track.t - tr["t"][0]
     e = rep.track.est
-    paths = []
-    fig, axs = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     for ax, key, tkey, std, unit, scale in ((axs[0], "x", "x", "std_x", "m", 1.0), (axs[1], "y", "y", "std_y", "m", 1.0),
                                             (axs[2], "heading", "psi", "std_heading", "deg", 180 / math.pi)):
         err = e[key] - tr[tkey]
@@ -311,15 +335,14 @@ def plot_paper(rep: PaperReport, out_dir: Path) -> list[Path]:
     axs[0].legend(loc="upper right")
     axs[0].set_title("Errors and 2-sigma bounds (the paper's Figure 4)")
     axs[2].set_xlabel("time (s)")
-    p = out_dir / "paper_fig4_errors.png"
-    fig.tight_layout()
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
 
+
+def _fig5(rep: PaperReport, axs) -> None:
+    """R, the lateral forces and the stiffnesses, estimated and true; the lock-up dotted."""
+    tr = rep.truth
+    t = rep.track.t - tr["t"][0]
     st = rep.track.est["states"]
     ts = np.array([s["t"] for s in st]) - tr["t"][0]
-    fig, axs = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     axs[0].plot(ts, [s["R"] for s in st], label="R estimate")
     axs[0].plot(t, tr["R_roll"], "k--", lw=0.8, label="true rolling radius")
     axs[0].set_ylabel("R (m)")
@@ -340,9 +363,3 @@ def plot_paper(rep: PaperReport, out_dir: Path) -> list[Path]:
         if rep.lock_t:
             ax.axvline(rep.lock_t - tr["t"][0], color="m", lw=0.8, ls=":")
     axs[0].set_title("Tyre radius, forces and stiffnesses (the paper's Figure 5); dotted: lock-up")
-    p = out_dir / "paper_fig5_parameters.png"
-    fig.tight_layout()
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
-    return paths
