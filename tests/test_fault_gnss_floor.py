@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from navd import cli
-from navd.config import load_config
+from navd.config import GnssConfig, GnssSourceConfig, load_config
 from navd.errors import ConfigError
 from navd.gnss.sanity import DEFAULT_MIN_STD_M, FixSanity
 from navd.estimator.inputs import GnssFix
@@ -65,7 +65,7 @@ def test_a_claim_below_the_floor_is_raised_to_it_per_source(tmp_path):
 
 
 def test_fixes_on_can_are_floored_with_the_can_source(tmp_path):
-    s = FixSanity({"sources": [{"type": "can", "min_std_m": 1.0}, {"type": "gpsd"}]})
+    s = FixSanity(GnssConfig(sources=(GnssSourceConfig(type="can", min_std_m=1.0), GnssSourceConfig(type="gpsd"))))
     assert s.floor(fix(0.2, source="can")).std_east == 1.0
     assert s.floor(fix(0.2, source="gpsd:x")).std_east == 0.5
     # without any source configured, the documented default

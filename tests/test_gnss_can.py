@@ -8,6 +8,7 @@ import can
 import cantools
 import pytest
 
+from navd.config import GnssCanConfig
 from navd.errors import DbcError
 from navd.gnss.can import CanFixDecoder
 
@@ -42,8 +43,8 @@ def db(tmp_path_factory):
 
 def test_lat_lon_accuracy_round_trip(db):
     database, path = db
-    dec = CanFixDecoder({"message": "GNSS_ALL", "lat": "LAT", "lon": "LON", "accuracy": "ACC",
-                         "valid": "VALID", "period": 0.1, "latency_s": 0.05}, path)
+    dec = CanFixDecoder(GnssCanConfig(message="GNSS_ALL", lat="LAT", lon="LON", accuracy="ACC", period=0.1), path,
+                        valid="VALID", latency_s=0.05)
     assert dec.frame_id == 1570
     m = database.get_message_by_name("GNSS_ALL")
     data = m.encode({"LAT": 37.721000, "LON": -122.472299, "ACC": 1.5, "VALID": 1})
@@ -62,7 +63,7 @@ def test_lat_lon_accuracy_round_trip(db):
 
 def test_by_frame_id_and_bad_frames(db):
     database, _ = db
-    dec = CanFixDecoder({"message": 1568, "lat": "LATITUDE", "lon": "LONGITUDE"}, database)
+    dec = CanFixDecoder(GnssCanConfig(message=1568, lat="LATITUDE", lon="LONGITUDE"), database)
     data = database.get_message_by_frame_id(1568).encode({"LATITUDE": -33.8600001, "LONGITUDE": 151.2100001})
     fix = dec.feed(can.Message(arbitration_id=1568, data=data, timestamp=5.0))
     assert fix.lat == pytest.approx(-33.8600001, abs=1e-7) and fix.lon == pytest.approx(151.2100001, abs=1e-7)
@@ -73,11 +74,12 @@ def test_by_frame_id_and_bad_frames(db):
 
 
 @pytest.mark.parametrize(
-    "mapping, match",
-    [({"message": "NOPE", "lat": "LAT", "lon": "LON"}, "NOPE"),
-     ({"message": "GNSS_ALL", "lat": "LAT", "lon": "LONGITUDE"}, "car.gnss_can.lon"),
-     ({"message": "GNSS_ALL", "lat": "LAT"}, "car.gnss_can.lon: missing")],
+    "config, match",
+    [(GnssCanConfig(message="NOPE", lat="LAT", lon="LON"), "NOPE"),
+     (GnssCanConfig(message="GNSS_ALL", lat="LAT", lon="LONGITUDE"), "car.gnss_can.lon"),
+     # built in code, not by the loader (which requires lon)
+     (GnssCanConfig(message="GNSS_ALL", lat="LAT", lon=None), "car.gnss_can.lon: missing")],
 )
-def test_mapping_errors_name_the_key(db, mapping, match):
+def test_mapping_errors_name_the_key(db, config, match):
     with pytest.raises(DbcError, match=match):
-        CanFixDecoder(mapping, db[0])
+        CanFixDecoder(config, db[0])

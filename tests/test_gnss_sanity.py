@@ -6,8 +6,9 @@ import math
 
 import pytest
 
-from navd.gnss.sanity import FixSanity
+from navd.config import GnssConfig
 from navd.estimator.inputs import GnssFix
+from navd.gnss.sanity import FixSanity
 
 LAT, LON = 37.72, -122.47
 DLAT_PER_M = 1.0 / 111_000.0
@@ -20,7 +21,7 @@ def fix(t, dn=0.0, **kw):
 
 
 def test_reasons():
-    s = FixSanity({"max_speed": 100.0, "max_std_m": 50.0, "max_age_s": 1.0})
+    s = FixSanity(GnssConfig(max_speed=100.0), max_std_m=50.0, max_age_s=1.0)
     assert s.check(fix(10.0)) is None
     assert s.check(fix(10.1, mode=1)) == "no-fix"
     assert s.check(fix(10.1, mode=0, lat=math.nan, lon=math.nan)) == "no-fix"
@@ -61,4 +62,4 @@ def test_bad_reference_is_forgotten_after_five():
 
 def test_bad_config():
     with pytest.raises(ValueError, match="max_speed"):
-        FixSanity({"max_speed": 0})
+        FixSanity(GnssConfig(max_speed=0))

@@ -1,17 +1,5 @@
-"""GNSS fixes carried on the CAN bus (some cars broadcast their receiver's position).
-
-The car profile maps one DBC message's signals::
-
-    gnss_can:
-      message: GNSS_POSITION   # DBC message name, or frame id (int)
-      lat: LATITUDE            # signal, degrees
-      lon: LONGITUDE           # signal, degrees
-      accuracy: ACCURACY       # optional signal, m, 1 sigma per axis (see accuracy_scale)
-      period: 0.1              # s, nominal period
-      # optional extensions: alt (m), speed (m/s), course (deg clockwise from north),
-      # valid (signal; 0 means no fix), latency_s (s, the bus delay subtracted from the
-      # receive time), accuracy_scale (multiplies the accuracy signal, e.g. 0.51 for a
-      # 95 % figure), default_std_m (when no accuracy signal)
+"""GNSS fixes carried on the CAN bus (some cars broadcast their receiver's position), decoded
+through the car's DBC by the profile's ``car.gnss_can`` (message, lat, lon, accuracy, period).
 
 The fix's time is the frame's receive timestamp minus ``latency_s``: such messages carry no
 time of validity of their own.
@@ -21,33 +9,32 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Mapping
 from typing import Any
 
+from navd.config import GnssCanConfig
 from navd.errors import DbcError
 from navd.estimator.geo import enu_course
 from navd.estimator.inputs import GnssFix
 
 
-def _get(cfg: Any, key: str, default: Any = None) -> Any:
-    if isinstance(cfg, Mapping):
-        return cfg.get(key, default)
-    return getattr(cfg, key, default)
-
-
 class CanFixDecoder:
     """``feed(msg) -> GnssFix | None`` for the profile's ``gnss_can`` message.
 
-    mapping: the ``car.gnss_can`` mapping (or an object with those attributes).
-    dbc: a ``cantools`` database, or a path to a DBC file.
+    config: the profile's ``car.gnss_can``. dbc: a ``cantools`` database, or a path to a DBC file.
+    Not in the profile (yet), so keywords: the signals ``alt`` (m), ``speed`` (m/s), ``course``
+    (deg clockwise from north) and ``valid`` (0: no fix); ``latency_s`` (s, the bus delay taken
+    off the receive time), ``accuracy_scale`` (multiplies the accuracy signal, e.g. 0.51 for a
+    95 % figure), ``default_std_m`` (m, when there is no accuracy signal).
     ``frame_id``: the id to route to ``feed``. Counters in ``counts``: ``frames``, ``fixes``,
     ``decode_error``, ``no-fix``, ``other-id``.
     """
 
-    def __init__(self, mapping: Any, dbc: Any):
+    def __init__(self, config: GnssCanConfig | None, dbc: Any, *, alt: str | None = None, speed: str | None = None,
+                 course: str | None = None, valid: str | None = None, latency_s: float = 0.0,
+                 accuracy_scale: float = 1.0, default_std_m: float = 2.5):
         import cantools
 
-        if mapping is None:
+        if config is None:
             raise DbcError("CanFixDecoder: car.gnss_can is not set")
         if not hasattr(dbc, "get_message_by_name"):
             try:
@@ -55,7 +42,7 @@ class CanFixDecoder:
             except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
                 raise DbcError(f"{dbc}: cannot load DBC: {exc}") from exc
         self.dbc = dbc
-        msg_key = _get(mapping, "message")
+        msg_key = config.message
         try:
             if isinstance(msg_key, int):
                 self.message = dbc.get_message_by_frame_id(msg_key)
@@ -67,9 +54,9 @@ class CanFixDecoder:
         self.is_extended_frame: bool = self.message.is_extended_frame
         names = {s.name for s in self.message.signals}
         self.signals: dict[str, str | None] = {}
-        for key, required in (("lat", True), ("lon", True), ("accuracy", False), ("alt", False),
-                              ("speed", False), ("course", False), ("valid", False)):
-            sig = _get(mapping, key)
+        for key, sig, required in (("lat", config.lat, True), ("lon", config.lon, True),
+                                   ("accuracy", config.accuracy, False), ("alt", alt, False),
+                                   ("speed", speed, False), ("course", course, False), ("valid", valid, False)):
             if sig is None:
                 if required:
                     raise DbcError(f"car.gnss_can.{key}: missing (a signal of {self.message.name})")
@@ -78,10 +65,10 @@ class CanFixDecoder:
             if sig not in names:
                 raise DbcError(f"car.gnss_can.{key}: signal {sig!r} is not in message {self.message.name}")
             self.signals[key] = sig
-        self.latency_s = float(_get(mapping, "latency_s", 0.0) or 0.0)
-        self.accuracy_scale = float(_get(mapping, "accuracy_scale", 1.0) or 1.0)
-        self.default_std_m = float(_get(mapping, "default_std_m", 2.5) or 2.5)
-        self.period = _get(mapping, "period", None)
+        self.latency_s = float(latency_s)
+        self.accuracy_scale = float(accuracy_scale)
+        self.default_std_m = float(default_std_m)
+        self.period = config.period
         self.counts: Counter[str] = Counter()
 
     def feed(self, msg) -> GnssFix | None:

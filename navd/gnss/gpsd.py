@@ -36,7 +36,7 @@ from typing import Any
 
 from navd.estimator.geo import enu_course
 from navd.estimator.inputs import GnssFix
-from navd.gnss.sources import POLL_S, ThreadSource
+from navd.gnss.base import POLL_S, ThreadSource
 
 SIGMA_PER_95_1D = 1.0 / 1.959964
 SIGMA_PER_95_2D = 1.0 / 2.447747  # sqrt(-2 ln 0.05): 95 % of a circular 2-D normal

@@ -7,23 +7,16 @@ from __future__ import annotations
 import logging
 import math
 import os
-from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
+from navd.app.persist import read_state_json, write_state_json
+from navd.config import OriginConfig
 from navd.errors import ConfigError
 from navd.estimator.geo import LocalFrame
-from navd.app.persist import read_state_json, write_state_json
 
 log = logging.getLogger("navd.gnss.origin")
 
 ORIGIN_FILE = "gnss_origin.json"
-
-
-def _get(cfg: Any, key: str, default: Any = None) -> Any:
-    if isinstance(cfg, Mapping):
-        return cfg.get(key, default)
-    return getattr(cfg, key, default)
 
 
 def load_origin(state_dir: str | os.PathLike) -> LocalFrame | None:
@@ -50,14 +43,12 @@ def save_origin(state_dir: str | os.PathLike, frame: LocalFrame) -> Path:
     return write_state_json(Path(state_dir) / ORIGIN_FILE, frame.to_dict())
 
 
-def resolve_origin(config_origin: Any, state_dir: str | os.PathLike | None) -> LocalFrame | None:
-    """``gnss.origin`` ({lat, lon, alt}) if configured, else the persisted one, else None
-    (the estimator takes the first good fix; save it with ``save_origin``)."""
+def resolve_origin(config_origin: OriginConfig | None, state_dir: str | os.PathLike | None) -> LocalFrame | None:
+    """``gnss.origin`` if configured, else the persisted one, else None (the estimator takes
+    the first good fix; save it with ``save_origin``)."""
     if config_origin is not None:
-        lat, lon = _get(config_origin, "lat"), _get(config_origin, "lon")
-        alt = _get(config_origin, "alt", 0.0) or 0.0
         try:
-            return LocalFrame(float(lat), float(lon), float(alt))
+            return LocalFrame(float(config_origin.lat), float(config_origin.lon), float(config_origin.alt))
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"not a valid origin ({exc})", key="gnss.origin") from None
     if state_dir is None:

@@ -1,57 +1,38 @@
-"""Hard sanity checks on GNSS fixes, before the filter's chi-square gate, and the floor of the
-accuracy a receiver may claim.
-
-A fix failing one of these is impossible rather than merely unlikely, so it never reaches the
-filter (where a few of them in a row could still pass a gate widened by a long outage).
-
-A fix claiming to be better than its receiver can be (a GST std of 1e-300, an HDOP of 0.0001)
-is not impossible, only dishonest: ``FixSanity.floor`` raises its std to the source's
-``min_std_m`` (``gnss.sources[]``), once, for every fix whatever its source, before the checks
-(``navd.app.pipeline``). Believed as given, two seconds of such fixes collapse the position
-covariance and the correlations with it, so the filter then gates the honest fixes that follow.
+"""Hard sanity checks on GNSS fixes before the filter's chi-square gate, and the floor of the
+accuracy a receiver may claim. A fix failing a check is impossible rather than unlikely, so it
+never reaches the filter (where a few in a row could pass a gate widened by a long outage). A
+claim better than the receiver can be (a GST std of 1e-300) is dishonest rather than
+impossible: ``FixSanity.floor`` raises it to the source's ``min_std_m``, for every fix before
+the checks; believed, two seconds of them collapse the covariance and the honest fixes that
+follow are gated.
 """
 
 from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Mapping
 from dataclasses import replace
-from typing import Any
 
+from navd.config import GnssConfig
 from navd.estimator.inputs import GnssFix
 
 #: the reasons ``FixSanity.check`` returns, in the order they are tested
 REASONS = ("no-fix", "range", "accuracy", "speed", "time-backwards", "stale")
-
-DEFAULTS: dict[str, float] = {
-    "max_speed": 100.0,  # m/s: reported speed, and speed implied by two consecutive fixes
-    "max_std_m": 100.0,  # m: a larger 1-sigma horizontal accuracy is no fix worth having
-    "max_age_s": 2.0,  # s: arrival minus time of validity; older fixes are stale
-    "min_mode": 2,  # 2D fixes are kept (the filter is planar)
-    "sources": (),  # navd's gnss.sources: each source's min_std_m
-}
 
 #: m, per axis: the best horizontal 1-sigma a standalone (code-phase, no RTK) receiver may
 #: claim, for a source whose configuration does not say (``GnssSourceConfig.min_std_m``)
 DEFAULT_MIN_STD_M = 0.5
 
 
-def _get(config: Any, key: str) -> Any:
-    if config is None:
-        return DEFAULTS[key]
-    if isinstance(config, Mapping):
-        return config.get(key, DEFAULTS[key])
-    return getattr(config, key, DEFAULTS[key])
-
-
 class FixSanity:
     """``check(fix) -> None`` when the fix is sane, else the reason (one of ``REASONS``).
 
-    config: a mapping or an object (navd's ``gnss`` config section) with any of
-    ``max_speed`` (m/s, 100), ``max_std_m`` (m, 100), ``max_age_s`` (s, 2; ``stale`` needs
-    ``fix.extra["t_arrival"]`` on the same clock as ``fix.t``), ``min_mode`` (2), ``sources``
-    (each with ``type`` and ``min_std_m``, for ``floor``).
+    config: navd's ``gnss`` section: its ``max_speed`` (m/s: reported, and implied by two
+    consecutive fixes) and each source's ``type`` and ``min_std_m`` (for ``floor``); None: the
+    section's defaults with no source. The other limits are not in the config file; a caller
+    (a test) may tighten them: ``max_std_m`` (m: a larger 1-sigma is no fix worth having),
+    ``max_age_s`` (s, arrival minus time of validity; ``stale`` needs ``fix.extra["t_arrival"]``
+    on the clock of ``fix.t``), ``min_mode`` (2: 2D fixes are kept, the filter is planar).
     Counters: ``counts`` (rejections by reason), ``accepted``, ``floored`` (fixes whose claimed
     accuracy ``floor`` raised).
     """
@@ -60,20 +41,23 @@ class FixSanity:
     #: reference itself was the outlier, good fixes must not be rejected for ever
     RESET_AFTER = 5
 
-    def __init__(self, config: Any = None):
-        self.max_speed = float(_get(config, "max_speed"))
-        self.max_std_m = float(_get(config, "max_std_m"))
-        self.max_age_s = float(_get(config, "max_age_s"))
-        self.min_mode = int(_get(config, "min_mode"))
+    def __init__(self, config: GnssConfig | None = None, *, max_std_m: float = 100.0, max_age_s: float = 2.0,
+                 min_mode: int = 2):
+        if config is None:
+            config = GnssConfig(sources=())
+        self.max_speed = float(config.max_speed)
+        self.max_std_m = float(max_std_m)
+        self.max_age_s = float(max_age_s)
+        self.min_mode = int(min_mode)
         for key in ("max_speed", "max_std_m", "max_age_s"):
             if not getattr(self, key) > 0:
                 raise ValueError(f"FixSanity: gnss.{key} must be > 0, got {getattr(self, key)!r}")
         # the floor per source type (a fix's source is "TYPE" or "TYPE:detail"); two sources of
         # one type share the lower floor; a fix of no configured type gets the lowest of all
         self.min_std: dict[str, float] = {}
-        for src in _get(config, "sources") or ():
-            kind = str(_get_of(src, "type", ""))
-            lo = float(_get_of(src, "min_std_m", DEFAULT_MIN_STD_M))
+        for src in config.sources:
+            kind = str(src.type)
+            lo = float(src.min_std_m)
             if not (math.isfinite(lo) and lo > 0):
                 raise ValueError(f"FixSanity: gnss.sources[].min_std_m must be > 0, got {lo!r}")
             self.min_std[kind] = min(lo, self.min_std.get(kind, math.inf))
@@ -144,12 +128,6 @@ class FixSanity:
         if t_arr is not None and math.isfinite(t_arr) and t_arr - fix.t > self.max_age_s:
             return "stale"
         return None
-
-
-def _get_of(src: Any, key: str, default: Any) -> Any:
-    if isinstance(src, Mapping):
-        return src.get(key, default)
-    return getattr(src, key, default)
 
 
 def _distance_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:

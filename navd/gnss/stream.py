@@ -22,7 +22,7 @@ import stat
 import threading
 
 from navd.gnss.nmea import NmeaParser, _tod, split_lines
-from navd.gnss.sources import POLL_S, ThreadSource
+from navd.gnss.base import POLL_S, ThreadSource
 
 MAX_LINE = 4096  # bytes without a newline: line noise, not NMEA
 
