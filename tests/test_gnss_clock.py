@@ -25,7 +25,7 @@ def test_replay_offset_is_the_minimum_delay_minus_latency():
     # (tolerances 1e-3: the least delay may rise by drift_rate, 100 ppm, per second since it was seen)
     # canplayer re-stamps CAN at "now" (1000 s later) while gpsfake keeps the recorded times;
     # transport adds 0..40 ms to the 0.1 s latency
-    c = GnssClock(latency_s=0.1, window=20)
+    c = GnssClock(latency_s=0.1)
     shift = 1000.0
     jitters = [0.04, 0.01, 0.03, 0.0, 0.02, 0.035]
     mapped = []

@@ -14,7 +14,8 @@ from hypothesis import strategies as st
 
 from navd.io.can.checksums import nmea_checksum
 from navd.estimator.geo import LocalFrame
-from navd.gnss.nmea import KNOT, NmeaParser, parse_file
+from navd.gnss.nmea import NmeaParser, parse_file
+from navd.gnss.sentences import KNOT
 
 REPO = Path(__file__).resolve().parents[1]
 RAV4_NMEA = REPO.parent / "shared" / "data" / "comma2k19-rav4" / "gnss_ublox.nmea"

@@ -1,29 +1,9 @@
-"""Mapping a GNSS fix's UTC time of validity onto navd's clock (the CAN receive stamps).
+"""A GNSS fix's UTC time of validity mapped onto navd's clock (the CAN receive stamps).
 
-navd's clock is the system clock as the CAN layer stamps received frames. A fix carries its
-own UTC time of validity (the receiver's, already corrected for its stamping latency by the
-parser) and the time it arrived (``fix.extra["t_arrival"]``, system clock). The two agree
-when the computer's clock is disciplined: arrival = fix time + latency (+ a few ms of
-transport). They do not when
-
-* the computer's clock is not synchronised (no NTP/PPS on a car computer after a cold start),
-* a recorded drive is replayed: canplayer re-stamps the CAN frames with the time of the
-  replay while gpsfake replays the NMEA sentences with their recorded UTC times.
-
-``GnssClock`` decides per fix. While |arrival - fix_time - latency| < ``max_sync_error_s`` the
-fix time is used as is (``synced``). Otherwise it estimates the clock offset as the least
-``(arrival - fix_time)`` seen, minus ``latency_s`` (the least, because transport delays only
-ever add: the least-delayed fix is the best sample of the offset), and maps
-``t = fix_time + offset``. That least delay may rise only at ``drift_rate`` (s per s: a
-computer clock's drift, 100 ppm by default), never by a window forgetting it: under load, when
-every fix of a few seconds comes late, a windowed minimum crept up with the delays and mapped
-every later fix late (measured: the RAV4 drive in UML starved by other jobs, 0.6 -> 1.2 m). The offset is re-estimated from scratch (a
-re-sync, counted in ``resyncs``; the first mapping counts as one) when a fix arrives earlier
-than the current mapping allows by ``max_sync_error_s`` (the clock jumped, the replay
-restarted), or when ``late_resync`` fixes in a row arrive later than it by as much (one late
-fix is a transport delay, not a new offset).
-
-All times in UTC epoch seconds.
+The two agree when the computer's clock is disciplined; they do not on a car computer without
+NTP after a cold start, nor in a replay (canplayer re-stamps the CAN frames with the replay's
+time while gpsfake keeps the recorded UTC). ``GnssClock`` then maps by the clock offset it
+estimates from the fixes' arrival times.
 """
 
 from __future__ import annotations
@@ -35,24 +15,28 @@ from navd.estimator.inputs import GnssFix
 
 
 class GnssClock:
-    """Fix time -> navd time. See the module docstring.
+    """Fix time -> navd time, decided per fix; all times in UTC epoch seconds.
 
-    latency_s: the expected delay from a fix's time of validity to its arrival (s, >= 0);
-    max_sync_error_s: the largest |arrival - fix_time - latency| still taken as "in sync";
-    window: kept for compatibility (the least delay is no longer windowed, see drift_rate);
-    drift_rate: how fast (s/s) the least delay may rise, for a drifting computer clock;
-    late_resync: this many fixes in a row later than the mapping by ``max_sync_error_s`` make
-    a re-sync (fewer are taken as transport delays and counted in ``late``).
+    While |arrival - fix_time - latency_s| < ``max_sync_error_s`` the fix time is used as is
+    (``synced``). Otherwise ``t = fix_time + offset``, the offset being the least
+    ``arrival - fix_time`` seen, minus ``latency_s``: transport delays only ever add, so the
+    least-delayed fix is the best sample. That least delay may rise only at ``drift_rate``
+    (s/s: a computer clock's drift, 100 ppm), never by a window forgetting it: under load, when
+    every fix of a few seconds comes late, a windowed minimum crept up with the delays and
+    mapped every later fix late (measured: the RAV4 drive in UML starved by other jobs, 0.6 ->
+    1.2 m). The offset is re-estimated from scratch (a re-sync, counted in ``resyncs``; the
+    first mapping counts as one) when a fix arrives earlier than the mapping allows by
+    ``max_sync_error_s`` (the clock jumped, the replay restarted), or when ``late_resync``
+    fixes in a row arrive later than it by as much (fewer are transport delays, counted in
+    ``late``).
     """
 
-    def __init__(self, latency_s: float, max_sync_error_s: float = 1.0, window: int = 100, late_resync: int = 5,
+    def __init__(self, latency_s: float, max_sync_error_s: float = 1.0, late_resync: int = 5,
                  drift_rate: float = 1e-4):
         if not (math.isfinite(latency_s) and latency_s >= 0):
             raise ValueError(f"latency_s must be finite and >= 0, got {latency_s!r}")
         if not (math.isfinite(max_sync_error_s) and max_sync_error_s > 0):
             raise ValueError(f"max_sync_error_s must be > 0, got {max_sync_error_s!r}")
-        if window < 1:
-            raise ValueError(f"window must be >= 1, got {window!r}")
         self.latency_s = float(latency_s)
         self.max_sync_error_s = float(max_sync_error_s)
         self.drift_rate = float(drift_rate)

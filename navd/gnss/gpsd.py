@@ -1,25 +1,10 @@
-"""A GNSS source reading gpsd's JSON protocol (https://gpsd.io/gpsd_json.html).
+"""A GNSS source reading gpsd's JSON protocol (https://gpsd.io/gpsd_json.html), in a thread.
 
-Connects over TCP, sends ``?WATCH={"enable":true,"json":true}``, reads newline-delimited JSON
-and turns TPV reports into ``GnssFix``. gpsd omits a field it does not know rather than
-sending null, so an absent field means unknown (nan). Reconnects with exponential back-off
-when gpsd goes away (restart, crash), without spinning.
-
-Accuracy: the receiver's own error statistics come in separate GST reports (``lat``/``lon``:
-1-sigma in m, from NMEA GST); the latest GST within 1.5 s of a fix is preferred. Otherwise
-gpsd's ``epx``/``epy`` (m), 95 % confidence figures on each axis (1 sigma = ``ep / 1.96``), or
-``eph``, a 95 % horizontal (2-D) radius (``eph / 2.448`` per axis): gpsd derives those from DOPs
-and a generic range error, several times the receiver's own figure (7 m against GST's 1.39 m on
-the simulated receiver), which would let 10 m multipath jumps through the gate. Otherwise the
-configured default. ``eps`` (m/s) and ``epd`` (deg) likewise give std_speed and std_course.
-
-One fix per epoch: after a gap gpsd can send two TPVs for the same time, the first built from
-GGA alone (no track, and a speed gpsd differenced from positions), the second complete. A TPV
-without a track is therefore held up to ``HOLD_S`` for its completion; the later report of the
-same time replaces it. A held report that is not completed goes out without its derived speed.
-
-Time: TPV ``time`` is the fix's UTC (ISO 8601); ``t = time - stamp_latency_s``. The arrival
-time on navd's clock is in ``fix.extra["t_arrival"]``.
+Connects over TCP, sends ``?WATCH``, turns TPV reports into ``GnssFix`` (with the accuracy of
+the latest GST report) and reconnects with back-off when gpsd goes away. gpsd omits a field it
+does not know rather than sending null, so an absent field means unknown (nan). Times: TPV
+``time`` is the fix's UTC, ``t = time - stamp_latency_s``; ``fix.extra["t_arrival"]`` is the
+arrival on navd's clock.
 """
 
 from __future__ import annotations
@@ -66,7 +51,9 @@ def _num(report: dict, key: str) -> float:
     return v if math.isfinite(v) else math.nan
 
 
-#: s, how long a TPV without a track waits for the complete report of its epoch
+#: s, how long a TPV without a track waits for the complete report of its epoch: after a gap
+#: gpsd can send two TPVs for one time, the first from GGA alone (no track, and a speed gpsd
+#: differenced from positions), the second complete; one not completed goes out without speed
 HOLD_S = 0.2
 #: s, how far from a fix's time a GST report may be and still give its accuracy
 GST_MAX_AGE_S = 1.5
@@ -99,17 +86,7 @@ def tpv_to_fix(
     alt = _num(tpv, "altMSL")
     if not math.isfinite(alt):
         alt = _num(tpv, "alt")
-    epx, epy, eph = _num(tpv, "epx"), _num(tpv, "epy"), _num(tpv, "eph")
-    if gst is not None and abs(gst[0] - utc) <= GST_MAX_AGE_S and gst[1] > 0 and gst[2] > 0:
-        se, sn, std_from = gst[2], gst[1], "gst"  # east = longitude, north = latitude
-    elif math.isfinite(epx) and math.isfinite(epy) and epx > 0 and epy > 0:
-        se, sn, std_from = epx * SIGMA_PER_95_1D, epy * SIGMA_PER_95_1D, "epx/epy"
-    elif math.isfinite(eph) and eph > 0:
-        se = sn = eph * SIGMA_PER_95_2D
-        std_from = "eph"
-    else:
-        se = sn = default_std_m
-        std_from = "default"
+    se, sn, std_from = _horizontal_std(tpv, utc, gst, default_std_m)
     track = _num(tpv, "track")
     epd = _num(tpv, "epd")
     extra: dict[str, Any] = {
@@ -138,6 +115,23 @@ def tpv_to_fix(
         source=source,
         extra=extra,
     )
+
+
+def _horizontal_std(tpv: dict, utc: float, gst: tuple[float, float, float] | None,
+                    default_std_m: float) -> tuple[float, float, str]:
+    """(std east, std north, where from), m, 1 sigma. The receiver's own GST figures first; else
+    gpsd's ``epx``/``epy`` (95 % on each axis: sigma = ep / 1.96), else ``eph`` (a 95 % 2-D
+    radius: eph / 2.448 per axis); else the default. gpsd derives ep* from DOPs and a generic
+    range error, several times the receiver's own figure (7 m against GST's 1.39 m on the
+    simulated receiver), which would let 10 m multipath jumps through the gate."""
+    epx, epy, eph = _num(tpv, "epx"), _num(tpv, "epy"), _num(tpv, "eph")
+    if gst is not None and abs(gst[0] - utc) <= GST_MAX_AGE_S and gst[1] > 0 and gst[2] > 0:
+        return gst[2], gst[1], "gst"  # east = longitude, north = latitude
+    if math.isfinite(epx) and math.isfinite(epy) and epx > 0 and epy > 0:
+        return epx * SIGMA_PER_95_1D, epy * SIGMA_PER_95_1D, "epx/epy"
+    if math.isfinite(eph) and eph > 0:
+        return eph * SIGMA_PER_95_2D, eph * SIGMA_PER_95_2D, "eph"
+    return default_std_m, default_std_m, "default"
 
 
 class GpsdSource(ThreadSource):
@@ -293,16 +287,23 @@ class GpsdSource(ThreadSource):
             self.last_error = f"gpsd: {report.get('message')}"
             return
         if cls == "GST":
-            try:
-                utc = parse_iso_time(report.get("time", ""))
-            except (ValueError, TypeError):
-                return
-            lat_sd, lon_sd = _num(report, "lat"), _num(report, "lon")
-            if math.isfinite(lat_sd) and math.isfinite(lon_sd):
-                self._gst = (utc, lat_sd, lon_sd)
+            self._on_gst(report)
+        elif cls == "TPV":
+            self._on_tpv(report, line, t_arrival)
+
+    def _on_gst(self, report: dict) -> None:
+        """Keep the receiver's own 1-sigma figures for the TPVs that follow."""
+        try:
+            utc = parse_iso_time(report.get("time", ""))
+        except (ValueError, TypeError):
             return
-        if cls != "TPV":
-            return
+        lat_sd, lon_sd = _num(report, "lat"), _num(report, "lon")
+        if math.isfinite(lat_sd) and math.isfinite(lon_sd):
+            self._gst = (utc, lat_sd, lon_sd)
+
+    def _on_tpv(self, report: dict, line: bytes, t_arrival: float) -> None:
+        """One fix per epoch: a TPV without a track is held for its epoch's complete report
+        (``HOLD_S``), which replaces it."""
         self.counters["tpv"] += 1
         fix = tpv_to_fix(
             report,

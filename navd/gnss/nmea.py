@@ -1,56 +1,28 @@
-"""Incremental NMEA 0183 parser: GGA, RMC, GST, GSA, VTG, HDT of one epoch -> one ``GnssFix``.
+"""NMEA 0183 lines to one ``GnssFix`` per epoch: lines framed and checked, sentences grouped.
 
-A receiver sends several sentences per epoch (u-blox: RMC, VTG, GGA, GSA, ...). Only GGA,
-RMC and GST carry the epoch's UTC time; GSA, VTG and HDT carry none and belong to the epoch of the
-last timed sentence before them. An epoch is emitted when it is complete, i.e.
-
-* every sentence type of the expected set is in (given, or learned from the previous full
-  epoch: the first epoch of a stream may start mid-way, so it does not teach), or
-* a timed sentence of another epoch arrives, or
-* ``flush()`` is called (end of a file).
-
-Bad input never raises: a line that is not ASCII, not a sentence, truncated, with a wrong
-checksum, an unknown talker or unparsable fields is counted in ``counts[reason]`` and dropped.
-Lines end with CR, LF or CR LF (``split_lines``; receivers send all three). An input without a
-single valid sentence is said in a warning: after ``WARN_AFTER_LINES`` lines of a stream, or at
-its end (``flush``).
-
-Times: the fix's time of validity is the sentence's UTC minus ``stamp_latency_s`` (how much
-after its true time of validity the receiver stamps its fix; the comma2k19 RAV4 u-blox is
-0.1 s late). The date comes from RMC; an epoch with GGA only takes the last RMC date (rolling
-over at midnight), or failing that the UTC day of its arrival time nearest to it. The arrival
-time (the caller's clock when the epoch's last sentence came in) is kept in
-``fix.extra["t_arrival"]``.
-
-Accuracy: GST's standard deviations of latitude and longitude (m, 1 sigma) when present.
-Otherwise only dilutions of precision: HDOP is the ratio of the horizontal
-RMS error sqrt(s_e^2 + s_n^2) to the user range error (UERE), so each axis gets
-``HDOP * uere_m / sqrt(2)``; without HDOP, ``default_std_m`` per axis.
+A receiver sends several sentences per epoch (u-blox: RMC, VTG, GGA, GSA, ...); the epoch goes
+out when its expected set of types is in (``NmeaParser``), a timed sentence of another epoch
+arrives or the input ends. Bad input never raises: each dropped line is counted by reason, and
+an input without one valid sentence is said in a warning. Reading one sentence's fields is
+``navd.gnss.sentences``'s job.
 """
 
 from __future__ import annotations
 
-import calendar
 import logging
 import math
 import re
 from collections import Counter
 from dataclasses import dataclass, field
 
-from navd.io.can.checksums import nmea_checksum
 from navd.estimator.geo import enu_course
 from navd.estimator.inputs import GnssFix
+from navd.gnss.sentences import PARSERS, SUPPORTED, TALKERS, TIMED, Malformed, time_of_day
+from navd.io.can.checksums import nmea_checksum
 from navd.textsafe import printable
 
 log = logging.getLogger("navd.gnss.nmea")
 
-KNOT = 1852.0 / 3600.0  # m/s per knot
-
-#: talker ids accepted (GPS, multi-GNSS, GLONASS, Galileo, BeiDou in both spellings, QZSS)
-TALKERS = frozenset({"GP", "GN", "GL", "GA", "BD", "GB", "GQ"})
-#: sentence types parsed; others (GSV, GLL, TXT, ...) are counted in ``ignored``
-SUPPORTED = frozenset({"GGA", "RMC", "GSA", "VTG", "HDT", "GST"})
-_TIMED = frozenset({"GGA", "RMC", "GST"})
 _HEX = frozenset("0123456789ABCDEFabcdef")
 LEARN_EPOCHS = 5  # epochs whose sentence types make the learned expected set
 MAX_LINE = 200  # NMEA says 82; u-blox proprietary lines run longer, real ones never this long
@@ -79,10 +51,6 @@ def iter_lines(fh, size: int = 1 << 16):
         yield buf
 
 
-class _Malformed(Exception):
-    """A field that cannot be parsed (internal: turned into counts['malformed'])."""
-
-
 @dataclass
 class _Epoch:
     key: int  # UTC time of day in ms
@@ -99,83 +67,28 @@ class _Epoch:
     raw: list = field(default_factory=list)
 
 
-def _f(s: str) -> float:
-    """A numeric field; empty means not given (nan)."""
-    if s == "":
-        return math.nan
-    try:
-        v = float(s)
-    except ValueError:
-        raise _Malformed(s) from None
-    if not math.isfinite(v):
-        raise _Malformed(s)
-    return v
-
-
-def _angle(value: str, hemi: str, deg_digits: int) -> float:
-    """``ddmm.mmmm`` / ``dddmm.mmmm`` plus hemisphere to signed degrees (nan if empty)."""
-    if value == "":
-        return math.nan
-    dot = value.find(".")
-    if dot < 0:
-        dot = len(value)
-    if dot < 3 or dot > deg_digits + 2:
-        raise _Malformed(value)
-    try:
-        deg = int(value[: dot - 2])
-        minutes = float(value[dot - 2 :])
-    except ValueError:
-        raise _Malformed(value) from None
-    if not 0.0 <= minutes < 60.0 or deg < 0:
-        raise _Malformed(value)
-    v = deg + minutes / 60.0
-    if hemi in ("S", "W"):
-        v = -v
-    elif hemi not in ("N", "E"):
-        raise _Malformed(hemi)
-    return v
-
-
-def _tod(s: str) -> float:
-    """``hhmmss.sss`` to seconds of the UTC day."""
-    if len(s) < 6 or not s[:6].isdigit():
-        raise _Malformed(s)
-    hh, mm = int(s[0:2]), int(s[2:4])
-    ss = _f(s[4:])
-    if hh > 23 or mm > 59 or not 0.0 <= ss < 61.0:  # 60.x: a leap second
-        raise _Malformed(s)
-    return hh * 3600.0 + mm * 60.0 + ss
-
-
-def _date(s: str) -> float:
-    """``ddmmyy`` to the UTC epoch seconds of that day's midnight."""
-    if len(s) != 6 or not s.isdigit():
-        raise _Malformed(s)
-    d, m, y = int(s[0:2]), int(s[2:4]), int(s[4:6])
-    year = 2000 + y if y < 80 else 1900 + y
-    if not (1 <= m <= 12 and 1 <= d <= 31):
-        raise _Malformed(s)
-    try:
-        return float(calendar.timegm((year, m, d, 0, 0, 0)))
-    except (ValueError, OverflowError):
-        raise _Malformed(s) from None
-
-
 class NmeaParser:
     """Combine NMEA 0183 sentences into one ``GnssFix`` per epoch.
+
+    An epoch is complete when every type of the expected set is in (given, or learned from
+    the previous full epochs: the first of a stream may start mid-way, so it does not teach),
+    when a timed sentence of another epoch arrives, or at ``flush()`` (the end of a file).
+    Lines end with CR, LF or CR LF (receivers send all three). An input without one valid
+    sentence is said in a warning after ``WARN_AFTER_LINES`` lines of a stream, or at its end.
 
     Parameters
     ----------
     uere_m: user equivalent range error (m, 1 sigma) that turns HDOP into metres.
     default_std_m: per-axis horizontal 1-sigma (m) when the receiver gives no HDOP.
     stamp_latency_s: the receiver stamps its fixes this much after their true time of
-        validity (s); subtracted from the sentence time.
+        validity (s; the comma2k19 RAV4 u-blox: 0.1); subtracted from the sentence time.
     expected: the sentence types that make an epoch complete; ``None`` learns them.
     source: the ``GnssFix.source`` label.
 
     Attributes: ``counts`` (dropped lines by reason: ``non-ascii``, ``garbage``,
     ``truncated``, ``checksum``, ``talker``, ``malformed``, ``late``), ``ignored`` (valid but
     unused sentence types), ``accepted`` (parsed sentences by type), ``fixes`` (emitted).
+    A fix's ``extra["t_arrival"]`` is the caller's clock when the epoch's last sentence came in.
     """
 
     def __init__(
@@ -241,9 +154,9 @@ class NmeaParser:
             return []
         out: list[GnssFix] = []
         try:
-            if stype in _TIMED:
-                tod = _tod(fields[1] if len(fields) > 1 else "")
-                data = self._parse(stype, fields)
+            if stype in TIMED:
+                tod = time_of_day(fields[1] if len(fields) > 1 else "")
+                data = PARSERS[stype](fields)
                 key = int(round(tod * 1000.0))
                 if self._cur is not None and key != self._cur.key:
                     out += self._close()
@@ -257,13 +170,13 @@ class NmeaParser:
                     self._open(key, tod, t_arrival)
                 self._add(stype, data, t_arrival, text)
             else:
-                data = self._parse(stype, fields)
+                data = PARSERS[stype](fields)
                 if self._cur is None:
                     self._pending.append((stype, data, t_arrival, text))
                     self.accepted[stype] += 1
                     return out
                 self._add(stype, data, t_arrival, text)
-        except _Malformed:
+        except Malformed:
             self.counts["malformed"] += 1
             return out
         if self._expected and self._cur is not None and self._expected <= self._cur.types:
@@ -347,63 +260,6 @@ class NmeaParser:
             return None
         return addr, fields, text
 
-    # -- sentences --------------------------------------------------------------------------
-
-    @staticmethod
-    def _parse(stype: str, f: list[str]) -> dict:
-        def g(i: int) -> str:
-            return f[i] if i < len(f) else ""
-
-        if stype == "GGA":
-            if len(f) < 10:
-                raise _Malformed("GGA")
-            q = g(6)
-            return {
-                "lat": _angle(g(2), g(3), 2),
-                "lon": _angle(g(4), g(5), 3),
-                "quality": int(q) if q.isdigit() else 0,
-                "nsat": int(g(7)) if g(7).isdigit() else None,
-                "hdop": _f(g(8)),
-                "alt": _f(g(9)),
-                "geoid_sep": _f(g(11)),
-            }
-        if stype == "RMC":
-            if len(f) < 10:
-                raise _Malformed("RMC")
-            status = g(2)
-            if status not in ("A", "V"):
-                raise _Malformed(status)
-            return {
-                "valid": status == "A" and g(12) != "N",
-                "lat": _angle(g(3), g(4), 2),
-                "lon": _angle(g(5), g(6), 3),
-                "speed": _f(g(7)) * KNOT,
-                "track": _f(g(8)),
-                "date": _date(g(9)) if g(9) else None,
-            }
-        if stype == "GSA":
-            if len(f) < 18:
-                raise _Malformed("GSA")
-            m = g(2)
-            return {"mode": int(m) if m in ("1", "2", "3") else None,
-                    "pdop": _f(g(15)), "hdop": _f(g(16)), "vdop": _f(g(17))}
-        if stype == "VTG":
-            if len(f) < 8:
-                raise _Malformed("VTG")
-            kmh = _f(g(7))
-            return {"track": _f(g(1)),
-                    "speed": kmh / 3.6 if math.isfinite(kmh) else _f(g(5)) * KNOT,
-                    "valid": g(9) != "N"}
-        if stype == "GST":
-            if len(f) < 9:
-                raise _Malformed("GST")
-            return {"std_lat": _f(g(6)), "std_lon": _f(g(7)), "std_alt": _f(g(8))}
-        if stype == "HDT":
-            if len(f) < 2:
-                raise _Malformed("HDT")
-            return {"heading": _f(g(1))}
-        raise AssertionError(stype)
-
     # -- epochs -----------------------------------------------------------------------------
 
     def _open(self, key: int, tod: float, t_arrival: float) -> None:
@@ -456,6 +312,8 @@ class NmeaParser:
         return [fix]
 
     def _utc(self, ep: _Epoch) -> float | None:
+        """The epoch's UTC: its RMC date, else the last RMC date (rolling over at midnight),
+        else the UTC day of its arrival time nearest to it; None without any."""
         if ep.rmc is not None and ep.rmc["date"] is not None:
             self._date_s = ep.rmc["date"]
             return self._date_s + ep.tod
@@ -478,72 +336,17 @@ class NmeaParser:
             self.counts["no-date"] += 1
             return None
         self._last_t = utc
-        gga, rmc, gsa, vtg = ep.gga, ep.rmc, ep.gsa, ep.vtg
+        gga, rmc = ep.gga, ep.rmc
         nan = math.nan
         lat = lon = alt = nan
         if gga is not None and math.isfinite(gga["lat"]) and math.isfinite(gga["lon"]):
             lat, lon, alt = gga["lat"], gga["lon"], gga["alt"]
         elif rmc is not None:
             lat, lon = rmc["lat"], rmc["lon"]
-        has_pos = math.isfinite(lat) and math.isfinite(lon)
-
-        # mode: GSA says it outright; else GGA quality / RMC status, 3D when there is a height
-        if gsa is not None and gsa["mode"] is not None:
-            mode = gsa["mode"]
-        elif gga is not None:
-            mode = 0 if gga["quality"] == 0 else (3 if math.isfinite(alt) else 2)
-        else:
-            mode = 2 if rmc is not None and rmc["valid"] else 1
-        if gga is not None and gga["quality"] == 0:
-            mode = min(mode, 1)
-        if rmc is not None and not rmc["valid"]:
-            mode = min(mode, 1)
-        if not has_pos:
-            mode = min(mode, 1)
-
-        hdop = nan
-        if gsa is not None and math.isfinite(gsa["hdop"]):
-            hdop = gsa["hdop"]
-        elif gga is not None:
-            hdop = gga["hdop"]
-        gst = ep.gst
-        if gst is not None and gst["std_lat"] > 0 and gst["std_lon"] > 0:
-            # GST: the receiver's own 1-sigma errors, better than any DOP-based figure
-            std_e, std_n, std_from = gst["std_lon"], gst["std_lat"], "gst"
-        elif math.isfinite(hdop) and hdop > 0:
-            std_e = std_n = hdop * self.uere_m / math.sqrt(2.0)
-            std_from = "hdop"
-        else:
-            std_e = std_n = self.default_std_m
-            std_from = "default"
-
-        speed = track = nan
-        if rmc is not None:
-            speed, track = rmc["speed"], rmc["track"]
-        if vtg is not None and vtg["valid"]:
-            if math.isfinite(vtg["speed"]):
-                speed = vtg["speed"]
-            if math.isfinite(vtg["track"]):
-                track = vtg["track"]
+        mode = _mode(ep, alt, math.isfinite(lat) and math.isfinite(lon))
+        hdop, std_e, std_n, std_from = _accuracy(ep, self.uere_m, self.default_std_m)
+        speed, track = _motion(ep)
         heading = enu_course(ep.hdt) if ep.hdt is not None and math.isfinite(ep.hdt) else nan
-
-        extra = {
-            "t_arrival": ep.t_last,
-            "t_arrival_first": ep.t_first,
-            "utc": utc,
-            "hdop": hdop,
-            "std_from": std_from,
-            "raw": "\r\n".join(ep.raw),
-            "sentences": sorted(ep.types),
-        }
-        if gga is not None:
-            extra.update(quality=gga["quality"], nsat=gga["nsat"], geoid_sep=gga["geoid_sep"])
-        if gsa is not None:
-            extra.update(pdop=gsa["pdop"], vdop=gsa["vdop"])
-        if ep.hdt is not None:
-            extra["heading_deg"] = ep.hdt
-        if math.isfinite(track):
-            extra["track_deg"] = track
         return GnssFix(
             t=utc - self.stamp_latency_s,
             lat=lat,
@@ -556,8 +359,83 @@ class NmeaParser:
             heading=heading,
             mode=mode,
             source=self.source,
-            extra=extra,
+            extra=_extra(ep, utc, hdop, std_from, track),
         )
+
+
+def _mode(ep: _Epoch, alt: float, has_pos: bool) -> int:
+    """GSA says it outright; else GGA quality / RMC status, 3D when there is a height; no
+    position, a GGA quality of 0 or an RMC status V make it no fix."""
+    gga, rmc, gsa = ep.gga, ep.rmc, ep.gsa
+    if gsa is not None and gsa["mode"] is not None:
+        mode = gsa["mode"]
+    elif gga is not None:
+        mode = 0 if gga["quality"] == 0 else (3 if math.isfinite(alt) else 2)
+    else:
+        mode = 2 if rmc is not None and rmc["valid"] else 1
+    if gga is not None and gga["quality"] == 0:
+        mode = min(mode, 1)
+    if rmc is not None and not rmc["valid"]:
+        mode = min(mode, 1)
+    if not has_pos:
+        mode = min(mode, 1)
+    return mode
+
+
+def _accuracy(ep: _Epoch, uere_m: float, default_std_m: float) -> tuple[float, float, float, str]:
+    """(HDOP, std east, std north, where they came from). GST's standard deviations of latitude
+    and longitude (m, 1 sigma) when present; otherwise HDOP, the ratio of the horizontal RMS
+    error sqrt(s_e^2 + s_n^2) to the UERE, so each axis gets ``HDOP * uere_m / sqrt(2)``;
+    without HDOP, ``default_std_m`` per axis."""
+    gga, gsa, gst = ep.gga, ep.gsa, ep.gst
+    hdop = math.nan
+    if gsa is not None and math.isfinite(gsa["hdop"]):
+        hdop = gsa["hdop"]
+    elif gga is not None:
+        hdop = gga["hdop"]
+    if gst is not None and gst["std_lat"] > 0 and gst["std_lon"] > 0:
+        # GST: the receiver's own 1-sigma errors, better than any DOP-based figure
+        return hdop, gst["std_lon"], gst["std_lat"], "gst"
+    if math.isfinite(hdop) and hdop > 0:
+        std = hdop * uere_m / math.sqrt(2.0)
+        return hdop, std, std, "hdop"
+    return hdop, default_std_m, default_std_m, "default"
+
+
+def _motion(ep: _Epoch) -> tuple[float, float]:
+    """(speed m/s, track deg clockwise from north): RMC's, each replaced by a valid VTG's."""
+    speed = track = math.nan
+    if ep.rmc is not None:
+        speed, track = ep.rmc["speed"], ep.rmc["track"]
+    vtg = ep.vtg
+    if vtg is not None and vtg["valid"]:
+        if math.isfinite(vtg["speed"]):
+            speed = vtg["speed"]
+        if math.isfinite(vtg["track"]):
+            track = vtg["track"]
+    return speed, track
+
+
+def _extra(ep: _Epoch, utc: float, hdop: float, std_from: str, track: float) -> dict:
+    """What the fix carries beside its fields: arrival times, the raw sentences, DOPs, ..."""
+    extra = {
+        "t_arrival": ep.t_last,
+        "t_arrival_first": ep.t_first,
+        "utc": utc,
+        "hdop": hdop,
+        "std_from": std_from,
+        "raw": "\r\n".join(ep.raw),
+        "sentences": sorted(ep.types),
+    }
+    if ep.gga is not None:
+        extra.update(quality=ep.gga["quality"], nsat=ep.gga["nsat"], geoid_sep=ep.gga["geoid_sep"])
+    if ep.gsa is not None:
+        extra.update(pdop=ep.gsa["pdop"], vdop=ep.gsa["vdop"])
+    if ep.hdt is not None:
+        extra["heading_deg"] = ep.hdt
+    if math.isfinite(track):
+        extra["track_deg"] = track
+    return extra
 
 
 def parse_file(path, t_arrival: float = math.nan, **kwargs) -> tuple[list[GnssFix], NmeaParser]:

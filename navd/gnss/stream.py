@@ -1,16 +1,7 @@
-"""A GNSS source reading NMEA 0183 from a serial device, a pty, a pipe or a plain file.
-
-Real tty devices are opened with pyserial (which sets the baud rate and raw mode); anything
-else (FIFO, file) with ``os.open``. Reads go through ``select`` with a short timeout so that
-``stop()`` returns promptly and a quiet receiver never makes the thread spin.
-
-A regular file is read to its end, then the source's state becomes ``eof``; ``pace=True``
-sleeps between sentences by the differences of their own UTC times (a replay at real speed),
-``pace=False`` reads as fast as the parser goes. A device that goes away (USB receiver
-unplugged) is re-opened with back-off; the state is ``lost`` meanwhile.
-
-Lines are parsed by ``NmeaParser``: its counters (``parser.counts``) say how many lines were
-dropped and why; none of them stop the source.
+"""A GNSS source reading NMEA 0183 from a serial device, a pty, a pipe or a plain file, in a
+thread: a tty through pyserial (baud rate, raw mode), anything else through ``os.open``. A file
+is read to its end (``eof``), at its own pace on request; a device that goes away is re-opened
+with back-off. Parsing, and counting the lines it drops, is ``NmeaParser``'s.
 """
 
 from __future__ import annotations
@@ -21,8 +12,9 @@ import select
 import stat
 import threading
 
-from navd.gnss.nmea import NmeaParser, _tod, split_lines
 from navd.gnss.base import POLL_S, ThreadSource
+from navd.gnss.nmea import NmeaParser, split_lines
+from navd.gnss.sentences import time_of_day
 
 MAX_LINE = 4096  # bytes without a newline: line noise, not NMEA
 
@@ -199,7 +191,7 @@ class NmeaStreamSource(ThreadSource):
         if not (line.startswith(b"$") and line[3:6] in (b"GGA", b"RMC")):
             return
         try:
-            tod = _tod(line.split(b",", 2)[1].decode("ascii"))
+            tod = time_of_day(line.split(b",", 2)[1].decode("ascii"))
         except Exception:
             return  # the parser counts it
         now = self.clock()
