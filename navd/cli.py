@@ -1,32 +1,22 @@
-"""navd's command line: one module per command in ``navd.commands`` (cantools' layout).
-
-Each command module has ``add_subparser(subparsers)`` which registers its parser and sets
-``func(args) -> int``. Errors from navd's exception tree print as ``error: ...`` and exit with
-the error's status; ``--debug`` adds the traceback.
+"""navd's command line: one module per command in ``navd.commands`` (cantools' layout), each
+with ``add_subparser(subparsers)`` that registers its parser and sets ``func(args) -> int``.
+An error of navd's exception tree prints as ``error: ...`` and exits with the error's status
+(``--debug`` adds the traceback), so no command handles exit codes itself.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import sys
 
 from navd import __version__
+from navd.commands import (build_kernels, check_config, demo, evaluate, install_service, replay, review, run,
+                           sim)
 from navd.errors import NavdError
 
 #: the command modules, in the order ``navd --help`` lists them
-COMMANDS = (
-    "demo",
-    "run",
-    "replay",
-    "sim",
-    "evaluate",
-    "review",
-    "check_config",
-    "install_service",
-    "build_kernels",
-)
+COMMANDS = (demo, run, replay, sim, evaluate, review, check_config, install_service, build_kernels)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,13 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"navd {__version__}")
     parser.add_argument("--debug", action="store_true", help="print tracebacks and debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"navd.commands.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"navd.commands.{name}":
-                continue  # command not built yet
-            raise
+    for module in COMMANDS:
         module.add_subparser(sub)
     return parser
 

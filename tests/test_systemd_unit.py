@@ -103,7 +103,7 @@ def test_unit_settings_the_issue_asks_for():
 def test_run_imports_no_jit():
     """What ``navd run`` loads before it starts: the whole CLI (every command's parser) and
     the daemon with its estimator, as systemd's MemoryDenyWriteExecute=yes will run it."""
-    code = ("import sys; from navd import cli, daemon; cli.build_parser(); "
+    code = ("import sys; from navd import cli; from navd.app import daemon; cli.build_parser(); "
             "from navd.estimator.backends.select import get_kernels; k = get_kernels(); "
             "print(k.name, sorted(m for m in sys.modules if m.split('.')[0] in "
             "('numba', 'llvmlite', 'scipy', 'matplotlib') or m.startswith('navd.sim')))")
