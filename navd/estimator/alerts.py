@@ -1,38 +1,10 @@
-"""Slip, skid, traction and health alerts, computed from the estimates. No I/O.
+"""The alerts (slip, skid, traction, GNSS and estimate health), computed from the estimates.
+No I/O.
 
-Every alert is a latch with a threshold, a hysteresis (a lower threshold to clear), and minimum
-durations to raise and to clear, all in :class:`AlertConfig` (the ``alerts`` section of the
-configuration). Levels: 0 inactive, 1 advisory, 2 warning, 3 critical (the measured value
-exceeds the threshold by 1x, 1.5x and 2x of the margin named per alert).
-
-The alerts:
-
-SKID
-    A front wheel lock (front wheel speed collapsing while the car still moves by the other
-    evidence: the rear wheels, GNSS speed, the pre-lock speed decaying at a bounded rate),
-    detected by the core from the wheel speeds; or the paper's signature, the R estimate far
-    above nominal (``skid_r_rel``) or rising fast (``skid_r_rate``, 1/s of R/nominal).
-SLIP_FRONT / SLIP_REAR
-    |slip angle| beyond the linear tyre region (``slip_deg``, default 4 degrees), above
-    ``min_speed``. The slip angle is the one a dual-antenna GNSS fix (heading and course)
-    measured, while that is fresh (``slip_gnss_max_age_s``), else the estimate's: in a rear
-    slide the body turns against the steer, which the model's linear tyres and its relaxation
-    towards the steer's equilibrium cannot follow.
-TRACTION_RISK_FRONT / TRACTION_RISK_REAR
-    A cornering-stiffness estimate below ``traction_ratio`` x its learned value, judged only
-    while the lateral acceleration exceeds ``traction_min_lat_acc``: on a straight road the
-    stiffnesses are unobservable and an alert would be a false alarm. The learned value is a
-    slow average of the estimate taken only under that same excitation.
-GNSS_LOST
-    No GNSS fix (one that passed the sanity checks) for ``gnss_lost_s`` after GNSS had been
-    seen. Fixes that arrive but are gated (multipath) do not count as lost: they raise
-    ESTIMATE_DEGRADED when they go on.
-ESTIMATE_DEGRADED
-    Position standard deviation above ``degraded_std_m``, ``degraded_gated`` consecutive gate
-    rejections of GNSS positions, a filter reset in the last ``degraded_reset_hold_s``, or a
-    GNSS jump the car's motion rules out (a suspected spoof: the core holds the estimate on
-    dead reckoning, ``Estimator._jump_plausible``), which raises it at level 3. Which of these
-    hold: ``AlertEngine.degraded_reasons`` (names from ``DEGRADED_REASONS``).
+Every alert is a latch (``Latch``: a threshold with a hysteresis and minimum durations to
+raise and to clear, all in ``AlertConfig``, the ``alerts`` configuration section) with a level:
+0 inactive, 1 advisory, 2 warning, 3 critical (the threshold exceeded by 1x, 1.5x and 2x of
+its margin). ``AlertEngine`` has one method per alert, which says what raises it.
 """
 
 from __future__ import annotations
@@ -168,16 +140,29 @@ class AlertEngine:
         """Evaluate all alerts at time t from an estimate (``Estimator.estimate``) and the
         core's ``health()`` (None: ``est`` holds its keys too); returns the changes as
         (name, active, level)."""
-        c = self.config
         before = self._state
         levels_before = tuple(self.levels.values())
-        h = est if health is None else health
-        speed = est["speed"]
-        moving = speed > c.min_speed
-
-        # -- SKID: the core's wheel-lock flag, or R's signature
-        r_rel = est["R_rel"]
+        moving = est["speed"] > self.config.min_speed
         dt = 0.0 if self._prev is None else max(0.0, t - self._prev[0])
+        h = est if health is None else health
+        self._skid(t, dt, est, moving)
+        self._slip(t, est, moving)
+        self._traction(t, dt, est, moving)
+        self._gnss_lost(t, h)
+        self._degraded(t, est, h)
+        if tuple(self.levels.values()) == levels_before and all(
+                self.latches[n].active == before[n][0] for n in ALERT_NAMES):
+            return []  # the usual step: nothing changed, and state() stays the same dict
+        after = self._state = self._snapshot()
+        return [(n, after[n][0], after[n][1]) for n in ALERT_NAMES if after[n][0] != before[n][0]]
+
+    def _skid(self, t: float, dt: float, est: dict, moving: bool) -> None:
+        """SKID: the core's front-wheel lock flag (``navd.estimator.control.wheels``), or the
+        paper's signature: R far above nominal (skid_r_rel) or rising fast (skid_r_rate, 1/s of
+        R/nominal)."""
+        c = self.config
+        speed = est["speed"]
+        r_rel = est["R_rel"]
         if dt > 0.0:
             raw = (r_rel - self._prev[1]) / dt
             # light smoothing (0.1 s) so one noisy step cannot raise it
@@ -190,10 +175,12 @@ class AlertEngine:
         skid = self.latches["SKID"].update(t, moving and (locked or r_high or r_fast) or (locked and speed > 1.0))
         self.levels["SKID"] = (3 if locked else _level((r_rel - 1.0) / (c.skid_r_rel - 1.0) - 1.0)) if skid else 0
 
-        # -- SLIP
-        # the slip angle a dual-antenna fix measured, while it is fresh (the estimate has it
-        # then, else NaN); else the estimate's. A measurement over a model: the model's
-        # linear tyres cannot follow a rear slide (``Estimator._measured_slip``)
+    def _slip(self, t: float, est: dict, moving: bool) -> None:
+        """SLIP_FRONT / SLIP_REAR: |slip angle| beyond the linear tyre region (slip_deg). The
+        angle a dual-antenna fix measured while it is fresh (the estimate has it then, else
+        NaN), else the estimate's: the model's linear tyres cannot follow a rear slide
+        (``GnssUpdate._measured_slip``)."""
+        c = self.config
         for name, key, measured in (("SLIP_FRONT", "alpha_f", "alpha_f_gnss"), ("SLIP_REAR", "alpha_r", "alpha_r_gnss")):
             mag = abs(math.degrees(est.get(measured, math.nan)))
             if mag != mag:
@@ -203,8 +190,12 @@ class AlertEngine:
             on = latch.update(t, moving and mag > thr)
             self.levels[name] = _level((mag - c.slip_deg) / c.slip_deg) if on else 0
 
-        # -- TRACTION_RISK: only under lateral excitation
-        lat_acc = abs(speed * est["yaw_rate"])
+    def _traction(self, t: float, dt: float, est: dict, moving: bool) -> None:
+        """TRACTION_RISK_FRONT / _REAR: a stiffness below traction_ratio x its learned value,
+        judged (and learned, slowly) only while the lateral acceleration exceeds
+        traction_min_lat_acc: on a straight road the stiffnesses are unobservable."""
+        c = self.config
+        lat_acc = abs(est["speed"] * est["yaw_rate"])
         excited = moving and lat_acc > c.traction_min_lat_acc
         for i, (name, key) in enumerate((("TRACTION_RISK_FRONT", "C_af"), ("TRACTION_RISK_REAR", "C_ar"))):
             value = est[key]
@@ -216,13 +207,18 @@ class AlertEngine:
                 self.learned_c[i] += (value - self.learned_c[i]) * min(1.0, dt / c.traction_learn_tau_s)
             self.levels[name] = _level((c.traction_ratio - ratio) / c.traction_ratio) if on else 0
 
-        # -- GNSS_LOST
+    def _gnss_lost(self, t: float, h: dict) -> None:
+        """GNSS_LOST: no fix that passed the sanity checks for gnss_lost_s after GNSS was
+        seen. Fixes that come but are gated (multipath) are not lost: ESTIMATE_DEGRADED."""
         since = h.get("gnss_age_s", math.inf)
         had = h.get("gnss_seen", False)
-        lost = self.latches["GNSS_LOST"].update(t, bool(had) and since > c.gnss_lost_s)
+        lost = self.latches["GNSS_LOST"].update(t, bool(had) and since > self.config.gnss_lost_s)
         self.levels["GNSS_LOST"] = 2 if lost else 0
 
-        # -- ESTIMATE_DEGRADED
+    def _degraded(self, t: float, est: dict, h: dict) -> None:
+        """ESTIMATE_DEGRADED, for the DEGRADED_REASONS (kept in ``degraded_reasons``); level 3
+        for twice degraded_std_m or a suspected GNSS jump (the core dead-reckons then)."""
+        c = self.config
         std_pos = max(est["std_x"], est["std_y"])
         reasons = (
             std_pos > c.degraded_std_m,
@@ -235,9 +231,3 @@ class AlertEngine:
         self.degraded_reasons = tuple(n for n, on in zip(DEGRADED_REASONS, reasons) if on) if degraded else ()
         deg = self.latches["ESTIMATE_DEGRADED"].update(t, degraded)
         self.levels["ESTIMATE_DEGRADED"] = (3 if std_pos > 2 * c.degraded_std_m or reasons[3] else 2) if deg else 0
-
-        if tuple(self.levels.values()) == levels_before and all(
-                self.latches[n].active == before[n][0] for n in ALERT_NAMES):
-            return []  # the usual step: nothing changed, and state() stays the same dict
-        after = self._state = self._snapshot()
-        return [(n, after[n][0], after[n][1]) for n in ALERT_NAMES if after[n][0] != before[n][0]]

@@ -1,55 +1,12 @@
-"""The control step of the estimator core: pure functions over the held-control vector.
+"""The control step of the estimator core: what a steer angle or wheel speeds input does.
 
-A steer angle or wheel speeds input does not update the filter: it changes the controls the
-model is driven with (zero-order hold) and the wheel-slip state (``navd.estimator.core``'s docstring
-tells the lock and spin handling). These functions are that step:
-
-    controls(h, k, u)               u (delta, omega) from the held controls
-    rear_rolling(h, k) -> bool      during a front lock, do the rear wheels still roll?
-    predict_to(x, P, h, t0, t, p, qdiag, qdiag_lock, k, u, F, x_tmp, P_tmp) -> code
-                                    predict (x, P) from t0 to t in steps of at most
-                                    k[K_MAX_STEP] with the held controls, in place; a gap
-                                    longer than k[K_MAX_GAP] is not predicted across but
-                                    reset (gap_reset, FLAG_GAP); while a control input is
-                                    stale, predict_stale
-    gap_reset(x, P, h, k)           the state after a gap: position, heading and forces
-                                    unknown, the learned R and stiffnesses kept
-    predict_stale(...) -> code      predict_to while the steer or wheel input is older than
-                                    k[K_STALE_S]: it no longer drives the model
-    wheels(x, P, h, t, front, rear, k) -> flags
-                                    take a wheel speeds input into the held state
-    apply_control(x, P, h, kind, t0, t, a, b, p, qdiag, qdiag_lock, k, u, F, x_tmp, P_tmp) -> code
-                                    predict_to, then a steer angle (kind STEER: a = delta) or
-                                    wheel speeds (kind WHEELS: a = front, b = rear), then
-                                    clamp_state: the whole ``Estimator._apply`` of one input
-    apply_entries(x, P, h, t0, kinds, ts, avals, bvals, lo, hi, X, PP, HH, TB, acc, p, qdiag,
-                  qdiag_lock, k, u, F, x_tmp, P_tmp) -> (stop, t, counted)
-                                    the control inputs of rows lo.. of the core's history
-                                    (``navd.estimator.core._History``), each recorded (the state before
-                                    it) and applied, up to the first that is not a control
-
-``h`` is the held vector (``navd.estimator.layout.H_*``), ``k`` the step's constants (``K_*``). The
-returned ``code`` packs what the caller counts: ``FLAG_*`` bits, and the number of recovery
-resets (``code >> RESETS_SHIFT``) of the prediction, which on a failed step keeps the last
-good state with ``P *= k[K_RESET_INFLATION]`` as ``ExtendedKalmanFilter.reset`` does.
-
-Stale inputs. A control input that stops (the bus silent, the frames invalid, no CAN at all)
-must not pin the model to its last value: the car accelerates while the held wheel speed says
-3.9 m/s, and the fixes that disagree are gated. So while the wheel speeds are older than
-``k[K_STALE_S]`` the model's speed is the receiver's (a GNSS speed younger than
-GNSS_SPEED_FRESH_S), else the last speed with R free to move as a random walk of a plausible
-acceleration ``k[K_Q_ACC]`` (the position fixes then carry the speed, as in a blind lock-up);
-while the steer angle is stale the tyre forces (so the yaw rate) no longer relax towards the
-held steer's equilibrium but random-walk at ``k[K_Q_FORCE_STALE]``. What the model learns
-(R, the stiffnesses) is put aside when the input goes stale and restored, with its variance,
-when it is back: a held value must not teach it anything.
-
-As with ``navd.estimator.model``, there is one source for both backends: ``navd.estimator.backends.select`` binds
-``predict_step`` and ``clamp_state`` to its own (numpy or compiled) and compiles these with
-numba when it can. An input applied here costs ~5 us compiled against ~45 us as Python
-methods, and a late GNSS fix re-applies ~30 of them (the rewind of ``navd.estimator.core``): one call of
-``apply_entries`` does them all, where a call per input cost ~18 us each in dispatch and
-bookkeeping.
+Such an input does not update the filter: it changes the held controls the model is driven
+with (zero-order hold, the vector ``h``, ``navd.estimator.layout.H_*``) and the wheel-slip
+state; the prediction to the next input's time runs with them. Pure functions over ``h`` and
+the constants ``k`` (``K_*``), one source for both backends: ``navd.estimator.backends.select``
+binds ``predict_step`` and ``clamp_state`` to its own and compiles these with numba when it can.
+A returned ``code`` packs what the caller counts: ``FLAG_*`` bits, and the recovery resets of
+the prediction (``code >> RESETS_SHIFT``, each keeping the last good state with P inflated).
 """
 
 from __future__ import annotations
@@ -65,7 +22,7 @@ from navd.estimator.layout import (CAF, CAR, DELTA, FYF, FYR, H_DELTA, H_GNSS_AC
                                    K_R_REL_MAX, K_R_REL_MIN, K_RADIUS, K_RESET_INFLATION, K_SLIP_HANDLING,
                                    K_SPIN_MARGIN, K_SPIN_RATIO, K_STALE_S, N_HELD, N_K, N_STATE, NU, OMEGA, R, X, Y)
 
-#: input kinds of apply_control
+#: input kinds of apply_control (a history row's kind; other inputs are < 0)
 STEER = 0
 WHEELS = 1
 #: bits of apply_control's code
@@ -95,6 +52,9 @@ STALE_Q_NU = 0.5
 
 #: a GNSS speed younger than this (s) is evidence of the car's speed for the slip logic
 GNSS_SPEED_FRESH_S = 0.5
+#: the longest interval (s) between two fixes over which their change still gives a rate (of
+#: the GNSS speed here, of a dual-antenna heading in ``navd.estimator.gnss_update``)
+MAX_FIX_INTERVAL_S = 0.5
 
 
 # --------------------------------------------------------------------------------------------
@@ -144,6 +104,10 @@ def constants(car, cfg, reset_inflation: float) -> list[float]:
     return [float(v) for v in k]
 
 
+# --------------------------------------------------------------------------------------------
+# The controls the model is driven with
+
+
 def rear_rolling(h, k):
     """During a front lock: do the rear wheels still roll (and so measure the speed)?"""
     rear = h[H_REAR]
@@ -164,6 +128,10 @@ def controls(h, k, u):
     u[OMEGA] = v / k[K_RADIUS]
 
 
+# --------------------------------------------------------------------------------------------
+# The prediction to an input's time: fresh, stale, or across a gap
+
+
 def _step(x, P, h, k, u, dt, p, q, F, x_tmp, P_tmp):
     """One prediction step of dt with the held controls. It computes into scratch, so (x, P)
     stay the last good state unless the step is usable; returns 1 for a recovery reset (P
@@ -178,8 +146,9 @@ def _step(x, P, h, k, u, dt, p, q, F, x_tmp, P_tmp):
 
 
 def predict_to(x, P, h, t0, t, p, qdiag, qdiag_lock, k, u, F, x_tmp, P_tmp):
-    """Predict (x, P) in place from t0 to t (nothing when t <= t0); returns the recovery resets
-    (``<< RESETS_SHIFT``) and FLAG_GAP."""
+    """Predict (x, P) in place from t0 to t (nothing when t <= t0) in steps of at most
+    k[K_MAX_STEP] with the held controls; a gap over k[K_MAX_GAP] is reset instead
+    (``gap_reset``), a stale input hands over to ``predict_stale``. Returns the code."""
     dt_total = t - t0
     if dt_total <= 0.0:
         return 0
@@ -206,21 +175,84 @@ def predict_to(x, P, h, t0, t, p, qdiag, qdiag_lock, k, u, F, x_tmp, P_tmp):
     return resets << RESETS_SHIFT
 
 
-def _forget(P, i, var):
-    """Row and column i of P zeroed, var on the diagonal: state i known only by var."""
-    for j in range(N_STATE):
-        P[i, j] = 0.0
-        P[j, i] = 0.0
-    P[i, i] = var
+def predict_stale(x, P, h, t0, t, p, qdiag, qdiag_lock, k, u, F, x_tmp, P_tmp):
+    # long: one compiled pass over the steps, the speed's source chosen per step; a helper it
+    # called would need its own name bound by navd.estimator.backends.select
+    """predict_to while the wheel speeds or the steer angle are older than k[K_STALE_S]: a
+    stopped input must not pin the model to its last value (the car accelerates while a held
+    wheel speed says 3.9 m/s, and the fixes that disagree are gated). Stale wheels: the speed is
+    a fresh GNSS speed carried on at its rate, else the last one with R a random walk of a
+    plausible acceleration k[K_Q_ACC] (the position fixes then carry the speed). A stale steer:
+    the tyre forces random-walk (k[K_Q_FORCE_STALE]) instead of relaxing towards its
+    equilibrium. What the model learns is put aside meanwhile (``_stale_begin``)."""
+    lim = k[K_STALE_S]
+    wheels_stale = t - h[H_WHEEL_T] > lim and h[H_LOCKED] == 0.0
+    steer_stale = t - h[H_STEER_T] > lim
+    _stale_begin(x, P, h, wheels_stale, steer_stale)
+    blind = h[H_LOCKED] != 0.0 and not rear_rolling(h, k)  # as predict_to
+    q = qdiag_lock.copy() if blind else qdiag.copy()
+    pp = p.copy()
+    if steer_stale:
+        pp[3] = 0.0  # no relaxation towards the equilibrium of a steer angle no longer known
+        q[FYF] = k[K_Q_FORCE_STALE] * k[K_Q_FORCE_STALE]
+        q[FYR] = q[FYF]
+        q[CAF] = 0.0
+        q[CAR] = 0.0
+    dt_total = t - t0
+    n = max(1, math.ceil(dt_total / k[K_MAX_STEP] - 1e-9))
+    dt = dt_total / n
+    resets = 0
+    tk = t0
+    for _ in range(n):
+        tk += dt
+        if blind:
+            ref = h[H_REF_SPEED] - k[K_LOCK_DECEL] * dt
+            h[H_REF_SPEED] = ref if ref > 0.0 else 0.0
+        if wheels_stale:
+            if _fresh_gnss_speed(h, tk):
+                # the receiver's speed drives the model, carried on at its rate since the
+                # fix (a stop at 10 m/s^2 changes it by 1 m/s between two 10 Hz fixes),
+                # whatever R took in meanwhile
+                tg = h[H_GNSS_SPEED_T]
+                if tg != h[H_GNSS_PREV_T]:
+                    dtg = tg - h[H_GNSS_PREV_T]
+                    h[H_GNSS_ACC] = (h[H_GNSS_SPEED] - h[H_GNSS_PREV]) / dtg if 0.0 < dtg <= MAX_FIX_INTERVAL_S else 0.0
+                    h[H_GNSS_PREV] = h[H_GNSS_SPEED]
+                    h[H_GNSS_PREV_T] = tg
+                    # a new speed measured: what R carried of the speed since the last one is
+                    # superseded; R back to its value and variance put aside (it stays bounded)
+                    x[R] = h[H_STALE_R]
+                    _forget(P, R, h[H_STALE_RVAR])
+                v = h[H_GNSS_SPEED] + h[H_GNSS_ACC] * (tk - tg)
+                h[H_WHEEL] = (v if v > 0.0 else 0.0) * k[K_RADIUS] / x[R]
+                q[X] = qdiag[X]
+                q[Y] = qdiag[Y]
+                q[NU] = qdiag[NU]
+            else:
+                # no speed measured since `age`: R's range cannot carry a speed far from the
+                # held one (nor any from a held zero), so the position itself random-walks as
+                # the double integral of the acceleration's would: q_pos(age) = q_acc * age,
+                # whose variance grows as q_acc^2 age^3 / 3 (bounded: a fix bounds it again)
+                last = h[H_GNSS_SPEED_T] if h[H_GNSS_SPEED_T] > h[H_WHEEL_T] else h[H_WHEEL_T]
+                qa = k[K_Q_ACC] * (tk - last)
+                qa = qa if qa < STALE_MAX_Q_POS else STALE_MAX_Q_POS
+                q[X] = qdiag[X] + qa * qa
+                q[Y] = qdiag[Y] + qa * qa
+                # and a model without a speed turns no more than its course's random walk:
+                # the course then random-walks as a plausible yaw rate would move it
+                q[NU] = qdiag[NU] + STALE_Q_NU * STALE_Q_NU
+            # the speed between two measurements: R (so the speed) a random walk of a
+            # plausible acceleration, which the position fixes correct
+            v = h[H_WHEEL] * x[R] / k[K_RADIUS]
+            sr = k[K_Q_ACC] * x[R] / (v if v > STALE_MIN_SPEED else STALE_MIN_SPEED)
+            q[R] = sr * sr
+        resets += _step(x, P, h, k, u, dt, pp, q, F, x_tmp, P_tmp)
+    return resets << RESETS_SHIFT
 
 
-def _end_slip(x, P, h):
-    """End a lock or spin without a wheel to say so: R back to what it was before it."""
-    if h[H_LOCKED] != 0.0 or h[H_SPINNING] != 0.0:
-        x[R] = h[H_R_SAVED]
-        _forget(P, R, h[H_RVAR_SAVED])
-        h[H_LOCKED] = 0.0
-        h[H_SPINNING] = 0.0
+def _fresh_gnss_speed(h, t):
+    """Is there a GNSS speed younger than GNSS_SPEED_FRESH_S at time t?"""
+    return t - h[H_GNSS_SPEED_T] < GNSS_SPEED_FRESH_S and math.isfinite(h[H_GNSS_SPEED])
 
 
 def gap_reset(x, P, h, k):
@@ -236,6 +268,23 @@ def gap_reset(x, P, h, k):
     _forget(P, NU, math.pi * math.pi)
     _forget(P, FYF, k[K_GAP_VAR_FORCE])
     _forget(P, FYR, k[K_GAP_VAR_FORCE])
+
+
+def _forget(P, i, var):
+    """Row and column i of P zeroed, var on the diagonal: state i known only by var."""
+    for j in range(N_STATE):
+        P[i, j] = 0.0
+        P[j, i] = 0.0
+    P[i, i] = var
+
+
+def _end_slip(x, P, h):
+    """End a lock or spin without a wheel to say so: R back to what it was before it."""
+    if h[H_LOCKED] != 0.0 or h[H_SPINNING] != 0.0:
+        x[R] = h[H_R_SAVED]
+        _forget(P, R, h[H_RVAR_SAVED])
+        h[H_LOCKED] = 0.0
+        h[H_SPINNING] = 0.0
 
 
 def _stale_begin(x, P, h, wheels_stale, steer_stale):
@@ -273,83 +322,22 @@ def _stale_end(x, P, h, bit):
     h[H_STALE] = st & ~bit
 
 
-def predict_stale(x, P, h, t0, t, p, qdiag, qdiag_lock, k, u, F, x_tmp, P_tmp):
-    """predict_to while the wheel speeds or the steer angle are older than k[K_STALE_S] (see
-    the module docstring): the same steps, with the speed taken from a fresh GNSS speed (else
-    held, R then a random walk of k[K_Q_ACC]), and for a stale steer the forces random-walking
-    instead of relaxing; the learned parameters put aside (``_stale_begin``)."""
-    lim = k[K_STALE_S]
-    wheels_stale = t - h[H_WHEEL_T] > lim and h[H_LOCKED] == 0.0
-    steer_stale = t - h[H_STEER_T] > lim
-    _stale_begin(x, P, h, wheels_stale, steer_stale)
-    blind = h[H_LOCKED] != 0.0 and not rear_rolling(h, k)  # as predict_to
-    q = qdiag_lock.copy() if blind else qdiag.copy()
-    pp = p.copy()
-    if steer_stale:
-        pp[3] = 0.0  # no relaxation towards the equilibrium of a steer angle no longer known
-        q[FYF] = k[K_Q_FORCE_STALE] * k[K_Q_FORCE_STALE]
-        q[FYR] = q[FYF]
-        q[CAF] = 0.0
-        q[CAR] = 0.0
-    dt_total = t - t0
-    n = max(1, math.ceil(dt_total / k[K_MAX_STEP] - 1e-9))
-    dt = dt_total / n
-    resets = 0
-    tk = t0
-    for _ in range(n):
-        tk += dt
-        if blind:
-            ref = h[H_REF_SPEED] - k[K_LOCK_DECEL] * dt
-            h[H_REF_SPEED] = ref if ref > 0.0 else 0.0
-        if wheels_stale:
-            if _fresh_gnss_speed(h, tk):
-                # the receiver's speed drives the model, carried on at its rate since the
-                # fix (a stop at 10 m/s^2 changes it by 1 m/s between two 10 Hz fixes),
-                # whatever R took in meanwhile
-                tg = h[H_GNSS_SPEED_T]
-                if tg != h[H_GNSS_PREV_T]:
-                    dtg = tg - h[H_GNSS_PREV_T]
-                    h[H_GNSS_ACC] = (h[H_GNSS_SPEED] - h[H_GNSS_PREV]) / dtg if 0.0 < dtg <= 0.5 else 0.0
-                    h[H_GNSS_PREV] = h[H_GNSS_SPEED]
-                    h[H_GNSS_PREV_T] = tg
-                    # a new speed measured: what R carried of the speed since the last one is
-                    # superseded; R back to its value and variance put aside (it stays bounded)
-                    x[R] = h[H_STALE_R]
-                    _forget(P, R, h[H_STALE_RVAR])
-                v = h[H_GNSS_SPEED] + h[H_GNSS_ACC] * (tk - tg)
-                h[H_WHEEL] = (v if v > 0.0 else 0.0) * k[K_RADIUS] / x[R]
-                q[X] = qdiag[X]
-                q[Y] = qdiag[Y]
-                q[NU] = qdiag[NU]
-            else:
-                # no speed measured since `age`: R's range cannot carry a speed far from the
-                # held one (nor any from a held zero), so the position itself random-walks as
-                # the double integral of the acceleration's would: q_pos(age) = q_acc * age,
-                # whose variance grows as q_acc^2 age^3 / 3 (bounded: a fix bounds it again)
-                last = h[H_GNSS_SPEED_T] if h[H_GNSS_SPEED_T] > h[H_WHEEL_T] else h[H_WHEEL_T]
-                qa = k[K_Q_ACC] * (tk - last)
-                qa = qa if qa < STALE_MAX_Q_POS else STALE_MAX_Q_POS
-                q[X] = qdiag[X] + qa * qa
-                q[Y] = qdiag[Y] + qa * qa
-                # and a model without a speed turns no more than its course's random walk:
-                # the course then random-walks as a plausible yaw rate would move it
-                q[NU] = qdiag[NU] + STALE_Q_NU * STALE_Q_NU
-            # the speed between two measurements: R (so the speed) a random walk of a
-            # plausible acceleration, which the position fixes correct
-            v = h[H_WHEEL] * x[R] / k[K_RADIUS]
-            sr = k[K_Q_ACC] * x[R] / (v if v > STALE_MIN_SPEED else STALE_MIN_SPEED)
-            q[R] = sr * sr
-        resets += _step(x, P, h, k, u, dt, pp, q, F, x_tmp, P_tmp)
-    return resets << RESETS_SHIFT
-
-
-def _fresh_gnss_speed(h, t):
-    return t - h[H_GNSS_SPEED_T] < GNSS_SPEED_FRESH_S and math.isfinite(h[H_GNSS_SPEED])
+# --------------------------------------------------------------------------------------------
+# An input: a steer angle or wheel speeds, one at a time or a run of history rows
 
 
 def wheels(x, P, h, t, front, rear, k):
+    # long: the lock and spin decisions read one reference speed and share their begin/end
+    # bookkeeping; one compiled function, as predict_stale
     """Take the wheel speeds (m/s at nominal radius: front mean, rear mean or NaN) at time t
-    into the held state; detect a front lock or spin. Returns FLAG_* bits."""
+    into the held state; detect a front lock or spin. Returns FLAG_* bits.
+
+    A locked front wheel stops turning while the car slides on, so omega says the car stopped
+    (the paper sees R rise to an absurd value). A lock is the front speed collapsing below
+    lock_ratio of a reference (the rear wheels, a fresh GNSS speed, or the pre-lock speed
+    decaying at lock_max_decel); a spin is the driven front faster than the rolling rear. While
+    either lasts, ``controls`` drives the model with the reference; at its end R and its
+    variance return to their values before it: what R took in says nothing about the tyre."""
     if not math.isfinite(front):
         return FLAG_NONFINITE
     h[H_WHEEL_T] = t
@@ -423,7 +411,8 @@ def wheels(x, P, h, t, front, rear, k):
 
 
 def apply_control(x, P, h, kind, t0, t, a, b, p, qdiag, qdiag_lock, k, u, F, x_tmp, P_tmp):
-    """One control input at time t, the filter being at t0: predict, take it, clamp."""
+    """One control input at time t, the filter being at t0: predict, take it (kind STEER:
+    a = delta; WHEELS: a = front, b = rear), clamp. Returns the code."""
     code = predict_to(x, P, h, t0, t, p, qdiag, qdiag_lock, k, u, F, x_tmp, P_tmp)
     flags = 0
     if kind == STEER:
@@ -443,12 +432,16 @@ def apply_control(x, P, h, kind, t0, t, a, b, p, qdiag, qdiag_lock, k, u, F, x_t
 
 def apply_entries(x, P, h, t0, kinds, ts, avals, bvals, lo, hi, X, PP, HH, TB, acc, p, qdiag, qdiag_lock, k, u,
                   F, x_tmp, P_tmp):
+    # 23 arguments: a compiled kernel (and an AOT export, backends/aot.py ARGS) takes flat
+    # arrays, not objects; the names are those of the core's call in Estimator._apply_rows
     """Rows lo..hi-1 of the core's history (``kinds``, ``ts``, ``avals``, ``bvals``: each input's
     kind, time of validity and values), the filter being at t0: for each control input, write
     the state before it into its row (``X``, ``PP``, ``HH``, ``TB``: x, P, h, the filter's time),
     then apply it as apply_control does. Stops before the first row that is not a control
     (kind < 0). Adds what the inputs' codes report to ``acc`` (``ACC_*``). Returns (the row it
-    stopped at, the filter's time then, whether anything was added to acc)."""
+    stopped at, the filter's time then, whether anything was added to acc). One call for a run
+    of controls: a call per input cost ~18 us in dispatch and bookkeeping, and a late GNSS fix
+    re-applies ~30 of them."""
     t_cur = t0
     counted = False
     i = lo

@@ -1,18 +1,10 @@
 """A model-agnostic extended Kalman filter: predict, gated Joseph-form update, recovery.
 
 The filter knows nothing about cars: the caller computes f(x), F, h(x), H and the noise
-matrices (``navd.estimator.core`` does, from ``navd.estimator.model``). What the filter owns:
-
-* the state ``x`` (n,) and covariance ``P`` (n, n), float64, fixed shapes;
-* the Joseph-form update (see ``navd.estimator.backends.select``), P symmetrised after every operation;
-* angle residuals wrapped to [-pi, pi) before they reach the gain;
-* a chi-square gate per observation kind on the squared Mahalanobis distance (NIS);
-* refusal of NaN/inf measurements (counted, never propagated);
-* recovery: when x goes non-finite or P loses positive definiteness, it returns to the last
-  good state with an inflated covariance, counted and reported.
-
-Diagnostics of every update are kept on the filter (filterpy's habit): ``last[kind]`` is the
-latest :class:`UpdateResult` of that kind.
+(``navd.estimator.core``, from ``navd.estimator.model``). The filter owns x (n,) and P (n, n),
+wraps angle residuals, gates each observation kind on its NIS (chi-square), refuses NaN/inf
+measurements, and commits only a finite, positive definite result (else it stays at the last
+good state with P inflated). Each update's diagnostics stay on it (``last[kind]``, as filterpy).
 """
 
 from __future__ import annotations
@@ -151,6 +143,7 @@ class ExtendedKalmanFilter:
         self._gates: dict[tuple[float, int], float] = {}
 
     def gate_threshold(self, prob: float, dof: int) -> float:
+        """The NIS gate of probability ``prob`` for ``dof`` components (inf for prob 1.0), cached."""
         key = (prob, dof)
         g = self._gates.get(key)
         if g is None:

@@ -1,17 +1,10 @@
 """WGS84 geodesy: geodetic <-> ECEF <-> a local East-North-Up plane, and course conventions.
 
-Exact WGS84 (through ECEF), not a flat-earth approximation: a local frame 100 km wide keeps
-round trips well under a millimetre. Every function takes scalars or numpy arrays (broadcast
-elementwise) and returns the same kind. Pure functions, no I/O.
-
-Scalars (Python or numpy floats, ints; not 0-d arrays) take a pure-``math`` path with the same
-formulas: numpy's per-call overhead made a scalar ``to_wgs84`` cost ~10 us (two per state
-output); the math path costs ~2.6 us and agrees with the array path within 1e-6 m
-(tests/test_geo.py).
-
-Units: latitudes and longitudes in degrees, heights in metres above the WGS84 ellipsoid
-(heights above mean sea level, as NMEA GGA gives them, only differ by a constant geoid
-separation over a local frame: harmless for east/north), ENU in metres.
+Exact WGS84 through ECEF, not a flat earth: round trips in a frame 100 km wide stay well under a
+millimetre. Degrees, metres above the ellipsoid (NMEA's heights above sea level differ by a
+geoid separation that is constant over a frame), ENU metres. Every function takes scalars or
+numpy arrays and returns the same kind; scalars take a pure-``math`` path with the same
+formulas (~2.6 us against numpy's ~10 us per call, within 1e-6 m of it: tests/test_geo.py).
 """
 
 from __future__ import annotations
@@ -31,11 +24,9 @@ E2: float = F * (2.0 - F)
 #: second eccentricity squared
 EP2: float = E2 / (1.0 - E2)
 #: how far (m) the car may be from the local plane's origin before the estimator moves the
-#: origin under it (``LocalFrame.near``, ``Estimator``): the plane is the ground's tangent at
-#: the origin, and the state's output through ``latlon_of_enu`` (the point on the plane) is
-#: d^3 / 2R^2 off at a distance d: 1.5 mm at 5 km (12 m at 100 km, 12 km at 1,000 km). The
-#: plane's north also turns from the ground's by the meridian convergence, 0.05 deg at 5 km.
-#: Past any scenario's extent (the RAV4 drive goes 1.0 km from its first fix, the paper's 1.2 km)
+#: origin under it (``LocalFrame.near``): at a distance d the plane's point is d^3 / 2R^2 off
+#: the ground (1.5 mm at 5 km, 12 m at 100 km) and its north turned by the meridian
+#: convergence (0.05 deg at 5 km). Past any scenario's extent (the RAV4 drive: 1.0 km)
 REORIGIN_M: float = 5000.0
 
 
@@ -85,15 +76,13 @@ def _ecef_to_geodetic_s(x: float, y: float, z: float) -> tuple[float, float, flo
 
 def latlon_of_enu(c, en, out):
     """The (lat, lon) degrees of points (east, north, up 0) of a local frame, for the state
-    output: ``c`` the frame's constants (``LocalFrame.consts``: the origin in ECEF, then the
-    rows of its rotation), ``en`` the points (e0, n0, e1, n1, ...), written to ``out`` as
-    (lat0, lon0, lat1, lon1, ...); NaN for a point that is not finite.
+    output: ``c`` the frame's constants (``LocalFrame.consts``), ``en`` the points (e0, n0, e1,
+    n1, ...), written to ``out`` as (lat0, lon0, ...); NaN for a point that is not finite.
 
-    ``LocalFrame.to_wgs84``'s scalar path, step for step, without the height, as a pure
-    function over arrays that ``navd.estimator.backends.select`` compiles: two points of the state cost ~5 us
-    through ``to_wgs84`` under CPython, the kernel well under one. Under CPython it gives the
-    very doubles of ``to_wgs84``; compiled, ``math.hypot`` is the C library's, which can
-    differ from CPython's own in the last bit."""
+    ``LocalFrame.to_wgs84``'s scalar path without the height, as a kernel that
+    ``navd.estimator.backends.select`` compiles (well under 1 us for the state's two points,
+    ~5 us through ``to_wgs84``). Compiled, ``math.hypot`` is the C library's, which can differ
+    from CPython's in the last bit."""
     ox, oy, oz = c[0], c[1], c[2]
     r00, r01, r10, r11, r12, r20, r21, r22 = c[3], c[4], c[6], c[7], c[8], c[9], c[10], c[11]
     for i in range(len(en) // 2):

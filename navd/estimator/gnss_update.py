@@ -15,6 +15,7 @@ import numpy as np
 
 from navd.estimator import geo
 from navd.estimator import layout as L
+from navd.estimator.control import MAX_FIX_INTERVAL_S
 from navd.estimator.ekf import wrap_angle
 from navd.estimator.geo import LocalFrame
 from navd.estimator.inputs import DEFAULT_FIX_STD_M, GnssFix
@@ -23,8 +24,6 @@ from navd.estimator.inputs import DEFAULT_FIX_STD_M, GnssFix
 DEFAULT_HEADING_STD = 0.01
 #: the spoof guard's allowance for the position's own uncertainty, in sigmas
 JUMP_SIGMAS = 5.0
-#: s, the longest interval between two headings that still measures a yaw rate (``_measured_slip``)
-SLIP_MAX_DT_S = 0.5
 
 
 def claimed_std(std: float, default: float) -> float:
@@ -249,7 +248,7 @@ class GnssUpdate:
         dt = t - c.hdg_prev_t
         prev = c.hdg_prev
         c.hdg_prev, c.hdg_prev_t = psi, t
-        if not (0.0 < dt <= SLIP_MAX_DT_S and math.isfinite(prev) and math.isfinite(fix.course)
+        if not (0.0 < dt <= MAX_FIX_INTERVAL_S and math.isfinite(prev) and math.isfinite(fix.course)
                 and math.isfinite(fix.speed) and fix.speed > self.cfg.min_speed_for_course):
             return
         r = wrap_angle(psi - prev) / dt

@@ -1,16 +1,10 @@
-"""Timestamped inputs to the estimator core.
+"""The timestamped inputs of the estimator core: frozen values the CAN and GNSS layers, the
+replay and the tests build. ``t`` is the time of validity in UTC epoch seconds on navd's clock
+(a CAN frame's receive time; a fix's own time, mapped onto navd's clock, less the receiver's
+latency), never the time it was processed.
 
-Every input carries ``t``: its time of validity in UTC epoch seconds on navd's clock (for CAN
-frames, the receive timestamp; for GNSS, the fix's own time of validity, mapped onto navd's
-clock and corrected for the receiver's latency). Never the time it was processed.
-
-These are plain, frozen value objects: the CAN layer, the GNSS layer, the replay and the tests
-build them; the core (``navd.estimator.core``) consumes them. No I/O here.
-
-The two control inputs, which come at 80-100 Hz each, are named tuples: a frozen dataclass's
-``__init__`` sets each field through ``object.__setattr__``, 1.2 us for a ``WheelSpeeds``
-against 0.35 us for the tuple, at 10,000 frames a minute of the RAV4 replay. The fixes and
-poses, at 10 Hz, stay dataclasses.
+The controls, at 80-100 Hz each, are named tuples: 0.35 us to build a ``WheelSpeeds`` against
+1.2 us for a frozen dataclass. The fixes and poses, at 10 Hz, are dataclasses.
 """
 
 from __future__ import annotations
