@@ -11,7 +11,7 @@ import can
 import numpy as np
 import pytest
 
-from navd import compiled
+from navd.estimator.backends import compiled
 from navd.io import candump, candump_scan
 from navd.replay import run as R
 

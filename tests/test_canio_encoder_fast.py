@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from navd import compiled
+from navd.estimator.backends import compiled
 from navd.config import OutputConfig
 from navd.io.can import canpack, encoder
 from navd.io.can.encoder import ALERTS, STATE_SIGNALS, NavdEncoder, frame_crc

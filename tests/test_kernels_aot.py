@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from navd import compiled
+from navd.estimator.backends import compiled
 from navd.estimator.backends import aot
 from navd.estimator.backends import select as kernels
 from navd.config import load_config
@@ -130,7 +130,8 @@ def test_no_aot_env_leaves_it_out(monkeypatch):
 
 def test_build_kernels_command_writes_a_stamped_module(tmp_path):
     """``navd build-kernels --out DIR``: the module and its stamp, the sources' stamp, built
-    aside and renamed into place (no build folder left behind); the module's kernels run."""
+    aside and renamed into place (no build folder left behind); the module's kernels run, and
+    it holds the io helpers as well."""
     done = subprocess.run([sys.executable, "-m", "navd", "build-kernels", "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
@@ -139,11 +140,13 @@ def test_build_kernels_command_writes_a_stamped_module(tmp_path):
     assert len(files) == 2 and files[1] == compiled.STAMP_FILE and files[0].startswith(compiled.MODULE_NAME + ".")
     assert int((tmp_path / compiled.STAMP_FILE).read_text(), 16) == compiled.source_stamp()
     probe = ("import sys, numpy as np; sys.path.insert(0, sys.argv[1]); import _kernels_aot as m; "
-             "P = np.eye(8) * 2.0; print(m.source_stamp(), m.chol_ok(P), m.chol_ok(-P))")
+             "P = np.eye(8) * 2.0; print(m.source_stamp(), m.chol_ok(P), m.chol_ok(-P), "
+             "callable(m.pack_frames) and callable(m.scan_candump))")
     run = subprocess.run([sys.executable, "-c", probe, str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert run.returncode == 0, run.stderr
-    stamp, ok, bad = run.stdout.split()
+    stamp, ok, bad, io_helpers = run.stdout.split()
     assert int(stamp) == compiled.source_stamp() and (ok, bad) == ("True", "False")
+    assert io_helpers == "True"  # the frame packer and the candump scanner are in it too
 
 
 def test_every_kernel_is_in_the_table():

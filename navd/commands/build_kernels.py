@@ -10,7 +10,21 @@ again after every update of navd: a module built from other sources is never use
 from __future__ import annotations
 
 import argparse
+import os
 import time
+from pathlib import Path
+
+
+def build(out_dir: str | os.PathLike | None = None, *, verbose: bool = False) -> Path:
+    """Everything navd runs compiled, into one module: the estimator's kernels, and the io
+    helpers (the state frames' packer, on the daemon's per-step path; the replay's candump
+    scanner), each helper's function and argument types declared beside it."""
+    from navd.estimator.backends import aot
+    from navd.io import candump_scan
+    from navd.io.can import canpack
+
+    return aot.build(out_dir, verbose=verbose, also={"pack_frames": (canpack.pack_frames, canpack.ARGS),
+                                                     "scan_candump": (candump_scan.scan_lines, candump_scan.ARGS)})
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -19,7 +33,7 @@ def _run(args: argparse.Namespace) -> int:
     where = args.out or aot.package_dir()
     print(f"compiling navd's kernels ahead of time into {where} (numba.pycc; 15-60 s) ...", flush=True)
     t0 = time.monotonic()
-    path = aot.build(args.out, verbose=args.verbose)
+    path = build(args.out, verbose=args.verbose)
     print(f"built {path} in {time.monotonic() - t0:.0f} s (stamp {aot.source_stamp():x}); "
           f"navd uses it when numba's JIT is off (NAVD_NO_NUMBA=1, as the systemd unit sets it)")
     return 0

@@ -165,6 +165,7 @@ def f_and_jac(x: np.ndarray, u: np.ndarray, dt: float, p: np.ndarray, x_out: np.
     take one relaxation step towards the equilibrium of the current turn with
     Omega = lambda_e * inv(A(delta=0)), lambda_e made safe for every stiffness (module docstring).
     """
+    # long: the step and its Jacobian share every intermediate; one pass computes both
     a = p[0]
     b = p[1]
     m = p[2]

@@ -291,6 +291,7 @@ def _block_rows(raw: bytes, offset: int) -> tuple[tuple[list | None, ...], np.nd
     start at byte ``offset`` of the file: the rows' columns (lists, in a row's order; None for
     the payloads), their ids as an array, and where each payload's hex starts and ends in the
     file."""
+    # long: a line's fields checked in their order (timestamp, id, payload), each a few array operations
     buf = np.frombuffer(raw, dtype=np.uint8)
     ends = np.flatnonzero(buf == _NL)  # each line's newline
     starts = np.empty_like(ends)

@@ -10,7 +10,7 @@ from typing import Callable
 
 import numpy as np
 
-from navd import compiled
+from navd.estimator.backends import compiled
 
 #: hex digit values, -1 for any other byte
 HEXVAL = np.full(256, -1, dtype=np.int64)
@@ -35,18 +35,14 @@ def compiled_scan_lines() -> Callable | None:
 
 
 def scan_lines(buf, lo, hi, hexval, t, ids, ext, dlc, d0, d1, chan, names):
-    """The lines ``buf[lo:hi]`` (``buf`` the file's bytes as uint8, ASCII and printable with
-    newlines, checked by the caller; ``buf[hi - 1]`` a newline) parsed in one pass, as the
-    numpy path ``navd.io.candump._block_rows`` parses them, compiled (the same check of every
-    byte as there, in a loop instead of array operations, and the same numbers:
-    tests/test_candump.py compares the two). Line k's time, id, 29-bit flag, length,
-    payload's first and past-last byte offsets, and bus go to ``t[k]``, ``ids[k]``,
-    ``ext[k]``, ``dlc[k]``, ``d0[k]``, ``d1[k]``, ``chan[k]``; ``chan[k]`` indexes the buses
-    in ``names`` (``names[0]`` their count, then each one's offset and length in ``buf``; a
-    bus not there yet is added). ``hexval``: ``HEXVAL``. Returns the number of lines, or -1
-    when a line is not of the regular layout (the same lines as ``_block_rows`` refuses, with
-    the timestamp's width and dot taken from the first line), -2 when the lines name more than
-    ``MAX_BUSES`` buses (the numpy path then parses the file)."""
+    """The lines ``buf[lo:hi]`` parsed in one pass with the numpy path's checks and numbers
+    (``navd.io.candump._block_rows``; tests/test_candump.py compares the two). ``buf``: the
+    file's bytes as uint8, printable ASCII and newlines (checked by the caller), ``buf[hi - 1]``
+    a newline; ``hexval``: ``HEXVAL``. Line k's time, id, 29-bit flag, length, payload's first
+    and past-last byte and bus go to ``t[k]`` .. ``chan[k]``, a bus as its index in ``names``
+    (``names[0]`` their count, then each one's offset and length). Returns the lines' count;
+    -1: a line not of the regular layout (timestamps as wide as the first), -2: > MAX_BUSES buses."""
+    # long: one compiled pass over the bytes, a line's fields in their order; numba makes it one loop
     k = 0
     pos = lo
     w = -1

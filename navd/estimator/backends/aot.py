@@ -2,11 +2,11 @@
 
 systemd's ``MemoryDenyWriteExecute=yes`` forbids the writable and executable memory a JIT needs.
 ``navd build-kernels`` compiles what the service runs compiled (the estimator's kernels, the very
-dispatchers ``jit`` binds, and the io helpers: the frame packer, the candump scanner) with
-``numba.pycc`` into one extension module beside navd's sources, stamped with a hash of the
-sources it was built from; ``navd.compiled.load`` maps it (a plain ``dlopen``, which W^X
-allows) and refuses a module of other sources. pycc compiles one signature per function and
-does not check argument types: ``ARGS`` (and each io helper's own ``ARGS``) is the contract."""
+dispatchers ``jit`` binds, and the io helpers it hands to ``build``: the frame packer, the
+candump scanner) with ``numba.pycc`` into one extension module beside navd's sources, stamped
+with a hash of the sources it was built from; ``compiled.load`` maps it (a plain ``dlopen``,
+which W^X allows) and refuses a module of other sources. pycc compiles one signature per
+function and does not check argument types: ``ARGS`` (and each io helper's own) is the contract."""
 
 from __future__ import annotations
 
@@ -15,9 +15,12 @@ import os
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Mapping
 
-from navd.compiled import JIT_OPTIONS, MODULE, MODULE_NAME, SOURCES, STAMP_FILE, load, package_dir, source_stamp
+from navd.estimator.backends.compiled import JIT_OPTIONS, MODULE_NAME, STAMP_FILE, package_dir, source_stamp
+# kept for tests/conftest.py, navd install-service and benchmarks/bench_busload.py (aot.load,
+# aot.MODULE) until the integration: the loader is compiled's
+from navd.estimator.backends.compiled import MODULE, SOURCES, load  # noqa: F401
 
 log = logging.getLogger("navd.kernels")
 
@@ -50,21 +53,13 @@ ARGS: dict[str, tuple[str, ...]] = {
 }
 
 
-def _io_helpers() -> dict[str, tuple[Callable, tuple[str, ...]]]:
-    """The io helpers the service runs compiled too, by their names in the module: each one's
-    function and argument types, declared beside it."""
-    from navd.io import candump_scan
-    from navd.io.can import canpack
-
-    return {"pack_frames": (canpack.pack_frames, canpack.ARGS),
-            "scan_candump": (candump_scan.scan_lines, candump_scan.ARGS)}
-
-
-def build(out_dir: str | os.PathLike | None = None, *, verbose: bool = False) -> Path:
-    """Compile the estimator's kernels and the io helpers into ``MODULE``'s extension file in ``out_dir`` (default: navd's
-    package directory) and return its path. Needs numba (navd's ``fast`` extra), setuptools
-    and a C compiler; takes some 15-60 s. Raises ``navd.errors.EstimatorError`` saying what
-    is missing or what failed."""
+def build(out_dir: str | os.PathLike | None = None, *, verbose: bool = False,
+          also: Mapping[str, tuple[Callable, tuple[str, ...]]] | None = None) -> Path:
+    """Compile the estimator's kernels, and ``also``'s functions (export name: the function and
+    its argument types; ``navd build-kernels`` gives the io helpers), into ``MODULE``'s extension
+    file in ``out_dir`` (default: navd's package directory) and return its path. Needs numba
+    (navd's ``fast`` extra), setuptools and a C compiler; takes some 15-60 s. Raises
+    ``navd.errors.EstimatorError`` saying what is missing or what failed."""
     from navd.errors import EstimatorError
 
     try:
@@ -79,7 +74,7 @@ def build(out_dir: str | os.PathLike | None = None, *, verbose: bool = False) ->
     kernels = compile_kernels(numba)  # the numba backend's dispatchers, bound to their siblings
     njit = numba.njit(**JIT_OPTIONS)
     exports = {name: (kernels[name], args) for name, args in ARGS.items()}
-    exports.update({name: (njit(fn), args) for name, (fn, args) in _io_helpers().items()})
+    exports.update({name: (njit(fn), args) for name, (fn, args) in (also or {}).items()})
     cc = CC(MODULE_NAME)
     cc.verbose = verbose
     for name, (disp, args) in exports.items():
@@ -118,6 +113,4 @@ def build(out_dir: str | os.PathLike | None = None, *, verbose: bool = False) ->
     return path
 
 
-# load, MODULE, SOURCES, source_stamp, package_dir: navd.compiled's, named here too for the callers of
-# build (tests/conftest.py, navd install-service, benchmarks/bench_busload.py)
 __all__ = ["ARGS", "MODULE", "SOURCES", "build", "load", "package_dir", "source_stamp"]

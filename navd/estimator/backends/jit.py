@@ -11,7 +11,7 @@ from typing import Callable
 
 import numpy as np
 
-from navd import compiled
+from navd.estimator.backends import compiled
 from navd.estimator import control, geo, layout, model
 from navd.estimator.layout import NU
 
@@ -107,6 +107,8 @@ def _loop_cholesky(A, Lc):
 
 
 def _loop_update(x, P, y, H, Rm, x_out, P_out, s_diag):
+    """The Joseph-form update of ``select._np_update``, as loops."""
+    # long: S, its Cholesky factor, nis, the gain and the Joseph form in order, as numba compiles them
     n = P.shape[0]
     m = H.shape[0]
     for i in range(m):

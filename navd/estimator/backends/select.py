@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from navd import compiled
+from navd.estimator.backends import compiled
 from navd.estimator import geo, model
 from navd.estimator.backends.aot import ARGS
 from navd.estimator.backends.jit import bind_control, compile_kernels

@@ -27,7 +27,7 @@ from __future__ import annotations
 import functools
 from typing import Callable
 
-from navd import compiled
+from navd.estimator.backends import compiled
 
 #: ``pack_frames``' argument types for the ahead-of-time build (the tables above)
 ARGS = ("float64[::1]", "float64[:, ::1]", "int64[:, ::1]", "int64[:, ::1]", "int64[::1]", "int64[::1]",

@@ -1,11 +1,12 @@
 """navd's compiled code, wherever it comes from: numba's JIT where navd may run it, else the
-module ``navd build-kernels`` built ahead of time (``navd.estimator.backends.aot``), else
-nothing (the caller's Python or numpy path, which gives the same numbers).
+module ``navd build-kernels`` built ahead of time (``aot``), else nothing (the caller's Python
+or numpy path, which gives the same numbers).
 
-One place for the estimator's backends and the io helpers (the candump scanner, the frame
-packer) alike: one ``NAVD_NO_NUMBA`` / ``NAVD_NO_AOT`` switch, one attempt to import numba
-per process (under systemd's W^X it raises; a second attempt would not be cleaner), one
-stamp check of the built module. Imports nothing of navd, so any module may use it.
+One place for the estimator's kernels and the io helpers (the candump scanner, the frame
+packer) alike: one ``NAVD_NO_NUMBA`` / ``NAVD_NO_AOT`` switch, one attempt to import numba per
+process (under systemd's W^X it raises, said once), one stamp check of the built module. It
+imports nothing of navd, so the io helpers take it without the estimator; it lives here
+because the estimator imports only itself (tests/test_code_layout.py).
 """
 
 from __future__ import annotations
@@ -33,8 +34,8 @@ MODULE_NAME = MODULE.rsplit(".", 1)[1]
 STAMP_FILE = f"{MODULE_NAME}.stamp"
 #: the sources compiled into the module: an edit of any of them makes a built module stale
 SOURCES = ("estimator/model.py", "estimator/control.py", "estimator/layout.py", "estimator/geo.py",
-           "estimator/backends/jit.py", "estimator/backends/aot.py", "compiled.py", "io/can/canpack.py",
-           "io/candump_scan.py")
+           "estimator/backends/jit.py", "estimator/backends/aot.py", "estimator/backends/compiled.py",
+           "io/can/canpack.py", "io/candump_scan.py")
 
 
 def _off(var: str) -> bool:
@@ -74,7 +75,7 @@ def jit(fn: Callable) -> Callable | None:
 
 def package_dir() -> Path:
     """navd's package directory: ``SOURCES`` are named from it, and the module is built into it."""
-    return Path(__file__).resolve().parent
+    return Path(__file__).resolve().parents[2]
 
 
 def source_stamp() -> int:
