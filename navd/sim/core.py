@@ -106,6 +106,9 @@ def _wheel_omegas(f: np.ndarray, track: float) -> np.ndarray:
 
 
 def _can_frames(fine: np.ndarray, duration: float, seed: int, db, track: float) -> list:
+    """The car's bus from the fine-step truth: each message at its own rate, with its noise."""
+    # long: one block per message of the reference bus (its rate, noise stream and checksum); split,
+    # each would be a function of one call
     msgs = {m.name: m for m in db.messages}
     frames: list[tuple[float, int, bytes]] = []
     ft = fine[:, 0]

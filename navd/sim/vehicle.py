@@ -177,6 +177,8 @@ def _tyre(kap, alp, fz, mu, p, apk0):
 @_jit
 def _deriv(s, delta, td, tbf, tbr, mu, p, ds, aux):
     """ds = f(s, u); aux = [Fxf, Fyf, Fxr, Fyr, Fzf, Fzr, ax, ay, R]."""
+    # long: one numba kernel for the whole right-hand side (load transfer, slip, tyres, yaw), in
+    # the order of the equations; split, each part would be a call per RK4 stage at 1 kHz
     a = p[P_A]
     b = p[P_B]
     m = p[P_M]
@@ -317,6 +319,7 @@ def integrate(s0, n, delta_cmd, v_target, a_ff, brake_f, brake_r, drive_cmd, mu_
     < 0 leaves the driver in charge); drive_cmd: open-loop drive torque (N m; >= 0 overrides);
     mu_arr: road friction; cs_gain: the driver's counter-steer, delta += cs_gain * beta
     (beta = body side-slip angle, rad), which catches an oversteer slide. Returns the recorded rows (n+1, N_REC)."""
+    # long: the RK4 loop with the driver and wheel-lock logic inline, one compiled kernel
     out = np.empty((n + 1, N_REC))
     s = s0.copy()
     k1 = np.empty(N_S)
