@@ -8,14 +8,12 @@ from __future__ import annotations
 
 import argparse
 
-from navd.config import Config, load_config
+from navd.config import Config, find_message, load_config, load_dbc
 from navd.textsafe import printable
 
 
 def summary(cfg: Config) -> str:
     """One paragraph: car, DBC, input and output ids, GNSS sources."""
-    from navd.config import find_message, load_dbc
-
     car = cfg.car
     db = load_dbc(car.dbc)
     steer = find_message(db, car.steering.message)

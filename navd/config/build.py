@@ -4,14 +4,20 @@ Handled: nested dataclasses, ``Literal[...]``, ``int`` accepted where ``float`` 
 ``list``/``tuple``, ``dict[str, X]``, ``Optional``/unions, ``Path`` (resolved against the file's
 directory). Unknown keys are refused with the closest known one; each numeric field is checked
 against its range (navd.ranges); then the class's ``validate()`` runs, which raises ConfigError
-(``key`` relative to the class) or ValueError, or returns its problems as ``[(key, reason)]``.
+(``key`` relative to the class) or returns its problems as ``[(key, reason)]``.
 A field with ``{"include": True}`` in its metadata may be given as the path of a YAML file
 holding it (``car: cars/rav4.yaml``); its errors name that file.
+
+Written out here rather than with cattrs or pydantic (issue 25 measured both): cattrs kept every
+message but took more code than it removed (hooks for navd's messages plus a walk of its
+exception groups) and ~50 ms more at start; pydantic validates a stdlib dataclass from a dict
+only in lax mode, which takes "1e3" for a number and 1 for true, and costs ~140 ms at start.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import types
 import typing
@@ -72,8 +78,6 @@ def _tname(tp: Any) -> str:
 def build(tp: Any, value: Any, key: str, ctx: Ctx) -> Any:
     """Turn YAML data ``value`` into an instance of type ``tp``, or raise ConfigError at ``key``."""
     origin = typing.get_origin(tp)
-    if tp is Any:
-        return value
     if dataclasses.is_dataclass(tp):
         return build_dataclass(tp, value, key, ctx)
     if origin in (Union, types.UnionType):
@@ -86,7 +90,7 @@ def build(tp: Any, value: Any, key: str, ctx: Ctx) -> Any:
         return value
     if origin in (list, tuple):
         return _build_list(tp, value, key, ctx)
-    if origin is dict or tp is dict:
+    if origin is dict:
         return _build_mapping(tp, value, key, ctx)
     return _build_scalar(tp, value, key, ctx)
 
@@ -112,18 +116,16 @@ def _build_union(tp: Any, value: Any, key: str, ctx: Ctx) -> Any:
 
 def _build_list(tp: Any, value: Any, key: str, ctx: Ctx) -> Any:
     args = typing.get_args(tp)
-    item = args[0] if args else Any
     if typing.get_origin(tp) is tuple and len(args) == 2 and args[1] is not Ellipsis:
-        raise TypeError(f"unsupported config type {tp} at {key}")
+        raise TypeError(f"unsupported config type {tp} at {key}")  # only tuple[X, ...]
     if not isinstance(value, list):
         raise ctx.error(key, f"must be a list, got {yaml_name(value)} {show(value)}")
-    items = [build(item, v, f"{key}[{i}]", ctx) for i, v in enumerate(value)]
+    items = [build(args[0], v, f"{key}[{i}]", ctx) for i, v in enumerate(value)]
     return tuple(items) if typing.get_origin(tp) is tuple else items
 
 
 def _build_mapping(tp: Any, value: Any, key: str, ctx: Ctx) -> dict:
-    args = typing.get_args(tp)
-    vt = args[1] if args else Any
+    vt = typing.get_args(tp)[1]
     if not isinstance(value, dict):
         raise ctx.error(key, f"must be a mapping, got {yaml_name(value)} {show(value)}")
     out = {}
@@ -169,14 +171,11 @@ def _build_scalar(tp: Any, value: Any, key: str, ctx: Ctx) -> Any:
 
 def build_dataclass(cls: type, value: Any, key: str, ctx: Ctx) -> Any:
     """An instance of dataclass ``cls`` from the mapping ``value`` (None = every default)."""
-    if isinstance(value, cls):
-        return value
     if value is None:
         value = {}
     if not isinstance(value, dict):
         raise ctx.error(key, f"must be a mapping, got {yaml_name(value)} {show(value)}")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.metadata.get("yaml", True)}
+    hints, fields = _fields(cls)
     prefix = f"{key}." if key else ""
     for k in value:
         if k not in fields:
@@ -192,12 +191,16 @@ def build_dataclass(cls: type, value: Any, key: str, ctx: Ctx) -> Any:
             _check_range(f, kwargs[name], sub, ctx)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ctx.error(sub, "required key missing")
-    try:
-        obj = cls(**kwargs)
-    except (TypeError, ValueError) as exc:  # a __post_init__ of a class we do not own
-        raise ctx.error(key, str(exc)) from None
+    obj = cls(**kwargs)
     _validate(obj, key, ctx)
     return obj
+
+
+@functools.cache
+def _fields(cls: type) -> tuple[dict[str, Any], dict[str, dataclasses.Field]]:
+    """The type hints of ``cls`` and its fields read from YAML (once per class)."""
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.metadata.get("yaml", True)}
+    return typing.get_type_hints(cls), fields
 
 
 def _include(tp: Any, name: str, key: str, ctx: Ctx) -> Any:
@@ -228,6 +231,7 @@ def _check_range(f: dataclasses.Field, value: Any, key: str, ctx: Ctx) -> None:
 
 
 def _validate(obj: Any, key: str, ctx: Ctx) -> None:
+    """``obj.validate()``: a ConfigError (key relative to obj) or problems as [(key, reason)]."""
     check = getattr(obj, "validate", None)
     if check is None:
         return
@@ -238,8 +242,6 @@ def _validate(obj: Any, key: str, ctx: Ctx) -> None:
         if exc.file:  # already complete (e.g. raised inside a car file)
             raise
         raise ctx.error(f"{prefix}{exc.key}" if exc.key else key, exc.reason) from None
-    except ValueError as exc:
-        raise ctx.error(key, str(exc)) from None
     # FilterConfig and AlertConfig return their problems as [(key, reason), ...] instead of raising
     if problems:
         sub, reason = problems[0]
