@@ -29,9 +29,10 @@ from navd.estimator.outputs import STATE_FIELDS, CoreCounters, Outputs
 from navd.estimator.settings import CarModel, FilterConfig
 from navd.errors import EstimatorError
 
-__all__ = ["STATE_FIELDS", "CarModel", "CoreCounters", "Estimator", "FilterConfig", "GnssState", "History", "OTHER"]
+#: what callers import from here (the core's public face, whichever module defines it)
+__all__ = ["STATE_FIELDS", "CarModel", "CoreCounters", "Estimator", "FilterConfig"]
 
-# kept for tests/test_control.py (which imports them from here) until the integration
+# kept for tests/test_control.py (which imports them and OTHER from here) until the integration
 _initial_held, _History = initial_held, History
 
 

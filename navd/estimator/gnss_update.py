@@ -22,6 +22,8 @@ from navd.estimator.inputs import DEFAULT_FIX_STD_M, GnssFix
 
 #: rad, the 1-sigma of a dual-antenna heading whose receiver gives none
 DEFAULT_HEADING_STD = 0.01
+#: a first course sets the heading, with gnss_std_course widened this many times
+FIRST_COURSE_SIGMAS = 3
 #: the spoof guard's allowance for the position's own uncertainty, in sigmas
 JUMP_SIGMAS = 5.0
 
@@ -136,7 +138,7 @@ class GnssUpdate:
         self._position_from_fix(e, n, max(std_e, std_n), fix.t)
         self._take_bias(std_e, std_n)
         if math.isfinite(fix.course) and math.isfinite(fix.speed) and fix.speed > cfg.min_speed_for_course:
-            self._init_heading(fix.course, cfg.gnss_std_course * 3)
+            self._init_heading(fix.course, cfg.gnss_std_course * FIRST_COURSE_SIGMAS)
 
     def _position_update(self, fix: GnssFix, e: float, n: float, std_e: float, std_n: float, u: np.ndarray) -> bool:
         """The antenna's position through its gate. A run of gated fixes long enough
@@ -185,7 +187,7 @@ class GnssUpdate:
             speed_ok = False
         if math.isfinite(fix.course) and speed_ok:
             if not self.ctl.nu_init:
-                self._init_heading(fix.course, cfg.gnss_std_course * 3)
+                self._init_heading(fix.course, cfg.gnss_std_course * FIRST_COURSE_SIGMAS)
             else:
                 std = claimed_std(fix.std_course, cfg.gnss_std_course)
                 self._update("course", fix.t, np.array([fix.course]), hv[:1], Hv[:1].copy(), self._noise(std**2),
