@@ -86,6 +86,8 @@ def test_compiled_state_frames_are_the_packers_bytes(backend, states):
     and clipping record, step after step (the counters roll over at 16)."""
     compiled = NavdEncoder(OUT, pack_frames=PACK_FRAMES[backend])
     packers = NavdEncoder(OUT, pack_frames=None)
+    # the built module holds pack_frames when navd build-kernels built it (aot.build alone is
+    # the estimator's kernels)
     assert compiled._batch is not None and packers._batch is None
     for i, est in enumerate(states * 2):
         est = dict(est, t=1000.0 + i * 0.02)
