@@ -10,8 +10,9 @@ classed by what they did:
     wanted    a steering or wheel-speed frame that produced no state output
     state     any call that produced a state output (the 7 state frames, 50 Hz)
 
-for ``on_frame`` (a ``can.Message``, the daemon's path) and ``on_raw`` (a candump row, the
-replay's path), with the MCAP log on (default) and off. A second pass wraps the parts
+for ``on_frame`` (a ``can.Message``, the daemon's path; its frame and records then written to
+the log) and ``on_data`` (a candump row's fields, the replay's path; the log told the rows
+received by index, then the records written), with the MCAP log on (default) and off. A second pass wraps the parts
 (decoder, estimator core, encoder, log) and times each call; the wrapper's own cost (a timed
 empty call) is subtracted. Every figure is the median over ``--runs`` passes of the per-pass
 median, in us; the calls also get their 99th percentile (a state call's p99 is the compute part
@@ -48,24 +49,33 @@ def _log(cfg, path: Path | None):
 def calls(cfg, events, raw: bool, out: Path | None) -> tuple[dict[str, list[int]], float]:
     """ns per call by class (ignored, wanted, state, fix) for one pass; and its CPU s."""
     from navd.app.pipeline import Pipeline
+    from navd.replay.feed import data_of
 
     log = _log(cfg, out)
-    pipe = Pipeline(cfg, log=log, gnss_expected=True)
+    pipe = Pipeline(cfg, gnss_expected=True)
     wanted = pipe.decoder.wanted_ids
     ns = time.perf_counter_ns
     res: dict[str, list[int]] = defaultdict(list)
-    on = pipe.on_raw if raw else pipe.on_frame
+    on_frame, on_data, write = pipe.on_frame, pipe.on_data, log.write if log is not None else None
+    rows = [ev[0] for kind, ev in events if kind == "frame"]
     c0 = time.process_time()
     for kind, ev in events:
         if kind == "fix":
             a = ns()
             o = pipe.on_fix(ev[1], ev[2], ev[0])
+            if write is not None:
+                write(o.records)
         elif raw:
             a = ns()
-            o = on(*ev[0])
+            o = on_data(*data_of(ev[0]))
+            if write is not None and o.records:
+                log.received(rows, ev[2] + 1)
+                write(o.records)
         else:
             a = ns()
-            o = on(ev[1])
+            o = on_frame(ev[1])
+            if write is not None:
+                write((("can_rx", (ev[1],)), *o.records))
         d = ns() - a
         if o.state is not None:
             res["state"].append(d)
@@ -76,6 +86,7 @@ def calls(cfg, events, raw: bool, out: Path | None) -> tuple[dict[str, list[int]
         else:
             res["ignored"].append(d)
     if log is not None:
+        log.received(rows, len(rows))
         log.close()
     return res, time.process_time() - c0
 
@@ -85,12 +96,12 @@ def parts(cfg, events, out: Path | None) -> dict[str, list[int]]:
     from navd.app.pipeline import Pipeline
 
     log = _log(cfg, out)
-    pipe = Pipeline(cfg, log=log, gnss_expected=True)
+    pipe = Pipeline(cfg, gnss_expected=True)
     ns = time.perf_counter_ns
     res: dict[str, list[int]] = defaultdict(list)
 
     def wrap(obj, name, label):
-        f = getattr(obj, name)
+        f = obj[name] if isinstance(obj, dict) else getattr(obj, name)
 
         def timed(*a, **k):
             t = ns()
@@ -98,17 +109,20 @@ def parts(cfg, events, out: Path | None) -> dict[str, list[int]]:
             res[label].append(ns() - t)
             return r
 
-        setattr(obj, name, timed)
+        if isinstance(obj, dict):
+            obj[name] = timed
+        else:
+            setattr(obj, name, timed)
 
-    wrap(pipe.decoder, "feed", "decoder.feed (wanted frame)")
+    wrap(pipe.decoder, "feed_data", "decoder.feed_data (wanted frame)")
     wrap(pipe.estimator, "process", "core.process (one input)")
     wrap(pipe.estimator, "estimate", "core.estimate")
     wrap(pipe.estimator, "evaluate_alerts", "core.evaluate_alerts")
     wrap(pipe.encoder, "encode_state", "encoder.encode_state (7 frames)")
-    if log is not None:
-        wrap(log, "can_rx", "log.can_rx (incl. batch flushes)")
-        wrap(log, "state", "log.state (3 messages)")
-        wrap(log, "can_tx", "log.can_tx")
+    if log is not None:  # the records' writers, as NavLog.write finds them
+        wrap(log._kinds, "can_rx", "log can_rx (incl. batch flushes)")
+        wrap(log._kinds, "state", "log state (3 messages)")
+        wrap(log._kinds, "can_tx", "log can_tx")
     from navd.estimator.geo import LocalFrame
 
     plain = LocalFrame.to_wgs84  # a slotted class: wrapped on the class, restored below
@@ -116,9 +130,13 @@ def parts(cfg, events, out: Path | None) -> dict[str, list[int]]:
     try:
         for kind, ev in events:
             if kind == "fix":
-                pipe.on_fix(ev[1], ev[2], ev[0])
+                o = pipe.on_fix(ev[1], ev[2], ev[0])
+                if log is not None:
+                    log.write(o.records)
             else:
-                pipe.on_frame(ev[1])
+                o = pipe.on_frame(ev[1])
+                if log is not None:
+                    log.write((("can_rx", (ev[1],)), *o.records))
     finally:
         LocalFrame.to_wgs84 = plain
     if log is not None:
@@ -156,9 +174,9 @@ def main(argv: list[str] | None = None) -> int:
     rows = read_can_rows(args.data / "can.log")
     msgs = read_can_log(args.data / "can.log")
     fixes = read_nmea(args.data / "gnss_ublox.nmea", cfg)
-    # (kind, event) in arrival order; a frame carries both forms, (row, message), so that one
-    # list serves both paths
-    pairs = list(zip(rows, msgs))
+    # (kind, event) in arrival order; a frame carries both forms and its index, (row, message,
+    # k), so that one list serves both paths
+    pairs = [(r, m, k) for k, (r, m) in enumerate(zip(rows, msgs))]
     events = [("frame", pairs[i]) if is_frame else ("fix", ev)
               for i, (is_frame, ev) in _indexed(merge(rows, fixes))]
 
@@ -168,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
         table: dict[str, dict[str, float]] = defaultdict(dict)
         cpu: dict[str, list[float]] = defaultdict(list)
         counts: dict[str, int] = {}
-        for label, raw in (("on_frame", False), ("on_raw", True)):
+        for label, raw in (("on_frame", False), ("on_data", True)):
             per_run = defaultdict(list)
             p99_run = defaultdict(list)
             for _ in range(args.runs):
@@ -192,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     drive = rows[-1][0] - rows[0][0]
     print(f"RAV4 drive: {len(rows)} frames, {len(fixes)} fixes, {drive:.1f} s; MCAP log {'off' if args.no_mcap else 'on'}; "
           f"median of {args.runs} passes, us per call")
-    cols = ("on_frame", "on_frame p99", "on_raw", "on_raw p99")
+    cols = ("on_frame", "on_frame p99", "on_data", "on_data p99")
     print(f"{'call':36s} {'count':>7s} " + " ".join(f"{c:>12s}" for c in cols))
     for k in ("ignored", "wanted", "fix", "state"):
         if k in table:

@@ -136,11 +136,11 @@ def test_a_steps_log_waits_for_a_frame_that_sends_nothing_and_is_never_lost(tmp_
         """The next input through the daemon's path: receive, handle, emit."""
         m = next(inputs)
         feeder.send(can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False))
-        got = d._recv(pipe)
+        got = d._recv()
         assert got is not None and got.arbitration_id == m.arbitration_id
         fed.append(got)
         out = pipe.on_frame(got)
-        d._emit(out)
+        d._emit(out, got)
         return out
 
     def until_a_step_sends() -> None:
@@ -153,26 +153,26 @@ def test_a_steps_log_waits_for_a_frame_that_sends_nothing_and_is_never_lost(tmp_
         # 1. the frames that follow: those that send keep the records waiting (theirs join
         # the queue); the first that sends nothing writes them all
         until_a_step_sends()
-        waiting = pipe.log_pending
+        waiting = len(d.log_waiting)
         assert waiting >= 3  # the frame's record, the state, the sent frames
         n0 = log.messages
         while step().frames:
-            assert pipe.log_pending > waiting and log.messages == n0
-            waiting = pipe.log_pending
-        assert not pipe.log_pending
+            assert len(d.log_waiting) > waiting and log.messages == n0
+            waiting = len(d.log_waiting)
+        assert not len(d.log_waiting)
         assert log.messages >= n0 + 3  # the state (state, pose) and the step's other records
         # 2. a quiet bus: the receive times out after LOOP_S, then the records are written
         until_a_step_sends()
-        assert pipe.log_pending
+        assert len(d.log_waiting)
         n1 = log.messages
         t0 = time.monotonic()
-        assert d._recv(pipe) is None
+        assert d._recv() is None
         assert time.monotonic() - t0 >= 0.9 * LOOP_S
-        assert not pipe.log_pending and log.messages >= n1 + 3
+        assert not len(d.log_waiting) and log.messages >= n1 + 3
         # 3. past MAX_DEFERRED_LOG waiting records they are written at once
         monkeypatch.setattr(daemon_mod, "MAX_DEFERRED_LOG", 0)
         until_a_step_sends()
-        assert not pipe.log_pending
+        assert not len(d.log_waiting)
     finally:
         feeder.shutdown()
         d._shutdown()

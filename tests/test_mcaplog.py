@@ -57,7 +57,7 @@ def write_drive(target: Path, seconds: float = 3.0, **kw) -> NavLog:
                                  speed=15.0, course=0.12, mode=3, source="nmea"),
                          raw="$GPGGA,084448.15,3724.0000,N,12212.0000,W,1,08,,12.5,M,,M,,*4A")
             tx = can.Message(timestamp=t, arbitration_id=0x3A0, data=bytes([i % 256, 1, 2, 3]), channel="can0")
-            log.can_tx(tx)
+            log.can_tx([tx])
         if i == 1500:
             log.alert(t, "gnss_jump", True, "warning", "fix 40 m from the estimate")
             log.diagnostics(t, {"kind": "gnss", "innovation": [1.0, -2.0], "mahalanobis": 31.2, "accepted": False})
@@ -301,23 +301,21 @@ def received_rows(n: int, source: str) -> list | CanRows:
 
 def _rows_drive(log: NavLog, rows: list, by_index: bool, rng, times: list | None = None) -> list:
     """Rows received in runs of random length, between the other records of a drive; by index
-    (``can_rx_source``/``can_rx_upto``, ``times`` the rows' times) or one ``can_rx_row`` call
-    each at the same points. Returns the log's flags as read after each run."""
+    (``received``; ``times`` the rows' times) or one ``can_rx_fields`` call each at the same
+    points. Returns the log's flags as read after each run."""
     import numpy as np
 
     flags = []
     times = times if times is not None else [r[0] for r in rows]
-    if by_index:
-        log.can_rx_source(rows, times)
     k = 0
     step = 0
     while k < len(rows):
         n = rng.choice((0, 1, 1, 3, 40, 300))
         if by_index:
-            log.can_rx_upto(min(len(rows), k + n))
+            log.received(rows, min(len(rows), k + n))
         else:
             for r in rows[k:k + n]:
-                log.can_rx_row(*r)
+                log.can_rx_fields(r)
         k = min(len(rows), k + n)
         t = times[k - 1] if k else T0
         step += 1
@@ -328,18 +326,19 @@ def _rows_drive(log: NavLog, rows: list, by_index: bool, rng, times: list | None
                 st = {**st, "speed": np.float64(st["speed"]), "lat": np.float64(math.nan)}
             elif step % 5 == 0:
                 st = {**st, "heading": math.inf, "x": math.nan}
-            log.state(st)
+            log.write([("state", (st,))])
         elif what < 0.7:
-            log.can_tx_many([can.Message(timestamp=t, arbitration_id=0x3A0 + j, data=bytes([step % 256, j]))
-                             for j in range(rng.randint(1, 7))])
+            log.write([("can_tx", ([can.Message(timestamp=t, arbitration_id=0x3A0 + j, data=bytes([step % 256, j]))
+                                    for j in range(rng.randint(1, 7))],))])
         elif what < 0.8:
-            log.status(t, {"mode": "fused", "log_check": log.flags()["log_dropped"]})
+            log.write([("status", (t, {"mode": "fused", "log_check": log.flags()["log_dropped"]}))])
         elif what < 0.85:
             log.flush()
         elif what < 0.95:
-            log.diagnostics(t, {"kind": "gnss", "nis": 1.5})
+            log.write([("diagnostics", (t, {"kind": "gnss", "nis": 1.5}))])
         else:  # a frame from elsewhere, between the source's: it joins the batch in progress
-            log.can_rx_row(t, 0x7FF, False, 1, "ff", "can2")
+            log.write([("can_rx", (can.Message(timestamp=t, arbitration_id=0x7FF, is_extended_id=False, dlc=1,
+                                               data=b"\xff", channel="can2"),))])
         flags.append(log.flags())
     return flags
 
@@ -347,8 +346,8 @@ def _rows_drive(log: NavLog, rows: list, by_index: bool, rng, times: list | None
 @pytest.mark.parametrize("source", ["list", "columns"])
 @pytest.mark.parametrize("encoding", ["batch", "frame"])
 def test_rows_by_index_are_a_call_per_frame_byte_for_byte(tmp_path, encoding, source):
-    """``can_rx_source`` + ``can_rx_upto`` (the replay's way: the rows join their batches only
-    when the log next writes something else) write the file of one ``can_rx_row`` call per
+    """``received`` (the replay's way: the rows join their batches only
+    when the log next writes something else) write the file of one ``can_rx_fields`` call per
     frame, whatever falls between: states (orjson straight, or numpy values through jsonable),
     sent frames, status with the log's flags, flushes ending chunks, diagnostics, frames from
     elsewhere. The flags read between are the same too, and so they are with the disk full

@@ -21,12 +21,21 @@ from navd.io.candump import CanRows
 from navd.config import load_config
 from navd.errors import LogError
 from navd.log import LogProcess, NavLog
+import navd.replay.run as run_module
+from navd.app.pipeline import Pipeline
 from navd.replay.run import read_can_log, read_can_rows, read_nmea, run_events
 
 from test_mcaplog import T0, _rows_drive, frame, received_rows, state_at
 
 REPO = Path(__file__).resolve().parents[1]
 RAV4 = REPO.parent / "shared" / "data" / "comma2k19-rav4"
+
+
+class _Encoding(Pipeline):
+    """A pipeline that makes its frames itself (``can_tx`` records), as the daemon's does."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **{**kw, "encode": True})
 
 
 def _messages(path: Path) -> list[tuple[str, int, bytes]]:
@@ -45,7 +54,7 @@ def test_the_same_calls_make_the_same_file(tmp_path, source):
     kw = dict(can_batch_s=0.05, can_batch_max=64, chunk_bytes=64 * 1024)
     with NavLog(tmp_path / "in.mcap", **kw) as log:
         want = _rows_drive(log, rows, True, random.Random(5), times=times)
-    for inherit in ((rows, times), None):
+    for inherit in (rows, None):
         out = tmp_path / f"proc-{inherit is None}.mcap"
         lp = LogProcess.start(NavLog(out, **kw), inherit=inherit)
         assert lp is not None
@@ -58,23 +67,23 @@ def test_the_same_calls_make_the_same_file(tmp_path, source):
 
 
 def test_messages_received_as_can_message_and_fixes(tmp_path):
-    """``can_rx`` of ``can.Message`` objects (ASC, BLF: the replay's path without rows), in
-    both CAN encodings, states, fixes, alerts and events: the in-process file."""
+    """``can_rx`` records of ``can.Message`` objects (the daemon's way), in both CAN encodings,
+    states, fixes, alerts and events: the in-process file."""
     from navd.estimator.inputs import GnssFix
 
     def drive(log):
         for i in range(1500):
             t = T0 + i * 1e-3
-            log.can_rx(frame(t, i, "can0" if i % 3 else "can1"))
+            log.write([("can_rx", (frame(t, i, "can0" if i % 3 else "can1"),))])
             if i % 20 == 0:
-                log.state(state_at(t, i) if i % 200 else {**state_at(t, i), "extra": [1, 2]})
+                log.write([("state", (state_at(t, i) if i % 200 else {**state_at(t, i), "extra": [1, 2]},))])
             if i % 100 == 0:
-                log.gnss_fix(GnssFix(t=t - 0.1, lat=37.4, lon=-122.2, alt=12.5, std_east=1.5, std_north=2.0,
-                                     speed=15.0, course=0.12, mode=3, source="nmea"), raw="$GPGGA,...")
-                log.can_tx(can.Message(timestamp=t, arbitration_id=0x3A0, data=bytes([i % 256, 1])))
+                log.write([("gnss_fix", (GnssFix(t=t - 0.1, lat=37.4, lon=-122.2, alt=12.5, std_east=1.5,
+                                                 std_north=2.0, speed=15.0, course=0.12, mode=3, source="nmea"),
+                                         "$GPGGA,...")),
+                           ("can_tx", ([can.Message(timestamp=t, arbitration_id=0x3A0, data=bytes([i % 256, 1]))],))])
             if i == 700:
-                log.alert(t, "SKID", True, 2, "a lock-up")
-                log.event(t, "warning", "a reset", name="navd.core")
+                log.write([("alert", (t, "SKID", True, 2, "a lock-up")), ("event", (t, "warning", "a reset", "navd.core"))])
         log.close()
 
     for enc in ("batch", "frame"):
@@ -112,10 +121,10 @@ def test_an_error_in_the_child_is_a_log_error_naming_the_file_which_is_finished(
     out = tmp_path / "err.mcap"
     lp = LogProcess.start(NavLog(out))
     for i in range(50):
-        lp.state(state_at(T0 + 0.02 * i, i))
+        lp.write([("state", (state_at(T0 + 0.02 * i, i),))])
     with pytest.raises(KeyError):
         NavLog(tmp_path / "inline.mcap").state({"x": 1.0})  # as the in-process log
-    lp.state({"x": 1.0})
+    lp.write([("state", ({"x": 1.0},))])
     with pytest.raises(LogError, match=rf"{out}: the log process failed: KeyError"):
         lp.close()
     assert [t for t, _, _ in _messages(out)].count("/nav/state") == 50
@@ -124,12 +133,12 @@ def test_an_error_in_the_child_is_a_log_error_naming_the_file_which_is_finished(
 def test_a_killed_child_is_a_log_error(tmp_path):
     out = tmp_path / "killed.mcap"
     lp = LogProcess.start(NavLog(out))
-    lp.state(state_at(T0, 0))
+    lp.write([("state", (state_at(T0, 0),))])
     os.kill(lp._proc.pid, signal.SIGKILL)
     lp._proc.join(5)
     with pytest.raises(LogError, match=rf"{out}: the log process died \(exit code -9\)"):
         for i in range(2000):  # a batch is sent, or close() waits for the word
-            lp.state(state_at(T0 + 0.02 * i, i))
+            lp.write([("state", (state_at(T0 + 0.02 * i, i),))])
         lp.close()
 
 
@@ -140,7 +149,7 @@ def test_a_parent_gone_leaves_a_finished_file_and_sigint_is_the_parents(tmp_path
     lp = LogProcess.start(NavLog(out))
     os.kill(lp._proc.pid, signal.SIGINT)
     for i in range(600):
-        lp.state(state_at(T0 + 0.02 * i, i))
+        lp.write([("state", (state_at(T0 + 0.02 * i, i),))])
     sent = 600 - len(lp._calls)
     assert sent > 0
     lp._conn.close()  # as a dead parent's end of the pipe
@@ -165,10 +174,10 @@ def test_no_process_with_another_thread_running_or_a_log_that_wrote(tmp_path):
     log.close()
 
 
-def test_the_frames_made_in_the_child_are_the_frames_made_here(tmp_path):
-    """run_events hands the log process the pipeline's encoder: the state, alert and status
-    frames are then made in the child (``LogProcess.encodes``), from the state and status it
-    was sent. Over the simulator's paper drive (its SKID lock-up raises and clears alerts, its
+def test_the_frames_made_in_the_child_are_the_frames_made_here(tmp_path, monkeypatch):
+    """run_events' pipeline leaves its frames to the log (``can_tx_of`` records) and hands it its
+    encoder: the state, alert and status frames are then made in the child, from the state and
+    status it was sent. Over the simulator's paper drive (its SKID lock-up raises and clears alerts, its
     GNSS outage changes the status), from python-can's messages and from the bulk reader's
     rows: the file of the pipeline that makes the frames itself, byte for byte, and every
     /can/tx frame's counter and CRC checks."""
@@ -181,7 +190,9 @@ def test_the_frames_made_in_the_child_are_the_frames_made_here(tmp_path):
     fixes = read_nmea(paths["nmea"], cfg)
     for name, frames in (("messages", read_can_log(paths["can"])), ("rows", read_can_rows(paths["can"]))):
         a, b = tmp_path / f"{name}-here.mcap", tmp_path / f"{name}-child.mcap"
-        run_events(cfg, frames, fixes, a, log_process=False)
+        with monkeypatch.context() as m:
+            m.setattr(run_module, "Pipeline", _Encoding)  # the frames made by the pipeline
+            run_events(cfg, frames, fixes, a, log_process=False)
         res = run_events(cfg, frames, fixes, b)
         assert res.log_cpu_s > 0, name
         assert b.read_bytes() == a.read_bytes(), name

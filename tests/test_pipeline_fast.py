@@ -4,7 +4,7 @@
   change check between evaluations: against a pipeline that runs every check on every frame
   (the behaviour before the fast path), every output frame's bytes and time, every state and
   alert change are the same, on the simulator's paper drive (a SKID, GNSS outage).
-* ``read_can_rows`` + ``Pipeline.on_raw`` (no ``can.Message`` per frame) against
+* ``read_can_rows`` + ``Pipeline.on_data`` (no ``can.Message`` per frame) against
   ``read_can_log`` + ``on_frame``: the same rows as python-can's reader, a byte-identical MCAP
   log, and None (python-can's reader) for FD, remote and error frames.
 """
@@ -30,16 +30,15 @@ class FullPathPipeline(Pipeline):
 
     def on_frame(self, msg):
         self.frames_in += 1
-        if self.log is not None:
-            self.log.can_rx(msg)
         inp = self.decoder.feed(msg)
+        records = []
         if inp is not None:
             if hasattr(inp, "lat"):
-                self._fix(inp, None)
+                records = self._fix(inp, None)
             else:
                 self.estimator.process(inp)
         self._alerts_dirty = True  # the snapshot comparison on every call
-        return self._outputs(msg.timestamp)
+        return self._outputs(msg.timestamp, records)
 
 
 @pytest.fixture(scope="module")
@@ -133,9 +132,9 @@ def test_run_events_order_is_merges_even_for_ties_and_unsorted_frames(drive, mon
     seen: list = []
 
     class Recording(Pipeline):
-        def on_raw(self, t, can_id, *rest):
+        def on_data(self, t, can_id, *rest):
             seen.append(("frame", t, can_id))
-            return super().on_raw(t, can_id, *rest)
+            return super().on_data(t, can_id, *rest)
 
         def on_fix(self, fix, raw=None, t_now=None):
             seen.append(("fix", t_now, None))
@@ -148,7 +147,7 @@ def test_run_events_order_is_merges_even_for_ties_and_unsorted_frames(drive, mon
 
 
 def test_bulk_rows_path_is_the_message_path_with_ties_and_progress(drive, tmp_path):
-    """Time-ordered rows take the bulk path (runs of ignored frames to ``skip_rows``): with fixes
+    """Time-ordered rows take the bulk path (runs of ignored frames to ``Pipeline.skip``): with fixes
     tied to frame times, to a wanted frame's and an ignored one's, the log is byte for byte the
     message path's (one call per frame), and so is every state; progress reaches the total."""
     cfg, paths, frames, fixes = drive
@@ -175,66 +174,48 @@ def test_bulk_rows_path_is_the_message_path_with_ties_and_progress(drive, tmp_pa
 
 
 @pytest.mark.parametrize("kind", ["messages", "rows"])
-def test_deferred_log_is_the_immediate_log_byte_for_byte(drive, tmp_path, monkeypatch, kind):
-    """The daemon's pipeline defers an output step's log records until its frames are sent
-    (``defer_log``), and the daemon writes them after the next call that sends nothing, whose
-    own records queue behind them (``Daemon._emit``): during a call that sends frames nothing
-    reaches the log; in the end the log is the replay's (immediate) log byte for byte."""
-    from navd.app.daemon import MAX_DEFERRED_LOG
+def test_deferred_log_is_the_immediate_log_byte_for_byte(drive, tmp_path, kind):
+    """The daemon sends a step's frames before it logs (``Daemon._emit``): the records of a step
+    that sent frames wait in its log's queue, written after the next step that sends nothing
+    (its own records queued behind them): during a step that sends frames nothing reaches the
+    log; in the end the log is the immediate log (each step's records written at once) byte
+    for byte. For python-can's messages and for the bulk reader's rows made messages."""
+    from navd.app.daemon import MAX_DEFERRED_LOG, Daemon
+    from navd.log import NavLog
 
     cfg, paths, msgs, fixes = drive
-    rows = msgs if kind == "messages" else R.read_can_rows(paths["can"])  # on_frame / on_raw
-    checked = {"states": 0, "waited_over_a_frame": 0, "most_waiting": 0}
-
-    class AsTheDaemon(Pipeline):
-        def __init__(self, *a, **kw):
-            super().__init__(*a, defer_log=True, **kw)
-            close = self.log.close
-
-            def close_at_end():  # the daemon's shutdown writes what still waits, then closes
-                self.flush_log()
-                close()
-
-            self.log.close = close_at_end
-
-        def _sent(self, out, waiting_before=0, written_before=None):
-            if out.frames:  # Daemon._emit: the frames go out, the records wait
-                if out.state is not None and self.log is not None:
-                    assert self._pending_log
-                    checked["states"] += 1
-                if written_before is not None:  # on_frame: it wrote nothing
-                    assert self.log.messages == written_before
-                    checked["waited_over_a_frame"] += waiting_before > 0
-                checked["most_waiting"] = max(checked["most_waiting"], self.log_pending)
-                if self.log_pending > MAX_DEFERRED_LOG:
-                    self.flush_log()
-            else:
-                self.flush_log()
-            return out
-
-        def on_raw(self, *args):
-            return self._sent(super().on_raw(*args))
-
-        def on_row(self, k):
-            return self._sent(super().on_row(k))
-
-        def on_data_row(self, k, *fields):
-            return self._sent(super().on_data_row(k, *fields))
-
-        def on_ignored_row(self, k):
-            return self._sent(super().on_ignored_row(k))
-
-        def on_frame(self, msg):
-            waiting, written = self.log_pending, self.log.messages
-            return self._sent(super().on_frame(msg), waiting, written)
-
-        def on_fix(self, fix, raw=None, t_now=None):
-            return self._sent(super().on_fix(fix, raw, t_now))
-
+    if kind == "rows":  # the daemon takes can.Message objects
+        msgs = [can.Message(timestamp=r[0], arbitration_id=r[1], is_extended_id=r[2], dlc=r[3],
+                            data=bytes.fromhex(r[4]), channel=r[5]) for r in R.read_can_rows(paths["can"])]
+    events = list(R.merge(msgs, fixes))
     a, b = tmp_path / "immediate.mcap", tmp_path / "deferred.mcap"
-    R.run_events(cfg, rows, fixes, a)
-    monkeypatch.setattr(R, "Pipeline", AsTheDaemon)
-    R.run_events(cfg, rows, fixes, b, log_process=False)  # the daemon's log: in its process
+    pipe = Pipeline(cfg, defer_controls=True)
+    with NavLog(a) as log:
+        for is_frame, ev in events:
+            if is_frame:
+                log.write([("can_rx", (ev,)), *pipe.on_frame(ev).records])
+            else:
+                log.write(pipe.on_fix(ev[1], ev[2], ev[0]).records)
+    checked = {"states": 0, "waited_over_a_frame": 0, "most_waiting": 0}
+    d = Daemon(cfg, logging_enabled=False, warm_up=False, quiet=True)
+    d.pipeline = pipe = Pipeline(cfg, defer_controls=True)
+    d.navlog = log = NavLog(b)
+    d._send = lambda frames: None
+    for is_frame, ev in events:
+        waiting, written = len(d.log_waiting), log.messages
+        out = pipe.on_frame(ev) if is_frame else pipe.on_fix(ev[1], ev[2], ev[0])
+        queued = waiting + is_frame + len(out.records)
+        d._emit(out, ev if is_frame else None)
+        if out.frames:  # the frames go out, the records wait
+            checked["most_waiting"] = max(checked["most_waiting"], queued)
+            if queued <= MAX_DEFERRED_LOG:
+                assert log.messages == written and len(d.log_waiting) == queued
+                checked["states"] += out.state is not None
+                checked["waited_over_a_frame"] += is_frame and waiting > 0
+        else:
+            assert not d.log_waiting
+    d._write_log()  # the daemon's shutdown writes what still waits, then closes
+    log.close()
     assert checked["states"] > 1000
     assert 0 < checked["most_waiting"] <= MAX_DEFERRED_LOG + 8
     if kind == "messages":  # two output steps in a row: the first's records waited over the second
@@ -257,9 +238,9 @@ def test_replay_with_controls_deferred_is_the_eager_log_byte_for_byte(drive, tmp
             super().__init__(*a, defer_controls=False, **kw)
 
     class Watched(Pipeline):
-        def _outputs(self, now):
+        def _outputs(self, now, records=None):
             seen["deferred"] = max(seen["deferred"], self.estimator._deferred)
-            return super()._outputs(now)
+            return super()._outputs(now, records)
 
     a, b = tmp_path / "deferred.mcap", tmp_path / "eager.mcap"
     monkeypatch.setattr(R, "Pipeline", Watched)

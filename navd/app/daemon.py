@@ -5,27 +5,22 @@ shape: no python-can Notifier, whose thread can die silently or spin on a failed
 
     loop, at least every LOOP_S (25 Hz) even when the bus is silent:
         msg = bus.recv(LOOP_S)       kernel filters: only the car's input ids (and error frames)
-        pipeline.on_frame(msg)       -> frames to send (navd's own ids only)
+        out = pipeline.on_frame(msg) -> frames to send (navd's own ids only), log records
+        _emit(out, msg)              the frames on the bus, then the records to the log's queue
         drain the GNSS queue         fix time mapped onto navd's clock (navd.gnss.clock)
         pipeline.tick(now)           status even without inputs
         timers                       human status line, sd_notify STATUS/WATCHDOG, learned params
 
-Time: navd's clock is monotonic (``navd.app.loopclock.TimeBase``: the monotonic clock in UTC
-seconds as of the start), for the frames, the ticks, the GNSS arrivals and the log. The
-kernel stamps received frames with the wall clock: the stamps are mapped onto navd's clock,
-and a step of the wall clock (NTP, chrony, ``date -s``) is seen as a jump of its offset from
-the monotonic clock: logged (an event ``navd.clock`` in the MCAP log) and shown in the status
-line, but nothing of the estimate, the output or the log's times moves with it.
+The log's queue (``_emit``): every record joins it, in order, and ``_write_log`` writes it
+whole after a frame whose step sent nothing, after a receive that timed out, with an event, or
+once it holds MAX_DEFERRED_LOG records: so no state frame waits for the log.
 
-Bus failures (measured in tests/test_harness_uml.py on a real vcan0): link down -> recv raises
-``CanOperationError`` (errno ENETDOWN) once, then only times out, send raises every time;
-interface deleted -> ENODEV once, and the socket never works again, even when the interface
-comes back; opening a missing interface raises a plain ``OSError`` (ENODEV). So on any error
-the bus is closed and re-opened with exponential back-off (``can.reconnect_min_s`` ..
-``reconnect_max_s``); for socketcan the interface's IFF_UP flag is read at each open and once
-a second (the one-shot ENETDOWN is easy to miss). Error frames are counted; bus-off
-(CAN_ERR_BUSOFF) closes and re-opens the bus like a failure. The estimator is kept across an
-outage: predictions resume with the inputs, and the decoder's timeouts flag the gap.
+Time: navd's clock is monotonic (``navd.app.loopclock.TimeBase``: the monotonic clock in UTC
+seconds as of the start), for the frames, the ticks, the GNSS arrivals and the log. The kernel
+stamps received frames with the wall clock: the stamps are mapped onto navd's clock, and a step
+of the wall clock (NTP, ``date -s``) is seen as a jump of its offset from the monotonic clock:
+logged (an event ``navd.clock``) and shown in the status line, nothing else moves with it.
+The bus (``navd.app.bus``): closed and re-opened with back-off on any failure.
 
 Signals (flags checked by the loop): SIGTERM/SIGINT -> ordered shutdown: stop receiving, stop
 the GNSS sources, send a final NAVD_STATUS, save the learned parameters, close the log. With
@@ -40,7 +35,6 @@ STALL_S (the estimator cannot use them).
 
 from __future__ import annotations
 
-import errno
 import logging
 import math
 import os
@@ -55,65 +49,28 @@ from typing import Any, Callable, TextIO
 
 import can
 
-from navd.io.can.rawio import RawSocketIO, send_each
+from navd.app.bus import LINK_CHECK_S, LINK_POLL_S, LOOP_S, DaemonBus, _describe
+from navd.app.loopclock import READ_EVERY, LoopClock, TimeBase
+from navd.app.notify import Notifier
+from navd.app.pipeline import Outputs, Pipeline
+from navd.app.statustext import DaemonText, _alert_detail, _hms
 from navd.config import Config
 from navd.errors import BusError, LogError
 from navd.gnss.clock import GnssClock
-from navd.app.loopclock import READ_EVERY, LoopClock, TimeBase
-from navd.app.notify import Notifier
-from navd.app.pipeline import GNSS_DEAD_RECKONING, GNSS_LOST, GNSS_NONE, GNSS_OK, Pipeline
+from navd.io.can.rawio import RawSocketIO
+from navd.log.records import Record
 
 log = logging.getLogger("navd.daemon")
 
-LOOP_S = 0.04  # s: the longest the loop blocks (timers, GNSS queue and signals at >= 25 Hz)
-#: log records (calls into the log) that output steps may leave waiting for a frame that sends
-#: nothing, or a quiet bus (see Daemon._emit): a few steps' worth, for a car whose every frame
-#: is an output step
+#: log records that may wait in the log's queue for a frame that sends nothing, or a quiet bus
+#: (``Daemon._emit``): a few steps' worth, for a car whose every frame is an output step
 MAX_DEFERRED_LOG = 64
 SAVE_EVERY_S = 60.0  # s between two saves of the learned parameters
-LINK_CHECK_S = 1.0  # s between two reads of the interface's IFF_UP flag (socketcan)
-LINK_POLL_S = 0.05  # s between two reads of IFF_UP while waiting for a downed link to come back
 IDLE_GAP_S = 0.5  # s on navd's clock without a frame before ticks run on the clock, not the frames
 MAX_PENDING_FIXES = 1000  # fixes held back while the loop catches up with the bus (100 s at 10 Hz)
 #: s without a state while the car's inputs decode: the loop cannot produce states; the
 #: watchdog is not fed (systemd restarts navd after WatchdogSec) and the status says so
 STALL_S = 2.0
-
-# linux/can/error.h: error class bits in the id of an error frame, controller state in data[1]
-CAN_ERR_BUSOFF = 0x00000040
-CAN_ERR_RESTARTED = 0x00000100
-CAN_ERR_CRTL = 0x00000004
-CAN_ERR_CRTL_PASSIVE = 0x10 | 0x20  # RX_PASSIVE | TX_PASSIVE
-CAN_ERR_CRTL_WARNING = 0x04 | 0x08
-CAN_ERR_CRTL_ACTIVE = 0x40
-IFF_UP = 0x1
-RCVBUF_BYTES = 4 << 20  # the CAN socket's receive queue: seconds of input, not ~1 s (the default)
-SO_RCVBUFFORCE = 33  # asm-generic/socket.h: beyond rmem_max, for root (Python has no name)
-
-GNSS_NAMES = {GNSS_NONE: "none", GNSS_LOST: "lost", GNSS_OK: "ok", GNSS_DEAD_RECKONING: "dead reckoning"}
-
-#: errnos of send() that mean "try later", not "the bus is gone" (a full transmit queue)
-_TRANSIENT_SEND = {errno.ENOBUFS, errno.EAGAIN}
-
-
-def _transient_send(exc: BaseException) -> bool:
-    """A send that failed for now (a full transmit queue), not because the bus is gone."""
-    return _errno_of(exc) in _TRANSIENT_SEND or (isinstance(exc, can.CanOperationError)
-                                                 and "timed out" in str(exc).lower())
-
-
-def _errno_of(exc: BaseException) -> int | None:
-    code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
-    if code is None and exc.__cause__ is not None:
-        code = getattr(exc.__cause__, "errno", None)
-    return code if isinstance(code, int) else None
-
-
-def _describe(exc: BaseException) -> str:
-    code = _errno_of(exc)
-    name = errno.errorcode.get(code, "") if code else ""
-    return f"{name}: {exc}" if name else f"{type(exc).__name__}: {exc}"
-
 
 def apply_overrides(config: Config, *, interface: str | None = None, channel: str | None = None,
                     log_dir: str | os.PathLike | None = None, state_dir: str | os.PathLike | None = None) -> Config:
@@ -131,7 +88,8 @@ def apply_overrides(config: Config, *, interface: str | None = None, channel: st
     return replace(config, **kw)
 
 
-class Daemon:
+
+class Daemon(DaemonBus, DaemonText):
     """``navd run``: see the module docstring.
 
     config: the loaded configuration (overrides applied); logging: False for ``--no-log``;
@@ -195,6 +153,8 @@ class Daemon:
                                     max_sync_error_s=1.0 * max(1.0, self.time_scale))
         self.idle_gap_s = IDLE_GAP_S * max(1.0, self.time_scale)
         self._pending_fixes: deque = deque()
+        #: the log's queue: records waiting to be written, in order (``_emit``)
+        self.log_waiting: list[Record] = []
         self.own_ids = set(config.output.frame_ids.values())
 
         #: bus state for the status: "ok", "down (reason)", "bus-off", "error-passive", ...
@@ -250,7 +210,7 @@ class Daemon:
                     log.warning("%s: unfinished log %s (%d messages kept)", p, rep.action, rep.messages)
                 except LogError as exc:
                     log.error("%s: cannot repair: %s", p, exc)
-            from navd.replay.run import config_attachment_name, log_attachments
+            from navd.log.config_files import config_attachment_name, log_attachments
 
             # as the replay attaches them ("<role>/<file name>"), so that ``navd replay LOG``
             # rebuilds this configuration from the log alone
@@ -291,8 +251,7 @@ class Daemon:
         # defer_controls: the input frames that make no output only go into the history, and
         # the next output step applies them in one compiled call; the same numbers, and on the
         # reference car's drive 7 % fewer instructions a frame (callgrind; see the commit)
-        self.pipeline = Pipeline(cfg, log=self.navlog, frame=frame, learned=learned, defer_log=True,
-                                 defer_controls=True)
+        self.pipeline = Pipeline(cfg, frame=frame, learned=learned, defer_controls=True)
         if self.time_scale > 1.0:
             # "stale" is arrival minus time of validity on navd's clock: scaled as well
             self.pipeline.sanity.max_age_s *= self.time_scale
@@ -304,162 +263,6 @@ class Daemon:
         self.pipeline.gnss_source_state = self._gnss_sources_text
         if not self.sources and not any(s.type == "can" for s in cfg.gnss.sources):
             log.warning("no GNSS source configured: dead reckoning only")
-
-    # ------------------------------------------------------------------ the bus
-    def _make_bus(self) -> can.BusABC:
-        if self.bus_factory is not None:
-            return self.bus_factory()
-        c = self.config.can
-        kw: dict[str, Any] = {"interface": c.interface, "channel": c.channel,
-                              "can_filters": self.pipeline.decoder.can_filters,
-                              "receive_own_messages": c.receive_own_messages}
-        if c.bitrate is not None:
-            kw["bitrate"] = c.bitrate
-        kw.update(self.bus_kwargs)
-        return can.Bus(**kw)
-
-    def _link_down_reason(self) -> str | None:
-        """For socketcan: 'interface down' when IFF_UP is clear, 'no such interface' when it
-        is gone; None otherwise (or for other interfaces)."""
-        c = self.config.can
-        if c.interface != "socketcan" or self.bus_factory is not None:
-            return None
-        try:
-            flags = int(Path(f"/sys/class/net/{c.channel}/flags").read_text(), 16)
-        except FileNotFoundError:
-            return "ENODEV: no such interface"
-        except (OSError, ValueError):
-            return None
-        return None if flags & IFF_UP else "ENETDOWN: interface down"
-
-    def _try_open(self, now_m: float) -> bool:
-        self.open_attempts.append(now_m)
-        self.counters["bus_open_attempts"] += 1
-        down = None
-        try:
-            down = self._link_down_reason()
-            if down is not None:
-                raise BusError(down)
-            bus = self._make_bus()
-        except (can.CanError, OSError, BusError, ValueError) as exc:
-            delay = min(self.config.can.reconnect_max_s, self.config.can.reconnect_min_s * 2.0 ** min(self._attempt, 30))
-            self._attempt += 1
-            self._wait_link = isinstance(exc, BusError) and down is not None
-            self._next_open = now_m + delay
-            self._set_bus_state(f"down ({_describe(exc)})")
-            if self._attempt == 1 or self._attempt % 10 == 0:
-                log.warning("%s %s: cannot open (%s); retrying in %.1f s (attempt %d)",
-                            self.config.can.interface, self.config.can.channel, _describe(exc), delay, self._attempt)
-            return False
-        self._grow_receive_queue(bus)
-        self.bus = bus
-        # SocketCAN: one system call per output step's frames, one per batch received
-        # (navd.io.can.rawio); NAVD_NO_MMSG=1 sends and receives a frame per call, as before
-        batch = os.environ.get("NAVD_NO_MMSG", "") in ("", "0")
-        self._raw = RawSocketIO(bus, LOOP_S, batch=batch) if RawSocketIO.usable(bus) else None
-        self._attempt = 0
-        self._wait_link = False
-        self.counters["bus_opens"] += 1
-        self._next_link_check = now_m + LINK_CHECK_S
-        self._set_bus_state("ok")
-        log.info("bus %s %s open, receive filters %s, %s", self.config.can.interface, self.config.can.channel,
-                 ", ".join(f"0x{f['can_id']:X}" for f in self.pipeline.decoder.can_filters),
-                 "python-can I/O" if self._raw is None else
-                 "raw socket I/O (recvmmsg, sendmmsg)" if self._raw.batched else "raw socket I/O")
-        return True
-
-    def _grow_receive_queue(self, bus: can.BusABC) -> None:
-        """A stall of this loop (a log flush, a starved VM) must delay inputs, not lose them:
-        the default queue (rmem_default, ~200 KiB) holds ~1.4 s of navd's two 100 Hz inputs
-        (measured in UML: 68 frames lost under host load). Root may go beyond rmem_max."""
-        sock = getattr(bus, "socket", None)
-        if sock is None or not hasattr(sock, "setsockopt"):
-            return
-        import socket as _s
-
-        for opt in (SO_RCVBUFFORCE, _s.SO_RCVBUF):
-            try:
-                sock.setsockopt(_s.SOL_SOCKET, opt, RCVBUF_BYTES)
-                return
-            except OSError:
-                continue
-
-    def _bus_failed(self, reason: str) -> None:
-        """Close the bus and schedule a re-open (the estimator is kept)."""
-        self.counters["bus_failures"] += 1
-        log.error("bus %s: %s; closing, re-opening with back-off", self.config.can.channel, reason)
-        self._close_bus()
-        self._set_bus_state(f"down ({reason})")
-        now_m = time.monotonic()
-        self._next_open = now_m + self.config.can.reconnect_min_s
-        self._attempt = 1
-        self._wait_link = self._link_down_reason() is not None
-        if self.navlog is not None:
-            if self.pipeline is not None:
-                self.pipeline.flush_log()  # the step whose send failed goes in the log first
-            self.navlog.event(self.clock(), "error", f"bus down: {reason}", name="navd.bus")
-
-    def _close_bus(self) -> None:
-        if self.bus is not None:
-            try:
-                self.bus.shutdown()
-            except Exception as exc:  # a failing bus may fail to close too
-                log.debug("bus shutdown: %s", exc)
-            self.bus = None
-            self._raw = None
-
-    def _set_bus_state(self, st: str) -> None:
-        if st != self.bus_state:
-            log.info("bus %s: %s -> %s", self.config.can.channel, self.bus_state, st)
-        self.bus_state = st
-        if self.pipeline is not None:
-            self.pipeline.bus_state = st
-
-    def _error_frame(self, msg: can.Message) -> None:
-        self.counters["error_frames"] += 1
-        cls = msg.arbitration_id
-        data = bytes(msg.data)
-        if cls & CAN_ERR_BUSOFF:
-            self.counters["bus_off"] += 1
-            self._bus_failed("bus-off")
-            return
-        if cls & CAN_ERR_RESTARTED:
-            self._set_bus_state("ok")
-            return
-        if cls & CAN_ERR_CRTL and len(data) > 1:
-            if data[1] & CAN_ERR_CRTL_PASSIVE:
-                self._set_bus_state("error-passive")
-            elif data[1] & CAN_ERR_CRTL_WARNING:
-                self._set_bus_state("error-warning")
-            elif data[1] & CAN_ERR_CRTL_ACTIVE:
-                self._set_bus_state("ok")
-
-    def _send(self, frames: list[can.Message]) -> None:
-        own = [f for f in frames if f.arbitration_id in self.own_ids]
-        # never transmit on an id that is not navd's own (a bug upstream must not reach the car)
-        self.counters["tx_refused"] += len(frames) - len(own)
-        if self.bus is None:
-            self.counters["tx_dropped"] += len(own)
-            return
-        # SocketCAN: the step's frames in as few system calls as the kernel takes them
-        # (navd.io.can.rawio); another bus: python-can's send, frame by frame
-        send_many = self._raw.send_many if self._raw is not None else self._bus_send_many
-        i = 0
-        while i < len(own):
-            n, exc = send_many(own[i:])
-            self.counters["tx"] += n
-            i += n
-            if exc is not None:  # own[i] was not sent
-                self.counters["tx_dropped"] += 1
-                i += 1
-                if not _transient_send(exc):
-                    self._bus_failed(_describe(exc))
-                    return
-
-    def _bus_send_many(self, frames: list[can.Message]) -> tuple[int, Exception | None]:
-        """``RawSocketIO.send_many``'s contract on any python-can bus."""
-        bus = self.bus
-        return send_each(lambda f: bus.send(f, timeout=0.01), frames)
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> int:
@@ -479,14 +282,13 @@ class Daemon:
         return 0
 
     def _loop(self, t0m: float) -> None:
-        pipe = self.pipeline
         cfg = self.config
         next_status_m = t0m + self.status_every
         next_notify_m = t0m
         wd = self.notifier.watchdog_interval()
         next_wd_m = t0m
         next_save_m = t0m + SAVE_EVERY_S
-        next_tick_m = t0m
+        self._next_tick_m = t0m
         self._next_link_check = t0m + LINK_CHECK_S
         deadline_m = t0m + self.max_seconds if self.max_seconds is not None else math.inf
         status_period = 1.0 / cfg.output.status_hz
@@ -502,40 +304,7 @@ class Daemon:
             if now_m >= deadline_m:
                 self.request_stop("max-seconds")
                 break
-            idle = True
-            # 1. CAN
-            if self.bus is None:
-                if self._wait_link and now_m < self._next_open and now_m >= self._next_link_poll:
-                    # the back-off is for opens that fail; a link coming back up is seen here
-                    # within LINK_POLL_S instead of up to reconnect_max_s later
-                    self._next_link_poll = now_m + LINK_POLL_S
-                    if self._link_down_reason() is None:
-                        self._next_open = now_m
-                if now_m >= self._next_open and self._try_open(now_m):
-                    self._on_bus_open()
-                else:
-                    time.sleep(max(0.0, min(LINK_POLL_S if self._wait_link else LOOP_S,
-                                            self._next_open - now_m)))
-            else:
-                try:
-                    msg = self._recv(pipe)
-                except (can.CanError, OSError, ValueError) as exc:
-                    self._bus_failed(_describe(exc))
-                    msg = None
-                if msg is not None:
-                    idle = False
-                    if tb is not None:
-                        msg.timestamp = tb.map(msg.timestamp)
-                    clock.frame(msg.timestamp)
-                    if msg.is_error_frame:
-                        self._error_frame(msg)
-                    else:
-                        self._emit(pipe.on_frame(msg))
-                if self.bus is not None and now_m >= self._next_link_check:
-                    self._next_link_check = now_m + LINK_CHECK_S
-                    down = self._link_down_reason()
-                    if down is not None:
-                        self._bus_failed(down)
+            idle = self._can_step(now_m)  # 1. CAN
             if tb is not None and len(tb.steps) != self._steps_seen:
                 self._clock_stepped()
             # 2. GNSS
@@ -544,17 +313,8 @@ class Daemon:
             # not wait; only a receive that timed out waited, up to LOOP_S)
             if idle:
                 now_m = clock.read()
-            if idle or now_m >= next_tick_m + 1.0:
-                # status goes out even without inputs. While frames flow (the last one less
-                # than idle_gap_s ago) their stamps are the time, so that the schedule never
-                # sees two clocks; only a quiet bus hands the time over to navd's clock
-                next_tick_m = now_m + LOOP_S
-                t_clk = self.clock()
-                if idle and (pipe.t_last is None or t_clk - pipe.t_last > self.idle_gap_s):
-                    t_tick = max(t_clk, pipe.t_last or t_clk)
-                else:
-                    t_tick = pipe.t_last
-                self._emit(pipe.tick(t_tick))
+            if idle or now_m >= self._next_tick_m + 1.0:
+                self._tick(now_m, idle)
             if now_m >= next_status_m:
                 next_status_m = now_m + self.status_every
                 self._print(self.status_line())
@@ -579,6 +339,56 @@ class Daemon:
                 next_save_m = now_m + SAVE_EVERY_S
                 self._save_learned()
 
+    def _can_step(self, now_m: float) -> bool:
+        """The loop's CAN part: a frame received and handled, or the bus re-opened; True
+        when no frame came (the bus was quiet, or is down)."""
+        if self.bus is None:
+            if self._wait_link and now_m < self._next_open and now_m >= self._next_link_poll:
+                # the back-off is for opens that fail; a link coming back up is seen here
+                # within LINK_POLL_S instead of up to reconnect_max_s later
+                self._next_link_poll = now_m + LINK_POLL_S
+                if self._link_down_reason() is None:
+                    self._next_open = now_m
+            if now_m >= self._next_open and self._try_open(now_m):
+                self._on_bus_open()
+            else:
+                time.sleep(max(0.0, min(LINK_POLL_S if self._wait_link else LOOP_S, self._next_open - now_m)))
+            return True
+        idle = True
+        try:
+            msg = self._recv()
+        except (can.CanError, OSError, ValueError) as exc:
+            self._bus_failed(_describe(exc))
+            msg = None
+        if msg is not None:
+            idle = False
+            if self.timebase is not None:
+                msg.timestamp = self.timebase.map(msg.timestamp)
+            self.loop_clock.frame(msg.timestamp)
+            if msg.is_error_frame:
+                self._error_frame(msg)
+            else:
+                self._emit(self.pipeline.on_frame(msg), msg)
+        if self.bus is not None and now_m >= self._next_link_check:
+            self._next_link_check = now_m + LINK_CHECK_S
+            down = self._link_down_reason()
+            if down is not None:
+                self._bus_failed(down)
+        return idle
+
+    def _tick(self, now_m: float, idle: bool) -> None:
+        """Status goes out even without inputs. While frames flow (the last one less than
+        idle_gap_s ago) their stamps are the time, so that the schedule never sees two clocks;
+        only a quiet bus hands the time over to navd's clock."""
+        pipe = self.pipeline
+        self._next_tick_m = now_m + LOOP_S
+        t_clk = self.clock()
+        if idle and (pipe.t_last is None or t_clk - pipe.t_last > self.idle_gap_s):
+            t_tick = max(t_clk, pipe.t_last or t_clk)
+        else:
+            t_tick = pipe.t_last
+        self._emit(pipe.tick(t_tick))
+
     def _clock_stepped(self) -> None:
         """The wall clock stepped (``TimeBase.steps``): say it, in the log and on the terminal;
         navd's own clock did not move."""
@@ -589,9 +399,7 @@ class Daemon:
                     f"the wall clock is now {tb.wall_minus_navd():+.3f} s from it")
             log.warning("%s", text)
             self._alert_lines.append(f"{_hms(t)} CLOCK {text}")
-            if self.navlog is not None:
-                self.pipeline.flush_log()
-                self.navlog.event(t, "warning", text, name="navd.clock")
+            self._event("warning", text, name="navd.clock", t=t)
         self._steps_seen = len(tb.steps)
 
     def _check_stall(self, now_m: float) -> bool:
@@ -616,10 +424,7 @@ class Daemon:
             self.ready_sent = True
             self.notifier.ready()
             self.notifier.status(self.notify_text())
-        if self.navlog is not None:
-            if self.pipeline is not None:
-                self.pipeline.flush_log()  # the records before the outage go first
-            self.navlog.event(self.clock(), "info", f"bus {self.config.can.channel} open", name="navd.bus")
+        self._event("info", f"bus {self.config.can.channel} open", name="navd.bus")
 
     def _drain_gnss(self, idle: bool) -> None:
         """Take the sources' fixes, map their times onto navd's clock, and hand each to the
@@ -651,38 +456,48 @@ class Daemon:
                 fix = pending.popleft()
                 self._emit(pipe.on_fix(fix, None, t_now=max(ref if pipe.t_last is None else pipe.t_last, fix.t)))
 
-    def _recv(self, pipe: Pipeline) -> can.Message | None:
-        """The next frame, or None after LOOP_S without one; then the log records still
-        waiting (``_emit``) are written."""
+    def _recv(self) -> can.Message | None:
+        """The next frame, or None after LOOP_S without one; then the log's queue is written."""
         raw = self._raw
         msg = raw.recv() if raw is not None else self.bus.recv(LOOP_S)
         if msg is None:
-            pipe.flush_log()
+            self._write_log()
         return msg
 
-    def _emit(self, out) -> None:
-        """An output step: its frames on the bus first, then the alert lines for the terminal.
-        The log records of a step that sent frames (the pipeline defers them, so that the log
-        is not between an input and its state frame) wait for the next frame that sends
-        nothing, whose handling writes them after its own (``Pipeline.on_frame`` queues its
-        record behind them), or for a receive that times out (``_recv``), or for whatever is
-        logged next, which writes them first: the records keep their order. So the log's
-        ~0.2 ms of Python runs when navd has just handled a frame that sent nothing, never
-        between an input and its state frame nor while a receiver of navd's frames that shares
-        its CPU or interpreter could be running, and costs no wake of its own. More than
-        MAX_DEFERRED_LOG records waiting (a car whose every frame is an output step) are
-        written at once."""
-        pipe = self.pipeline
+    # ------------------------------------------------------------------ the log
+    def _emit(self, out: Outputs, received: can.Message | None = None) -> None:
+        """A step's outputs (``received``: the frame it was given): its frames on the bus first,
+        then the frame's record and the step's join the log's queue, written now unless the
+        step sent frames: then they wait for a frame that sends nothing (written after its
+        own), a receive that times out (``_recv``), an event, or MAX_DEFERRED_LOG records. So
+        the log's ~0.2 ms of Python runs when navd has just handled a frame that sent nothing,
+        never between an input and its state frame nor while a receiver of navd's frames that
+        shares its CPU could be running, and costs no wake of its own."""
         if out.state is not None:
             self._last_state_m = self._now_m
         if out.frames:
             self._send(out.frames)
-            if pipe.log_pending > MAX_DEFERRED_LOG:
-                pipe.flush_log()
-        else:
-            pipe.flush_log()
+        if self.navlog is not None:
+            waiting = self.log_waiting
+            if received is not None and math.isfinite(received.timestamp):
+                waiting.append(("can_rx", (received,)))
+            waiting += out.records
+            if not out.frames or len(waiting) > MAX_DEFERRED_LOG:
+                self._write_log()
         if out.alert_changes:
             self._alerts_changed(out)
+
+    def _event(self, level: str, text: str, name: str, t: float | None = None) -> None:
+        """An event (``t``: default now) to the log, after the records waiting."""
+        if self.navlog is not None:
+            self.log_waiting.append(("event", (self.clock() if t is None else t, level, text, name)))
+            self._write_log()
+
+    def _write_log(self) -> None:
+        """The log's queue, written: the one place the daemon writes its log."""
+        if self.log_waiting:
+            records, self.log_waiting = self.log_waiting, []
+            self.navlog.write(records)
 
     def _alerts_changed(self, out) -> None:
         t = out.state["t"] if out.state else self.clock()
@@ -730,18 +545,18 @@ class Daemon:
                 log.warning("stopping %s: %s", s, exc)
         pipe = self.pipeline
         if pipe is not None:
-            pipe.flush_log()
             now = max(self.clock(), pipe.t_last or 0.0)
             status = pipe.status(now)
             status["stopping"] = True
             self.final_status = status
+            frames = pipe.encoder.encode_status(status, now) if self.config.output.enabled else []
             if self.navlog is not None:
-                self.navlog.status(now, status)
-                self.navlog.event(now, "info", f"navd stopping ({self.stop_reason})", name="navd")
+                self.log_waiting += [("status", (now, status)),
+                                     ("event", (now, "info", f"navd stopping ({self.stop_reason})", "navd"))]
+                if frames:
+                    self.log_waiting.append(("can_tx", (frames,)))
+                self._write_log()
             if self.config.output.enabled:
-                frames = pipe.encoder.encode_status(status, now)
-                if self.navlog is not None:
-                    self.navlog.can_tx_many(frames)
                 self._send(frames)
             self._save_learned()
             self._maybe_save_origin()
@@ -754,80 +569,6 @@ class Daemon:
                 log.error("closing the log: %s", exc)
         self._print(self.status_line() + " | stopped")
         self.notifier.close()
-
-    # ------------------------------------------------------------------ status text
-    def _gnss_sources_text(self) -> str:
-        """The status's ``gnss_source``: each source's name and state, or "can" / "none"."""
-        if self.sources:
-            return ",".join(f"{s.name}:{s.state}" for s in self.sources)
-        if any(s.type == "can" for s in self.config.gnss.sources):
-            return "can"
-        return "none"
-
-    def _gnss_text(self) -> str:
-        pipe = self.pipeline
-        g = GNSS_NAMES.get(pipe.gnss_state(self.clock()), "?")
-        src = self._gnss_sources_text()
-        if g == "ok":
-            return f"GNSS ok ({src})"
-        if src == "none":  # no source at all: "none" is never a source's name and state
-            return "GNSS none: dead reckoning"
-        return f"GNSS {g} ({src}): dead reckoning"
-
-    def _bus_text(self) -> str:
-        return f"bus {self.config.can.channel} {self.bus_state}"
-
-    def status_line(self) -> str:
-        """One human line: time, bus, GNSS, speed, heading, position std, active alerts."""
-        pipe = self.pipeline
-        now = self.clock()
-        parts = [_hms(now), self._bus_text(), self._gnss_text()]
-        s = pipe.last_state if pipe is not None else None
-        if s is not None:
-            parts.append(f"{s['speed']:5.1f} m/s hdg {math.degrees(s['heading']):6.1f} deg "
-                         f"std {max(s['std_x'], s['std_y']):.1f} m")
-        else:
-            parts.append("no estimate yet")
-        active = [n for n, (on, _) in pipe.estimator.alerts.state().items() if on] if pipe else []
-        why = pipe.estimator.alerts.degraded_reasons if pipe else ()
-        parts.append("alerts: " + (", ".join(f"{n} ({', '.join(why)})" if n == "ESTIMATE_DEGRADED" and why else n
-                                             for n in active) if active else "none"))
-        parts.extend(self._trouble())
-        if self.navlog is not None:
-            fl = self.navlog.flags()
-            if fl["log_disk_full"] or fl["log_dropped"]:
-                parts.append(f"log: disk full, {fl['log_dropped']} dropped" if fl["log_disk_full"]
-                             else f"log: {fl['log_dropped']} dropped")
-        elif self.logging_enabled:
-            parts.append("log: off (cannot open)")
-        return " | ".join(parts)
-
-    def notify_text(self) -> str:
-        """The sd_notify STATUS= text: bus, GNSS, speed, alerts."""
-        pipe = self.pipeline
-        s = pipe.last_state
-        active = [n for n, (on, _) in pipe.estimator.alerts.state().items() if on]
-        speed = f"{s['speed']:.1f} m/s" if s is not None else "no estimate"
-        return " | ".join([self._bus_text(), self._gnss_text(), speed,
-                           "alerts: " + (", ".join(active) if active else "none"), *self._trouble()])
-
-    def _trouble(self) -> list[str]:
-        """The status's words for a stalled estimator and a stepped wall clock."""
-        out = []
-        if self._stalled:
-            out.append("STALLED: no state while the inputs decode")
-        tb = self.timebase
-        if tb is not None and tb.steps:
-            out.append(f"clock: stepped {len(tb.steps)}x, wall {tb.wall_minus_navd():+.3f} s from navd's")
-        return out
-
-    def _print(self, line: str) -> None:
-        if self.quiet:
-            return
-        try:
-            print(line, file=self.out, flush=True)
-        except (OSError, ValueError):
-            pass  # a closed terminal must not stop navd
 
 
 def warm_up_estimator(config: Config, seconds: float = 3.0) -> None:
@@ -865,21 +606,6 @@ def warm_up_estimator(config: Config, seconds: float = 3.0) -> None:
     pipe.tick(t0 + seconds + 1.0)
     pipe.status(t0 + seconds + 1.0)
 
-
-def _hms(t: float) -> str:
-    if not math.isfinite(t):
-        return "--:--:--.-"
-    return time.strftime("%H:%M:%S", time.gmtime(t)) + f".{int((t % 1) * 10)}"
-
-
-def _alert_detail(name: str, s: dict | None, reasons: tuple[str, ...] = ()) -> str:
-    if s is None:
-        return ""
-    if name == "SKID":
-        return f": {s['speed']:.1f} m/s, R/nominal {s['R_rel']:.2f}, wheel locked {s['wheel_locked']}"
-    if name == "ESTIMATE_DEGRADED" and reasons:
-        return f": {', '.join(reasons)}, {s['speed']:.1f} m/s"
-    return f": {s['speed']:.1f} m/s"
 
 
 __all__ = ["Daemon", "apply_overrides", "warm_up_estimator", "LOOP_S"]

@@ -1,50 +1,24 @@
 """A ``NavLog`` written by a process of its own: the replay's log on the machine's second core.
 
-    log = NavLog(out, ...)                      # checked and built here, as always
-    pipe = Pipeline(config, log=log, ...)
-    log = pipe.log = LogProcess.start(log, inherit=(rows, times), encoder=pipe.encoder) or log
-    ... pipe.on_row(k) ...
+    log = LogProcess.start(NavLog(out, ...), inherit=rows) or NavLog(...)   # None: no fork here
+    log.received(rows, k); log.write(out.records) ...                       # a LogSink, as NavLog
     log.close()                                 # the file is whole when this returns
 
-``LogProcess`` has the calls of ``NavLog`` that ``Pipeline`` makes. Each call is recorded (its
-name and arguments) and the records go to the child in batches, pickled, through a pipe; the
-child makes the same calls, in the same order, on the ``NavLog`` it inherited by ``fork()``,
-so the file is byte for byte the file of the in-process log (tests/test_mcaplog_process.py).
+The records go to the child in batches, pickled, through a pipe; the child writes them, in the
+same order, to the ``NavLog`` it inherited by ``fork()``, so the file is byte for byte the
+in-process log's (tests/test_mcaplog_process.py). Why: the log (JSON of every message, zstd, the
+MCAP records) took 0.26 s of the RAV4 replay's 0.82 s, and the GIL keeps it from overlapping the
+replay in one interpreter; handing the records over costs a tenth of writing them. The child
+inherits the ``NavLog`` (built but not yet writing) and the CAN log's rows (``inherit``: the
+received frames go by index), and sends nothing back but its word at the end. Its pages are the
+parent's until either writes them (RAV4: parent 199 MB peak RSS, child 130 MB, mostly shared).
 
-Why: a replay's log (JSON of every message, zstd, the MCAP records) took 0.26 s of the RAV4
-replay's 0.82 s, a third; the replay's own work cannot overlap it in one interpreter (the
-GIL), and the goal is 100 times real time, 0.6 s. Handing the calls over costs the replay
-about a tenth of what making them did. The CPU time is not less (more, by the pickling on
-both sides): the wall time is, on a machine with a core to spare.
-
-The output frames too. In a replay they only go to the log, so the child makes them: it is
-handed the pipeline's encoder with the rest (``start(encoder=...)``), and the pipeline sends
-``encode_state``, ``encode_alerts`` and ``encode_status`` calls, as it would its encoder,
-and then ``can_tx_many`` of no frames (``Pipeline.frame_maker``, ``encodes``). The encoder makes the same calls in the same
-order there, so the frames, counters and CRCs are the same. The replay's process then runs
-fewer instructions than without a log (2,258 M against 2,361 M for the RAV4 replay,
-callgrind, aot).
-
-Memory: the child's pages are the parent's until either writes to them. For the RAV4 replay
-the parent's peak RSS was 199 MB (211 MB with the log in it), the child's 130 MB, most of it
-shared.
-
-What the child needs and does not get through the pipe, it inherits: the ``NavLog`` itself
-(built but not yet writing: a ``NavLog`` opens its file at its first message) and the rows of
-the CAN log (``inherit``), whose received frames the log writes by index
-(``NavLog.can_rx_source``). Nothing the child does comes back but its word at the end.
-
-Errors. The child's first error stops its calls; it finishes the file with what it had and
-says so, and the parent raises ``LogError`` at its next batch or at ``close()``. A child that
-dies (killed) makes the parent raise ``LogError`` naming the file. A parent that dies leaves
-the child an end of file on the pipe: it finishes the file with what came. SIGINT is the
-parent's to handle (it closes the log in order); the child ignores it.
-
-Where it does not run (``start`` returns None, and the log stays in the process): without
-``fork`` (not Linux, not macOS), in a daemonic process (a worker of ``replay_dir --jobs``,
-whose cores are taken already), with another Python thread running (a fork copies the
-locks that thread may hold). numpy's BLAS keeps threads of its own, which a fork does not
-copy: the child never calls BLAS.
+Errors: the child's first error stops it; it finishes the file with what it had, and the parent
+raises ``LogError`` at its next batch or at ``close()``; a child killed is a ``LogError`` naming
+the file; a parent gone leaves the child an end of file: it finishes the file with what came.
+SIGINT is the parent's (it closes the log in order). No process (``start`` returns None) without
+``fork``, in a daemonic process (``replay_dir --jobs``' workers), or with another thread running
+(a fork copies the locks it may hold); numpy's BLAS threads are not copied: the child never uses BLAS.
 """
 
 from __future__ import annotations
@@ -57,60 +31,62 @@ import pickle
 import signal
 import threading
 import time
-from typing import Any, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
 from navd.errors import LogError
 from navd.estimator.inputs import GnssFix
-from navd.log.writer import NavLog, frame_fields, row_of_fields, rx_fields, update_record
+from navd.log.canframes import frame_fields, row_of_fields, rx_fields
+from navd.log.records import Record, update_record
+from navd.log.writer import NavLog
 
 #: calls per batch: a batch is pickled and sent when it holds this many (the RAV4 replay
 #: makes 8,700 calls: 34 batches; the child then lags the replay by at most one)
 BATCH_CALLS = 256
 
-_SOURCE = "_inherited_source"  # can_rx_source of the inherited rows
-_CLOSE = "_close"
-_FLAGS = "_flags"
+# what crosses the pipe beside the records that go as they are: the received rows (inherited,
+# or sent) and how far they were received; the records whose objects pickle slowly, as fields
+_SOURCE, _ROWS, _UPTO = "_source", "_rows", "_upto"
 _STATE = "_state"  # state(dict(zip(keys, values))), keys those of the last given when None
-_TX = "_tx"  # can_tx_rows of the frame_fields of the frames sent
+_TX = "_tx"  # can_tx of the frame_fields of the frames sent
+_RX = "_rx"  # can_rx of a received frame's rx_fields
 _FIX = "_fix"  # gnss_fix(GnssFix(*fields), raw)
 _UPDATE = "_update"  # diagnostics(t, update_record(...)) of an update's fields, arrays as lists
-# the output frames made in the child (LogProcess.encodes): the encoder's calls on the last
-# state and status given, and the frames made since the last _SENT logged as can_tx_many
-# logs them
-_ENC_STATE, _ENC_ALERTS, _ENC_STATUS, _SENT = "_enc_state", "_enc_alerts", "_enc_status", "_sent"
+_TX_OF = "_tx_of"  # can_tx_of, its state and status _LAST when they are the last state and status written
+_LAST = "_last"
+_FLUSH, _FLAGS, _CLOSE = "_flush", "_flags", "_close"
 _FIX_FIELDS = tuple(f.name for f in dataclasses.fields(GnssFix))
 
 
 class LogProcess:
-    """``NavLog``'s calls, made by a child process on its copy of ``log`` (see the module)."""
+    """A ``LogSink`` whose ``NavLog`` a child process writes (see the module docstring)."""
 
-    def __init__(self, log: NavLog, conn: Any, proc: Any, inherit: tuple | None, encodes: bool = False):
+    def __init__(self, log: NavLog, conn: Any, proc: Any, inherit: Sequence | None):
         self._name = str(log._single or log.directory)
-        #: the child makes the output frames (``start``'s encoder): see ``Pipeline._outputs``
-        self.encodes = encodes
         self._conn = conn
         self._proc = proc
         self._inherit = inherit
         self._calls: list[tuple[str, tuple]] = []
+        self._rows: Sequence | None = None
         self._mark = self._sent_mark = 0
         self._state_keys: tuple = ()
-        self._made = False  # the child made frames that no can_tx_many has logged yet
+        self._state: Any = None  # the last state and status records' objects
+        self._status: Any = None
         self._closed = False
+        # how each record kind crosses the pipe when not as it is (see the constants)
+        self._packers = {"state": self._pack_state, "status": self._pack_status, "can_tx_of": self._pack_tx_of,
+                         "gnss_fix": _pack_fix, "update_diagnostics": _pack_update, "can_tx": _pack_tx,
+                         "can_rx": _pack_rx}
         #: after close(): the child's counts (NavLog's messages, dropped, dropped_frames,
         #: flushed_messages, files, disk_full) and its CPU time, s
         self.summary: dict[str, Any] = {}
 
     @classmethod
-    def start(cls, log: NavLog, *, inherit: tuple | None = None, encoder: Any = None) -> LogProcess | None:
+    def start(cls, log: NavLog, *, inherit: Sequence | None = None) -> LogProcess | None:
         """A child process that will write ``log`` (a ``NavLog`` that has written nothing yet),
-        or None where one cannot run (see the module docstring). ``inherit``: ``(rows,
-        times)`` of the CAN log, for ``can_rx_source`` to name without sending them.
-        ``encoder``: the pipeline's ``NavdEncoder``, before its first frame: the child then
-        makes the output frames with its copy (``encodes``; the Pipeline makes its encoder's
-        calls on this object instead, which returns no frames), and the same frames they are,
-        counters and all, as the encoder makes the same calls in the same order."""
+        or None where one cannot run (see the module docstring). ``inherit``: the rows of the
+        CAN log, for ``received`` to name without sending them."""
         if not hasattr(os, "fork") or "fork" not in multiprocessing.get_all_start_methods():
             return None
         if multiprocessing.current_process().daemon or threading.active_count() > 1:
@@ -119,7 +95,7 @@ class LogProcess:
             raise LogError(f"{log._single or log.directory}: a log process takes a NavLog that has written nothing")
         ctx = multiprocessing.get_context("fork")
         parent, child = ctx.Pipe(duplex=True)
-        proc = ctx.Process(target=_serve, args=(child, parent, log, inherit, encoder), name="navd-log", daemon=True)
+        proc = ctx.Process(target=_serve, args=(child, parent, log, inherit), name="navd-log", daemon=True)
         # the child reads the inherited objects but never frees them: with the collector's
         # objects frozen, its passes do not touch (and so copy) their pages
         gc.freeze()
@@ -128,101 +104,56 @@ class LogProcess:
         finally:
             gc.unfreeze()
         child.close()
-        return cls(log, parent, proc, inherit, encoder is not None)
+        return cls(log, parent, proc, inherit)
 
-    # ---- the calls (NavLog's, as Pipeline makes them) -------------------------------------------
-    def _call(self, name: str, args: tuple) -> None:
+    # ---- the LogSink ------------------------------------------------------------------------
+    def write(self, records: Iterable[Record]) -> None:
+        calls = self._calls
         if self._closed:
             raise LogError(f"{self._name}: message after close()")
-        calls = self._calls
-        if self._mark != self._sent_mark:  # frames received before this call
+        if self._mark != self._sent_mark:  # frames received before these records
             self._sent_mark = self._mark
-            calls.append(("can_rx_upto", (self._mark,)))
-        calls.append((name, args))
+            calls.append((_UPTO, (self._mark,)))
+        packers = self._packers
+        for rec in records:
+            pack = packers.get(rec[0])
+            calls.append(rec if pack is None else pack(rec[1]))
         if len(calls) >= BATCH_CALLS:
             self._send()
 
-    def can_rx_source(self, rows: Sequence, times: list[float]) -> None:
-        if self._inherit is not None and rows is self._inherit[0] and times is self._inherit[1]:
-            self._call(_SOURCE, ())
-        else:
-            self._call("can_rx_source", (list(rows), list(times)))
-        self._mark = self._sent_mark = 0
+    def received(self, rows: Sequence[tuple], upto: int) -> None:
+        if rows is not self._rows:  # after the last rows' mark
+            self._call(_SOURCE, ()) if rows is self._inherit else self._call(_ROWS, (list(rows),))
+            self._rows = rows
+            self._mark = self._sent_mark = 0
+        self._mark = upto
 
-    def can_rx_upto(self, k: int) -> None:
-        self._mark = k
+    def _call(self, name: str, args: tuple) -> None:
+        self.write(((name, args),))
 
-    def can_rx_rows(self, rows: Sequence, times: list[float], i: int, j: int) -> None:
-        self._call("can_rx_rows", (list(rows[i:j]), list(times[i:j]), 0, j - i))
-
-    def can_rx(self, msg: Any) -> None:
-        self._call("can_rx_fields", (rx_fields(msg),))
-
-    def can_rx_row(self, *fields: Any) -> None:
-        self._call("can_rx_row", fields)
-
-    def can_tx(self, msg: Any) -> None:
-        self.can_tx_many((msg,))
-
-    def can_tx_many(self, msgs: Sequence[Any]) -> None:
-        """The frames of an output step: those the child made since the last call (its
-        ``encode_*``), then ``msgs``."""
-        if self._made:
-            self._made = False
-            self._call(_SENT, ())
-        if msgs:
-            self._call(_TX, (list(map(frame_fields, msgs)),))
-
-    def state(self, est: dict) -> None:
+    def _pack_state(self, args: tuple) -> tuple:
         # the keys, the same at every output step, go once: a dict's pickle repeats each key
+        est = self._state = args[0]
         keys = tuple(est)
         if keys == self._state_keys:
-            self._call(_STATE, (None, tuple(est.values())))
-        else:
-            self._state_keys = keys
-            self._call(_STATE, (keys, tuple(est.values())))
+            return (_STATE, (None, tuple(est.values())))
+        self._state_keys = keys
+        return (_STATE, (keys, tuple(est.values())))
 
-    def gnss_fix(self, fix: Any, raw: str | None = None) -> None:
-        if type(fix) is GnssFix:
-            self._call(_FIX, (tuple(getattr(fix, f) for f in _FIX_FIELDS), raw))
-        else:
-            self._call("gnss_fix", (fix, raw))
+    def _pack_status(self, args: tuple) -> tuple:
+        self._status = args[1]
+        return ("status", args)
 
-    def alert(self, t: float, name: str, active: bool, level: str | int, text: str = "") -> None:
-        self._call("alert", (t, name, active, level, text))
-
-    def event(self, t: float, level: str | int, message: str, name: str = "navd") -> None:
-        self._call("event", (t, level, message, name))
-
-    def diagnostics(self, t: float, d: dict) -> None:
-        self._call("diagnostics", (t, d))
-
-    def update_diagnostics(self, u: Any) -> None:
-        self._call(_UPDATE, (u.t, u.kind, u.verdict, u.nis, u.gate, _listed(u.innovation), _listed(u.S_diag)))
-
-    def status(self, t: float, d: dict) -> None:
-        self._call("status", (t, d))
-
-    # the encoder's calls (``encodes``): the child makes the frames, so none are made here
-    def encode_state(self, est: dict) -> tuple:
-        """The output frames of ``est``, made in the child from the state it was just given."""
-        self._call(_ENC_STATE, ())
-        self._made = True
-        return ()
-
-    def encode_alerts(self, alerts: dict, t: float) -> tuple:
-        self._call(_ENC_ALERTS, (alerts, t))
-        self._made = True
-        return ()
-
-    def encode_status(self, status: dict, t: float) -> tuple:
-        """The status frame, made in the child from the status it was just given."""
-        self._call(_ENC_STATUS, ())
-        self._made = True
-        return ()
+    def _pack_tx_of(self, args: tuple) -> tuple:
+        # the frames' state and status are those just written (the records of the same step):
+        # sent once
+        state, alerts, t, status = args
+        return (_TX_OF, (_LAST if state is self._state and state is not None else state, alerts, t,
+                         _LAST if status is self._status and status is not None else status))
 
     def flush(self) -> None:
-        self._call("flush", ())
+        """NavLog's ``flush()`` in the child (the CAN batches written, the chunk ended)."""
+        self._call(_FLUSH, ())
         self._send()
 
     def flags(self) -> dict[str, Any]:
@@ -298,14 +229,35 @@ def _unpack(blob: bytes) -> list:
     return pickle.loads(blob)
 
 
-def _serve(conn: Any, parents: Any, log: NavLog, inherit: tuple | None, encoder: Any) -> None:
-    """The child: the recorded calls, on ``log``, until close (or the parent's end)."""
+def _pack_fix(args: tuple) -> tuple:
+    fix, raw = args
+    if type(fix) is GnssFix:
+        return (_FIX, (tuple(getattr(fix, f) for f in _FIX_FIELDS), raw))
+    return ("gnss_fix", args)
+
+
+def _pack_update(args: tuple) -> tuple:
+    u = args[0]
+    return (_UPDATE, (u.t, u.kind, u.verdict, u.nis, u.gate, _listed(u.innovation), _listed(u.S_diag)))
+
+
+def _pack_tx(args: tuple) -> tuple:
+    return (_TX, (list(map(frame_fields, args[0])),))
+
+
+def _pack_rx(args: tuple) -> tuple:
+    return (_RX, (rx_fields(args[0]),))
+
+
+def _serve(conn: Any, parents: Any, log: NavLog, inherit: Sequence | None) -> None:
+    """The child: the calls, on ``log``, until close (or the parent's end)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     parents.close()  # the fork's copy of the parent's end: else the pipe never ends here
     keys: tuple = ()
-    state: dict = {}
-    status: tuple = ()
-    made: list = []  # the frames encoded since the last _SENT
+    state: Any = None
+    status: Any = None
+    rows: Sequence = ()
+    write = log.write
     try:
         while True:
             try:
@@ -320,25 +272,27 @@ def _serve(conn: Any, parents: Any, log: NavLog, inherit: tuple | None, encoder:
                     state = dict(zip(keys, args[1]))
                     log.state(state)
                 elif name == "status":
-                    status = args
+                    status = args[1]
                     log.status(*args)
-                elif name == _ENC_STATE:
-                    made.extend(encoder.encode_state(state))
-                elif name == _ENC_ALERTS:
-                    made.extend(encoder.encode_alerts(*args))
-                elif name == _ENC_STATUS:
-                    made.extend(encoder.encode_status(status[1], status[0]))
-                elif name == _SENT:
-                    log.can_tx_many(made)
-                    made = []
+                elif name == _TX_OF:
+                    st, alerts, t, stat = args
+                    log.can_tx_of(state if isinstance(st, str) else st, alerts, t,
+                                  status if isinstance(stat, str) else stat)
+                elif name == _UPTO:
+                    log.received(rows, args[0])
+                elif name == _TX:
+                    log._can.tx_rows([row_of_fields(f) for f in args[0]])
+                elif name == _RX:
+                    log.can_rx_fields(args[0])
                 elif name == _UPDATE:
                     log.diagnostics(args[0], update_record(*args[1:]))
-                elif name == _TX:
-                    log.can_tx_rows([row_of_fields(f) for f in args[0]])
                 elif name == _FIX:
                     log.gnss_fix(GnssFix(*args[0]), args[1])
-                elif name == _SOURCE:
-                    log.can_rx_source(*inherit)  # type: ignore[misc]
+                elif name in (_SOURCE, _ROWS):
+                    rows = inherit if name == _SOURCE else args[0]  # type: ignore[assignment]
+                    log.received(rows, 0)
+                elif name == _FLUSH:
+                    log.flush()
                 elif name == _FLAGS:
                     conn.send((_FLAGS, log.flags()))
                 elif name == _CLOSE:
@@ -348,8 +302,8 @@ def _serve(conn: Any, parents: Any, log: NavLog, inherit: tuple | None, encoder:
                         "flushed_messages": log.flushed_messages, "files": [str(p) for p in log.files],
                         "disk_full": log.disk_full, "cpu_s": time.process_time()}))
                     return
-                else:
-                    getattr(log, name)(*args)
+                else:  # a record as it is
+                    write(((name, args),))
     except BaseException as exc:  # noqa: BLE001 - said to the parent, whatever it is
         try:
             log.close()

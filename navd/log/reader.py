@@ -53,7 +53,7 @@ from mcap.writer import MCAP0_MAGIC
 
 from navd.errors import LogError
 from navd.textsafe import printable
-from navd.log.writer import CAN_KEYS
+from navd.log.records import CAN_KEYS
 
 try:  # zstd errors are not McapError
     import zstandard

@@ -1,6 +1,16 @@
+"""Replay: navd's ``Pipeline`` driven by recorded inputs instead of sockets.
+
+Three inputs, one loop (``run_events``, its steps in ``navd.replay.feed``): files
+(``replay_files``: a CAN log python-can reads, candump ``-L`` the fastest, and an NMEA file);
+a navd MCAP log (``replay_mcap``: its ``/can/rx`` frames and ``/gnss/input`` fixes, with the
+configuration attached to it or one given); a directory of either (``replay_dir``). The inputs'
+times are screened first (``screen_inputs``, ``navd.replay.timescreen``). Nothing here reads the
+wall clock or writes a path into the log, so the same inputs give a byte-identical MCAP file,
+and so does a replay of that file.
+"""
+
 from __future__ import annotations
 
-import bisect
 import math
 import os
 import sys
@@ -18,7 +28,11 @@ from navd.io.candump import CanRows
 from navd.config import Config, load_config
 from navd.errors import ConfigError, InputError, LogError, NavdError
 from navd.estimator.inputs import GnssFix
-from navd.app.pipeline import NO_OUTPUTS, Outputs, Pipeline
+from navd.app.pipeline import Pipeline
+from navd.log import LogProcess, NavLog
+from navd.log.canframes import rx_fields
+from navd.log.records import LogSink
+from navd.replay.feed import Feed
 from navd.textsafe import printable
 from navd.replay.timescreen import ABSURD, JUMP_S, KEPT, NON_FINITE, TimeScreen, screen
 from navd.log.config_files import config_attachment_name, config_from_attachments, log_attachments
@@ -159,160 +173,52 @@ def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow],
                on_state: Callable[[dict], None] | None = None, source: str = "",
                log_process: bool = True, screened: Mapping[str, TimeScreen] | None = None) -> ReplayResult:
     """Feed frames (``can.Message`` objects, or ``CanRow`` tuples from ``read_can_rows``: the
-    same outputs and log) and fixes through a ``Pipeline`` in arrival order, logging to
-    ``out`` (an ``.mcap`` path, or None for no log). ``on_state`` sees every state output;
-    ``progress(done, total)`` is called every few thousand events. ``log_process``: the log
-    is written by a process of its own where one can run (``navd.log.LogProcess``: the
+    same outputs and log) and fixes through a ``Pipeline`` in arrival order (``navd.replay.feed``),
+    logging to ``out`` (an ``.mcap`` path, or None for no log). ``on_state`` sees every state
+    output; ``progress(done, total)`` is called every few thousand events. ``log_process``: the
+    log is written by a process of its own where one can run (``navd.log.LogProcess``: the
     same file, on another core); False keeps it in this one. The inputs' times are screened
     first (``screen_inputs``) unless ``screened`` says what a screen already found. The local
     plane's origin is the configuration's ``gnss.origin`` where there is one, as in the daemon
     (not the origin persisted in a state directory: a replay depends on its inputs only)."""
     from navd.gnss.origin import resolve_origin
-    from navd.log import LogProcess, NavLog
 
     if screened is None:
         frames, fixes, screened = screen_inputs(frames, fixes, source)
     res = ReplayResult(source=source, out=str(out) if out is not None else None, times=dict(screened))
-    log = None
-    if out is not None:
-        md = {"car": config.car.name, **(metadata or {})}
-        atts = dict(attachments) if attachments is not None else log_attachments(config)
-        cname = config_attachment_name(atts)
-        log = NavLog(out, config_files=atts, metadata=md, compression=config.log.compression,
-                     config_name=cname, chunk_s=REPLAY_CHUNK_S, chunk_bytes=REPLAY_CHUNK_BYTES,
-                     can_batch_s=REPLAY_CAN_BATCH_S, can_batch_max=REPLAY_CAN_BATCH_MAX)
-    w0 = time.perf_counter()
     # the bulk reader's rows come with their times and ids (navd.io.candump.CanRows)
     rows = bool(frames) and isinstance(frames[0], tuple)
     cols = isinstance(frames, CanRows)
     times = frames.times if cols else [r[0] for r in frames] if rows else []  # type: ignore[union-attr]
-    pipe = Pipeline(config, log=log, frame=resolve_origin(config.gnss.origin, None), gnss_expected=bool(fixes) or None,
-                    defer_controls=True)
-    if log is not None and log_process:
-        # the child inherits the rows and the pipeline's encoder, and makes the output frames
-        log = pipe.log = LogProcess.start(log, inherit=(frames, times), encoder=pipe.encoder) or log
-    total = len(frames) + len(fixes)
-    step = 4096
-    done = 0
-    last_t = None
-    last_v = 0.0
-    dist = 0.0
-    states = raised = 0
-    changes = res.alert_changes
-    on_frame, on_raw, on_fix = pipe.on_frame, pipe.on_raw, pipe.on_fix
-
-    def outputs(o: Outputs) -> None:
-        nonlocal states, raised, dist, last_t, last_v
-        st = o.state
-        if st is None:
-            return
-        states += 1
-        t, v = st["t"], st["speed"]
-        if last_t is not None and math.isfinite(v):
-            dist += 0.5 * (v + last_v) * (t - last_t)
-        last_t, last_v = t, (v if math.isfinite(v) else 0.0)
-        for name, active, _ in o.alert_changes:
-            changes.append((t, name, active))
-            raised += bool(active)
-        if on_state is not None:
-            on_state(st)
-
-    # ``merge`` inlined: a generator's yield per frame was 6 % of the loop. Before a frame
-    # go the fixes arriving strictly before it (on a tie the frame goes first), which is
-    # merge's order for any frame order.
-    inf = math.inf
-    fi, nfix = 0, len(fixes)
-    t_fix = fixes[0][0] if fixes else inf
-
-    def fixes_before(t: float | None) -> None:
-        """Feed the fixes arriving strictly before ``t`` (called only when one does: t_fix <
-        t); ``t`` None: all that are left, whatever their arrival (a NaN one included)."""
-        nonlocal fi, t_fix, done
-        while fi < nfix and (t is None or t_fix < t):
-            fx = fixes[fi]
-            outputs(on_fix(fx[1], fx[2], fx[0]))
-            fi += 1
-            t_fix = fixes[fi][0] if fi < nfix else inf
-            done += 1
-            if progress is not None and done % step == 0:
-                progress(done, total)
-
-    # rows in time order (a candump file almost always is) take the bulk path: the frames of
-    # ids navd does not read go to Pipeline.skip_rows by runs, not one call each
-    if cols:
-        bulk = frames.in_time_order()  # type: ignore[union-attr]
-    else:
-        bulk = rows and all(a <= b for a, b in zip(times, times[1:]))
+    # the received frames as the log takes them, by index: the rows, or the messages' fields
+    log_rows = frames if rows or not frames else [rx_fields(m) for m in frames] if out is not None else ()
+    w0 = time.perf_counter()
+    # a replay sends no frames: they are made where they are logged (``Pipeline``'s encode)
+    pipe = Pipeline(config, frame=resolve_origin(config.gnss.origin, None), gnss_expected=bool(fixes) or None,
+                    defer_controls=True, encode=False)
+    log = _open_log(config, out, attachments, metadata, log_rows, log_process, pipe.encoder) if out is not None else None
+    feed = Feed(pipe, log, log_rows, fixes, len(frames) + len(fixes), progress, on_state)
     try:
-        if bulk:
-            wanted = pipe.decoder.wanted_ids
-            pipe.attach_rows(frames, times)
-            on_row, on_data_row, on_ignored_row = pipe.on_row, pipe.on_data_row, pipe.on_ignored_row
-            n = len(frames)
-            if cols:  # regular rows are data frames: no error or remote flag to look at
-                ids = np.array(sorted(wanted), dtype=np.int64)
-                at = np.flatnonzero(np.isin(frames.ids, ids))  # type: ignore[union-attr]
-                data = frames.data_rows(at)  # type: ignore[union-attr]
-                marks = at.tolist()
-            else:
-                data = None
-                marks = [k for k, r in enumerate(frames) if r[1] in wanted or r[6] or r[7]]
-            marks.append(n)
-            skip_rows = pipe.skip_rows
-            bisect_right = bisect.bisect_right
-            i = 0
-            for m, w in enumerate(marks):
-                while i < w:  # the ignored frames before the next wanted one
-                    if t_fix < times[i]:
-                        fixes_before(times[i])
-                    # up to the next fix's arrival (a frame at its time goes first)
-                    j = w if t_fix >= times[w - 1] else bisect_right(times, t_fix, i, w)
-                    k = skip_rows(frames, times, i, j)
-                    if k < j:  # the first frame at or past an output deadline
-                        o = on_ignored_row(k)
-                        if o is not NO_OUTPUTS:
-                            outputs(o)
-                        k += 1
-                    if progress is not None and (done + k - i) // step != done // step:
-                        progress(done + k - i, total)
-                    done += k - i
-                    i = k
-                if w < n:
-                    if t_fix < times[w]:
-                        fixes_before(times[w])
-                    o = on_data_row(w, *data[m]) if data is not None else on_row(w)
-                    if o is not NO_OUTPUTS:
-                        outputs(o)
-                    i = w + 1
-                    done += 1
-                    if progress is not None and done % step == 0:
-                        progress(done, total)
+        # rows in time order (a candump file almost always is) take the bulk path
+        if frames.in_time_order() if cols else rows and all(a <= b for a, b in zip(times, times[1:])):  # type: ignore[union-attr]
+            feed.bulk(frames, times)  # type: ignore[arg-type]
         else:
-            for ev in frames:
-                t = ev[0] if rows else ev.timestamp
-                if t_fix < t:
-                    fixes_before(t)
-                o = on_raw(*ev) if rows else on_frame(ev)
-                if o is not NO_OUTPUTS:
-                    outputs(o)
-                done += 1
-                if progress is not None and done % step == 0:
-                    progress(done, total)
-        fixes_before(None)
+            feed.each(frames, rows)
+        feed.fixes_before(None, len(frames))
         pipe.estimator.flush()  # the last controls, as if each had been applied on arrival
+        if log is not None:
+            log.received(log_rows, len(log_rows))
     finally:
         if log is not None:
             log.close()
     if isinstance(log, LogProcess):
         res.log_cpu_s = log.summary.get("cpu_s", 0.0)
     if progress is not None:
-        progress(total, total)
+        progress(feed.total, feed.total)
     res.wall_s = time.perf_counter() - w0
-    res.frames = len(frames)
-    res.fixes = len(fixes)
-    res.states = states
-    res.alerts_raised = raised
-    res.distance_m = dist
+    res.frames, res.fixes = len(frames), len(fixes)
+    res.states, res.alerts_raised, res.distance_m = feed.states, feed.raised, feed.dist
+    res.alert_changes = feed.alert_changes
     f_first = f_last = None
     if frames:
         f_first, f_last = (frames[0][0], frames[-1][0]) if rows else (frames[0].timestamp, frames[-1].timestamp)
@@ -321,6 +227,19 @@ def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow],
     if ts:
         res.t_first, res.t_last = min(ts), max(te)
     return res
+
+
+def _open_log(config: Config, out: str | os.PathLike, attachments: Mapping[str, bytes] | None,
+              metadata: Mapping[str, Any] | None, rows: Sequence[tuple], log_process: bool, encoder: Any) -> LogSink:
+    """The replay's log: a ``NavLog`` of ``out`` making the output frames with ``encoder``,
+    written by a ``LogProcess`` (which inherits the rows of the received frames and the
+    encoder) where one can run and ``log_process``."""
+    md = {"car": config.car.name, **(metadata or {})}
+    atts = dict(attachments) if attachments is not None else log_attachments(config)
+    log = NavLog(out, config_files=atts, metadata=md, compression=config.log.compression,
+                 config_name=config_attachment_name(atts), chunk_s=REPLAY_CHUNK_S, chunk_bytes=REPLAY_CHUNK_BYTES,
+                 can_batch_s=REPLAY_CAN_BATCH_S, can_batch_max=REPLAY_CAN_BATCH_MAX, encoder=encoder)
+    return (LogProcess.start(log, inherit=rows) if log_process else None) or log
 
 
 #: the largest share of a candump file's lines that may be no frame (skipped, counted): a
