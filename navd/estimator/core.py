@@ -131,7 +131,7 @@ class Estimator(GnssUpdate, Outputs):
         self._latlon = self.k.vector([0.0] * 4)
         self._frame_of_c = None
         self._frame_c = None
-        self._z = {m: np.empty(m) for m in (1, 2, 3)}
+        self._z_pose = np.empty(3)
         self._H = {m: np.empty((m, L.N_STATE)) for m in (1, 2, 3)}
         self._R = {m: np.zeros((m, m)) for m in (1, 2, 3)}  # see _noise
 
@@ -369,7 +369,7 @@ class Estimator(GnssUpdate, Outputs):
             self._init_position(obs.x, obs.y, obs.std_xy, obs.t)
             self._init_heading(obs.psi, obs.std_psi)
             return
-        z = self._z[3]
+        z = self._z_pose
         H = self._H[3]
         hx = np.empty(3)
         self.k.h_pose(self.ekf.x, self._controls(), self._p, hx, H)
