@@ -78,6 +78,22 @@ class DaemonBus:
     _raw: RawSocketIO | None
     _event: Any
 
+    def _init_bus(self, bus_kwargs: dict | None, bus_factory: Any) -> None:
+        self.bus_kwargs = dict(bus_kwargs or {})
+        self.bus_factory = bus_factory
+        self.bus = None
+        self._raw = None
+        self.own_ids = set(self.config.output.frame_ids.values())
+        #: bus state for the status: "ok", "down (reason)", "bus-off", "error-passive", ...
+        self.bus_state = "connecting"
+        self.open_attempts: list[float] = []  # monotonic times of the bus open attempts
+        self._attempt = 0
+        self._next_open = 0.0
+        # the bus went down because the interface did (IFF_UP clear or gone): waiting for it
+        # to come back is a cheap flag read, so it is polled and the bus re-opened at once
+        self._wait_link = False
+        self._next_link_poll = 0.0
+
     def _make_bus(self) -> can.BusABC:
         if self.bus_factory is not None:
             return self.bus_factory()

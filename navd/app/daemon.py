@@ -53,12 +53,17 @@ from navd.app.bus import LINK_CHECK_S, LINK_POLL_S, LOOP_S, DaemonBus, _describe
 from navd.app.loopclock import READ_EVERY, LoopClock, TimeBase
 from navd.app.notify import Notifier
 from navd.app.pipeline import Outputs, Pipeline
-from navd.app.statustext import DaemonText, _alert_detail, _hms
+from navd.app.statustext import DaemonText
+from navd.app.upkeep import DaemonUpkeep
+from navd.app.warmup import warm_up_estimator
 from navd.config import Config
 from navd.errors import BusError, LogError
 from navd.gnss.clock import GnssClock
-from navd.io.can.rawio import RawSocketIO
 from navd.log.records import Record
+
+# kept for tests/test_fault_clock.py and tests/test_fault_estimator_alerts.py until the integration
+from navd.app.statustext import _alert_detail  # noqa: F401,E402
+from navd.app.upkeep import STALL_S  # noqa: F401,E402
 
 log = logging.getLogger("navd.daemon")
 
@@ -67,10 +72,6 @@ log = logging.getLogger("navd.daemon")
 MAX_DEFERRED_LOG = 64
 SAVE_EVERY_S = 60.0  # s between two saves of the learned parameters
 IDLE_GAP_S = 0.5  # s on navd's clock without a frame before ticks run on the clock, not the frames
-MAX_PENDING_FIXES = 1000  # fixes held back while the loop catches up with the bus (100 s at 10 Hz)
-#: s without a state while the car's inputs decode: the loop cannot produce states; the
-#: watchdog is not fed (systemd restarts navd after WatchdogSec) and the status says so
-STALL_S = 2.0
 
 def apply_overrides(config: Config, *, interface: str | None = None, channel: str | None = None,
                     log_dir: str | os.PathLike | None = None, state_dir: str | os.PathLike | None = None) -> Config:
@@ -89,7 +90,7 @@ def apply_overrides(config: Config, *, interface: str | None = None, channel: st
 
 
 
-class Daemon(DaemonBus, DaemonText):
+class Daemon(DaemonBus, DaemonText, DaemonUpkeep):
     """``navd run``: see the module docstring.
 
     config: the loaded configuration (overrides applied); logging: False for ``--no-log``;
@@ -130,13 +131,10 @@ class Daemon(DaemonBus, DaemonText):
         self._steps_seen = 0
         self._last_state_m = -math.inf  # loop time of the last output state
         self._stalled = False
-        self.bus_kwargs = dict(bus_kwargs or {})
-        self.bus_factory = bus_factory
+        self._init_bus(bus_kwargs, bus_factory)
         self.notifier = notifier if notifier is not None else Notifier()
         self.test_hooks = (os.environ.get("NAVD_TEST_HOOKS") == "1") if test_hooks is None else test_hooks
 
-        self.bus: can.BusABC | None = None
-        self._raw: RawSocketIO | None = None
         self.pipeline: Pipeline | None = None
         self.navlog: Any = None
         self.sources: list = []
@@ -155,23 +153,12 @@ class Daemon(DaemonBus, DaemonText):
         self._pending_fixes: deque = deque()
         #: the log's queue: records waiting to be written, in order (``_emit``)
         self.log_waiting: list[Record] = []
-        self.own_ids = set(config.output.frame_ids.values())
-
-        #: bus state for the status: "ok", "down (reason)", "bus-off", "error-passive", ...
-        self.bus_state = "connecting"
         self.counters: Counter[str] = Counter()
         self.iterations = 0
-        self.open_attempts: list[float] = []  # monotonic times of the bus open attempts
         self.ready_sent = False
         self.stop_reason: str | None = None
         self._signals = 0
         self._hang = False
-        self._attempt = 0
-        self._next_open = 0.0
-        # the bus went down because the interface did (IFF_UP clear or gone): waiting for it
-        # to come back is a cheap flag read, so it is polled and the bus re-opened at once
-        self._wait_link = False
-        self._next_link_poll = 0.0
         self._origin_saved = False
         self._now_m = -math.inf  # the loop's time in this iteration
         self._alert_lines: list[str] = []
@@ -389,72 +376,12 @@ class Daemon(DaemonBus, DaemonText):
             t_tick = pipe.t_last
         self._emit(pipe.tick(t_tick))
 
-    def _clock_stepped(self) -> None:
-        """The wall clock stepped (``TimeBase.steps``): say it, in the log and on the terminal;
-        navd's own clock did not move."""
-        tb = self.timebase
-        for t, delta in tb.steps[self._steps_seen:]:
-            self.counters["clock_steps"] += 1
-            text = (f"system clock stepped by {delta:+.3f} s; navd's clock is monotonic and did not: "
-                    f"the wall clock is now {tb.wall_minus_navd():+.3f} s from it")
-            log.warning("%s", text)
-            self._alert_lines.append(f"{_hms(t)} CLOCK {text}")
-            self._event("warning", text, name="navd.clock", t=t)
-        self._steps_seen = len(tb.steps)
-
-    def _check_stall(self, now_m: float) -> bool:
-        """True while the loop cannot produce states: the car's inputs decode (steering and
-        wheel speeds valid), a state went out before, and none for STALL_S."""
-        pipe = self.pipeline
-        stalled = False
-        if pipe.last_state is not None and now_m - self._last_state_m > STALL_S:
-            valid = pipe.decoder.status(pipe.t_last if pipe.t_last is not None else self.clock()).valid
-            stalled = bool(valid.get("steering") and valid.get("wheel_speeds"))
-        if stalled != self._stalled:
-            self._stalled = stalled
-            if stalled:
-                log.error("no state for %.1f s while the inputs decode: the watchdog is not fed",
-                          now_m - self._last_state_m)
-            else:
-                log.warning("states again: the watchdog is fed")
-        return stalled
-
     def _on_bus_open(self) -> None:
         if not self.ready_sent:
             self.ready_sent = True
             self.notifier.ready()
             self.notifier.status(self.notify_text())
         self._event("info", f"bus {self.config.can.channel} open", name="navd.bus")
-
-    def _drain_gnss(self, idle: bool) -> None:
-        """Take the sources' fixes, map their times onto navd's clock, and hand each to the
-        pipeline once the CAN stream has reached its time of validity (in real time that is at
-        once: a fix arrives ~latency after its time; when the loop is behind on the bus, the
-        fix waits for the frames before it, so that the filter never runs ahead of its inputs).
-        ``idle``: the bus had nothing; then navd's clock stands in for the CAN stream's."""
-        pipe = self.pipeline
-        pending = self._pending_fixes
-        q = self.gnss_queue
-        # ``q.queue`` is the Queue's deque, its length read without the Queue's lock: taking
-        # that lock reads the clock (strace in UML: one clock_gettime per get_nowait), and this
-        # runs once per received frame while a fix comes 10 times a second
-        while q.queue:
-            try:
-                fix = q.get_nowait()
-            except queue.Empty:
-                break
-            arrival = fix.extra.get("t_arrival", math.nan) if fix.extra else math.nan
-            if not math.isfinite(arrival):
-                arrival = self.clock()
-            pending.append(self.gnss_clock.map_fix(fix, arrival))
-            if len(pending) > MAX_PENDING_FIXES:
-                pending.popleft()
-                self.counters["fixes_dropped_pending"] += 1
-        if pending:
-            ref = pipe.t_last if pipe.t_last is not None and not idle else max(self.clock(), pipe.t_last or 0.0)
-            while pending and pending[0].t <= ref:
-                fix = pending.popleft()
-                self._emit(pipe.on_fix(fix, None, t_now=max(ref if pipe.t_last is None else pipe.t_last, fix.t)))
 
     def _recv(self) -> can.Message | None:
         """The next frame, or None after LOOP_S without one; then the log's queue is written."""
@@ -499,40 +426,6 @@ class Daemon(DaemonBus, DaemonText):
             records, self.log_waiting = self.log_waiting, []
             self.navlog.write(records)
 
-    def _alerts_changed(self, out) -> None:
-        t = out.state["t"] if out.state else self.clock()
-        for name, active, level in out.alert_changes:
-            self.counters["alert_changes"] += 1
-            self._alert_lines.append(f"{_hms(t)} ALERT {name} {'ON' if active else 'off'} (level {level})"
-                                     + _alert_detail(name, out.state if active else None,
-                                                     self.pipeline.estimator.alerts.degraded_reasons))
-
-    def _maybe_save_origin(self) -> None:
-        frame = self.pipeline.estimator.frame  # a new one after the first fix, and when it moves
-        if frame is None or frame is self._origin_saved:
-            return
-        from navd.gnss.origin import save_origin
-
-        try:
-            save_origin(self.config.state_dir, frame)
-            log.info("GNSS origin saved in %s", self.config.state_dir)
-        except OSError as exc:
-            log.warning("%s: cannot save the GNSS origin: %s", self.config.state_dir, exc)
-        self._origin_saved = frame
-
-    def _save_learned(self) -> None:
-        from navd.app.persist import save_learned
-
-        est = self.pipeline.estimator
-        if est.t is None:
-            return  # nothing learned: keep what is on disk
-        try:
-            save_learned(self.config.state_dir, self.config, est.learned())
-            self.counters["learned_saves"] += 1
-        except OSError as exc:
-            self.counters["learned_save_failures"] += 1
-            log.warning("%s: cannot save the learned parameters: %s", self.config.state_dir, exc)
-
     # ------------------------------------------------------------------ shutdown
     def _shutdown(self) -> None:
         """Ordered: stop receiving, stop GNSS, final status on the bus, save, close the log."""
@@ -569,43 +462,5 @@ class Daemon(DaemonBus, DaemonText):
                 log.error("closing the log: %s", exc)
         self._print(self.status_line() + " | stopped")
         self.notifier.close()
-
-
-def warm_up_estimator(config: Config, seconds: float = 3.0) -> None:
-    """Run a throwaway pipeline over a synthetic drive (steering and wheels at 100 Hz, fixes
-    with speed, course and heading at 10 Hz, ``seconds`` long, 10 m/s east with a gentle
-    weave) so that the filter's compiled kernels are loaded before the first real frame.
-
-    Why: numba loads each kernel from its on-disk cache at its first call (and compiles it
-    when the cache does not match). That is ~0.6 s on a PC, ~5 s inside User-Mode Linux from
-    a matching cache and ~70 s there without one (measured by the test harness's
-    ``warm_numba_cache``), and a daemon that stalls on its first inputs overflows its socket's
-    receive queue and then runs seconds behind the bus. Nothing of the throwaway pipeline is
-    kept: the real estimator starts fresh."""
-    from navd.estimator.geo import LocalFrame
-    from navd.estimator.inputs import GnssFix, SteerAngle, WheelSpeeds
-
-    pipe = Pipeline(config, log=None, frame=LocalFrame(48.0, 11.0, 500.0), learned=None,
-                    gnss_expected=True)
-    est = pipe.estimator
-    frame = est.frame
-    v, t0 = 10.0, 1.0e9
-    n = int(round(seconds * 100))
-    for i in range(n + 1):
-        t = t0 + 0.01 * i
-        delta = 0.03 * math.sin(0.5 * (t - t0))
-        est.process(SteerAngle(t, delta))
-        est.process(WheelSpeeds(t, v, v, v, v))
-        if i % 10 == 0:
-            x = v * (t - t0)
-            lat, lon, _ = frame.to_wgs84(x, 0.0, 0.0)
-            fix = GnssFix(t, lat, lon, 500.0, std_east=1.0, std_north=1.0, speed=v, course=0.0,
-                          heading=0.0, std_speed=0.1, std_course=0.05, std_heading=0.05,
-                          source="warm-up")
-            pipe.on_fix(fix, None, t_now=t)
-    pipe.tick(t0 + seconds + 1.0)
-    pipe.status(t0 + seconds + 1.0)
-
-
 
 __all__ = ["Daemon", "apply_overrides", "warm_up_estimator", "LOOP_S"]
