@@ -36,16 +36,17 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     backend is tested beside numba and numpy, and it is what the systemd unit runs in UML."""
     import importlib.util
 
-    from navd.estimator.backends import aot
+    from navd.estimator.backends import compiled
 
-    if importlib.util.find_spec("numba") is not None and aot.load() is None:
+    if importlib.util.find_spec("numba") is not None and compiled.load() is None:
+        from navd.commands.build_kernels import build
         from navd.errors import EstimatorError
 
-        print(f"\nbuilding {aot.MODULE} (navd build-kernels) ...", flush=True)
+        print(f"\nbuilding {compiled.MODULE} (navd build-kernels) ...", flush=True)
         try:
-            aot.build()
+            build()  # the estimator's kernels and the io helpers, as the command builds them
         except EstimatorError as exc:  # the tests of the aot backend fail, saying why
-            print(f"could not build {aot.MODULE}: {exc}", flush=True)
+            print(f"could not build {compiled.MODULE}: {exc}", flush=True)
 
 
 def in_ci() -> bool:

@@ -12,7 +12,8 @@ import pytest
 from navd.estimator import control
 from navd.estimator.backends import select as kernels
 from navd.estimator import layout as L
-from navd.estimator.core import CarModel, Estimator, FilterConfig, _initial_held
+from navd.estimator.control import initial_held
+from navd.estimator.core import CarModel, Estimator, FilterConfig
 
 CAR = CarModel(a=1.2, b=1.4, mass=1500.0, nominal_radius=0.31, antenna_forward=1.0, antenna_left=0.0)
 BACKENDS = (["numpy"] + (["numba"] if kernels.numba_kernels() is not None else [])
@@ -164,7 +165,7 @@ def test_backends_take_the_same_decisions_and_give_the_same_numbers():
 
 
 def test_initial_held_is_a_standing_car_with_nothing_measured():
-    h = _initial_held()
+    h = initial_held()
     assert len(h) == L.N_HELD
     assert h[L.H_LOCKED] == h[L.H_SPINNING] == 0.0
     assert math.isnan(h[L.H_REAR]) and math.isnan(h[L.H_GNSS_SPEED])
@@ -176,13 +177,13 @@ def test_apply_entries_records_applies_counts_and_stops_at_other_inputs(backend)
     """A run of rows through apply_entries: each row holds the state before its input, the
     filter ends where a call of apply_control per input takes it, the codes are counted into
     acc (a lock, a NaN wheel), and the run stops before the first row that is not a control."""
-    from navd.estimator.core import OTHER, _History
+    from navd.estimator.history import OTHER, History
 
     a_est, b_est = started(backend), started(backend)
     rows = [(control.WHEELS, 20.0, 20.0), (control.STEER, 0.05, 0.0), (control.WHEELS, 2.0, 19.5),  # lock
             (control.WHEELS, math.nan, 19.0), (control.STEER, 0.02, 0.0), (OTHER, 0.0, 0.0),
             (control.WHEELS, 19.0, 19.0)]
-    h = _History(b_est.k.vector, capacity=16)
+    h = History(b_est.k.vector, capacity=16)
     for n, (kind, a, b) in enumerate(rows):
         h.push(None, kind, a, b, T0 + 0.5 + 0.01 * (n + 1))
     # the reference: one apply_control per input, the state before each kept

@@ -273,11 +273,11 @@ def _run(args: argparse.Namespace) -> int:
     for p in result.kept:
         print(f"kept  {p} (already there; not overwritten)")
     print(result.exec_start)
-    from navd.estimator.backends import aot
+    from navd.estimator.backends import compiled
 
     # under the unit's MemoryDenyWriteExecute=yes there is no JIT: the estimator runs on the
     # kernels built ahead of time, else on numpy at about five times the CPU
-    if aot.load() is not None:
+    if compiled.load() is not None:
         print("estimator: the kernels navd build-kernels compiled (numba's code, no JIT)")
     else:
         print("estimator: numpy (no JIT under MemoryDenyWriteExecute=yes); for numba's speed run "

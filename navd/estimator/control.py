@@ -3,7 +3,7 @@
 Such an input does not update the filter: it changes the held controls the model is driven
 with (zero-order hold, the vector ``h``, ``navd.estimator.layout.H_*``) and the wheel-slip
 state; the prediction to the next input's time runs with them. Pure functions over ``h`` and
-the constants ``k`` (``K_*``), one source for both backends: ``navd.estimator.backends.select``
+the constants ``k`` (``K_*``), one source for both backends: ``navd.estimator.backends.jit``
 binds ``predict_step`` and ``clamp_state`` to its own and compiles these with numba when it can.
 A returned ``code`` packs what the caller counts: ``FLAG_*`` bits, and the recovery resets of
 the prediction (``code >> RESETS_SHIFT``, each keeping the last good state with P inflated).
@@ -137,7 +137,7 @@ def _step(x, P, h, k, u, dt, p, q, F, x_tmp, P_tmp):
     stay the last good state unless the step is usable; returns 1 for a recovery reset (P
     inflated by k[K_RESET_INFLATION]), else 0."""
     controls(h, k, u)
-    if predict_step(x, P, u, dt, p, q, F, x_tmp, P_tmp):  # noqa: F821 - bound by navd.estimator.backends.select
+    if predict_step(x, P, u, dt, p, q, F, x_tmp, P_tmp):  # noqa: F821 - bound by navd.estimator.backends.jit
         x[:] = x_tmp
         P[:, :] = P_tmp
         return 0
@@ -177,7 +177,7 @@ def predict_to(x, P, h, t0, t, p, qdiag, qdiag_lock, k, u, F, x_tmp, P_tmp):
 
 def predict_stale(x, P, h, t0, t, p, qdiag, qdiag_lock, k, u, F, x_tmp, P_tmp):
     # long: one compiled pass over the steps, the speed's source chosen per step; a helper it
-    # called would need its own name bound by navd.estimator.backends.select
+    # called would need its own name bound by navd.estimator.backends.jit
     """predict_to while the wheel speeds or the steer angle are older than k[K_STALE_S]: a
     stopped input must not pin the model to its last value (the car accelerates while a held
     wheel speed says 3.9 m/s, and the fixes that disagree are gated). Stale wheels: the speed is

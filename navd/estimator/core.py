@@ -32,9 +32,6 @@ from navd.errors import EstimatorError
 #: what callers import from here (the core's public face, whichever module defines it)
 __all__ = ["STATE_FIELDS", "CarModel", "CoreCounters", "Estimator", "FilterConfig"]
 
-# kept for tests/test_control.py (which imports them and OTHER from here) until the integration
-_initial_held, _History = initial_held, History
-
 
 def initial_state(car: CarModel, cfg: FilterConfig, learned: dict) -> tuple[np.ndarray, np.ndarray]:
     """(x0, P0) before any input: R and the stiffnesses as learned (else nominal), the rest

@@ -80,7 +80,7 @@ def latlon_of_enu(c, en, out):
     n1, ...), written to ``out`` as (lat0, lon0, ...); NaN for a point that is not finite.
 
     ``LocalFrame.to_wgs84``'s scalar path without the height, as a kernel that
-    ``navd.estimator.backends.select`` compiles (well under 1 us for the state's two points,
+    ``navd.estimator.backends.jit`` compiles (well under 1 us for the state's two points,
     ~5 us through ``to_wgs84``). Compiled, ``math.hypot`` is the C library's, which can differ
     from CPython's in the last bit."""
     ox, oy, oz = c[0], c[1], c[2]
