@@ -358,7 +358,7 @@ def _state_note(state, gnss: bool = True) -> str:
 
 
 def _nmea(body: str) -> str:
-    from navd.io.can.checksums import nmea_checksum
+    from navd.gnss.sentences import nmea_checksum
 
     return f"${body}*{nmea_checksum(body):02X}"
 

@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 
 from navd.estimator import layout as L
-from navd.io.can.checksums import nmea_checksum
+from navd.gnss.sentences import nmea_checksum
 from navd.estimator.ekf import chi2_ppf, wrap_angle
 from navd.analysis.evaluate import reference_config
 from navd.estimator.geo import LocalFrame

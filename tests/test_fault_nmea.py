@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from navd.io.can.checksums import nmea_checksum
+from navd.gnss.sentences import nmea_checksum
 from navd.gnss.nmea import NmeaParser, iter_lines, parse_file, split_lines
 
 DAY = calendar.timegm((2026, 12, 22, 0, 0, 0))

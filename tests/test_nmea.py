@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from navd.io.can.checksums import nmea_checksum
+from navd.gnss.sentences import nmea_checksum
 from navd.estimator.geo import LocalFrame
 from navd.gnss.nmea import NmeaParser, parse_file
 from navd.gnss.sentences import KNOT

@@ -12,7 +12,8 @@ import can
 import numpy as np
 import pytest
 
-from navd.io.can.checksums import crc8_sae_j1850, nmea_checksum, toyota_checksum
+from navd.gnss.sentences import nmea_checksum
+from navd.io.can.checksums import crc8_sae_j1850, toyota_checksum
 from navd.sim import T0, load_dbc, simulate, write
 from navd.sim import core as C
 from navd.sim.scenarios import PAPER_BRAKE_T, SCENARIOS

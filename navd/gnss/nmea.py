@@ -17,8 +17,7 @@ from dataclasses import dataclass, field
 
 from navd.estimator.geo import enu_course
 from navd.estimator.inputs import GnssFix
-from navd.gnss.sentences import PARSERS, SUPPORTED, TALKERS, TIMED, Malformed, time_of_day
-from navd.io.can.checksums import nmea_checksum
+from navd.gnss.sentences import PARSERS, SUPPORTED, TALKERS, TIMED, Malformed, nmea_checksum, time_of_day
 from navd.textsafe import printable
 
 log = logging.getLogger("navd.gnss.nmea")

@@ -1,4 +1,4 @@
-"""One NMEA 0183 sentence's fields to values: a parser per type (GGA, RMC, GSA, VTG, GST, HDT).
+"""One NMEA 0183 sentence: its checksum, and a parser per type (GGA, RMC, GSA, VTG, GST, HDT).
 
 ``navd.gnss.nmea`` frames and checks the lines and groups the sentences into epochs; this
 module only reads fields, and raises ``Malformed`` for one it cannot read.
@@ -152,3 +152,11 @@ PARSERS: dict[str, Callable[[list[str]], dict]] = {
     "GGA": _gga, "RMC": _rmc, "GSA": _gsa, "VTG": _vtg, "GST": _gst, "HDT": _hdt,
 }
 SUPPORTED = frozenset(PARSERS)
+
+
+def nmea_checksum(body: str) -> int:
+    """NMEA 0183 checksum: XOR of the characters between ``$`` and ``*`` (exclusive)."""
+    c = 0
+    for ch in body.encode("ascii"):
+        c ^= ch
+    return c

@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from navd.io.can.checksums import nmea_checksum
+from navd.gnss.sentences import nmea_checksum
 
 WGS84_A = 6378137.0
 WGS84_F = 1.0 / 298.257223563

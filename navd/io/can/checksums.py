@@ -42,10 +42,3 @@ def toyota_checksum(frame_id: int, data: bytes) -> int:
     s += sum(data[:-1])
     return s & 0xFF
 
-
-def nmea_checksum(body: str) -> int:
-    """NMEA 0183 checksum: XOR of the characters between ``$`` and ``*`` (exclusive)."""
-    c = 0
-    for ch in body.encode("ascii"):
-        c ^= ch
-    return c
