@@ -1,4 +1,5 @@
-"""navd.gnss.can.CanFixDecoder on frames encoded with a DBC written here."""
+"""GNSS fixes carried on the car's CAN bus (``car.gnss_can``), decoded by ``CarDecoder`` beside
+the steering and wheel speeds, on frames encoded with a DBC written here."""
 
 from __future__ import annotations
 
@@ -8,23 +9,25 @@ import can
 import cantools
 import pytest
 
-from navd.config import GnssCanConfig
-from navd.errors import DbcError
-from navd.gnss.can import CanFixDecoder
+from navd.config import Config
+from navd.errors import ConfigError, DbcError
+from navd.estimator.inputs import GnssFix
+from navd.io.can.decoder import CarDecoder
 
 DBC = """VERSION ""
 
-BU_: GNSS NAVD
+BU_: CAR GNSS NAVD
+
+BO_ 256 STEERING: 8 CAR
+ SG_ STEER_ANGLE : 7|16@0- (0.1,0) [-780|780] "deg" NAVD
+
+BO_ 257 WHEEL_SPEEDS: 6 CAR
+ SG_ WS_FL : 0|12@1+ (0.05,0) [0|200] "km/h" NAVD
+ SG_ WS_FR : 12|12@1+ (0.05,0) [0|200] "km/h" NAVD
 
 BO_ 1568 GNSS_POSITION: 8 GNSS
  SG_ LATITUDE : 0|32@1- (1e-07,0) [-90|90] "deg" NAVD
  SG_ LONGITUDE : 32|32@1- (1e-07,0) [-180|180] "deg" NAVD
-
-BO_ 1569 GNSS_QUALITY: 8 GNSS
- SG_ ACCURACY : 0|16@1+ (0.01,0) [0|655.35] "m" NAVD
- SG_ SPEED : 16|16@1+ (0.01,0) [0|655.35] "m/s" NAVD
- SG_ TRACK : 32|16@1+ (0.01,0) [0|359.99] "deg" NAVD
- SG_ FIX_VALID : 48|1@1+ (1,0) [0|1] "" NAVD
 
 BO_ 1570 GNSS_ALL: 8 GNSS
  SG_ LAT : 0|28@1- (1e-06,0) [-90|90] "deg" NAVD
@@ -35,51 +38,58 @@ BO_ 1570 GNSS_ALL: 8 GNSS
 
 
 @pytest.fixture(scope="module")
-def db(tmp_path_factory):
+def dbc(tmp_path_factory):
     p = tmp_path_factory.mktemp("dbc") / "gnss.dbc"
     p.write_text(DBC)
     return cantools.database.load_file(str(p)), p
 
 
-def test_lat_lon_accuracy_round_trip(db):
-    database, path = db
-    dec = CanFixDecoder(GnssCanConfig(message="GNSS_ALL", lat="LAT", lon="LON", accuracy="ACC", period=0.1), path,
-                        valid="VALID", latency_s=0.05)
-    assert dec.frame_id == 1570
+def car_with(path, gnss_can: dict) -> dict:
+    return {
+        "name": "gnss on can", "dbc": str(path),
+        "steering": {"message": "STEERING", "signal": "STEER_ANGLE", "ratio": 15.0},
+        "wheel_speeds": {"message": "WHEEL_SPEEDS", "signals": {"fl": "WS_FL", "fr": "WS_FR"},
+                         "unit": "km/h", "nominal_radius": 0.3},
+        "geometry": {"a": 1.2, "b": 1.4, "mass": 1400},
+        "gnss_can": gnss_can,
+    }
+
+
+def test_lat_lon_accuracy_round_trip(dbc):
+    database, path = dbc
+    dec = CarDecoder(Config.default(car=car_with(path, {"message": "GNSS_ALL", "lat": "LAT", "lon": "LON",
+                                                        "accuracy": "ACC", "period": 0.1})).car)
+    assert dec.frame_ids["gnss_can"] == 1570
     m = database.get_message_by_name("GNSS_ALL")
     data = m.encode({"LAT": 37.721000, "LON": -122.472299, "ACC": 1.5, "VALID": 1})
     fix = dec.feed(can.Message(arbitration_id=1570, data=data, is_extended_id=False, timestamp=1000.25))
-    assert fix is not None
+    assert isinstance(fix, GnssFix)
     assert fix.lat == pytest.approx(37.721000, abs=1e-6) and fix.lon == pytest.approx(-122.472299, abs=1e-6)
     assert fix.std_east == fix.std_north == pytest.approx(1.5)
-    assert fix.t == pytest.approx(1000.20) and fix.extra["t_arrival"] == 1000.25
-    assert fix.mode == 2 and fix.source == "can:GNSS_ALL"
-    # VALID = 0: a no-fix report
-    nofix = dec.feed(can.Message(arbitration_id=1570, data=m.encode({"LAT": 0, "LON": 0, "ACC": 0, "VALID": 0}),
-                                 timestamp=1000.35))
-    assert nofix.mode == 1 and nofix.std_east == 2.5  # accuracy 0: the default
-    assert dec.counts == {"frames": 2, "fixes": 2, "no-fix": 1}
+    assert fix.t == 1000.25 and fix.mode == 2 and fix.source == "can"
 
 
-def test_by_frame_id_and_bad_frames(db):
-    database, _ = db
-    dec = CanFixDecoder(GnssCanConfig(message=1568, lat="LATITUDE", lon="LONGITUDE"), database)
+def test_by_frame_id_and_bad_frames(dbc):
+    database, path = dbc
+    dec = CarDecoder(Config.default(car=car_with(path, {"message": 1568, "lat": "LATITUDE",
+                                                        "lon": "LONGITUDE"})).car)
     data = database.get_message_by_frame_id(1568).encode({"LATITUDE": -33.8600001, "LONGITUDE": 151.2100001})
-    fix = dec.feed(can.Message(arbitration_id=1568, data=data, timestamp=5.0))
+    fix = dec.feed(can.Message(arbitration_id=1568, data=data, is_extended_id=False, timestamp=5.0))
     assert fix.lat == pytest.approx(-33.8600001, abs=1e-7) and fix.lon == pytest.approx(151.2100001, abs=1e-7)
-    assert math.isnan(fix.speed) and fix.extra["std_from"] == "default"
-    assert dec.feed(can.Message(arbitration_id=1568, data=b"\x01\x02", timestamp=5.1)) is None  # short
-    assert dec.feed(can.Message(arbitration_id=0x25, data=bytes(8), timestamp=5.2)) is None
-    assert dec.counts["decode_error"] == 1 and dec.counts["other-id"] == 1
+    # no accuracy signal: no std, so the fix's consumer takes gnss.default_std_m
+    assert math.isnan(fix.std_east) and math.isnan(fix.speed)
+    assert dec.feed(can.Message(arbitration_id=1568, data=b"\x01\x02", is_extended_id=False, timestamp=5.1)) is None  # short
+    assert dec.feed(can.Message(arbitration_id=0x25, data=bytes(8), is_extended_id=False, timestamp=5.2)) is None
+    assert dec.counts["GNSS_POSITION"]["length"] == 1 and dec.ignored == 1
 
 
 @pytest.mark.parametrize(
-    "config, match",
-    [(GnssCanConfig(message="NOPE", lat="LAT", lon="LON"), "NOPE"),
-     (GnssCanConfig(message="GNSS_ALL", lat="LAT", lon="LONGITUDE"), "car.gnss_can.lon"),
-     # built in code, not by the loader (which requires lon)
-     (GnssCanConfig(message="GNSS_ALL", lat="LAT", lon=None), "car.gnss_can.lon: missing")],
+    "gnss_can, match",
+    [({"message": "GNSS_ALL", "lat": "LAT", "lon": "LON", "accuracy": "HDOP"}, "car.gnss_can.accuracy: unknown"),
+     ({"message": "NOPE", "lat": "LAT", "lon": "LON"}, "NOPE"),
+     ({"message": "GNSS_ALL", "lat": "LAT", "lon": "LONGITUDE"}, "car.gnss_can.lon"),
+     ({"message": "GNSS_ALL", "lat": "LAT"}, "car.gnss_can.lon: required key missing")],
 )
-def test_mapping_errors_name_the_key(db, config, match):
-    with pytest.raises(DbcError, match=match):
-        CanFixDecoder(config, db[0])
+def test_mapping_errors_name_the_key(dbc, gnss_can, match):
+    with pytest.raises((ConfigError, DbcError), match=match):
+        Config.default(car=car_with(dbc[1], gnss_can))

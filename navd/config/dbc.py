@@ -92,9 +92,14 @@ def _check_signals(section: str, cfg: Any, msg: Any, dbc_name: str) -> None:
     if section == "wheel_speeds":
         for wheel, sig in cfg.signals.items():
             need(sig, f"signals.{wheel}")
+    elif section == "gnss_can":
+        for key in ("lat", "lon", "accuracy"):
+            if getattr(cfg, key):
+                need(getattr(cfg, key), key)
     else:
-        for i, sig in enumerate(cfg.signals_used):
-            need(sig, "signal" if (section == "steering" and i == 0) else "extra_signals")
+        need(cfg.signal, "signal")
+        for i, sig in enumerate(cfg.extra_signals):
+            need(sig, f"extra_signals[{i}]")
     for i, sig in enumerate(getattr(cfg, "fault_signals", ())):
         need(sig, f"fault_signals[{i}]")
     if getattr(cfg, "counter", None):

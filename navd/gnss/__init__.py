@@ -7,6 +7,6 @@
     nmea.NmeaParser          NMEA 0183 lines -> GnssFix, one per epoch (sentences: the fields)
     clock.GnssClock          a fix's UTC onto navd's clock
     sanity.FixSanity         hard checks before the filter's gate
-    can.CanFixDecoder        a fix carried on the CAN bus, through the car's DBC
+    (fixes carried on the CAN bus are decoded with the car's other inputs: navd.io.can.decoder)
     origin                   the local frame's origin: configured, else persisted in the state dir
 """
