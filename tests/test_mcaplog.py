@@ -285,6 +285,16 @@ def test_nan_numpy_and_flags(tmp_path):
     assert got["/nav/status"]["mode"] == "init"
 
 
+def test_every_record_kind_has_its_writer(tmp_path):
+    """``navd.log.records.KINDS`` are the kinds ``NavLog.write`` takes, and no other."""
+    from navd.log.records import KINDS
+
+    with NavLog(tmp_path / "k.mcap") as log:
+        assert set(log._kinds) == set(KINDS)
+        with pytest.raises(KeyError):
+            log.write([("no_such_kind", ())])
+
+
 def received_rows(n: int, source: str) -> list | CanRows:
     """``n`` received frames' rows (``CAN_KEYS`` order) 0.7 ms apart on two buses, in a list
     (``source`` "list") or as the bulk reader's columns ("columns": ``navd.io.candump.CanRows``)."""

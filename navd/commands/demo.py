@@ -27,6 +27,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[2]
 RAV4_DIR = REPO.parent / "shared" / "data" / "comma2k19-rav4"
@@ -119,6 +120,11 @@ def _rav4_drive():
     """(config path, CAN frames of can0, [(t_emit, sentence)], t0) of the RAV4 drive."""
     import can
 
+    if not (RAV4_DIR / "can.log").is_file():
+        from navd.errors import ConfigError
+
+        raise ConfigError(f"the RAV4 drive is not there: {RAV4_DIR}", key="--rav4")
+
     frames = [m for m in can.LogReader(str(RAV4_DIR / "can.log")) if m.channel in ("can0", None)]
     t0 = frames[0].timestamp
     midnight = math.floor(t0 / 86400.0) * 86400.0
@@ -142,70 +148,95 @@ def _rav4_drive():
     return REPO / "config" / "examples" / "toyota-rav4.yaml", frames, lines, t0
 
 
+def _demo_config(cfg_path: Path, fifo: str, channel: str, sim: Any, out: Path) -> Any:
+    """The demo's configuration: ``cfg_path``'s, on the virtual ``channel``, GNSS from ``fifo``,
+    the log and state in ``out``, and the simulator's origin (its x, y compare with the truth)."""
+    from navd.config import GnssSourceConfig, OriginConfig, load_config
+
+    cfg = load_config(cfg_path)
+    gnss = dataclasses.replace(cfg.gnss, sources=(GnssSourceConfig(type="nmea", path=Path(fifo)),))
+    if sim is not None:
+        gnss = dataclasses.replace(gnss, origin=OriginConfig(lat=sim.origin[0], lon=sim.origin[1],
+                                                             alt=sim.origin[2] if len(sim.origin) > 2 else 0.0))
+    return dataclasses.replace(cfg, can=dataclasses.replace(cfg.can, interface="virtual", channel=channel),
+                               gnss=gnss, log=dataclasses.replace(cfg.log, dir=out), state_dir=out / "state")
+
+
+def _sim_drive(scenario: str, seed: int, sim: Any, stream: Any) -> tuple[Any, list, list]:
+    """The simulated drive (``sim``, or ``scenario`` simulated now): it, its frames, its NMEA lines."""
+    from navd.sim import simulate
+
+    if sim is None:
+        print(f"simulating '{scenario}' (seed {seed}) ...", file=stream, flush=True)
+        sim = simulate(scenario, seed=seed)
+    return sim, sim.can_frames, [(float(t), s) for t, s in sim.nmea]
+
+
+def _start_players(daemon: Any, clock: Any, can_player: Any, nmea_player: Any, quit_start: threading.Event) -> None:
+    """The players, started once the daemon's bus is open (or never, and the drive ends)."""
+    deadline = time.monotonic() + 60.0
+    while not daemon.ready_sent and daemon.stop_reason is None and time.monotonic() < deadline:
+        if quit_start.wait(0.01):
+            return
+    if daemon.ready_sent and not quit_start.is_set():
+        # the drive starts now (a short margin for the players' threads), not at a time
+        # fixed before navd was up: frames and sentences then come at their own pace from
+        # the first, where a late start sent the first ones in a burst and the GNSS clock,
+        # which maps fix times by their least delay, took the burst's delays for its own
+        clock.start_drive(0.05)
+        can_player.start()
+        nmea_player.start()
+    else:
+        can_player.done.set()  # nothing will play: let _stop_at_end finish
+
+
+def _stop_at_end(daemon: Any, can_player: Any, frames: list) -> None:
+    """Once the drive is played, let navd take in what is still queued on the bus (it may be
+    behind on a busy machine): all the frames its filters pass, or no progress for 3 s; then stop."""
+    can_player.done.wait()
+    wanted = daemon.pipeline.decoder.frame_ids.values()
+    expected = sum(1 for m in frames if m.arbitration_id in wanted)
+    last, still = -1, 0
+    while still < 30 and daemon.pipeline.frames_in < expected:
+        time.sleep(0.1)
+        n = daemon.pipeline.frames_in
+        still = still + 1 if n == last else 0
+        last = n
+    time.sleep(0.2)
+    daemon.request_stop("end of drive")
+
+
 def run_demo(*, scenario: str = "paper", rav4: bool = False, speed: float = 1.0, out: str | os.PathLike = "out/demo",
              seed: int = 0, quiet: bool = False, status_every: float | None = None, stream=None,
              channel: str | None = None, sim=None) -> dict:
     """Run the demo; returns {log_files, states, alerts, sim, t0, drive_t0, mean_err_m, skid_t,
     lock_t (s from the drive's start), daemon}. channel: the virtual channel (default: one
     named after the process); sim: an already simulated ``SimResult`` to play."""
-    from navd.config import GnssSourceConfig, OriginConfig, load_config
     from navd.app.daemon import Daemon
 
     stream = stream if stream is not None else sys.stdout
     out = Path(out).resolve()
     if rav4:
         sim = None
-        if not (RAV4_DIR / "can.log").is_file():
-            from navd.errors import ConfigError
-
-            raise ConfigError(f"the RAV4 drive is not there: {RAV4_DIR}", key="--rav4")
         cfg_path, frames, lines, drive_t0 = _rav4_drive()
         duration = frames[-1].timestamp - drive_t0
     else:
-        from navd.sim import simulate
-
-        if sim is None:
-            print(f"simulating '{scenario}' (seed {seed}) ...", file=stream, flush=True)
-            sim = simulate(scenario, seed=seed)
-        scenario = sim.scenario
+        sim, frames, lines = _sim_drive(scenario, seed, sim, stream)
+        scenario, drive_t0 = sim.scenario, sim.t0
         cfg_path = REPO / "config" / "examples" / "reference-car.yaml"
-        frames, lines, drive_t0 = sim.can_frames, [(float(t), s) for t, s in sim.nmea], sim.t0
         duration = float(sim.truth["t"][-1] - sim.t0)
 
     tmp = tempfile.mkdtemp(prefix="navd-demo-")
     fifo = os.path.join(tmp, "gnss.nmea")
     os.mkfifo(fifo)
     channel = channel or f"navd-demo-{os.getpid()}"
-    cfg = load_config(cfg_path)
-    gnss = dataclasses.replace(cfg.gnss, sources=(GnssSourceConfig(type="nmea", path=Path(fifo)),))
-    if sim is not None:
-        # the simulator's ENU origin: the state's x, y compare with the truth directly
-        gnss = dataclasses.replace(gnss, origin=OriginConfig(lat=sim.origin[0], lon=sim.origin[1],
-                                                             alt=sim.origin[2] if len(sim.origin) > 2 else 0.0))
-    cfg = dataclasses.replace(cfg, can=dataclasses.replace(cfg.can, interface="virtual", channel=channel),
-                              gnss=gnss, log=dataclasses.replace(cfg.log, dir=out), state_dir=out / "state")
-
+    cfg = _demo_config(cfg_path, fifo, channel, sim, out)
     clock = ScaledClock(speed, start_in=0.2)
     daemon = Daemon(cfg, clock=clock, bus_kwargs={"preserve_timestamps": True}, quiet=quiet, time_scale=speed,
                     status_every=status_every if status_every is not None else max(0.1, 1.0 / speed),
                     out=stream, max_seconds=duration / speed + 30.0)
     can_player = CanPlayer(frames, drive_t0, channel, clock)
     nmea_player = NmeaPlayer(lines, drive_t0, fifo, clock)
-
-    def stop_at_end():
-        can_player.done.wait()
-        # let navd take in what is still queued on the bus (it may be behind on a busy
-        # machine): all the frames its filters pass, or no progress for 3 s
-        wanted = daemon.pipeline.decoder.frame_ids.values()
-        expected = sum(1 for m in frames if m.arbitration_id in wanted)
-        last, still = -1, 0
-        while still < 30 and daemon.pipeline.frames_in < expected:
-            time.sleep(0.1)
-            n = daemon.pipeline.frames_in
-            still = still + 1 if n == last else 0
-            last = n
-        time.sleep(0.2)
-        daemon.request_stop("end of drive")
 
     print(f"playing {'the RAV4 drive' if rav4 else scenario} ({duration:.0f} s) at {speed:g}x on virtual "
           f"channel {channel}; navd's config: {cfg_path.relative_to(REPO)}", file=stream, flush=True)
@@ -215,25 +246,9 @@ def run_demo(*, scenario: str = "paper", rav4: bool = False, speed: float = 1.0,
     # once the bus is open (a frame sent on a virtual channel before then reaches nobody: at
     # 20x real time a slow start-up lost the drive's first seconds)
     quit_start = threading.Event()
-
-    def start_players():
-        deadline = time.monotonic() + 60.0
-        while not daemon.ready_sent and daemon.stop_reason is None and time.monotonic() < deadline:
-            if quit_start.wait(0.01):
-                return
-        if daemon.ready_sent and not quit_start.is_set():
-            # the drive starts now (a short margin for the players' threads), not at a time
-            # fixed before navd was up: frames and sentences then come at their own pace from
-            # the first, where a late start sent the first ones in a burst and the GNSS clock,
-            # which maps fix times by their least delay, took the burst's delays for its own
-            clock.start_drive(0.05)
-            can_player.start()
-            nmea_player.start()
-        else:
-            can_player.done.set()  # nothing will play: let stop_at_end finish
-
-    threading.Thread(target=stop_at_end, daemon=True).start()
-    threading.Thread(target=start_players, name="navd-demo-start", daemon=True).start()
+    threading.Thread(target=_stop_at_end, args=(daemon, can_player, frames), daemon=True).start()
+    threading.Thread(target=_start_players, args=(daemon, clock, can_player, nmea_player, quit_start),
+                     name="navd-demo-start", daemon=True).start()
     try:
         daemon.run()
     finally:

@@ -42,8 +42,9 @@ from navd.log.records import Record, update_record
 from navd.log.writer import NavLog
 
 #: calls per batch: a batch is pickled and sent when it holds this many (the RAV4 replay
-#: makes 8,700 calls: 34 batches; the child then lags the replay by at most one)
-BATCH_CALLS = 256
+#: makes 12,700 calls: 64 batches; the child then lags the replay by at most one, and what it
+#: has left at the end, the replay's wait, is a sixty-fourth of its work)
+BATCH_CALLS = 200
 
 # what crosses the pipe beside the records that go as they are: the received rows (inherited,
 # or sent) and how far they were received; the records whose objects pickle slowly, as fields
@@ -251,6 +252,7 @@ def _pack_rx(args: tuple) -> tuple:
 
 def _serve(conn: Any, parents: Any, log: NavLog, inherit: Sequence | None) -> None:
     """The child: the calls, on ``log``, until close (or the parent's end)."""
+    # long: one dispatch over what crosses the pipe, the frequent first; split, it is a call more per record
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     parents.close()  # the fork's copy of the parent's end: else the pipe never ends here
     keys: tuple = ()

@@ -114,6 +114,7 @@ def scan_records(path: str | os.PathLike, scan: RecordScan | None = None) -> Ite
     zeros where a record should start (a tail the filesystem never wrote: mcap's reader took each
     9 zero bytes for an unknown record, 0.4 s of CPU a megabyte). The data section's CRC, where
     the file has one, is checked as mcap's reader does."""
+    # long: one pass over the file's records, its framing checks beside the reads they guard
     scan = scan if scan is not None else RecordScan()
     try:
         f = open(path, "rb")

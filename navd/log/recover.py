@@ -94,6 +94,7 @@ def _compression_of(path: Path) -> CompressionType:
 
 def repair(path: str | os.PathLike) -> RepairReport:
     """Rewrite the unfinished MCAP file ``path`` as a finalised one, in place (atomically)."""
+    # long: the repair's steps in order (read what is whole, write it anew, swap), each with its error
     path = Path(path)
     try:
         before = path.stat().st_size

@@ -106,6 +106,7 @@ class NavLog:
         config_name: str | None = None,
         encoder: Any = None,
     ):
+        # long: every setting, counter and piece of file state of the log, each set once here
         target = Path(target)
         if target.suffix == ".mcap":
             self.directory = target.parent

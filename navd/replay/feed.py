@@ -119,8 +119,8 @@ class Feed:
                     self.fixes_before(times[i], i)
                 j = w if self.t_fix >= times[w - 1] else bisect_right(times, self.t_fix, i, w)
                 k = skip(times, i, j)
-                if k < j:  # the first frame at or past an output deadline
-                    o = on_data(*data_of(frames[k]))
+                if k < j:  # the first frame at or past an output deadline (its id is not read)
+                    o = on_data(times[k], NO_ID, False, b"")
                     if o is not NO_OUTPUTS:
                         self.outputs(o, k + 1)
                     k += 1

@@ -101,6 +101,7 @@ def _fmt_t(t: float) -> str:
 def verdicts(times: Sequence[float] | np.ndarray, jump_s: float, stay_s: float = STAY_S) -> np.ndarray | None:
     """Each time's verdict (``KEPT``, ``NON_FINITE``, ``ABSURD``) as an int8 array, or None
     when every time is kept and in order without a jump (the common case, one numpy pass)."""
+    # long: the verdicts' numpy passes in order, each reading the one before
     t = np.asarray(times, dtype=np.float64)
     if len(t) == 0:
         return None
