@@ -124,7 +124,10 @@ class Pipeline:
         remote or error frame carries no data and counts as ignored."""
         if msg.is_remote_frame or msg.is_error_frame:
             return self.on_data(msg.timestamp, NO_ID, False, b"")
-        return self.on_data(msg.timestamp, msg.arbitration_id, msg.is_extended_id, bytes(msg.data))
+        can_id = msg.arbitration_id
+        # the payload copied (bytes: what the checksums take) only where it will be read
+        return self.on_data(msg.timestamp, can_id, msg.is_extended_id,
+                            bytes(msg.data) if can_id in self._wanted else b"")
 
     def on_data(self, t: float, can_id: int, extended: bool, data: bytes) -> Outputs:
         """One received data frame by its fields (receive time s, id, 29-bit flag, payload):

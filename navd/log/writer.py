@@ -205,7 +205,10 @@ class NavLog:
 
     def can_rx(self, msg: Any) -> None:
         """One received CAN frame (``can.Message``; its timestamp in UTC epoch seconds)."""
-        self.can_rx_fields(rx_fields(msg))
+        can = self._can  # can_rx_fields written out: a call less for each frame the daemon gets
+        if can.mark > can.done:
+            can.take()
+        can.rx_row(rx_fields(msg))
 
     def can_rx_fields(self, row: tuple) -> None:
         """``can_rx`` of the message whose fields are ``row`` (``rx_fields``: what the log
