@@ -6,17 +6,18 @@ and the replay write them, after the received frame they follow, to a ``LogSink`
 (this process) or ``LogProcess`` (a process of its own). Message encoding ``json`` everywhere,
 schema encoding ``jsonschema`` (the schemas are in ``navd/schemas/``):
 
-    topic              schema                 one message per               record
-    /can/rx            navd.CanFrameBatch     up to 10 ms of received frames can_rx, received()
-    /can/tx            navd.CanFrameBatch     the same, for frames sent     can_tx
-    /gnss/input        navd.GnssFix           fix as navd got it (+ raw)    gnss_fix
-    /gnss/fix          foxglove.LocationFix   fix with a position           gnss_fix
-    /nav/state         navd.State             output step                   state
-    /nav/fix, /nav/pose  foxglove.LocationFix, PoseInFrame ("enu")           state
-    /nav/alerts        navd.Alert             change of an alert            alert
-    /nav/events        foxglove.Log           alert change or event         alert, event
-    /nav/diagnostics   navd.Diagnostics       innovations, gates, rejections diagnostics, update_diagnostics
-    /nav/status        navd.Status            status report                 status
+    topic              schema                 one message per              record kinds
+    /can/rx            navd.CanFrameBatch     up to 10 ms of frames        can_rx, received()
+    /can/tx            navd.CanFrameBatch     the same, frames sent        can_tx, can_tx_of
+    /gnss/input        navd.GnssFix           fix as navd got it (+ raw)   gnss_fix
+    /gnss/fix          foxglove.LocationFix   fix with a position          gnss_fix
+    /nav/state         navd.State             output step                  state
+    /nav/fix           foxglove.LocationFix   output step, on the map      state
+    /nav/pose          foxglove.PoseInFrame   output step, frame "enu"     state
+    /nav/alerts        navd.Alert             change of an alert           alert
+    /nav/events        foxglove.Log           alert change or event        alert, event
+    /nav/diagnostics   navd.Diagnostics       innovations, rejections      diagnostics, update_diagnostics
+    /nav/status        navd.Status            status report                status
 
 Times: a message's log and publish time are its own ``t`` (UTC epoch s, in ns); no wall clock
 is read, so the same inputs give a byte-identical file. JSON: fixed key order, floats as their
@@ -53,7 +54,7 @@ TOPICS: dict[str, str] = {
 
 #: the record kinds, each a ``NavLog`` method, with its arguments:
 #: can_rx (msg: a received can.Message), can_tx (frames: the can.Messages an output step sent),
-#: can_tx_of (state, alerts, t, status: what a step's frames are made of, ``step_frames``),
+#: can_tx_of (state, alerts, t, status: what a step's frames are made of, ``canframes.step_frames``),
 #: state (state dict), alert (t, name, active, level, text), status (t, status dict),
 #: gnss_fix (fix, raw sentence or None), diagnostics (t, dict), update_diagnostics
 #: (navd.estimator.ekf.UpdateResult), event (t, level, message, name)
