@@ -390,7 +390,7 @@ def test_state_straight_through_orjson_is_the_jsonable_copy():
     are not str go through the copy."""
     import numpy as np
 
-    from navd.log.writer import _dumps_native, dumps, jsonable
+    from navd.log.records import _dumps_native, dumps, jsonable
 
     st = {**state_at(T0, 3), "x": math.nan, "heading": -math.inf, "wheel_locked": True, "gnss_mode": 3,
           "cov": (1.0, 2.5), "none": None, "tiny": 1e-300, "neg": -0.0}
@@ -405,7 +405,7 @@ def test_fixes_and_diagnostics_straight_through_orjson_are_the_jsonable_copy(tmp
     the copy, for numpy values, an int key and bytes in ``extra``."""
     import numpy as np
 
-    from navd.log.writer import _FIX_KEYS, dumps, jsonable
+    from navd.log.records import _FIX_KEYS, dumps, jsonable
 
     fixes = [GnssFix(t=T0, lat=37.4, lon=-122.2, speed=math.inf, mode=2, source="nmea"),
              GnssFix(t=T0 + 0.1, lat=37.4, lon=-122.2, std_east=np.float64(1.5),

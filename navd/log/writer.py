@@ -54,9 +54,9 @@ from navd.log.records import (
     update_record,
 )
 
-# kept for navd/replay/inputs.py, tests/test_fault_review.py, tests/test_review_schemas.py and
-# tests/test_mcaplog.py until the integration
-from navd.log.records import CAN_KEYS, SCHEMA_DIR, _FIX_KEYS, _dumps_native, dumps, to_ns  # noqa: F401,E402
+# kept for navd/replay/inputs.py, tests/test_fault_review.py and tests/test_review_schemas.py
+# until the integration
+from navd.log.records import CAN_KEYS, SCHEMA_DIR, to_ns  # noqa: F401,E402
 
 log = logging.getLogger(__name__)
 
