@@ -193,9 +193,9 @@ def backend_env(backend: str) -> dict[str, str]:
     """The environment that puts navd's estimator on ``backend``: numba's JIT, the kernels built
     ahead of time (``navd build-kernels``, as the systemd unit runs them: no JIT), or numpy."""
     if backend == "aot":
-        from navd.estimator.backends import aot
+        from navd.estimator.backends import compiled
 
-        if aot.load() is None:
+        if compiled.load() is None:
             sys.exit("--backend aot: the kernels are not built (or are stale): run navd build-kernels")
     return {"NAVD_NO_NUMBA": "0" if backend == "numba" else "1", "NAVD_NO_AOT": "1" if backend == "numpy" else "0"}
 

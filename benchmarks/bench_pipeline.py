@@ -168,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-mcap", action="store_true", help="without the MCAP log")
     args = ap.parse_args(argv)
     from navd.config import load_config
-    from navd.replay.run import merge, read_can_log, read_can_rows, read_nmea
+    from navd.replay.inputs import merge, read_can_log, read_can_rows, read_nmea
 
     cfg = load_config(CONFIG)
     rows = read_can_rows(args.data / "can.log")

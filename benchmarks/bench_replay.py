@@ -2,7 +2,7 @@
 
     python benchmarks/bench_replay.py [DATA_DIR] [--runs 5] [--profile]
 
-Each run reads the files as ``navd replay`` does (``navd.replay.run.read_can_rows``, else
+Each run reads the files as ``navd replay`` does (``navd.replay.inputs.read_can_rows``, else
 ``read_can_log``; ``read_nmea``) and runs the Pipeline three ways, one after the other in each
 round so that the three share the host's spells: without MCAP output, with it written in this
 process, and with it written by a process of its own (``navd.log.LogProcess``, the default
@@ -61,7 +61,8 @@ CONFIG = REPO / "config" / "examples" / "toyota-rav4.yaml"
 def one(cfg, data: Path, out: Path | None, **kw) -> tuple[float, float, float, float]:
     """(wall s, cpu s of this process, cpu s of the log process, drive s) of reading the inputs
     and replaying them; ``kw`` to ``run_events``."""
-    from navd.replay.run import read_can_log, read_can_rows, read_nmea, run_events
+    from navd.replay.inputs import read_can_log, read_can_rows, read_nmea
+    from navd.replay.run import run_events
 
     w0, c0 = time.perf_counter(), time.process_time()
     frames = read_can_rows(data / "can.log") or read_can_log(data / "can.log")
@@ -221,7 +222,8 @@ def main(argv: list[str] | None = None) -> int:
             import cProfile
             import pstats
 
-            from navd.replay.run import read_can_log, read_can_rows, read_nmea, run_events
+            from navd.replay.inputs import read_can_log, read_can_rows, read_nmea
+            from navd.replay.run import run_events
 
             frames = read_can_rows(args.data / "can.log") or read_can_log(args.data / "can.log")
             fixes = read_nmea(args.data / "gnss_ublox.nmea", cfg)

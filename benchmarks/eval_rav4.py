@@ -63,7 +63,8 @@ def run(data: Path, config_path: Path, cut: tuple[float, float] | None = None):
     """Replay the drive (fixes with time of validity in ``cut`` removed); returns arrays t,
     antenna lat, lon of the state outputs and the fixes fed."""
     from navd.config import load_config
-    from navd.replay.run import read_can_log, read_nmea, run_events
+    from navd.replay.inputs import read_can_log, read_nmea
+    from navd.replay.run import run_events
 
     cfg = load_config(config_path)
     frames = read_can_log(data / "can.log")

@@ -549,7 +549,8 @@ def run_nmea(case: dict, env: "Env") -> str:
             pipe.on_fix(fix, fix.extra.get("raw"))
             n += 1
         return f"{n} fixes, {parser.dropped} dropped"
-    from navd.replay.run import read_nmea, run_events
+    from navd.replay.inputs import read_nmea
+    from navd.replay.run import run_events
 
     p = env.tmp / "case.nmea"
     p.write_bytes(b"".join(case["lines"]))
@@ -1322,7 +1323,7 @@ def worker_main(kind: str, seed: int, start: int, end: int, base: str | None, ti
         if kind in ("can", "nmea", "config", "mcap"):
             env.config  # noqa: B018 - load it (and numba's kernels) before the first case's clock
             import navd.app.pipeline  # noqa: F401
-            import navd.replay.run  # noqa: F401
+            import navd.replay.run  # noqa: F401 - loaded before the first case's clock too
             from navd.app.pipeline import Pipeline
 
             Pipeline(env.config)

@@ -13,7 +13,7 @@ import pytest
 
 from navd.estimator.backends import compiled
 from navd.io import candump, candump_scan
-from navd.replay import run as R
+from navd.replay import inputs as replay_inputs
 
 #: the scanners: numpy's array operations (None), and the compiled ``scan_lines`` of numba
 #: and of navd build-kernels, where they are there
@@ -56,7 +56,7 @@ def test_the_rav4_log_is_read_in_bulk_to_the_same_rows():
     bulk = candump.regular_rows(raw)
     assert bulk is not None, "the RAV4 log is candump's regular layout"
     assert len(bulk) == 135_468
-    assert _same(bulk, R._line_rows(raw))
+    assert _same(bulk, replay_inputs._line_rows(raw))
     assert bulk[0] == (1533226488.23093, 0x260, False, 8, "08fffb0000001884", "can0", False, False)
     # four buses, counted as `awk '{print $2}' can.log | sort | uniq -c` counts them
     chans = {}
@@ -90,8 +90,8 @@ def test_random_regular_files_give_python_cans_rows(tmp_path):
         bulk = candump.regular_rows(raw)
         assert bulk is not None, lines[:3]
         assert _same(bulk, _python_can(path)), trial
-        assert _same(bulk, R._line_rows(raw)), trial
-        assert R.read_can_rows(path) == bulk
+        assert _same(bulk, replay_inputs._line_rows(raw)), trial
+        assert replay_inputs.read_can_rows(path) == bulk
         # the columns read beside the rows (navd.io.candump.CanRows) are the rows' own
         assert bulk.times == [r[0] for r in bulk] and all(type(v) is float for v in bulk.times)
         assert bulk.ids.dtype == np.int64 and bulk.ids.tolist() == [r[1] for r in bulk]
@@ -119,8 +119,8 @@ def test_other_layouts_go_to_the_line_reader_which_agrees_with_python_can(tmp_pa
     path.write_bytes(text.encode())
     raw = path.read_bytes()
     assert candump.regular_rows(raw) is None
-    rows = R.read_can_rows(path)
-    assert rows is not None and rows == R._line_rows(raw)
+    rows = replay_inputs.read_can_rows(path)
+    assert rows is not None and rows == replay_inputs._line_rows(raw)
     if "0x" not in text:  # python-can's reader does not take "0x"
         assert _same(rows, _python_can(path))
 
@@ -135,7 +135,7 @@ def test_frames_navd_does_not_take_from_rows_give_none(tmp_path, line):
     then says None (read_can_log with python-can's reader is the way for such a file)."""
     raw = f"(0.500000) vcan0 100#00\n{line}\n".encode()
     assert candump.regular_rows(raw) is None
-    assert R._line_rows(raw) is None
+    assert replay_inputs._line_rows(raw) is None
 
 
 def test_blocks_cut_at_line_ends_give_the_same_rows(tmp_path, monkeypatch):
@@ -153,7 +153,7 @@ def test_blocks_cut_at_line_ends_give_the_same_rows(tmp_path, monkeypatch):
     assert candump.regular_rows(raw) is None
     path = tmp_path / "b.log"
     path.write_bytes(raw)
-    assert _same(R.read_can_rows(path), whole)  # the line reader then gives the same
+    assert _same(replay_inputs.read_can_rows(path), whole)  # the line reader then gives the same
 
 
 def test_canrows_is_a_read_only_sequence_of_the_rows(tmp_path):
@@ -163,7 +163,7 @@ def test_canrows_is_a_read_only_sequence_of_the_rows(tmp_path):
     path = tmp_path / "c.log"
     path.write_text("(1.000000) can0 1A2#DEADbeef\n(1.500000) can1 12345678#\n(2.000000) can0 100#01\n")
     raw = path.read_bytes()
-    rows, want = candump.regular_rows(raw), R._line_rows(raw)
+    rows, want = candump.regular_rows(raw), replay_inputs._line_rows(raw)
     assert isinstance(rows, candump.CanRows) and len(rows) == 3 and rows
     assert rows == want and want == rows and rows == candump.regular_rows(raw) and rows != want[:2]
     assert rows[0] == want[0] and rows[-1] == want[-1] and rows[1:] == want[1:] and list(rows) == want
@@ -181,7 +181,7 @@ def test_data_rows_are_the_rows_decoded_fields(tmp_path):
     not, and from a CanRows built of lists; the rows by index and by span stay the rows."""
     raw = (b"(1.000000) can0 1A2#DEADbeef\n(1.500000) can1 12345678#\n(2.000000) can0 100#01\n"
            b"(2.500000) can0 7FF#0001020304050607\n")
-    want = R._line_rows(raw)
+    want = replay_inputs._line_rows(raw)
     idx = np.array([3, 0, 1], dtype=np.int64)
     expect = [(want[k][0], want[k][1], want[k][2], bytes.fromhex(want[k][4])) for k in idx.tolist()]
     fresh, whole = candump.regular_rows(raw), candump.regular_rows(raw)
@@ -200,7 +200,7 @@ def test_a_file_of_more_buses_than_the_scan_keeps_is_read_by_the_numpy_path(tmp_
     raw = "".join(f"({1.0 + k * 0.001:.6f}) bus{k} {k:03x}#{k:02x}\n" for k in range(n)).encode()
     rows = candump.regular_rows(raw)
     assert rows is not None and len(rows) == n
-    assert [r[5] for r in rows] == [f"bus{k}" for k in range(n)] and _same(rows, R._line_rows(raw))
+    assert [r[5] for r in rows] == [f"bus{k}" for k in range(n)] and _same(rows, replay_inputs._line_rows(raw))
 
 
 def test_in_time_order_from_the_parsed_times(tmp_path):

@@ -100,12 +100,8 @@ def test_compiled_state_frames_are_the_packers_bytes(backend, states):
 
 def test_numpy_backend_keeps_the_packers(monkeypatch):
     """Under CPython the generated packers are the faster form: no batch on numpy (nothing
-    compiled there, or a Pipeline's estimator on numpy)."""
+    compiled there)."""
     assert NavdEncoder(OUT, pack_frames=None)._batch is None
-    # the kernels= keyword navd.app.pipeline passes (kept until the integration drops it)
-    from navd.estimator.backends.select import get_kernels
-
-    assert NavdEncoder(OUT, kernels=get_kernels("numpy"))._batch is None
     monkeypatch.setattr(encoder, "compiled_pack_frames", lambda: None)
     assert NavdEncoder(OUT)._batch is None
 

@@ -117,7 +117,7 @@ def test_a_steps_log_waits_for_a_frame_that_sends_nothing_and_is_never_lost(tmp_
     import navd.app.daemon as daemon_mod
     from navd.app.daemon import LOOP_S
     from navd.log import read_log
-    from navd.replay.run import read_mcap_inputs
+    from navd.replay.inputs import read_mcap_inputs
 
     cfg = load_config(REPO / "config" / "examples" / "reference-car.yaml")
     cfg = dataclasses.replace(cfg, gnss=dataclasses.replace(cfg.gnss, sources=()), state_dir=tmp_path,

@@ -156,7 +156,7 @@ def test_a_config_case_is_the_shipped_config_with_one_thing_changed():
 
     base = F.base_config_tree()
     assert yaml.safe_load(yaml.safe_dump(base)) == base
-    from navd.config import _load_raw
+    from navd.config.loader import _load_raw
 
     cfg = _load_raw(base, None, F.REPO)
     assert cfg.car.steering.ratio == 15.3 and cfg.filter.max_step_s == 0.05

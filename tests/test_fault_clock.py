@@ -254,7 +254,8 @@ def test_no_watchdog_ping_while_the_inputs_decode_but_no_state_goes_out(tmp_path
     """Frames whose stamps stop moving (a clock that stands still, on a bus whose stamps
     navd takes as its clock): the inputs still decode, the estimator can output no state."""
     from navd.config import load_config
-    from navd.app.daemon import STALL_S, Daemon
+    from navd.app.daemon import Daemon
+    from navd.app.upkeep import STALL_S
     from navd.app.notify import Notifier
 
     cfg = load_config(REPO / "config" / "examples" / "reference-car.yaml")

@@ -16,7 +16,7 @@ import pytest
 import yaml
 
 from navd import cli
-from navd.replay import run as R
+from navd.log import config_files
 from navd.config import MAX_YAML_BYTES, MAX_YAML_DEPTH, MAX_YAML_EXPANDED, load_config, parse_yaml
 from navd.errors import ConfigError
 
@@ -291,7 +291,7 @@ def test_hostile_config_attachment_is_a_config_error(tmp_path, data, words):
     the YAML which is not a bare car file parses every attachment)."""
     for name in ("config/navd.yaml", "navd.yaml"):
         with pytest.raises(ConfigError) as exc:
-            R.config_from_attachments({name: data}, tmp_path / "w")
+            config_files.config_from_attachments({name: data}, tmp_path / "w")
         if name.startswith("config/"):
             assert words in str(exc.value) and str(exc.value).startswith(f"{name}: ")
 

@@ -37,7 +37,7 @@ def test_the_reason_is_in_the_logs_event_and_the_daemons_alert_line(tmp_path):
 
     from mcap.reader import make_reader
 
-    from navd.app.daemon import _alert_detail
+    from navd.app.statustext import _alert_detail
     from navd.analysis.evaluate import _frame, reference_config
     from navd.gnss.nmea import NmeaParser
     from navd.log.writer import NavLog
@@ -51,7 +51,7 @@ def test_the_reason_is_in_the_logs_event_and_the_daemons_alert_line(tmp_path):
     cfg = reference_config()
     path = tmp_path / "silent.mcap"
     log = NavLog(path, config_files=cfg.source_files, metadata={"car": cfg.car.name})
-    pipe = Pipeline(cfg, log=log, frame=_frame(sim), gnss_expected=True)
+    pipe = Pipeline(cfg, frame=_frame(sim), gnss_expected=True)
     parser = NmeaParser(uere_m=cfg.gnss.uere_m, default_std_m=cfg.gnss.default_std_m, source="nmea")
     frames = [m for m in sim.can_frames if not (m.arbitration_id in cut and t0 + 5.0 <= m.timestamp < t0 + 9.0)]
     lines = [(float(t), ln) for t, ln in sim.nmea]
@@ -60,6 +60,7 @@ def test_the_reason_is_in_the_logs_event_and_the_daemons_alert_line(tmp_path):
     while i < len(frames) or j < len(lines):
         if j >= len(lines) or (i < len(frames) and frames[i].timestamp <= lines[j][0]):
             out = pipe.on_frame(frames[i])
+            log.write((("can_rx", (frames[i],)), *out.records))  # the frame, then its step's records
             i += 1
         else:
             t, line = lines[j]
@@ -67,6 +68,7 @@ def test_the_reason_is_in_the_logs_event_and_the_daemons_alert_line(tmp_path):
             out = None
             for fix in parser.feed_line(line, t):
                 out = pipe.on_fix(fix, line, t_now=t)
+                log.write(out.records)
         for name, active, _ in (out.alert_changes if out is not None else ()):
             if name == "ESTIMATE_DEGRADED" and active:
                 reasons_on.append((out.state["t"] - t0, _alert_detail(name, out.state,

@@ -85,7 +85,7 @@ def test_feed_lines_over_a_file_iterated_by_lf(tmp_path, eol):
 @pytest.mark.parametrize("eol", list(EOLS), ids=list(EOLS))
 def test_the_replays_nmea_reader(tmp_path, eol):
     from navd.analysis.evaluate import reference_config
-    from navd.replay.run import read_nmea
+    from navd.replay.inputs import read_nmea
 
     cfg = reference_config()
     out = read_nmea(write(tmp_path / "f.nmea", EOLS[eol]), cfg)

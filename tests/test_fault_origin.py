@@ -238,7 +238,7 @@ def test_daemon_saves_the_origin_again_when_it_moves(tmp_path):
     save_origin(tmp_path, far)
     d = Daemon(cfg, logging_enabled=False, warm_up=False, quiet=True)
     d._origin_saved = load_origin(tmp_path)
-    d.pipeline = Pipeline(cfg, log=None, frame=d._origin_saved)
+    d.pipeline = Pipeline(cfg, frame=d._origin_saved)
     d._maybe_save_origin()
     assert load_origin(tmp_path).lat0 == 39.0  # not moved: nothing to save
     est = d.pipeline.estimator
@@ -268,7 +268,7 @@ def test_the_bus_says_where_the_fix_is_with_a_far_persisted_origin(tmp_path, ori
     repo = Path(__file__).resolve().parents[1]
     cfg = apply_overrides(load_config(repo / "config" / "examples" / "reference-car.yaml"), state_dir=tmp_path)
     save_origin(tmp_path, LocalFrame(*origin, 0.0))
-    pipe = Pipeline(cfg, log=None, frame=resolve_origin(cfg.gnss.origin, cfg.state_dir))
+    pipe = Pipeline(cfg, frame=resolve_origin(cfg.gnss.origin, cfg.state_dir))
     dec = NavdDecoder(cfg.output)
     lat, lon = 48.1234567, 11.7654321
     got, state = {}, None

@@ -16,6 +16,7 @@ import pytest
 import yaml
 
 from navd import cli
+from navd.replay import inputs as replay_inputs
 from navd.replay import run as R
 from navd.replay import timescreen as T
 from navd.errors import InputError
@@ -415,7 +416,7 @@ def test_special_candump_lines_still_go_through_python_can(tmp_path):
                                          "(1.600000) vcan0 123##10102\n", "(1.700000) vcan0 123#0102 R\n",
                                          "(2.000000) 0 7FF#\n"])
     skipped: list = []
-    ours = R.read_can_log(path, skipped)
+    ours = replay_inputs.read_can_log(path, skipped)
     theirs = list(can.LogReader(path))
     assert skipped == [] and len(ours) == len(theirs) == 5
     assert [(m.timestamp, m.arbitration_id, m.is_remote_frame, m.is_fd, bytes(m.data)) for m in ours] == \

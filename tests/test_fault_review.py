@@ -17,7 +17,8 @@ import pytest
 
 from navd.cli import main
 from navd.log import NavLog
-from navd.log.writer import SCHEMA_DIR, TOPICS, to_ns
+from navd.log.records import SCHEMA_DIR, to_ns
+from navd.log.records import TOPICS
 from navd.analysis.review import DIAGNOSTICS_SPECS, SPECS, load, render_html, summarize_drive, summary_text
 
 T0 = 1_780_315_200.0

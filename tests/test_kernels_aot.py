@@ -22,7 +22,8 @@ from navd.estimator.backends import aot
 from navd.estimator.backends import select as kernels
 from navd.config import load_config
 from navd.errors import EstimatorError
-from navd.replay.run import read_can_rows, read_nmea, run_events
+from navd.replay.inputs import read_can_rows, read_nmea
+from navd.replay.run import run_events
 
 REPO = Path(__file__).resolve().parents[1]
 RAV4 = REPO.parent / "shared" / "data" / "comma2k19-rav4"

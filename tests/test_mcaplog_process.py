@@ -23,7 +23,8 @@ from navd.errors import LogError
 from navd.log import LogProcess, NavLog
 import navd.replay.run as run_module
 from navd.app.pipeline import Pipeline
-from navd.replay.run import read_can_log, read_can_rows, read_nmea, run_events
+from navd.replay.inputs import read_can_log, read_can_rows, read_nmea
+from navd.replay.run import run_events
 
 from test_mcaplog import T0, _rows_drive, frame, received_rows, state_at
 

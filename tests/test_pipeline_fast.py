@@ -17,6 +17,7 @@ from pathlib import Path
 import can
 import pytest
 
+from navd.replay import inputs as replay_inputs
 from navd.replay import run as R
 from navd.config import load_config
 from navd.app.pipeline import NO_OUTPUTS, Pipeline
@@ -49,14 +50,14 @@ def drive(tmp_path_factory):
     sim = simulate("paper", seed=0)
     paths = write(sim, d)
     cfg = load_config(REF_CAR)
-    frames = R.read_can_log(paths["can"])
-    fixes = R.read_nmea(paths["nmea"], cfg)
+    frames = replay_inputs.read_can_log(paths["can"])
+    fixes = replay_inputs.read_nmea(paths["nmea"], cfg)
     return cfg, paths, frames, fixes
 
 
 def _run(pipe, frames, fixes):
     out = []
-    for is_frame, ev in R.merge(frames, fixes):
+    for is_frame, ev in replay_inputs.merge(frames, fixes):
         o = pipe.on_frame(ev) if is_frame else pipe.on_fix(ev[1], ev[2], ev[0])
         out.append(([(m.timestamp, m.arbitration_id, bytes(m.data)) for m in o.frames],
                     None if o.state is None else sorted(o.state.items()), list(o.alert_changes)))
@@ -92,25 +93,25 @@ def test_fast_path_outputs_are_the_full_paths(drive):
 
 def test_candump_rows_are_python_cans_frames(drive, tmp_path):
     _, paths, _, _ = drive
-    rows = R.read_can_rows(paths["can"])
+    rows = replay_inputs.read_can_rows(paths["can"])
     theirs = list(can.LogReader(paths["can"]))
     assert rows is not None and len(rows) == len(theirs)
     assert rows == [(m.timestamp, m.arbitration_id, m.is_extended_id, m.dlc, m.data.hex(), m.channel, False, False)
                     for m in theirs]
     mixed = tmp_path / "mixed.log"
     mixed.write_text("(1.000000) can0 1A2#DEADbeef\n\n(1.500000) 3 12345678#\n")
-    assert R.read_can_rows(mixed) == [(1.0, 0x1A2, False, 4, "deadbeef", "can0", False, False),
+    assert replay_inputs.read_can_rows(mixed) == [(1.0, 0x1A2, False, 4, "deadbeef", "can0", False, False),
                                      (1.5, 0x12345678, True, 0, "", 3, False, False)]
     for line in ("(1.0) vcan0 123#R", "(1.0) vcan0 123##10102", "(1.0) vcan0 20000080#0000000000000000",
                  "(1.0) vcan0 123#0", "(1.0) vcan0 123#0102 R", "1.0 vcan0 123#01"):
         odd = tmp_path / "odd.log"
         odd.write_text("(0.5) vcan0 100#00\n" + line + "\n")
-        assert R.read_can_rows(odd) is None, line
+        assert replay_inputs.read_can_rows(odd) is None, line
 
 
 def test_rows_replay_is_the_message_replay_byte_for_byte(drive, tmp_path):
     cfg, paths, frames, fixes = drive
-    rows = R.read_can_rows(paths["can"])
+    rows = replay_inputs.read_can_rows(paths["can"])
     a, b = tmp_path / "msgs.mcap", tmp_path / "rows.mcap"
     ra = R.run_events(cfg, frames, fixes, a)
     rb = R.run_events(cfg, rows, fixes, b)
@@ -123,7 +124,7 @@ def test_run_events_order_is_merges_even_for_ties_and_unsorted_frames(drive, mon
     """run_events inlines merge(): the real Pipeline, recording the order of its calls, sees
     merge()'s order, with a fix tied to a frame's time and frames out of order."""
     cfg, paths, _, fixes = drive
-    rows = R.read_can_rows(paths["can"])[:20000]
+    rows = replay_inputs.read_can_rows(paths["can"])[:20000]
     rows[100], rows[101] = rows[101], rows[100]  # out of order, as a multi-bus capture can be
     rows[5000], rows[5100] = rows[5100], rows[5000]
     fixes = [f for f in fixes if f[0] < rows[-1][0]]
@@ -142,7 +143,7 @@ def test_run_events_order_is_merges_even_for_ties_and_unsorted_frames(drive, mon
 
     monkeypatch.setattr(R, "Pipeline", Recording)
     R.run_events(cfg, rows, fixes, None)
-    want = [("frame", ev[0], ev[1]) if is_frame else ("fix", ev[0], None) for is_frame, ev in R.merge(rows, fixes)]
+    want = [("frame", ev[0], ev[1]) if is_frame else ("fix", ev[0], None) for is_frame, ev in replay_inputs.merge(rows, fixes)]
     assert len(want) == len(rows) + len(fixes) and seen == want
 
 
@@ -151,7 +152,7 @@ def test_bulk_rows_path_is_the_message_path_with_ties_and_progress(drive, tmp_pa
     tied to frame times, to a wanted frame's and an ignored one's, the log is byte for byte the
     message path's (one call per frame), and so is every state; progress reaches the total."""
     cfg, paths, frames, fixes = drive
-    rows = R.read_can_rows(paths["can"])
+    rows = replay_inputs.read_can_rows(paths["can"])
     msgs = frames
     wanted = Pipeline(cfg).decoder.wanted_ids
     iw = next(k for k in range(4000, len(rows)) if rows[k][1] in wanted)
@@ -186,8 +187,8 @@ def test_deferred_log_is_the_immediate_log_byte_for_byte(drive, tmp_path, kind):
     cfg, paths, msgs, fixes = drive
     if kind == "rows":  # the daemon takes can.Message objects
         msgs = [can.Message(timestamp=r[0], arbitration_id=r[1], is_extended_id=r[2], dlc=r[3],
-                            data=bytes.fromhex(r[4]), channel=r[5]) for r in R.read_can_rows(paths["can"])]
-    events = list(R.merge(msgs, fixes))
+                            data=bytes.fromhex(r[4]), channel=r[5]) for r in replay_inputs.read_can_rows(paths["can"])]
+    events = list(replay_inputs.merge(msgs, fixes))
     a, b = tmp_path / "immediate.mcap", tmp_path / "deferred.mcap"
     pipe = Pipeline(cfg, defer_controls=True)
     with NavLog(a) as log:
@@ -229,7 +230,7 @@ def test_replay_with_controls_deferred_is_the_eager_log_byte_for_byte(drive, tmp
     its log (states, alerts, frames, diagnostics) is that of a pipeline applying every
     control on arrival, byte for byte, over the paper drive (its SKID and GNSS outage)."""
     cfg, paths, msgs, fixes = drive
-    rows = msgs if kind == "messages" else R.read_can_rows(paths["can"])
+    rows = msgs if kind == "messages" else replay_inputs.read_can_rows(paths["can"])
     seen = {"deferred": 0}
 
     class Eager(Pipeline):

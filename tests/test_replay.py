@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 
 from navd import cli
+from navd.replay import inputs as replay_inputs
+from navd.log import config_files
 from navd.replay import run as R
 from navd.log import iter_can_frames, read_log
 
@@ -154,7 +156,7 @@ def test_to_bus_virtual_sends_every_frame_in_order(paper):
 
 def test_to_bus_realtime_paces_by_recorded_deltas(paper):
     _, paths, _ = paper
-    frames = R.read_can_log(paths["can"])[:200]
+    frames = replay_inputs.read_can_log(paths["can"])[:200]
     slept = []
     now = [0.0]
 
@@ -191,13 +193,13 @@ def test_candump_reader_matches_python_can(tmp_path, paper):
     _, paths, _ = paper
     keys = ("timestamp", "arbitration_id", "is_extended_id", "dlc", "data", "channel", "is_rx",
             "is_fd", "is_remote_frame", "is_error_frame")
-    ours, theirs = R.read_can_log(paths["can"]), list(can.LogReader(paths["can"]))
+    ours, theirs = replay_inputs.read_can_log(paths["can"]), list(can.LogReader(paths["can"]))
     assert len(ours) == len(theirs)
     assert all(all(getattr(a, k) == getattr(b, k) for k in keys) for a, b in zip(ours, theirs))
     # lines the fast reader does not know go to python-can's reader: same result
     odd = tmp_path / "odd.log"
     odd.write_text("(1.000000) vcan0 123#R\n(1.500000) vcan0 12345678#0102\n(2.000000) 0 7FF#\n")
-    ours, theirs = R.read_can_log(odd), list(can.LogReader(odd))
+    ours, theirs = replay_inputs.read_can_log(odd), list(can.LogReader(odd))
     assert [(m.arbitration_id, m.is_remote_frame, m.is_extended_id, m.channel) for m in ours] == \
         [(m.arbitration_id, m.is_remote_frame, m.is_extended_id, m.channel) for m in theirs]
 
@@ -206,9 +208,9 @@ def test_config_from_attachments_by_file_name_when_roles_are_absent(tmp_path):
     from navd.config import load_config
 
     cfg = load_config(REF_CAR)
-    atts = {Path(n).name: data for n, data in R.log_attachments(cfg).items()}  # no role dirs
-    rebuilt = R.config_from_attachments(atts, tmp_path)
+    atts = {Path(n).name: data for n, data in config_files.log_attachments(cfg).items()}  # no role dirs
+    rebuilt = config_files.config_from_attachments(atts, tmp_path)
     assert rebuilt.car.steering == cfg.car.steering and rebuilt.filter == cfg.filter
     assert rebuilt.car.dbc.read_bytes() == cfg.car.dbc.read_bytes()
     with pytest.raises(Exception, match="not attached"):
-        R.config_from_attachments({k: v for k, v in atts.items() if not k.endswith(".dbc")}, tmp_path / "x")
+        config_files.config_from_attachments({k: v for k, v in atts.items() if not k.endswith(".dbc")}, tmp_path / "x")

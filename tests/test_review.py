@@ -209,19 +209,20 @@ def write_sim_log(path: Path, scenario: str = "paper", seed: int = 0):
     sim = simulate(scenario, seed=seed)
     cfg = reference_config()
     log = NavLog(path, config_files=cfg.source_files, metadata={"car": cfg.car.name})
-    pipe = Pipeline(cfg, log=log, frame=_frame(sim), gnss_expected=True)
+    pipe = Pipeline(cfg, frame=_frame(sim), gnss_expected=True)
     parser = NmeaParser(uere_m=cfg.gnss.uere_m, default_std_m=cfg.gnss.default_std_m, source="nmea")
     frames, lines = sim.can_frames, [(float(t), ln) for t, ln in sim.nmea]
     i = j = 0
     while i < len(frames) or j < len(lines):
         if j >= len(lines) or (i < len(frames) and frames[i].timestamp <= lines[j][0]):
-            pipe.on_frame(frames[i])
+            out = pipe.on_frame(frames[i])
+            log.write((("can_rx", (frames[i],)), *out.records))  # the frame, then its step's records
             i += 1
         else:
             t, line = lines[j]
             j += 1
             for fix in parser.feed_line(line, t):
-                pipe.on_fix(fix, line, t_now=t)
+                log.write(pipe.on_fix(fix, line, t_now=t).records)
     log.close()
     return sim
 

@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 
 from navd.estimator.inputs import GnssFix
 from navd.log import NavLog, load_schema
-from navd.log.writer import SCHEMA_DIR
+from navd.log.records import SCHEMA_DIR
 
 #: sha256 of the official files (foxglove/foxglove-sdk, schemas/jsonschema/<name>.json)
 PUBLISHED = {

@@ -61,9 +61,6 @@ from navd.errors import BusError, LogError
 from navd.gnss.clock import GnssClock
 from navd.log.records import Record
 
-# kept for tests/test_fault_clock.py and tests/test_fault_estimator_alerts.py until the integration
-from navd.app.statustext import _alert_detail  # noqa: F401,E402
-from navd.app.upkeep import STALL_S  # noqa: F401,E402
 
 log = logging.getLogger("navd.daemon")
 
@@ -145,7 +142,7 @@ class Daemon(DaemonBus, DaemonText, DaemonUpkeep):
         self.loop_clock = LoopClock(self.timebase.sample if self.timebase is not None else time.monotonic,
                                     read_every=READ_EVERY if self.time_scale == 1.0 else 0)
         # a fix's time is its validity (the receiver's stamp less stamp_latency_s); it arrives
-        # stamp_latency_s + gnss.latency_s after it (as navd.replay.run.read_nmea has it): an
+        # stamp_latency_s + gnss.latency_s after it (as navd.replay.inputs.read_nmea has it): an
         # unsynced clock's offset taken with gnss.latency_s alone put every RAV4 fix 0.1 s late
         self.gnss_clock = GnssClock(config.gnss.latency_s + config.car.gnss_antenna.stamp_latency_s,
                                     max_sync_error_s=1.0 * max(1.0, self.time_scale))
@@ -219,7 +216,7 @@ class Daemon(DaemonBus, DaemonText, DaemonUpkeep):
 
     def _build(self) -> None:
         from navd.gnss.origin import resolve_origin
-        from navd.gnss.sources import make_sources
+        from navd.gnss.factory import make_sources
         from navd.app.persist import load_learned
 
         cfg = self.config

@@ -85,8 +85,7 @@ class Pipeline:
     """
 
     def __init__(self, config: Config, *, frame: Any = None, learned: dict | None = None,
-                 gnss_expected: bool | None = None, defer_controls: bool = False, encode: bool = True,
-                 log: Any = None):
+                 gnss_expected: bool | None = None, defer_controls: bool = False, encode: bool = True):
         self.config = config
         self.decoder = CarDecoder(config.car)
         self.estimator = Estimator(car_model(config), config.filter, config.alerts, frame=frame, learned=learned)
@@ -113,10 +112,6 @@ class Pipeline:
         self._deadline = -math.inf
         # the alerts were evaluated since the schedule last saw them
         self._alerts_dirty = True
-        if log is not None:
-            # kept for tests/test_review.py and tests/test_fault_estimator_alerts.py until the
-            # integration: a log handed here gets each frame and each step's records at once
-            _write_to(self, log)
 
     # ------------------------------------------------------------------ inputs
     def on_frame(self, msg: can.Message) -> Outputs:
@@ -305,25 +300,6 @@ class Pipeline:
 
 def _no_source() -> str:
     return "none"
-
-
-def _write_to(pipe: Pipeline, log: Any) -> None:
-    """``pipe``'s on_frame and on_fix, for this instance, also write the frame and each
-    step's records to ``log`` (see ``Pipeline.__init__``'s ``log``)."""
-    frame, fix = pipe.on_frame, pipe.on_fix
-
-    def on_frame(msg: can.Message) -> Outputs:
-        out = frame(msg)
-        if math.isfinite(msg.timestamp):
-            log.write((("can_rx", (msg,)), *out.records))
-        return out
-
-    def on_fix(f: GnssFix, raw: str | None = None, t_now: float | None = None) -> Outputs:
-        out = fix(f, raw, t_now)
-        log.write(out.records)
-        return out
-
-    pipe.on_frame, pipe.on_fix = on_frame, on_fix  # type: ignore[method-assign]
 
 
 def _alert_text(name: str, active: bool, s: dict, reasons: tuple[str, ...] = ()) -> str:

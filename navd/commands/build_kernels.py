@@ -28,13 +28,13 @@ def build(out_dir: str | os.PathLike | None = None, *, verbose: bool = False) ->
 
 
 def _run(args: argparse.Namespace) -> int:
-    from navd.estimator.backends import aot
+    from navd.estimator.backends import compiled
 
-    where = args.out or aot.package_dir()
+    where = args.out or compiled.package_dir()
     print(f"compiling navd's kernels ahead of time into {where} (numba.pycc; 15-60 s) ...", flush=True)
     t0 = time.monotonic()
     path = build(args.out, verbose=args.verbose)
-    print(f"built {path} in {time.monotonic() - t0:.0f} s (stamp {aot.source_stamp():x}); "
+    print(f"built {path} in {time.monotonic() - t0:.0f} s (stamp {compiled.source_stamp():x}); "
           f"navd uses it when numba's JIT is off (NAVD_NO_NUMBA=1, as the systemd unit sets it)")
     return 0
 

@@ -7,7 +7,6 @@ DBC loading and the checks of a profile against its DBC. The names callers use a
 
 from navd.config.dbc import DBC_DIR, MAX_DBC_BYTES, OUTPUT_MESSAGES, find_message, load_dbc
 from navd.config.loader import Config, load_config
-from navd.config.loader import _load_raw  # noqa: F401  kept for tests/test_fault_campaign.py until the integration
 from navd.config.schema import (
     CHECKSUM_ALGORITHMS,
     WHEELS,

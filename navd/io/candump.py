@@ -3,7 +3,7 @@
 ``regular_rows(raw)`` parses a file in bulk when every line has the one layout candump writes,
 ``(SECONDS.FRACTION) CHANNEL ID#HEX``, with the timestamp the same width on every line of a
 block (the file is taken ``BLOCK_BYTES`` at a time, so that its arrays stay small).
-It gives exactly the rows of the line-by-line reader (``navd.replay.run.read_can_rows``), as a
+It gives exactly the rows of the line-by-line reader (``navd.replay.inputs.read_can_rows``), as a
 ``CanRows`` sequence that keeps them in columns, and None for any file it is not sure of (a
 blank line, CR, a tab, an FD or remote frame, an error frame, a timestamp of another width, an
 id of neither 3 nor 8 digits ...): that reader then decides.
@@ -52,14 +52,14 @@ BLOCK_BYTES = 1 << 20
 
 
 class CanRows(Sequence):
-    """``regular_rows``' rows (``navd.replay.run.CanRow`` tuples) kept as the columns they were
+    """``regular_rows``' rows (``navd.replay.inputs.CanRow`` tuples) kept as the columns they were
     parsed into: ``columns``, one list per field of a row (t, id, extended, dlc, data,
     channel, error, remote), ``times`` (the first) and ``ids`` (the ids as an int64 array).
     A read-only sequence of the rows: an index gives a row's tuple, a slice a list of them;
     ``span(lo, hi)`` the columns of rows lo..hi.
 
     Why columns: the replay's log writes the received frames as /can/rx batches of columns
-    (``NavLog.can_rx_source`` takes spans of these), and the replay takes the times and the
+    (``NavLog.received`` takes spans of these), and the replay takes the times and the
     wanted rows from them; of the 135,468 RAV4 rows it only ever looks at 13,000 one by one.
     Building every row's tuple, then transposing the batches back into columns, cost 2.7 % of
     a replay's instructions (callgrind); the two passes for the times and the wanted rows were
@@ -151,7 +151,7 @@ class CanRows(Sequence):
 
     def data_rows(self, idx: np.ndarray) -> list[tuple[float, int, bool, bytes]]:
         """(t, id, 29-bit flag, payload bytes) of rows ``idx`` (an int array), in one pass: what
-        the replay decodes of the rows of the ids it reads (``navd.app.pipeline.Pipeline.on_data_row``)."""
+        the replay decodes of the rows of the ids it reads (``navd.app.pipeline.Pipeline.on_data``)."""
         idx = np.asarray(idx, dtype=np.int64)
         if not len(idx):
             return []
@@ -214,7 +214,7 @@ class CanRows(Sequence):
 
 
 def regular_rows(raw: bytes, *, scan: Callable | None | str = "auto") -> CanRows | None:
-    """The rows (``navd.replay.run.CanRow``) of a candump -L file's bytes, or None when any line is
+    """The rows (``navd.replay.inputs.CanRow``) of a candump -L file's bytes, or None when any line is
     not of the regular layout (see the module docstring). ``scan``: a compiled ``scan_lines``
     (``"auto"``: ``navd.io.candump_scan.compiled_scan_lines()``), or None for numpy's array
     operations: the same rows."""

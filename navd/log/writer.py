@@ -54,10 +54,6 @@ from navd.log.records import (
     update_record,
 )
 
-# kept for navd/replay/inputs.py, tests/test_fault_review.py and tests/test_review_schemas.py
-# until the integration
-from navd.log.records import CAN_KEYS, SCHEMA_DIR, to_ns  # noqa: F401,E402
-
 log = logging.getLogger(__name__)
 
 _MEDIA_TYPES = {".yaml": "application/yaml", ".yml": "application/yaml", ".json": "application/json",

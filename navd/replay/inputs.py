@@ -110,7 +110,7 @@ def _read_candump(path: str | os.PathLike, skipped: list[tuple[int, str]] | None
 
 
 #: one received frame as the replay carries it, exactly the row the log's /can/rx batch holds
-#: (``navd.log.writer.CAN_KEYS``): (receive time s, id, 29-bit, dlc, payload as lowercase
+#: (``navd.log.records.CAN_KEYS``): (receive time s, id, 29-bit, dlc, payload as lowercase
 #: hex, bus: str, or int when all digits as python-can gives it, error frame, remote frame)
 CanRow = tuple[float, int, bool, int, str, "str | int", bool, bool]
 
@@ -258,7 +258,7 @@ def _frame(t: Any, can_id: Any, ext: Any, dlc: Any, data: Any, channel: Any, err
 def _frames_of_rx(msg: Any) -> list[can.Message]:
     """The frames of one ``/can/rx`` message (navd.CanFrameBatch: columns ``CAN_KEYS`` of ``n``
     values each, or one navd.CanFrame). Raises ValueError for a message that is neither."""
-    from navd.log.writer import CAN_KEYS
+    from navd.log.records import CAN_KEYS
 
     if not isinstance(msg, Mapping):
         raise ValueError(f"not an object but {type(msg).__name__}")

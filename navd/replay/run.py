@@ -38,11 +38,6 @@ from navd.replay.timescreen import ABSURD, JUMP_S, KEPT, NON_FINITE, TimeScreen,
 from navd.log.config_files import config_attachment_name, config_from_attachments, log_attachments
 from navd.replay.inputs import CanRow, read_can_log, read_can_rows, read_mcap_inputs, read_nmea
 
-# kept for callers until the integration (tests, benchmarks and the daemon import these from here;
-# tests/test_candump.py patches regular_rows here)
-from navd.io.candump import regular_rows  # noqa: F401
-from navd.replay.inputs import _line_rows, fix_from_log, frame_from_log, merge  # noqa: F401
-
 
 #: metadata keys that NavLog writes itself (not passed through from a replayed log)
 _NAVLOG_KEYS = frozenset({"version", "config_name", "config_sha256", "attachments_sha256",
@@ -433,6 +428,5 @@ def tty_progress(stream: Any = None) -> Progress | None:
 
 __all__ = [
     "ReplayResult", "run_events", "screen_inputs", "replay_files", "replay_mcap", "replay_dir", "summary_table",
-    "read_can_log", "read_can_rows", "CanRow", "read_nmea", "read_mcap_inputs", "merge", "fix_from_log", "frame_from_log",
-    "log_attachments", "config_from_attachments", "play_to_bus", "frames_of", "tty_progress",
+    "play_to_bus", "frames_of", "tty_progress",
 ]

@@ -18,9 +18,6 @@ from pathlib import Path
 from typing import Callable, Mapping
 
 from navd.estimator.backends.compiled import JIT_OPTIONS, MODULE_NAME, STAMP_FILE, package_dir, source_stamp
-# kept for tests/conftest.py, navd install-service and benchmarks/bench_busload.py (aot.load,
-# aot.MODULE) until the integration: the loader is compiled's
-from navd.estimator.backends.compiled import MODULE, SOURCES, load  # noqa: F401
 
 log = logging.getLogger("navd.kernels")
 
@@ -56,7 +53,7 @@ ARGS: dict[str, tuple[str, ...]] = {
 def build(out_dir: str | os.PathLike | None = None, *, verbose: bool = False,
           also: Mapping[str, tuple[Callable, tuple[str, ...]]] | None = None) -> Path:
     """Compile the estimator's kernels, and ``also``'s functions (export name: the function and
-    its argument types; ``navd build-kernels`` gives the io helpers), into ``MODULE``'s extension
+    its argument types; ``navd build-kernels`` gives the io helpers), into ``compiled.MODULE``'s extension
     file in ``out_dir`` (default: navd's package directory) and return its path. Needs numba
     (navd's ``fast`` extra), setuptools and a C compiler; takes some 15-60 s. Raises
     ``navd.errors.EstimatorError`` saying what is missing or what failed."""
@@ -113,4 +110,4 @@ def build(out_dir: str | os.PathLike | None = None, *, verbose: bool = False,
     return path
 
 
-__all__ = ["ARGS", "MODULE", "SOURCES", "build", "load", "package_dir", "source_stamp"]
+__all__ = ["ARGS", "build"]

@@ -200,12 +200,10 @@ class NavdEncoder:
     ``clipped`` holds the (message, signal) pairs clipped since the last status frame.
     ``pack_frames``: the compiled ``canpack.pack_frames`` the state frames go through
     (``"auto"``: ``compiled_pack_frames()``), or None for the generated packers.
-    ``kernels``: kept for navd.app.pipeline until the integration; an estimator backend named
-    "numpy" there means the generated packers, as before.
     """
 
     def __init__(self, output: OutputConfig, dbc_path: Optional[Path] = None, *,
-                 pack_frames: Callable | None | str = "auto", kernels: Any = None):
+                 pack_frames: Callable | None | str = "auto"):
         self.output = output
         path = Path(dbc_path) if dbc_path is not None else output.dbc_path
         self.db = load_dbc(path)
@@ -246,8 +244,6 @@ class NavdEncoder:
             order = tuple(c.name for c in o.sigs) if o.sigs is not None else tuple(sig_keys)
             keys = tuple(sig_keys[n] for n in order)
             self._state_plan.append((o, keys, order, tuple(i for i, k in enumerate(keys) if k in _ANGLES)))
-        if kernels is not None and kernels.name == "numpy":
-            pack_frames = None
         if isinstance(pack_frames, str):  # "auto"
             pack_frames = compiled_pack_frames()
         self._batch = self._state_batch(pack_frames) if pack_frames is not None else None
