@@ -212,7 +212,10 @@ def test_the_daemon_through_a_step_as_without_it(tmp_path, frames, delta):
     # the state rate: 50 Hz in both, and the states' times never jump (nor go back)
     assert len(got) >= 0.95 * len(ref) > 100
     dts = [b["t"] - a["t"] for a, b in zip(got, got[1:])]
-    assert min(dts) > 0 and max(dts) < 0.1, (min(dts), max(dts))
+    ref_dts = [b["t"] - a["t"] for a, b in zip(ref, ref[1:])]
+    # a gap of 0.1 s more than the unstepped run's worst: the step (>= an hour) would show whole,
+    # while a loaded host's scheduling (which delays both runs' feeders alike) does not fail it
+    assert min(dts) > 0 and max(dts) < max(ref_dts) + 0.1, (min(dts), max(dts), max(ref_dts))
     # the same dead reckoning: the final estimates agree to what real-time jitter gives
     # (frames' stamps within a few ms of the plain run's, at about 20 m/s)
     moved = math.hypot(got[-1]["x"] - got[0]["x"], got[-1]["y"] - got[0]["y"])

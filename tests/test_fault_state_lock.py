@@ -39,11 +39,13 @@ def _wait_for(cond, seconds: float, what: str) -> None:
 
 
 def _started(p: subprocess.Popen, state: Path, log: Path):
-    """Wait until the daemon holds its locks and has its log file open."""
+    """Wait until the daemon holds its locks and has its log file open with its header written
+    (a file killed before its first bytes holds nothing to repair: the next start removes it)."""
     def ok():
         assert p.poll() is None, p.communicate()[1][-2000:]
         lf = state / LOCK_FILE
-        return lf.exists() and lf.read_text().strip() == str(p.pid) and list(log.glob("*.mcap"))
+        return (lf.exists() and lf.read_text().strip() == str(p.pid)
+                and any(f.read_bytes()[:8] == b"\x89MCAP0\r\n" for f in log.glob("*.mcap")))
     _wait_for(ok, 60, "the first navd locked its directories and opened its log")
 
 
