@@ -17,6 +17,22 @@ MAX_FUNCTION_LINES = 60
 #: a function over MAX_FUNCTION_LINES says why in a comment of this form in its first lines
 LONG_MARK = "# long:"
 
+#: navd's packages, bottom up: each imports only from its own layer and the ones before it (the
+#: order README's "How the code is laid out" describes them in)
+LAYERS = (
+    ("navd", "navd.errors", "navd.ranges", "navd.textsafe"),
+    ("navd.estimator",),
+    ("navd.config",),
+    ("navd.io",),
+    ("navd.gnss",),
+    ("navd.log",),
+    ("navd.app",),
+    ("navd.replay",),
+    ("navd.sim",),
+    ("navd.analysis",),
+    ("navd.commands", "navd.cli", "navd.__main__"),
+)
+
 #: what the estimator may import from navd: itself and the shared leaves (it does no I/O)
 ESTIMATOR_MAY_IMPORT = ("navd.estimator", "navd.errors", "navd.ranges")
 #: third-party and stdlib modules of I/O that the estimator never imports
@@ -150,6 +166,28 @@ def test_the_estimator_does_no_io(graph):
         if wrong:
             bad[mod] = wrong
     assert bad == {}
+
+
+def layer_of(mod: str) -> int:
+    """The index in LAYERS of the longest prefix naming ``mod``'s package or module."""
+    best, at = -1, -1
+    for i, names in enumerate(LAYERS):
+        for n in names:
+            if (mod == n or mod.startswith(n + ".")) and len(n) > best:
+                best, at = len(n), i
+    return at
+
+
+def test_every_module_has_a_layer():
+    assert layer_of("navd.errors") == 0 and layer_of("navd.estimator.backends.jit") == 1
+    assert layer_of("navd.gnss.nmea") < layer_of("navd.app.persist") < layer_of("navd.cli")
+    assert [m for m in sources() if layer_of(m) < 0] == []
+
+
+def test_packages_import_only_downwards(graph):
+    """No package imports one after it in LAYERS: a package's users are above it, its tools below."""
+    up = {m: sorted(d for d in deps if d in graph and layer_of(d) > layer_of(m)) for m, deps in graph.items()}
+    assert {m: d for m, d in up.items() if d} == {}
 
 
 def test_no_module_is_too_long():

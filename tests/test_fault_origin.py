@@ -228,7 +228,7 @@ def test_daemon_saves_the_origin_again_when_it_moves(tmp_path):
     (before: only the first), so a restart is not 1,000 km from its origin."""
     from navd.config import load_config
     from navd.app.daemon import Daemon, apply_overrides
-    from navd.gnss.origin import load_origin, save_origin
+    from navd.app.origin import load_origin, save_origin
     from navd.app.pipeline import Pipeline
     from pathlib import Path
 
@@ -262,7 +262,7 @@ def test_the_bus_says_where_the_fix_is_with_a_far_persisted_origin(tmp_path, ori
     from navd.io.can.encoder import NavdDecoder
     from navd.config import load_config
     from navd.app.daemon import apply_overrides
-    from navd.gnss.origin import resolve_origin, save_origin
+    from navd.app.origin import resolve_origin, save_origin
     from navd.app.pipeline import Pipeline
 
     repo = Path(__file__).resolve().parents[1]

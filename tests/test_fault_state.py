@@ -20,7 +20,7 @@ import pytest
 
 from navd.config import load_config
 from navd.estimator.geo import LocalFrame
-from navd.gnss.origin import ORIGIN_FILE, load_origin, save_origin
+from navd.app.origin import ORIGIN_FILE, load_origin, save_origin
 from navd.app.persist import LEARNED_FILE, MAX_STATE_BYTES, load_learned, read_state_json, save_learned
 
 REPO = Path(__file__).resolve().parents[1]

@@ -215,7 +215,7 @@ class Daemon(DaemonBus, DaemonText, DaemonUpkeep):
             self.counters["log_open_failed"] += 1
 
     def _build(self) -> None:
-        from navd.gnss.origin import resolve_origin
+        from navd.app.origin import resolve_origin
         from navd.gnss.factory import make_sources
         from navd.app.persist import load_learned
 

@@ -16,7 +16,7 @@ defaults: a bad file must never stop navd or seed the filter with nonsense.
 Writes are atomic (temporary file, fsync, rename, fsync of the directory): a power cut leaves
 the old file or the new one, never half of one.
 
-Both state files (this one and ``navd.gnss.origin``'s ``gnss_origin.json``) are read by
+Both state files (this one and ``navd.app.origin``'s ``gnss_origin.json``) are read by
 ``read_state_json`` and written by ``write_state_json``: whatever is at the path (any bytes, any
 size, a FIFO, a device, a symlink to ``/dev/zero``) the reader returns None with a warning, in
 bounded time and memory, and navd starts fresh.

@@ -110,7 +110,7 @@ class DaemonUpkeep:
         frame = self.pipeline.estimator.frame  # a new one after the first fix, and when it moves
         if frame is None or frame is self._origin_saved:
             return
-        from navd.gnss.origin import save_origin
+        from navd.app.origin import save_origin
 
         try:
             save_origin(self.config.state_dir, frame)

@@ -8,5 +8,4 @@
     clock.GnssClock          a fix's UTC onto navd's clock
     sanity.FixSanity         hard checks before the filter's gate
     (fixes carried on the CAN bus are decoded with the car's other inputs: navd.io.can.decoder)
-    origin                   the local frame's origin: configured, else persisted in the state dir
 """

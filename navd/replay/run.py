@@ -176,7 +176,7 @@ def run_events(config: Config, frames: Sequence[can.Message] | Sequence[CanRow],
     first (``screen_inputs``) unless ``screened`` says what a screen already found. The local
     plane's origin is the configuration's ``gnss.origin`` where there is one, as in the daemon
     (not the origin persisted in a state directory: a replay depends on its inputs only)."""
-    from navd.gnss.origin import resolve_origin
+    from navd.app.origin import resolve_origin
 
     if screened is None:
         frames, fixes, screened = screen_inputs(frames, fixes, source)

@@ -1,4 +1,4 @@
-"""navd.gnss.origin: configured origin first, else the persisted one; atomic and robust."""
+"""navd.app.origin: configured origin first, else the persisted one; atomic and robust."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from navd.config import GnssConfig, GnssSourceConfig, OriginConfig
 from navd.errors import ConfigError
 from navd.estimator.geo import LocalFrame
 from navd.gnss.factory import make_sources
-from navd.gnss.origin import ORIGIN_FILE, load_origin, resolve_origin, save_origin
+from navd.app.origin import ORIGIN_FILE, load_origin, resolve_origin, save_origin
 
 
 def test_persist_and_resolve(tmp_path):
