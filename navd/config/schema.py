@@ -14,6 +14,7 @@ from typing import Any, Literal, Optional, Union
 from navd.config.dbc import DBC_DIR, OUTPUT_MESSAGES, check_car_dbc
 from navd.config.reasons import show, unknown
 from navd.errors import ConfigError
+from navd.estimator.inputs import DEFAULT_FIX_STD_M
 from navd.ranges import ranged
 
 CHECKSUM_ALGORITHMS = ("none", "crc8_sae_j1850", "toyota")
@@ -223,7 +224,7 @@ class GnssConfig:
     sources: tuple[GnssSourceConfig, ...] = (GnssSourceConfig(type="gpsd"),)
     latency_s: float = ranged(0.1, 0, 2, "s")  # s, expected delay from a fix's time of validity to its arrival at navd
     uere_m: float = ranged(3.0, 0.01, 100, "m")  # m, user equivalent range error: std = uere * HDOP
-    default_std_m: float = ranged(2.5, 0.01, 1000, "m")  # m, std when the receiver gives neither accuracy nor HDOP
+    default_std_m: float = ranged(DEFAULT_FIX_STD_M, 0.01, 1000, "m")  # m, std when the receiver gives neither accuracy nor HDOP
     origin: Optional[OriginConfig] = None
     max_speed: float = ranged(100.0, 1, 200, "m/s")  # m/s, faster fixes are rejected
     lost_after_s: float = ranged(2.0, 0.1, 60, "s")  # s without a fix -> GNSS lost

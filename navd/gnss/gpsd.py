@@ -20,7 +20,7 @@ import threading
 from typing import Any
 
 from navd.estimator.geo import enu_course
-from navd.estimator.inputs import GnssFix
+from navd.estimator.inputs import DEFAULT_FIX_STD_M, GnssFix
 from navd.gnss.base import POLL_S, ThreadSource
 
 SIGMA_PER_95_1D = 1.0 / 1.959964
@@ -63,7 +63,7 @@ def tpv_to_fix(
     tpv: dict,
     *,
     t_arrival: float,
-    default_std_m: float = 2.5,
+    default_std_m: float = DEFAULT_FIX_STD_M,
     stamp_latency_s: float = 0.0,
     source: str = "gpsd",
     gst: tuple[float, float, float] | None = None,
@@ -151,7 +151,7 @@ class GpsdSource(ThreadSource):
         out=None,
         *,
         device: str | None = None,
-        default_std_m: float = 2.5,
+        default_std_m: float = DEFAULT_FIX_STD_M,
         stamp_latency_s: float = 0.0,
         push_no_fix: bool = True,
         uere_m: float | None = None,  # accepted for a uniform config; gpsd applies its own

@@ -16,7 +16,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 from navd.estimator.geo import enu_course
-from navd.estimator.inputs import GnssFix
+from navd.estimator.inputs import DEFAULT_FIX_STD_M, GnssFix
 from navd.gnss.sentences import PARSERS, SUPPORTED, TALKERS, TIMED, Malformed, nmea_checksum, time_of_day
 from navd.textsafe import printable
 
@@ -94,7 +94,7 @@ class NmeaParser:
         self,
         *,
         uere_m: float = 3.0,
-        default_std_m: float = 2.5,
+        default_std_m: float = DEFAULT_FIX_STD_M,
         stamp_latency_s: float = 0.0,
         expected: set[str] | frozenset[str] | None = None,
         source: str = "nmea",

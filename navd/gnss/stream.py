@@ -12,6 +12,7 @@ import select
 import stat
 import threading
 
+from navd.estimator.inputs import DEFAULT_FIX_STD_M
 from navd.gnss.base import POLL_S, ThreadSource
 from navd.gnss.nmea import NmeaParser, split_lines
 from navd.gnss.sentences import time_of_day
@@ -41,7 +42,7 @@ class NmeaStreamSource(ThreadSource):
         pace: bool = False,
         speed: float = 1.0,
         uere_m: float = 3.0,
-        default_std_m: float = 2.5,
+        default_std_m: float = DEFAULT_FIX_STD_M,
         stamp_latency_s: float = 0.0,
         expected=None,
         **kw,
