@@ -58,11 +58,23 @@ DEFAULT_DATA = REPO.parent / "shared" / "data" / "comma2k19-rav4"
 CONFIG = REPO / "config" / "examples" / "toyota-rav4.yaml"
 
 
+def _api():
+    """The replay's functions and ``get_kernels`` of the navd imported: this layout's, or the flat
+    one before the packages (so that ``--against`` reaches revisions from before them)."""
+    try:
+        from navd.estimator.backends.select import get_kernels
+        from navd.replay.inputs import read_can_log, read_can_rows, read_nmea
+        from navd.replay.run import run_events
+    except ImportError:
+        from navd.kernels import get_kernels  # type: ignore[no-redef]
+        from navd.replay import read_can_log, read_can_rows, read_nmea, run_events  # type: ignore[no-redef]
+    return read_can_log, read_can_rows, read_nmea, run_events, get_kernels
+
+
 def one(cfg, data: Path, out: Path | None, **kw) -> tuple[float, float, float, float]:
     """(wall s, cpu s of this process, cpu s of the log process, drive s) of reading the inputs
     and replaying them; ``kw`` to ``run_events``."""
-    from navd.replay.inputs import read_can_log, read_can_rows, read_nmea
-    from navd.replay.run import run_events
+    read_can_log, read_can_rows, read_nmea, run_events, _ = _api()
 
     w0, c0 = time.perf_counter(), time.process_time()
     frames = read_can_rows(data / "can.log") or read_can_log(data / "can.log")
@@ -78,7 +90,8 @@ def worker(tree: Path, data: Path, runs: int, warm: bool) -> None:
     the backend as one JSON line."""
     import navd
     from navd.config import load_config
-    from navd.estimator.backends.select import get_kernels
+
+    get_kernels = _api()[4]
 
     if Path(navd.__file__).resolve().parent != (tree / "navd").resolve():
         raise SystemExit(f"bench_replay: navd came from {navd.__file__}, not from {tree}")
