@@ -12,6 +12,7 @@ import pytest
 from navd.config import Config
 from navd.errors import ConfigError, DbcError
 from navd.estimator.inputs import GnssFix
+from navd.app.pipeline import Pipeline
 from navd.io.can.decoder import CarDecoder
 
 DBC = """VERSION ""
@@ -76,11 +77,28 @@ def test_by_frame_id_and_bad_frames(dbc):
     data = database.get_message_by_frame_id(1568).encode({"LATITUDE": -33.8600001, "LONGITUDE": 151.2100001})
     fix = dec.feed(can.Message(arbitration_id=1568, data=data, is_extended_id=False, timestamp=5.0))
     assert fix.lat == pytest.approx(-33.8600001, abs=1e-7) and fix.lon == pytest.approx(151.2100001, abs=1e-7)
-    # no accuracy signal: no std, so the fix's consumer takes gnss.default_std_m
-    assert math.isnan(fix.std_east) and math.isnan(fix.speed)
+    # no accuracy signal: the default std (2.5 m, gnss.default_std_m's default), as NMEA without one
+    assert fix.std_east == fix.std_north == 2.5 and math.isnan(fix.speed)
     assert dec.feed(can.Message(arbitration_id=1568, data=b"\x01\x02", is_extended_id=False, timestamp=5.1)) is None  # short
     assert dec.feed(can.Message(arbitration_id=0x25, data=bytes(8), is_extended_id=False, timestamp=5.2)) is None
     assert dec.counts["GNSS_POSITION"]["length"] == 1 and dec.ignored == 1
+
+
+def test_no_or_zero_accuracy_is_the_configured_default_and_the_pipeline_uses_the_fixes(dbc):
+    """Without an accuracy signal, or with one that says 0 (receivers' "unknown"), a fix gets
+    ``gnss.default_std_m``: used, not rejected as a fix without accuracy (0 was taken as the std,
+    and every such fix rejected)."""
+    database, path = dbc
+    car = car_with(path, {"message": "GNSS_ALL", "lat": "LAT", "lon": "LON", "accuracy": "ACC"})
+    cfg = Config.default(car=car, gnss={"default_std_m": 4.0, "sources": [{"type": "can"}]})
+    pipe = Pipeline(cfg)
+    m = database.get_message_by_name("GNSS_ALL")
+    for k in range(20):
+        data = m.encode({"LAT": 48.0 + 1e-5 * k, "LON": 11.0, "ACC": 0, "VALID": 1})
+        pipe.on_frame(can.Message(arbitration_id=1570, data=data, is_extended_id=False, timestamp=100.0 + 0.1 * k))
+    assert pipe.fixes_rejected == 0 and pipe.sanity.accepted == 20
+    assert pipe.decoder.feed(can.Message(arbitration_id=1570, data=data, is_extended_id=False,
+                                         timestamp=103.0)).std_east == 4.0
 
 
 @pytest.mark.parametrize(

@@ -87,7 +87,7 @@ class Pipeline:
     def __init__(self, config: Config, *, frame: Any = None, learned: dict | None = None,
                  gnss_expected: bool | None = None, defer_controls: bool = False, encode: bool = True):
         self.config = config
-        self.decoder = CarDecoder(config.car)
+        self.decoder = CarDecoder(config.car, default_std_m=config.gnss.default_std_m)
         self.estimator = Estimator(car_model(config), config.filter, config.alerts, frame=frame, learned=learned)
         self.estimator.defer_controls = defer_controls
         self.encoder = NavdEncoder(config.output)

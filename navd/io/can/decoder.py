@@ -30,7 +30,7 @@ import can
 from navd.io.can.checksums import crc8_sae_j1850, toyota_checksum
 from navd.config import CarConfig, find_message, load_dbc
 from navd.errors import DbcError
-from navd.estimator.inputs import GnssFix, SteerAngle, WheelSpeeds
+from navd.estimator.inputs import DEFAULT_FIX_STD_M, GnssFix, SteerAngle, WheelSpeeds
 
 log = logging.getLogger(__name__)
 
@@ -158,7 +158,9 @@ class CarDecoder:
     receive time ``msg.timestamp`` (s); None for anything else.
     """
 
-    def __init__(self, car: CarConfig):
+    def __init__(self, car: CarConfig, *, default_std_m: float = DEFAULT_FIX_STD_M):
+        # default_std_m: a CAN fix's 1-sigma (m) where the car gives no accuracy, or 0 for one
+        # (receivers send 0 for "unknown"), as the NMEA parsers fill in gnss.default_std_m
         self.car = car
         self.db = load_dbc(car.dbc)
         self.ignored = 0
@@ -166,7 +168,7 @@ class CarDecoder:
         self._add("steering", car.steering, self._steering_builder(car))
         self._add("wheel_speeds", car.wheel_speeds, self._wheels_builder(car))
         if car.gnss_can is not None:
-            self._add("gnss_can", car.gnss_can, self._gnss_builder(car))
+            self._add("gnss_can", car.gnss_can, self._gnss_builder(car, default_std_m))
 
     # -- construction -----------------------------------------------------------------------
 
@@ -231,12 +233,12 @@ class CarDecoder:
         return names, build4 if len(wheels) == 4 else build
 
     @staticmethod
-    def _gnss_builder(car: CarConfig) -> tuple[tuple[str, ...], Callable]:
+    def _gnss_builder(car: CarConfig, default_std_m: float) -> tuple[tuple[str, ...], Callable]:
         g = car.gnss_can
         assert g is not None
 
         def build(t: float, v: list[float]) -> GnssFix:
-            acc = v[2] if len(v) > 2 else math.nan
+            acc = v[2] if len(v) > 2 and v[2] > 0 else default_std_m
             return GnssFix(t, v[0], v[1], std_east=acc, std_north=acc, mode=2, source="can")
 
         return g.signals_used, build
